@@ -1,0 +1,64 @@
+"""Camera interface: what the capture daemon needs from an RGB-D camera.
+
+Implementations: `realsense.RealSenseCamera` (pyrealsense2; also drives the fake D435, which is a
+librealsense software_device, through the same sensor/syncer/align code) and `replay` sources.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Intrinsics:
+    width: int
+    height: int
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    model: str = "brown_conrady"          # librealsense distortion model name
+    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3 (OpenCV order)
+
+    def K(self) -> np.ndarray:
+        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
+
+
+@dataclass
+class RGBDFrame:
+    """One synchronised colour + aligned-depth pair."""
+
+    frame_number: int                 # colour frame counter from the device
+    timestamp_ns: int                 # mid-exposure on the host clock
+    camera_time_ns: int               # the same instant on the camera's clock (hardware/global time)
+    color: np.ndarray                 # HxWx3 uint8, RGB
+    depth: np.ndarray                 # HxW uint16 aligned to colour, in depth units (0 = invalid)
+    depth_scale: float                # metres per depth unit
+    dropped_before: int = 0           # frames lost between the previous delivered frame and this
+    meta: dict = field(default_factory=dict)  # exposure, raw metadata, timestamp domain...
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    serial: str | None = None         # None: the only device connected
+    width: int = 640
+    height: int = 480
+    fps: int = 30
+    depth_width: int = 640            # 848x480 allowed; aligned to colour anyway
+    depth_height: int = 480
+    depth_unit_m: float = 0.0001      # 0.1 mm
+    reconnect_timeout_s: float = 10.0
+
+
+class Camera(Protocol):
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def intrinsics(self) -> Intrinsics: ...
+    def depth_scale(self) -> float: ...
+    def read(self, timeout_s: float = 1.0) -> RGBDFrame | None:
+        """Next frame, or None on timeout; reconnects behind the caller's back if unplugged."""
+    @property
+    def stats(self) -> dict: ...      # frames, drops, reconnects, ...

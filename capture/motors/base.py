@@ -1,0 +1,68 @@
+"""Motor-controller interface: what the capture daemon needs from the four tendon motors.
+
+Implementation: `serial_controller.SerialController` (pyserial; opens /dev/ttyACM0, a pty or any
+pyserial URL). The fake controller is a firmware emulator behind a pty, so tests run this same
+driver. Protocol: docs/serial-protocol.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class EncoderSample:
+    seq: int                # report sequence number (wraps per protocol; unwrapped here)
+    mcu_time_us: int        # controller clock
+    host_ns: int            # mapped onto the host clock by the fitted clock model
+    arrival_ns: int         # host time the frame was parsed
+    counts: np.ndarray      # int [4]
+    q: np.ndarray           # float [4], tendon displacement in metres (zeroed, signed)
+    current: np.ndarray | None = None
+    status: int = 0
+
+
+@dataclass(frozen=True)
+class ClockModel:
+    """host_ns = a * mcu_us * 1000 + b, fitted from low-round-trip ping/pong exchanges."""
+
+    a: float = 1.0
+    b: float = 0.0
+    residual_ns: float = float("nan")
+    n_samples: int = 0
+
+    def to_host_ns(self, mcu_time_us: int) -> int:
+        return int(round(self.a * mcu_time_us * 1000.0 + self.b))
+
+    @property
+    def drift_ppm(self) -> float:
+        return (self.a - 1.0) * 1e6
+
+
+@dataclass(frozen=True)
+class ControllerConfig:
+    port: str = "/dev/ttyACM0"          # device path, pty path or pyserial URL
+    baudrate: int = 1_000_000
+    counts_per_m: tuple[float, ...] = (200_000.0,) * 4
+    zero_counts: tuple[int, ...] = (0, 0, 0, 0)
+    sign: tuple[int, ...] = (1, 1, 1, 1)
+    report_hz: float = 500.0
+    reconnect_timeout_s: float = 10.0
+
+
+class MotorController(Protocol):
+    def open(self) -> None: ...
+    def close(self) -> None: ...
+    def move_to(self, q: np.ndarray, max_speed: float | None = None) -> int:
+        """Send a position target [4] in metres; returns the command seq (acked asynchronously)."""
+    def stop(self) -> None: ...
+    def estop(self) -> None: ...
+    def subscribe(self, callback: Callable[[EncoderSample], None]) -> None:
+        """Called from the reader thread for every encoder report; must not block."""
+    def clock_model(self) -> ClockModel: ...
+    def latest(self) -> EncoderSample | None: ...
+    @property
+    def stats(self) -> dict: ...      # reports, crc_errors, gaps, reconnects, ...

@@ -1,0 +1,1 @@
+"""Simulated TDCR rig: physics, motors, rendering; the world the fake devices are views of."""
