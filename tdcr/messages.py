@@ -55,6 +55,7 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("after_ns", "int64", False),
         ("sync_residual_ns", "int64", False),  # residual of the camera clock model at this frame
         ("flags", "uint32", False),          # SYNC_FLAGS
+        ("cycle", "uint32", False),          # motion-cycle index of the program, 1-based; 0 = none/unknown
     ],
     # /sim/truth: simulated rig only; what the labeller and estimators are judged against
     "SimTruth": [
