@@ -1,0 +1,476 @@
+"""Wire codec of the motor-controller link (docs/serial-protocol.md is the normative text).
+
+A frame on the wire is `00 | COBS(type u8, seq u16, body, crc32 u32) | 00`, little-endian. The
+parser is incremental and total: any byte string goes in, only frames whose length matches their
+type and whose CRC-32 checks come out, and garbage costs at most the frame it touched.
+"""
+
+from __future__ import annotations
+
+import struct
+import zlib
+from dataclasses import dataclass, field, fields
+from typing import ClassVar
+
+PROTOCOL_MAJOR = 1
+PROTOCOL_MINOR = 0
+N_MOTORS = 4
+MAX_FRAME = 250            # decoded bytes (type + seq + body + crc), keeps COBS to one overhead byte
+MAX_TRAJ_POINTS = 10
+CURRENT_NOT_MEASURED = -32768  # int16 sentinel in EncoderReport.current_ma
+
+_HEADER = struct.Struct("<BH")
+_CRC = struct.Struct("<I")
+
+
+class ProtocolError(ValueError):
+    """A message that cannot be encoded (field out of range, too many points)."""
+
+
+# --- ACK / error codes (Ack.code) -------------------------------------------------------------
+ACK_CODES: dict[int, str] = {
+    0x00: "OK",
+    0x01: "OK_CLAMPED",        # accepted, speed clamped to the controller limit
+    0x10: "ERR_BAD_LENGTH",    # body length does not match the type
+    0x11: "ERR_UNKNOWN_TYPE",
+    0x12: "ERR_VERSION",       # HELLO with an unsupported major version
+    0x13: "ERR_NOT_READY",     # command before a successful HELLO
+    0x20: "ERR_LIMIT",         # target outside the soft limits
+    0x21: "ERR_RATE",          # report rate outside [0, max_report_hz]
+    0x22: "ERR_TRAJECTORY",    # non-increasing waypoint times or bad point count
+    0x23: "ERR_QUEUE_FULL",    # trajectory buffer full
+    0x24: "ERR_BAD_ARG",       # other argument out of range (limits min > max, ...)
+    0x30: "ERR_ESTOP",         # emergency stop latched; send CLEAR first
+    0x31: "ERR_FAULT",         # motor fault latched; send CLEAR first
+}
+ACK_CODE = {name: code for code, name in ACK_CODES.items()}
+
+# --- status bits (EncoderReport.status) --------------------------------------------------------
+STATUS_BITS: dict[str, int] = {
+    "ESTOP": 1 << 0,           # emergency stop latched, motors disabled
+    "FAULT": 1 << 1,           # motor fault latched (overcurrent, following error)
+    "MOVING": 1 << 2,          # at least one motor has not reached its target
+    "AT_LIMIT": 1 << 3,        # a motor sits on a soft limit
+    "TRAJECTORY": 1 << 4,      # a trajectory is executing
+    "RX_ERROR": 1 << 5,        # a host frame failed CRC/length since the last report
+    "TX_OVERFLOW": 1 << 6,     # frames were dropped because the TX buffer was full
+    "WATCHDOG": 1 << 7,        # host silent past the watchdog; motion stopped
+}
+
+# --- asynchronous event codes (Event.code) -----------------------------------------------------
+EVENT_CODES: dict[int, str] = {
+    0x01: "BOOT",
+    0x02: "LIMIT_HIT",
+    0x03: "OVERCURRENT",
+    0x04: "FOLLOWING_ERROR",
+    0x05: "ESTOP_INPUT",       # hardware e-stop input asserted
+    0x06: "WATCHDOG",
+    0x07: "RX_ERRORS",         # value: total host frames rejected so far
+    0x08: "TX_OVERFLOW",       # value: total frames dropped so far
+}
+EVENT_CODE = {name: code for code, name in EVENT_CODES.items()}
+
+
+# --- messages --------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Message:
+    """Base of all frames: `seq` is the sender's frame counter (u16, wraps)."""
+
+    TYPE: ClassVar[int] = -1
+    FORMAT: ClassVar[str] = ""
+    seq: int
+
+    def body(self) -> bytes:
+        return struct.pack("<" + self.FORMAT, *self._values())
+
+    def _values(self) -> tuple:
+        return tuple(getattr(self, f.name) for f in fields(self)[1:])
+
+    @classmethod
+    def from_body(cls, seq: int, body: bytes) -> "Message":
+        return cls(seq, *struct.unpack("<" + cls.FORMAT, body))
+
+
+# host -> controller
+@dataclass(frozen=True)
+class Hello(Message):
+    TYPE: ClassVar[int] = 0x01
+    FORMAT: ClassVar[str] = "BB"
+    major: int = PROTOCOL_MAJOR
+    minor: int = PROTOCOL_MINOR
+
+
+@dataclass(frozen=True)
+class Ping(Message):
+    TYPE: ClassVar[int] = 0x02
+    FORMAT: ClassVar[str] = "I"
+    token: int = 0
+
+
+def _pack4(values) -> tuple:
+    vals = tuple(int(v) for v in values)
+    if len(vals) != N_MOTORS:
+        raise ProtocolError(f"expected {N_MOTORS} values, got {len(vals)}")
+    return vals
+
+
+@dataclass(frozen=True)
+class Move(Message):
+    """Position target in encoder counts; max_speed in counts/s, 0 = controller default."""
+
+    TYPE: ClassVar[int] = 0x03
+    FORMAT: ClassVar[str] = "4iI"
+    target: tuple[int, ...] = (0, 0, 0, 0)
+    max_speed: int = 0
+
+    def _values(self) -> tuple:
+        return (*_pack4(self.target), int(self.max_speed))
+
+    @classmethod
+    def from_body(cls, seq: int, body: bytes) -> "Move":
+        v = struct.unpack("<" + cls.FORMAT, body)
+        return cls(seq, tuple(v[:4]), v[4])
+
+
+@dataclass(frozen=True)
+class Trajectory(Message):
+    """Waypoints (t_offset_us from start_us, counts[4]), linearly interpolated by the controller.
+
+    start_us is on the MCU clock (0 = on reception); append=1 queues behind the current trajectory.
+    """
+
+    TYPE: ClassVar[int] = 0x04
+    start_us: int = 0
+    append: int = 0
+    points: tuple[tuple[int, tuple[int, ...]], ...] = ()
+
+    def body(self) -> bytes:
+        if not 1 <= len(self.points) <= MAX_TRAJ_POINTS:
+            raise ProtocolError(f"trajectory frame holds 1..{MAX_TRAJ_POINTS} points, got {len(self.points)}")
+        out = bytearray(struct.pack("<QBB", self.start_us, self.append, len(self.points)))
+        for t_us, counts in self.points:
+            out += struct.pack("<I4i", t_us, *_pack4(counts))
+        return bytes(out)
+
+    @classmethod
+    def from_body(cls, seq: int, body: bytes) -> "Trajectory":
+        start, append, n = struct.unpack_from("<QBB", body)
+        if len(body) != 10 + 20 * n or not 1 <= n <= MAX_TRAJ_POINTS:
+            raise struct.error("trajectory length mismatch")
+        pts = []
+        for i in range(n):
+            t, *c = struct.unpack_from("<I4i", body, 10 + 20 * i)
+            pts.append((t, tuple(c)))
+        return cls(seq, start, append, tuple(pts))
+
+
+@dataclass(frozen=True)
+class Stop(Message):
+    """Decelerate to rest within the acceleration limit and hold; clears any trajectory."""
+
+    TYPE: ClassVar[int] = 0x05
+
+
+@dataclass(frozen=True)
+class EStop(Message):
+    """Disable the motor drivers at once and latch ESTOP until Clear."""
+
+    TYPE: ClassVar[int] = 0x06
+
+
+@dataclass(frozen=True)
+class Clear(Message):
+    """Clear latched ESTOP/FAULT/WATCHDOG; the motors hold their current position."""
+
+    TYPE: ClassVar[int] = 0x07
+
+
+@dataclass(frozen=True)
+class SetRate(Message):
+    """Encoder report rate in Hz (0 stops streaming)."""
+
+    TYPE: ClassVar[int] = 0x08
+    FORMAT: ClassVar[str] = "H"
+    report_hz: int = 500
+
+
+@dataclass(frozen=True)
+class SetLimits(Message):
+    """Soft limits in counts and the speed/acceleration caps in counts/s and counts/s^2."""
+
+    TYPE: ClassVar[int] = 0x09
+    FORMAT: ClassVar[str] = "4i4iII"
+    min_counts: tuple[int, ...] = (0, 0, 0, 0)
+    max_counts: tuple[int, ...] = (0, 0, 0, 0)
+    max_speed: int = 0
+    max_accel: int = 0
+
+    def _values(self) -> tuple:
+        return (*_pack4(self.min_counts), *_pack4(self.max_counts),
+                int(self.max_speed), int(self.max_accel))
+
+    @classmethod
+    def from_body(cls, seq: int, body: bytes) -> "SetLimits":
+        v = struct.unpack("<" + cls.FORMAT, body)
+        return cls(seq, tuple(v[0:4]), tuple(v[4:8]), v[8], v[9])
+
+
+# controller -> host
+@dataclass(frozen=True)
+class Info(Message):
+    """Reply to Hello: versions, limits and the MCU time at the reply."""
+
+    TYPE: ClassVar[int] = 0x81
+    FORMAT: ClassVar[str] = "BBIBHHQ8s"
+    major: int = PROTOCOL_MAJOR
+    minor: int = PROTOCOL_MINOR
+    firmware: int = 0          # (major << 16) | (minor << 8) | patch
+    n_motors: int = N_MOTORS
+    max_report_hz: int = 1000
+    report_hz: int = 0
+    mcu_time_us: int = 0
+    device_id: bytes = b"\0" * 8
+
+
+@dataclass(frozen=True)
+class Pong(Message):
+    """mcu_time_us: MCU clock when the Ping's last byte was received."""
+
+    TYPE: ClassVar[int] = 0x82
+    FORMAT: ClassVar[str] = "IQ"
+    token: int = 0
+    mcu_time_us: int = 0
+
+
+@dataclass(frozen=True)
+class Ack(Message):
+    TYPE: ClassVar[int] = 0x83
+    FORMAT: ClassVar[str] = "BHB"
+    acked_type: int = 0
+    acked_seq: int = 0
+    code: int = 0
+
+    @property
+    def ok(self) -> bool:
+        return self.code < 0x10
+
+    @property
+    def code_name(self) -> str:
+        return ACK_CODES.get(self.code, f"0x{self.code:02x}")
+
+
+@dataclass(frozen=True)
+class EncoderReport(Message):
+    """One encoder sample: counter of reports, MCU time of the sample, counts, currents, status."""
+
+    TYPE: ClassVar[int] = 0x90
+    FORMAT: ClassVar[str] = "IQ4i4hH"
+    sample: int = 0
+    mcu_time_us: int = 0
+    counts: tuple[int, ...] = (0, 0, 0, 0)
+    current_ma: tuple[int, ...] = (CURRENT_NOT_MEASURED,) * 4
+    status: int = 0
+
+    def _values(self) -> tuple:
+        return (self.sample, self.mcu_time_us, *_pack4(self.counts),
+                *_pack4(self.current_ma), self.status)
+
+    @classmethod
+    def from_body(cls, seq: int, body: bytes) -> "EncoderReport":
+        v = struct.unpack("<" + cls.FORMAT, body)
+        return cls(seq, v[0], v[1], tuple(v[2:6]), tuple(v[6:10]), v[10])
+
+
+@dataclass(frozen=True)
+class Event(Message):
+    TYPE: ClassVar[int] = 0x91
+    FORMAT: ClassVar[str] = "BBi"
+    code: int = 0
+    motor: int = 0xFF          # 0..3, or 0xFF for none
+    value: int = 0
+
+    @property
+    def code_name(self) -> str:
+        return EVENT_CODES.get(self.code, f"0x{self.code:02x}")
+
+
+MESSAGE_TYPES: dict[int, type[Message]] = {
+    cls.TYPE: cls for cls in (Hello, Ping, Move, Trajectory, Stop, EStop, Clear, SetRate, SetLimits,
+                              Info, Pong, Ack, EncoderReport, Event)
+}
+
+
+def _body_size(cls: type[Message]) -> int | None:
+    return None if cls is Trajectory else struct.calcsize("<" + cls.FORMAT)
+
+
+_BODY_SIZE = {t: _body_size(c) for t, c in MESSAGE_TYPES.items()}
+
+
+# --- CRC and COBS ------------------------------------------------------------------------------
+def crc32(data: bytes) -> int:
+    """CRC-32/ISO-HDLC (zlib, Ethernet): poly 0x04C11DB7 reflected, init and xorout 0xFFFFFFFF."""
+    return zlib.crc32(data) & 0xFFFFFFFF
+
+
+def cobs_encode(data: bytes) -> bytes:
+    out = bytearray([0])
+    code_at, code = 0, 1
+    for byte in data:
+        if byte == 0:
+            out[code_at] = code
+            code_at, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(byte)
+            code += 1
+            if code == 0xFF:
+                out[code_at] = code
+                code_at, code = len(out), 1
+                out.append(0)
+    out[code_at] = code
+    return bytes(out)
+
+
+def cobs_decode(data: bytes) -> bytes | None:
+    """None if `data` is not valid COBS (a zero byte or a code running past the end)."""
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0 or i + code > n:
+            return None
+        block = data[i + 1:i + code]
+        if 0 in block:
+            return None
+        out += block
+        i += code
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+# --- frames ------------------------------------------------------------------------------------
+def encode(msg: Message) -> bytes:
+    """The bytes to write for one message, delimiters included."""
+    if not 0 <= msg.seq <= 0xFFFF:
+        raise ProtocolError(f"seq {msg.seq} outside u16")
+    try:
+        raw = _HEADER.pack(msg.TYPE, msg.seq) + msg.body()
+    except struct.error as exc:
+        raise ProtocolError(f"{type(msg).__name__}: {exc}") from exc
+    raw += _CRC.pack(crc32(raw))
+    if len(raw) > MAX_FRAME:
+        raise ProtocolError(f"{type(msg).__name__} frame of {len(raw)} bytes exceeds {MAX_FRAME}")
+    return b"\x00" + cobs_encode(raw) + b"\x00"
+
+
+def decode_frame(raw: bytes) -> Message | str:
+    """A decoded (un-COBSed) frame -> message, or the name of the counter its failure goes to."""
+    if len(raw) < _HEADER.size + _CRC.size:
+        return "short_frames"
+    if crc32(raw[:-4]) != _CRC.unpack_from(raw, len(raw) - 4)[0]:
+        return "crc_errors"
+    mtype, seq = _HEADER.unpack_from(raw)
+    cls = MESSAGE_TYPES.get(mtype)
+    if cls is None:
+        return "unknown_types"
+    body = raw[3:-4]
+    size = _BODY_SIZE[mtype]
+    if size is not None and len(body) != size:
+        return "length_errors"
+    try:
+        return cls.from_body(seq, body)
+    except (struct.error, ValueError):
+        return "length_errors"
+
+
+@dataclass
+class ParserStats:
+    frames: int = 0            # valid frames decoded
+    crc_errors: int = 0
+    cobs_errors: int = 0       # bytes between delimiters that are not valid COBS
+    short_frames: int = 0
+    length_errors: int = 0
+    unknown_types: int = 0
+    oversize: int = 0          # runs longer than any frame (discarded up to the next delimiter)
+    bytes_in: int = 0
+    bytes_discarded: int = 0
+
+    @property
+    def errors(self) -> int:
+        return (self.crc_errors + self.cobs_errors + self.short_frames + self.length_errors
+                + self.unknown_types + self.oversize)
+
+
+@dataclass
+class StreamParser:
+    """Incremental frame parser; `feed` never raises and returns the valid messages in order."""
+
+    stats: ParserStats = field(default_factory=ParserStats)
+    _buf: bytearray = field(default_factory=bytearray)
+    _overflow: bool = False
+
+    _MAX_ENCODED: ClassVar[int] = MAX_FRAME + MAX_FRAME // 254 + 2
+
+    def feed(self, data: bytes) -> list[Message]:
+        out: list[Message] = []
+        self.stats.bytes_in += len(data)
+        start = 0
+        while True:
+            end = data.find(b"\x00", start)
+            if end < 0:
+                self._append(data[start:])
+                return out
+            self._append(data[start:end])
+            self._finish(out)
+            start = end + 1
+
+    def reset(self) -> None:
+        """Forget a partial frame (after a reconnect)."""
+        self.stats.bytes_discarded += len(self._buf)
+        self._buf.clear()
+        self._overflow = False
+
+    def _append(self, chunk: bytes) -> None:
+        if self._overflow:
+            self.stats.bytes_discarded += len(chunk)
+            return
+        self._buf += chunk
+        if len(self._buf) > self._MAX_ENCODED:
+            self.stats.oversize += 1
+            self.stats.bytes_discarded += len(self._buf)
+            self._buf.clear()
+            self._overflow = True
+
+    def _finish(self, out: list[Message]) -> None:
+        if self._overflow:
+            self._overflow = False
+            return
+        if not self._buf:
+            return                       # empty frame between two delimiters: a no-op
+        encoded = bytes(self._buf)
+        self._buf.clear()
+        raw = cobs_decode(encoded)
+        if raw is None:
+            self.stats.cobs_errors += 1
+            self.stats.bytes_discarded += len(encoded)
+            return
+        result = decode_frame(raw)
+        if isinstance(result, str):
+            setattr(self.stats, result, getattr(self.stats, result) + 1)
+            self.stats.bytes_discarded += len(encoded)
+            return
+        self.stats.frames += 1
+        out.append(result)
+
+
+def unwrap(prev: int | None, value: int, bits: int) -> int:
+    """Extend a wrapping counter: the unwrapped value nearest to `prev` (forward-biased)."""
+    if prev is None:
+        return value
+    mod = 1 << bits
+    delta = (value - prev) % mod
+    if delta >= mod // 2:
+        delta -= mod
+    return prev + delta
