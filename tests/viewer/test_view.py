@@ -1,0 +1,85 @@
+import re
+import shutil
+import subprocess
+import sys
+from collections import Counter
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+from rig_fixture import write_session  # noqa: E402
+
+from viewer.cli import main, save_rrd  # noqa: E402
+
+RERUN = str(Path(sys.executable).with_name("rerun"))
+
+
+def _rows_per_entity(rrd: Path) -> Counter:
+    out = subprocess.run([RERUN, "rrd", "print", str(rrd)], capture_output=True, text=True, check=True).stdout
+    rows: Counter = Counter()
+    for m in re.finditer(r"with (\d+) rows .*? - (/\S+) - data columns: \[([^\]]*)\]", out):
+        rows[(m.group(2), m.group(3).split(":")[0])] += int(m.group(1))
+    return rows
+
+
+def test_saved_rrd_verifies_and_has_the_session(tmp_path):
+    session = write_session(tmp_path / "s.mcap", frames=6)
+    rrd = tmp_path / "s.rrd"
+    assert main([str(session), "--save", str(rrd)]) == 0
+    subprocess.run([RERUN, "rrd", "verify", str(rrd)], check=True, capture_output=True)
+    rows = _rows_per_entity(rrd)
+    assert rows[("/camera/color", "EncodedImage")] == 6
+    assert rows[("/camera/depth", "DepthImage")] == 6
+    assert rows[("/camera/color/labels", "Points2D")] == 6
+    assert rows[("/world/labels/markers", "Points3D")] == 6
+    assert rows[("/world/truth/backbone", "LineStrips3D")] == 6
+    assert rows[("/plots/tendons/q1", "Scalars")] == 6 * 17
+    assert rows[("/plots/label_error/m5", "Scalars")] == 6
+    assert rows[("/world/camera", "Pinhole")] == 1
+    assert rows[("/world/camera", "Transform3D")] == 1
+    assert rows[("/events", "TextLog")] >= 1
+
+
+def test_label_error_is_measured_against_truth(tmp_path):
+    import numpy as np
+    import rerun as rr
+
+    from viewer.convert import log_session
+
+    session = write_session(tmp_path / "s.mcap", frames=3)
+    rec = rr.RecordingStream("t", make_default=True, make_thread_default=True)
+    rec.memory_recording()
+    stats = log_session(session)
+    assert stats.frames == 3 and stats.labelled_frames == 3
+    # the fixture's labels are offset by 0.1 mm on each axis from the truth
+    assert len(stats.label_error_mm) == 3 * 5
+    assert np.allclose(stats.label_error_mm, np.sqrt(3) * 0.1, atol=1e-6)
+
+
+def test_session_without_labels_and_truncated_file_still_view(tmp_path, caplog):
+    session = write_session(tmp_path / "s.mcap", frames=40, labels=False)
+    stats = save_rrd([session], tmp_path / "a.rrd")
+    assert any("no labels sidecar" in n for n in stats[0].notices)
+    data = session.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    stats = save_rrd([cut], tmp_path / "b.rrd")
+    assert any("truncated" in n for n in stats[0].notices)
+    assert 0 < stats[0].frames < 40
+    subprocess.run([RERUN, "rrd", "verify", str(tmp_path / "b.rrd")], check=True, capture_output=True)
+
+
+def test_several_sessions_and_errors(tmp_path, capsys):
+    a = write_session(tmp_path / "a.mcap", frames=2)
+    b = write_session(tmp_path / "b.mcap", frames=3)
+    rrd = tmp_path / "ab.rrd"
+    assert main([str(a), str(b), "--save", str(rrd)]) == 0
+    rows = _rows_per_entity(rrd)
+    assert rows[("/a/camera/color", "EncodedImage")] == 2
+    assert rows[("/b/camera/color", "EncodedImage")] == 3
+    assert main([str(tmp_path / "missing.mcap"), "--save", str(rrd)]) == 2
+    bogus = tmp_path / "bogus.mcap"
+    bogus.write_bytes(b"not an mcap at all")
+    assert main([str(bogus), "--save", str(tmp_path / "x.rrd")]) == 1
+    assert "not an MCAP file" in capsys.readouterr().err

@@ -1,0 +1,28 @@
+"""The default layout: images left, the robot in 3D in the middle, curves and events right."""
+
+from __future__ import annotations
+
+import rerun.blueprint as rrb
+
+
+def default_blueprint(prefixes: list[str] | None = None) -> rrb.Blueprint:
+    prefixes = prefixes or [""]
+    columns = []
+    for pre in prefixes:
+        title = pre.strip("/") or "session"
+        images = rrb.Vertical(
+            rrb.Spatial2DView(name=f"colour + labels ({title})", origin=f"{pre}camera/color"),
+            rrb.Spatial2DView(name=f"depth ({title})", origin=f"{pre}camera/depth"),
+        )
+        scene = rrb.Spatial3DView(name=f"robot_base ({title})", origin=f"{pre}world")
+        plots = rrb.Vertical(
+            rrb.TimeSeriesView(name="tendon displacement (mm)", origin=f"{pre}plots/tendons"),
+            rrb.TimeSeriesView(name="label error vs truth (mm)", origin=f"{pre}plots/label_error"),
+            rrb.TimeSeriesView(name="sync residual (µs)", origin=f"{pre}plots/sync"),
+            rrb.TextLogView(name="events", origin=f"{pre}events"),
+            row_shares=[3, 2, 1, 2],
+        )
+        columns.append(rrb.Horizontal(images, scene, plots, column_shares=[2, 3, 2]))
+    body = columns[0] if len(columns) == 1 else rrb.Tabs(*columns)
+    return rrb.Blueprint(body, rrb.TimePanel(state="collapsed"), rrb.SelectionPanel(state="collapsed"),
+                         rrb.BlueprintPanel(state="collapsed"))

@@ -1,0 +1,272 @@
+"""Turn a rig session (raw MCAP + optional labels sidecar) into Rerun entities.
+
+Entity tree (what the default blueprint in `viewer.blueprint` lays out):
+  camera/color           colour image (JPEG stays encoded: the viewer decodes lazily)
+  camera/color/labels    2D marker labels, green = trusted, red = flagged
+  camera/depth           aligned depth
+  world                  robot_base frame (z up along the unbent backbone)
+  world/camera           camera pose from the calibration + pinhole frustum
+  world/labels/...       labelled marker points and the polyline through them
+  world/truth/...        simulated rig only: true markers and true backbone
+  plots/tendons/...      measured (and commanded) tendon displacements, mm
+  plots/sync/...         frame-sync residual, µs
+  plots/label_error/...  per-marker 3D label error against the truth, mm
+  events                 drops, reconnects, faults as log lines
+  session                session metadata
+Timelines: `host_time` (every message) and `frame` (camera frame number, per-frame data).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import rerun as rr
+
+from tdcr import messages as M
+from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
+
+log = logging.getLogger(__name__)
+
+_LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRITICAL"}
+_OK = (40, 220, 90)
+_BAD = (235, 60, 50)
+_TRUTH = (255, 200, 0)
+
+
+@dataclass
+class ViewStats:
+    path: Path
+    frames: int = 0
+    labelled_frames: int = 0
+    tendon_samples: int = 0
+    events: int = 0
+    label_error_mm: list[float] = field(default_factory=list)
+    notices: list[str] = field(default_factory=list)
+
+
+def _pose_matrix(tf) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    q = tf.rotation
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix() if (q.x or q.y or q.z or q.w) else np.eye(3)
+    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+    return T
+
+
+def _depth_scale(rec: Recording) -> float:
+    """Metres per depth unit: session metadata first, then the attached calibration."""
+    session = rec.session
+    for key in ("depth_scale", "depth_unit_m", "depth_scale_m"):
+        if key in session:
+            return float(session[key])
+    if "calibration.json" in rec.attachments:
+        try:
+            cal = json.loads(rec.attachments["calibration.json"])
+        except ValueError:
+            cal = {}
+        depth = cal.get("depth", {}) if isinstance(cal, dict) else {}
+        for key in ("depth_scale", "depth_scale_m", "depth_unit_m"):
+            if key in depth:
+                return float(depth[key])
+    return 0.001
+
+
+def _set_time(t_ns: int, frame: int | None = None) -> None:
+    rr.set_time("host_time", timestamp=np.datetime64(int(t_ns), "ns"))
+    if frame is not None:
+        rr.set_time("frame", sequence=int(frame))
+
+
+def _log_static_scene() -> None:
+    rr.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
+    axis = 0.02
+    rr.log("world/base_axes", rr.Arrows3D(vectors=np.eye(3) * axis, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]),
+           static=True)
+    for i in range(4):
+        rr.log(f"plots/tendons/q{i + 1}", rr.SeriesLines(names=f"q{i + 1} measured", widths=1.5), static=True)
+        rr.log(f"plots/tendons/cmd{i + 1}", rr.SeriesLines(names=f"q{i + 1} command", widths=1.0), static=True)
+
+
+class _Converter:
+    def __init__(self, rec: Recording, prefix: str) -> None:
+        self.rec = rec
+        self.prefix = prefix
+        self.stats = ViewStats(rec.path)
+        self.depth_scale: float | None = None
+        self.truth: dict[int, np.ndarray] = {}        # frame -> true backbone at markers [K,3]
+        self.frame_at_time: dict[int, int] = {}       # frame timestamp -> frame number
+        self.tendon_t: list[int] = []
+        self.tendon_q: list[list[float]] = []
+        self.cmd_t: list[int] = []
+        self.cmd_q: list[list[float]] = []
+
+    def p(self, path: str) -> str:
+        return f"{self.prefix}{path}" if self.prefix else path
+
+    def handle(self, msg) -> None:
+        topic, t, pb = msg.topic, msg.log_time, msg.proto
+        if topic == M.TOPIC_TENDON_STATE:
+            self.tendon_t.append(int(pb.timestamp or t))
+            self.tendon_q.append(list(pb.q))
+            return
+        if topic == M.TOPIC_TENDON_COMMAND:
+            if len(pb.target) == 4:
+                self.cmd_t.append(int(pb.timestamp or t))
+                self.cmd_q.append(list(pb.target))
+            return
+        if topic == M.TOPIC_COLOR:
+            frame = self.frame_at_time.get(t)
+            _set_time(t, frame)
+            if msg.schema.endswith("CompressedImage"):
+                fmt = (pb.format or "jpeg").lower()
+                media = "image/png" if "png" in fmt else "image/jpeg"
+                rr.log(self.p("camera/color"), rr.EncodedImage(contents=pb.data, media_type=media))
+            else:
+                img = np.frombuffer(pb.data, np.uint8).reshape(pb.height, pb.width, -1)
+                rr.log(self.p("camera/color"), rr.Image(img[..., :3]))
+            self.stats.frames += 1
+            return
+        if topic == M.TOPIC_DEPTH:
+            _set_time(t, self.frame_at_time.get(t))
+            depth = np.frombuffer(pb.data, np.uint16).reshape(pb.height, pb.width)
+            if self.depth_scale is None:
+                self.depth_scale = _depth_scale(self.rec)
+            rr.log(self.p("camera/depth"), rr.DepthImage(depth, meter=1.0 / self.depth_scale))
+            return
+        if topic == M.TOPIC_CAMERA_CALIBRATION:
+            _set_time(t)
+            K = np.array(pb.K, float).reshape(3, 3)
+            rr.log(self.p("world/camera"), rr.Pinhole(image_from_camera=K, resolution=[pb.width, pb.height],
+                                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05))
+            return
+        if topic == M.TOPIC_TF:
+            _set_time(t)
+            T = _pose_matrix(pb)
+            if pb.parent_frame_id == M.FRAME_CAMERA:    # given as base in camera: invert
+                T = np.linalg.inv(T)
+            rr.log(self.p("world/camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+            return
+        if topic == M.TOPIC_FRAME_SYNC:
+            self.frame_at_time[int(pb.timestamp)] = int(pb.frame_number)
+            _set_time(pb.timestamp, pb.frame_number)
+            rr.log(self.p("plots/sync/residual_us"), rr.Scalars(pb.sync_residual_ns / 1e3))
+            if pb.flags:
+                rr.log(self.p("plots/sync/flags"), rr.Scalars(float(pb.flags)))
+            return
+        if topic == M.TOPIC_EVENTS:
+            _set_time(t)
+            level = _LOG_LEVELS.get(int(pb.level), "INFO")
+            rr.log(self.p("events"), rr.TextLog(f"[{pb.name}] {pb.message}" if pb.name else pb.message, level=level))
+            self.stats.events += 1
+            return
+        if topic == M.TOPIC_SIM_TRUTH:
+            _set_time(pb.timestamp, pb.frame_number)
+            markers = np.array(pb.backbone_at_markers_base, float).reshape(-1, 3)
+            self.truth[int(pb.frame_number)] = markers
+            rr.log(self.p("world/truth/markers"), rr.Points3D(markers, radii=0.0015, colors=_TRUTH))
+            if len(pb.backbone_base):
+                rr.log(self.p("world/truth/backbone"),
+                       rr.LineStrips3D([np.array(pb.backbone_base, float).reshape(-1, 3)], colors=_TRUTH, radii=0.0005))
+            return
+        if topic == M.TOPIC_LABELS_3D:
+            self._labels(pb)
+            return
+        if topic == M.TOPIC_LABELS_QC:
+            _set_time(pb.timestamp, pb.frame_number)
+            if pb.flags:
+                rr.log(self.p("events"), rr.TextLog(f"frame {pb.frame_number} flagged: {', '.join(pb.reasons)}",
+                                                    level="WARN"))
+            return
+
+    def _labels(self, pb) -> None:
+        _set_time(pb.timestamp, pb.frame_number)
+        self.stats.labelled_frames += 1
+        pts = np.array(pb.points_base, float).reshape(-1, 3)
+        valid = np.array(pb.valid, bool) if len(pb.valid) else np.ones(len(pts), bool)
+        flags = np.array(pb.flags, np.uint32) if len(pb.flags) else np.zeros(len(pts), np.uint32)
+        colors = [(_OK if v and not f else _BAD) for v, f in zip(valid, flags)]
+        names = [f"m{k + 1}" + (f" {','.join(M.flag_names(int(f), M.LABEL_FLAGS)).lower()}" if f else "")
+                 for k, f in enumerate(flags)]
+        if len(pb.pixels):
+            px = np.array(pb.pixels, float).reshape(-1, 2)
+            ok = np.isfinite(px).all(axis=1)
+            rr.log(self.p("camera/color/labels"),
+                   rr.Points2D(px[ok], radii=4.0, colors=[c for c, o in zip(colors, ok) if o],
+                               labels=[n for n, o in zip(names, ok) if o]))
+        good = valid & np.isfinite(pts).all(axis=1)
+        rr.log(self.p("world/labels/markers"), rr.Points3D(pts[good], radii=0.0018,
+                                                          colors=[c for c, g in zip(colors, good) if g]))
+        if good.sum() >= 2:
+            rr.log(self.p("world/labels/polyline"), rr.LineStrips3D([pts[good]], colors=_OK, radii=0.0006))
+        truth = self.truth.get(int(pb.frame_number))
+        if truth is not None and len(truth) == len(pts):
+            err = np.linalg.norm(pts - truth, axis=1) * 1e3
+            for k in range(len(pts)):
+                if good[k]:
+                    rr.log(self.p(f"plots/label_error/m{k + 1}"), rr.Scalars(float(err[k])))
+                    self.stats.label_error_mm.append(float(err[k]))
+
+    def flush_series(self) -> None:
+        """Tendon curves as columns: one call for thousands of 500 Hz samples."""
+        for name, ts, qs in (("q", self.tendon_t, self.tendon_q), ("cmd", self.cmd_t, self.cmd_q)):
+            if not ts:
+                continue
+            t = np.array(ts, dtype="datetime64[ns]")
+            q = np.array(qs, float) * 1e3
+            for i in range(min(4, q.shape[1])):
+                rr.send_columns(self.p(f"plots/tendons/{name}{i + 1}"),
+                                indexes=[rr.TimeColumn("host_time", timestamp=t)],
+                                columns=rr.Scalars.columns(scalars=q[:, i]))
+        self.stats.tendon_samples = len(self.tendon_t)
+
+
+def log_session(path: str | Path, labels: str | Path | None = None, prefix: str = "") -> ViewStats:
+    """Log one session (and its sidecar if present) into the current Rerun recording."""
+    path = Path(path)
+    rec = Recording(path)
+    conv = _Converter(rec, prefix)
+    _log_static_scene()
+    # pass 1: the small per-frame topics, so images in pass 2 land on the frame timeline whatever
+    # order the writer's threads put them in the file
+    first = (M.TOPIC_FRAME_SYNC, M.TOPIC_SIM_TRUTH)
+    for msg in iter_messages(rec, topics=first):
+        conv.handle(msg)
+    rec = Recording(path)
+    conv.rec = rec
+    for msg in iter_messages(rec):
+        if msg.topic not in first:
+            conv.handle(msg)
+    if rec.truncated:
+        note = f"{path.name}: recording is truncated near byte {rec.stopped_at}; showing what was read"
+        conv.stats.notices.append(note)
+        rr.log(conv.p("events"), rr.TextLog(note, level="WARN"), static=True)
+    if not rec.topics:
+        raise RecordingError(f"{path}: no channels: not a rig recording")
+    side = Path(labels) if labels else sidecar_path(path)
+    if side.exists():
+        srec = Recording(side)
+        for msg in iter_messages(srec, topics=[M.TOPIC_LABELS_3D, M.TOPIC_LABELS_QC]):
+            conv.handle(msg)
+        if srec.truncated:
+            conv.stats.notices.append(f"{side.name}: labels truncated near byte {srec.stopped_at}")
+    else:
+        note = f"{path.name}: no labels sidecar ({side.name}); run `tdcr label {path}` to add markers"
+        conv.stats.notices.append(note)
+        rr.log(conv.p("events"), rr.TextLog(note, level="INFO"), static=True)
+    conv.flush_series()
+    meta_lines = [f"# {path.name}", ""]
+    for name, values in sorted(rec.metadata.items()):
+        meta_lines.append(f"## {name}")
+        meta_lines += [f"- **{k}**: {v}" for k, v in sorted(values.items())]
+        meta_lines.append("")
+    meta_lines.append("## topics")
+    meta_lines += [f"- `{t}` ({s}): {rec.counts.get(t, 0)} messages" for t, s in sorted(rec.topics.items())]
+    if conv.stats.notices:
+        meta_lines += ["", "## notices"] + [f"- {n}" for n in conv.stats.notices]
+    rr.log(conv.p("session"), rr.TextDocument("\n".join(meta_lines), media_type=rr.MediaType.MARKDOWN), static=True)
+    return conv.stats
