@@ -1,0 +1,251 @@
+"""MCAP writer of rig sessions: Foxglove schemas for images/calibration/transforms/logs, tdcr
+messages for the rest, session metadata and attachments (docs/recording-format.md).
+
+Chunks are zstd-compressed and closed at least every `flush_interval_s` of recording time (and at
+`chunk_bytes`), then flushed to the OS, so a SIGKILL loses at most that much: everything before
+the last closed chunk is read back by `tdcr recover`. The file is written as `<name>.mcap.part`
+and renamed to `<name>.mcap` only once complete, so a `.mcap` is always a finished recording.
+
+Only one thread may call a RecordingWriter (the daemon's writer thread); the message builders
+below are free functions so the encoding thread can do the expensive part (JPEG).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.writer import CompressionType
+from mcap_protobuf.writer import Writer as ProtobufWriter
+
+from capture.cameras.base import Intrinsics
+from tdcr import messages as M
+
+log = logging.getLogger(__name__)
+
+PART_SUFFIX = ".part"
+LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR,
+              "fatal": Log.FATAL}
+
+
+class WriterError(RuntimeError):
+    """Recording cannot be written (path, disk, bad message); names the file."""
+
+
+@dataclass(frozen=True)
+class WriterConfig:
+    color_format: str = "jpeg"        # "jpeg" (foxglove.CompressedImage) | "raw" (RawImage rgb8)
+    jpeg_quality: int = 90
+    compression: str = "zstd"         # "zstd" | "lz4" | "none"
+    chunk_bytes: int = 8 * 1024 * 1024  # upper bound of one chunk before compression
+    flush_interval_s: float = 0.5     # close a chunk at least this often (recording time)
+
+    def __post_init__(self) -> None:
+        if self.color_format not in ("jpeg", "raw"):
+            raise WriterError(f"color_format must be 'jpeg' or 'raw', got {self.color_format!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise WriterError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
+        if self.compression not in ("zstd", "lz4", "none"):
+            raise WriterError(f"compression must be zstd, lz4 or none, got {self.compression!r}")
+        if not self.flush_interval_s > 0:
+            raise WriterError(f"flush_interval_s must be > 0, got {self.flush_interval_s}")
+
+
+def _stamp(t_ns: int) -> Timestamp:
+    ts = Timestamp()
+    ts.FromNanoseconds(int(t_ns))
+    return ts
+
+
+# ---------------------------------------------------------------- message builders
+
+def color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Any:
+    """/camera/color: JPEG CompressedImage or rgb8 RawImage of an HxWx3 uint8 RGB image."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise WriterError(f"colour image must be HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
+    if cfg.color_format == "jpeg":
+        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
+                               [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])
+        if not ok:
+            raise WriterError("JPEG encoding failed")
+        return CompressedImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, data=buf.tobytes(),
+                               format="jpeg")
+    h, w, _ = rgb.shape
+    return RawImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
+                    encoding="rgb8", step=3 * w, data=np.ascontiguousarray(rgb).tobytes())
+
+
+def depth_message(depth: np.ndarray, t_ns: int) -> RawImage:
+    """/camera/depth: 16UC1 RawImage in depth units (scale in /camera/depth channel metadata)."""
+    if depth.ndim != 2 or depth.dtype != np.uint16:
+        raise WriterError(f"depth image must be HxW uint16, got {depth.shape} {depth.dtype}")
+    h, w = depth.shape
+    return RawImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
+                    encoding="16UC1", step=2 * w,
+                    data=np.ascontiguousarray(depth, dtype="<u2").tobytes())
+
+
+def calibration_message(intr: Intrinsics, t_ns: int) -> CameraCalibration:
+    """/camera/calibration: colour intrinsics; distortion as plumb_bob (k1 k2 p1 p2 k3)."""
+    K = [intr.fx, 0.0, intr.cx, 0.0, intr.fy, intr.cy, 0.0, 0.0, 1.0]
+    P = [intr.fx, 0.0, intr.cx, 0.0, 0.0, intr.fy, intr.cy, 0.0, 0.0, 0.0, 1.0, 0.0]
+    D = list(intr.coeffs)
+    model = "plumb_bob" if intr.model in ("brown_conrady", "inverse_brown_conrady", "plumb_bob", "none") else intr.model
+    return CameraCalibration(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=intr.width,
+                             height=intr.height, distortion_model=model, D=D, K=K,
+                             R=[1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0], P=P)
+
+
+def rotation_to_quaternion(R: np.ndarray) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation matrix; robust for all angles (Shepperd's method)."""
+    R = np.asarray(R, dtype=float)
+    tr = np.trace(R)
+    if tr > 0:
+        s = 2.0 * np.sqrt(tr + 1.0)
+        w, x, y, z = 0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
+        w, x, y, z = (R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
+        w, x, y, z = (R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s
+    else:
+        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
+        w, x, y, z = (R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s
+    q = np.array([x, y, z, w])
+    q /= np.linalg.norm(q)
+    return tuple(float(v) for v in q)  # type: ignore[return-value]
+
+
+def tf_message(base_T_camera: np.ndarray, t_ns: int) -> FrameTransform:
+    """/tf: parent camera_color, child robot_base; the pose of robot_base in camera_color
+    (camera_T_base, the inverse of the calibration's base_T_camera), Foxglove's convention."""
+    T = np.asarray(base_T_camera, dtype=float)
+    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        raise WriterError(f"base_T_camera must be a finite 4x4 matrix, got shape {T.shape}")
+    cam_T_base = np.linalg.inv(T)
+    x, y, z, w = rotation_to_quaternion(cam_T_base[:3, :3])
+    tf = FrameTransform(timestamp=_stamp(t_ns), parent_frame_id=M.FRAME_CAMERA, child_frame_id=M.FRAME_BASE)
+    tf.translation.x, tf.translation.y, tf.translation.z = (float(v) for v in cam_T_base[:3, 3])
+    tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = x, y, z, w
+    return tf
+
+
+def event_message(t_ns: int, level: str, name: str, text: str) -> Log:
+    """/rig/events: foxglove.Log; `name` is the event kind (frame_drop, serial_gap, ...)."""
+    return Log(timestamp=_stamp(t_ns), level=LOG_LEVELS.get(level, Log.INFO), message=text, name=name)
+
+
+# ---------------------------------------------------------------- the file
+
+class RecordingWriter:
+    """One session file. Call order: open(), attachments/metadata, write()..., close()."""
+
+    def __init__(self, path: str | Path, cfg: WriterConfig | None = None) -> None:
+        self.path = Path(path)
+        if self.path.suffix != ".mcap":
+            raise WriterError(f"{self.path}: a recording's name must end in .mcap")
+        self.part_path = self.path.with_name(self.path.name + PART_SUFFIX)
+        self.cfg = cfg or WriterConfig()
+        self._fh: Any = None
+        self._w: ProtobufWriter | None = None
+        self._seq: dict[str, int] = {}
+        self._last_flush_ns: int | None = None
+        self._since_flush = 0
+        self.bytes_written = 0
+        self.messages = 0
+        self.chunks_flushed = 0
+        self.counts: dict[str, int] = {}
+
+    def open(self) -> None:
+        if self.path.exists():
+            raise WriterError(f"{self.path}: exists already; recordings are never overwritten")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self._fh = open(self.part_path, "xb")
+        except OSError as exc:
+            raise WriterError(f"{self.part_path}: cannot create: {exc}") from exc
+        comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        self._w = ProtobufWriter(self._fh, chunk_size=self.cfg.chunk_bytes,
+                                 compression=comp[self.cfg.compression])
+        self._hard_flush()
+
+    @property
+    def _mcap(self) -> Any:
+        if self._w is None:
+            raise WriterError(f"{self.path}: writer is not open")
+        return self._w._writer  # the plain mcap Writer underneath: attachments, flush
+
+    def add_metadata(self, name: str, data: dict[str, Any]) -> None:
+        """Values are stringified (MCAP metadata is str -> str); dicts/lists become JSON."""
+        flat = {str(k): (v if isinstance(v, str) else json.dumps(v, sort_keys=True)) for k, v in data.items()}
+        self._mcap.add_metadata(name, flat)
+        self._hard_flush()
+
+    def add_attachment(self, name: str, data: bytes, media_type: str, t_ns: int) -> None:
+        self._mcap.add_attachment(create_time=int(t_ns), log_time=int(t_ns), name=name,
+                                  media_type=media_type, data=bytes(data))
+        self._hard_flush()
+
+    def write(self, topic: str, msg: Any, t_ns: int) -> None:
+        if self._w is None:
+            raise WriterError(f"{self.path}: writer is not open")
+        seq = self._seq.get(topic, 0)
+        self._seq[topic] = seq + 1
+        self._w.write_message(topic, msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq)
+        self.messages += 1
+        self._since_flush += 1
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+        if self._last_flush_ns is None:
+            self._last_flush_ns = int(t_ns)
+        elif t_ns - self._last_flush_ns >= self.cfg.flush_interval_s * 1e9:
+            self.flush(int(t_ns))
+
+    def flush(self, t_ns: int | None = None) -> None:
+        """Close the chunk in progress and hand it to the OS (survives a SIGKILL from here on)."""
+        if self._w is None or self._since_flush == 0:
+            return
+        self._mcap.flush()
+        self._since_flush = 0
+        self.chunks_flushed += 1
+        if t_ns is not None:
+            self._last_flush_ns = t_ns
+        self.bytes_written = self._fh.tell()
+
+    def _hard_flush(self) -> None:
+        self._fh.flush()
+        self.bytes_written = self._fh.tell()
+
+    def close(self) -> Path:
+        """Finish the summary and rename `.mcap.part` -> `.mcap`; returns the final path."""
+        if self._w is None:
+            raise WriterError(f"{self.path}: writer is not open")
+        try:
+            self._w.finish()
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        finally:
+            self._fh.close()
+            self._w = None
+        self.bytes_written = self.part_path.stat().st_size
+        os.replace(self.part_path, self.path)
+        return self.path
+
+    def abandon(self) -> Path:
+        """Close the handle without finishing (tests simulate crashes with this)."""
+        if self._fh is not None:
+            self._fh.close()
+        self._w = None
+        return self.part_path
