@@ -1,0 +1,144 @@
+"""Motor (encoder) displacement -> effective tendon displacement: backlash and tendon friction.
+
+What the encoder reads is not what reaches the backbone: the drive has play (backlash: a dead
+band the motor crosses before the tendon moves again after a reversal) and the tendon sticks in
+the disk holes (Coulomb friction along the routing, which releases progressively as the motor
+reverses). Both are rate-independent, so they are modelled by play (backlash) operators, which
+depend on the order of the motor samples and never on their timing:
+
+    q_eff = P_b( sum_j w_j P_{r_j}(q_motor) )
+
+P_r is the play operator of half-width r (output follows the input once it is r away, stays put
+otherwise), P_b the drive's backlash (half of `backlash_m`), and the weighted sum over radii
+r_j = friction_m * j / n, j = 1..n, w_j = 1/n, is a Prandtl-Ishlinskii model of the friction: a
+smooth loop whose half-width grows to friction_m/2 on average after a reversal. All zero gives
+q_eff = q_motor exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+from sim.robot import ConfigError
+
+
+@dataclass(frozen=True)
+class HysteresisConfig:
+    """Per-tendon hysteresis, metres of tendon displacement.
+
+    Defaults: 0.10 mm of drive backlash and up to 0.15 mm of friction play per tendon. On the
+    default robot a tendon displacement of 1 mm turns the tip by ~10 deg, so these give a tip
+    position difference of ~3-4 mm between the up and down sweeps of a +-45 deg bend (measured
+    by sim.checks.hysteresis_tip_mm): visible to a camera, like the rig's.
+    """
+
+    backlash_m: tuple[float, ...] = (0.10e-3,) * 4     # full dead-band width per tendon, m
+    friction_m: tuple[float, ...] = (0.15e-3,) * 4     # largest friction play (full width), m
+    friction_elements: int = 8                          # play operators in the friction model
+
+    def validate(self, source: str | None = None) -> "HysteresisConfig":
+        for name in ("backlash_m", "friction_m"):
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)) or len(v) != 4:
+                raise ConfigError(f"hysteresis.{name}", f"must hold 4 values (m), got {v!r}", source)
+            for i, x in enumerate(v):
+                if not isinstance(x, (int, float)) or isinstance(x, bool) or not math.isfinite(x) or x < 0:
+                    raise ConfigError(f"hysteresis.{name}[{i}]", f"must be a finite value >= 0 m, got {x!r}",
+                                      source)
+        n = self.friction_elements
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ConfigError("hysteresis.friction_elements", f"must be an integer >= 1, got {n!r}", source)
+        return self
+
+    @classmethod
+    def zero(cls) -> "HysteresisConfig":
+        return cls(backlash_m=(0.0,) * 4, friction_m=(0.0,) * 4)
+
+    @property
+    def is_zero(self) -> bool:
+        return not any(self.backlash_m) and not any(self.friction_m)
+
+    def to_dict(self) -> dict:
+        return {"backlash_m": [float(x) for x in self.backlash_m],
+                "friction_m": [float(x) for x in self.friction_m],
+                "friction_elements": int(self.friction_elements)}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any], source: str | None = None) -> "HysteresisConfig":
+        if not isinstance(d, Mapping):
+            raise ConfigError("hysteresis", f"must be a mapping, got {d!r}", source)
+        known = {"backlash_m", "friction_m", "friction_elements"}
+        kw: dict[str, Any] = {}
+        for key, v in d.items():
+            if key not in known:
+                raise ConfigError(f"hysteresis.{key}", f"unknown key (known: {', '.join(sorted(known))})",
+                                  source)
+            if key != "friction_elements":
+                if isinstance(v, (int, float)) and not isinstance(v, bool):
+                    v = (float(v),) * 4                      # one value for all four tendons
+                elif isinstance(v, (list, tuple)):
+                    v = tuple(v)
+            kw[key] = v
+        return cls(**kw).validate(source)
+
+
+def _play(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Play operator: y moves only when x is more than r away from it."""
+    return np.clip(y, x - r, x + r)
+
+
+class TendonHysteresis:
+    """Stateful, rate-independent map from successive motor samples (time order) to q_eff."""
+
+    def __init__(self, cfg: HysteresisConfig | None = None) -> None:
+        self.cfg = (cfg or HysteresisConfig()).validate()
+        n = self.cfg.friction_elements
+        fr = 0.5 * np.asarray(self.cfg.friction_m, dtype=float)          # half-widths
+        self._radii = fr[None, :] * (np.arange(1, n + 1)[:, None] / n)   # (n, 4)
+        self._weights = np.full((n, 1), 1.0 / n)
+        self._backlash = 0.5 * np.asarray(self.cfg.backlash_m, dtype=float)
+        self.reset()
+
+    def reset(self, q: np.ndarray | None = None) -> None:
+        """Relaxed state at motor position q (default 0): every play centred, q_eff = q."""
+        q0 = np.zeros(4) if q is None else self._check(q)
+        self._fric = np.repeat(q0[None, :], self._radii.shape[0], axis=0)
+        self._out = q0.copy()
+        self._last_motor = q0.copy()
+
+    def update(self, q_motor) -> np.ndarray:
+        """Feed the next motor sample (4,), m; returns the effective tendon displacement (4,)."""
+        q = self._check(q_motor)
+        self._fric = _play(q[None, :], self._fric, self._radii)
+        mid = (self._weights * self._fric).sum(axis=0)
+        self._out = _play(mid, self._out, self._backlash)
+        self._last_motor = q
+        return self._out.copy()
+
+    @property
+    def q_eff(self) -> np.ndarray:
+        return self._out.copy()
+
+    @property
+    def q_motor(self) -> np.ndarray:
+        return self._last_motor.copy()
+
+    def copy(self) -> "TendonHysteresis":
+        """An independent copy of the state (for look-ahead without disturbing this one)."""
+        other = TendonHysteresis.__new__(TendonHysteresis)
+        other.cfg, other._radii, other._weights = self.cfg, self._radii, self._weights
+        other._backlash = self._backlash
+        other._fric, other._out = self._fric.copy(), self._out.copy()
+        other._last_motor = self._last_motor.copy()
+        return other
+
+    @staticmethod
+    def _check(q) -> np.ndarray:
+        a = np.asarray(q, dtype=float).reshape(-1)
+        if a.shape != (4,) or not np.all(np.isfinite(a)):
+            raise ValueError(f"q_motor: expected 4 finite displacements (m), got {q!r}")
+        return a
