@@ -51,6 +51,12 @@ class ControllerConfig:
     sign: tuple[int, ...] = (1, 1, 1, 1)
     report_hz: float = 500.0
     reconnect_timeout_s: float = 10.0
+    # added with the serial driver (docs/serial-protocol.md)
+    ping_hz: float = 10.0               # clock-sync pings while streaming (also the keep-alive)
+    initial_pings: int = 24             # burst at connect, before streaming starts
+    handshake_timeout_s: float = 1.0    # host-clock seconds per handshake step
+    ring_size: int = 8192               # recent EncoderSamples kept (and drain queue bound)
+    read_timeout_s: float = 0.02        # real seconds the reader blocks per read
 
 
 class MotorController(Protocol):

@@ -1,0 +1,564 @@
+"""Firmware emulator of the motor controller behind a pseudo-terminal.
+
+It speaks docs/serial-protocol.md on the master side of a pty and drives a `sim.motors.MotorBank`,
+so the host driver opens the slave path with pyserial exactly as it opens /dev/ttyACM0. The path
+handed out is a symlink in a temp dir that follows the current /dev/pts/N, so an unplug (the pty
+closes) and a replug (a new pty) look like a USB device vanishing and coming back at one path.
+
+Encoder reports are sampled on a fixed host-time grid at `report_hz`; when the emulator thread is
+late (a loaded machine, a ScaledClock) it catches up with the samples of the missed ticks, taken
+at their own times, so the data stay exact and only the delivery is bursty, as with a USB MCU.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import errno
+import logging
+import os
+import select
+import shutil
+import tempfile
+import threading
+import tty
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from capture.motors import protocol as P
+from capture.motors.base import ClockModel
+from sim.motors import MotorBank
+from tdcr.clock import Clock
+
+log = logging.getLogger(__name__)
+
+
+class FakeControllerError(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class FakeControllerConfig:
+    report_hz: float = 500.0               # rate after the host's SetRate(0 < hz); host may change it
+    max_report_hz: int = 2000
+    counts_per_m: tuple[float, ...] = (200_000.0,) * 4   # the encoders' true resolution
+    zero_counts: tuple[int, ...] = (0, 0, 0, 0)          # counts at motor displacement 0
+    sign: tuple[int, ...] = (1, 1, 1, 1)
+    encoder_noise_counts: float = 0.3      # Gaussian, before quantisation
+    current_noise_ma: float = 5.0
+    mcu_offset_us: int = 7_345_678         # MCU clock at start() (time since its boot)
+    mcu_drift_ppm: float = 35.0            # MCU clock runs fast by this much
+    mcu_jitter_us: float = 3.0             # timestamp jitter (RMS)
+    min_counts: tuple[int, ...] = (-5000,) * 4   # soft limits (25 mm at 200k counts/m)
+    max_counts: tuple[int, ...] = (5000,) * 4
+    max_speed_cps: int = 4000              # counts/s (20 mm/s)
+    max_accel_cps2: int = 100_000
+    watchdog_s: float = 1.0                # host silence that stops motion (0 disables)
+    tx_buffer_bytes: int = 16384           # frames beyond this are dropped (TX_OVERFLOW)
+    firmware: int = (0 << 16) | (3 << 8) | 1
+    device_id: bytes = b"FAKETDCR"
+    seed: int = 0
+
+
+class FakeController:
+    """Start with `.start()` (returns the port path), stop with `.stop()`; faults via methods."""
+
+    CONTROL_PERIOD_NS = 2_000_000       # trajectory interpolation runs at 500 Hz
+
+    def __init__(self, motors: MotorBank, clock: Clock, cfg: FakeControllerConfig | None = None) -> None:
+        self.motors = motors
+        self.clock = clock
+        self.cfg = cfg or FakeControllerConfig()
+        self._rng = np.random.default_rng(self.cfg.seed)
+        self._lock = threading.RLock()
+        self._dir = tempfile.mkdtemp(prefix="tdcr-fake-ctrl-")
+        self.port = os.path.join(self._dir, "ttyTDCR0")
+        self._master: int | None = None
+        self._slave: int | None = None
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._wake_r, self._wake_w = os.pipe()
+        self._boot_ns = 0
+        self._last_mcu_us = 0
+        # firmware state
+        self._parser = P.StreamParser()
+        self._tx_seq = 0
+        self._sample = 0
+        self._ready = False
+        self._rate = 0.0
+        self._next_tick = 0
+        self._next_ctrl = 0
+        self._estop = False
+        self._fault = False
+        self._watchdog = False
+        self._rx_error = False
+        self._tx_overflow = False
+        self._last_rx_ns = 0
+        self._min = np.array(self.cfg.min_counts, dtype=np.int64)
+        self._max = np.array(self.cfg.max_counts, dtype=np.int64)
+        self._max_speed = int(self.cfg.max_speed_cps)
+        self._max_accel = int(self.cfg.max_accel_cps2)
+        self._traj: deque[tuple[int, np.ndarray]] = deque()   # (mcu_us, counts)
+        self._traj_prev: tuple[int, np.ndarray] | None = None
+        self._out = bytearray()
+        # fault injection
+        self._garbage = bytearray()
+        self._corrupt = 0
+        self._drop = 0
+        self._stall_until = 0
+        self._reconnect_at: int | None = None
+        self.stats = {"reports": 0, "frames": 0, "dropped": 0, "corrupted": 0, "garbage_bytes": 0,
+                      "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
+                      "lost_while_unplugged": 0}
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def start(self) -> str:
+        with self._lock:
+            if self._running:
+                return self.port
+            self._boot_ns = self.clock.now_ns()
+            self._last_rx_ns = self._boot_ns
+            self._open_pty()
+            self._running = True
+        self._thread = threading.Thread(target=self._run, name="fake-controller", daemon=True)
+        self._thread.start()
+        return self.port
+
+    def stop(self) -> None:
+        with self._lock:
+            self._running = False
+        self._wake()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        with self._lock:
+            self._close_pty()
+        for fd in (self._wake_r, self._wake_w):
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._wake_r = self._wake_w = -1
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+    def __enter__(self) -> "FakeController":
+        self.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    @property
+    def connected(self) -> bool:
+        with self._lock:
+            return self._master is not None
+
+    # --- fault injection -------------------------------------------------------------------
+    def disconnect(self) -> None:
+        """Unplug: the pty closes under the host and the path disappears."""
+        with self._lock:
+            if self._master is not None:
+                self._close_pty()
+                self.stats["disconnects"] += 1
+        self._wake()
+
+    def reconnect(self) -> str:
+        """Replug: a new pty behind the same path. The MCU kept running (own supply)."""
+        with self._lock:
+            if self._master is None:
+                self._open_pty()
+            self._reconnect_at = None
+        self._wake()
+        return self.port
+
+    def unplug(self, duration_s: float) -> None:
+        """Disconnect now and reconnect after duration_s of host-clock time (non-blocking)."""
+        self.disconnect()
+        with self._lock:
+            self._reconnect_at = self.clock.now_ns() + int(duration_s * 1e9)
+        self._wake()
+
+    def inject_garbage(self, data: bytes | int) -> None:
+        """Bytes put on the wire between two frames (an int: that many random bytes)."""
+        if isinstance(data, int):
+            data = self._rng.integers(0, 256, size=data, dtype=np.uint8).tobytes()
+        with self._lock:
+            self._garbage += data
+
+    def corrupt_next(self, n: int = 1) -> None:
+        """Flip one byte in each of the next n encoder-report frames."""
+        with self._lock:
+            self._corrupt += int(n)
+
+    def drop_next(self, n: int = 1) -> None:
+        """Lose the next n encoder reports on the link (their numbers are skipped)."""
+        with self._lock:
+            self._drop += int(n)
+
+    def stall(self, duration_s: float) -> None:
+        """The firmware freezes: nothing is read or sent; samples of the stall are lost."""
+        with self._lock:
+            self._stall_until = self.clock.now_ns() + int(duration_s * 1e9)
+
+    def press_estop(self) -> None:
+        """The hardware e-stop input: motors off, ESTOP latched, an event to the host."""
+        with self._lock:
+            self._do_estop()
+            self._send(P.Event(0, P.EVENT_CODE["ESTOP_INPUT"], 0xFF, 0))
+
+    def inject_fault(self, motor: int, code: str = "OVERCURRENT", value: int = 0) -> None:
+        with self._lock:
+            self._fault = True
+            self.motors.halt()
+            self._traj.clear()
+            self._send(P.Event(0, P.EVENT_CODE[code], motor, value))
+
+    # --- truth for tests and benchmarks ----------------------------------------------------
+    def true_clock_model(self) -> ClockModel:
+        """host_ns = a * mcu_ns + b of the emulated MCU clock (jitter aside)."""
+        k = 1.0 + self.cfg.mcu_drift_ppm * 1e-6
+        a = 1.0 / k
+        b = self._boot_ns - self.cfg.mcu_offset_us * 1000.0 / k
+        return ClockModel(a=a, b=b, residual_ns=self.cfg.mcu_jitter_us * 1000.0, n_samples=0)
+
+    def mcu_time_us(self, host_ns: int, jitter: bool = False) -> int:
+        dt = (host_ns - self._boot_ns) * (1.0 + self.cfg.mcu_drift_ppm * 1e-6)
+        if jitter and self.cfg.mcu_jitter_us > 0:
+            dt += self._rng.normal(0.0, self.cfg.mcu_jitter_us * 1000.0)
+        return self.cfg.mcu_offset_us + int(dt // 1000)
+
+    def counts_of(self, q_m: np.ndarray) -> np.ndarray:
+        """Encoder counts of motor displacement q (noise-free)."""
+        cpm = np.asarray(self.cfg.counts_per_m)
+        return (np.asarray(self.cfg.zero_counts)
+                + np.asarray(self.cfg.sign) * np.round(np.asarray(q_m) * cpm)).astype(np.int64)
+
+    def _metres_of(self, counts) -> np.ndarray:
+        c = np.asarray(counts, dtype=float) - np.asarray(self.cfg.zero_counts)
+        return np.asarray(self.cfg.sign) * c / np.asarray(self.cfg.counts_per_m)
+
+    # --- pty -------------------------------------------------------------------------------
+    def _open_pty(self) -> None:
+        master, slave = os.openpty()
+        tty.setraw(slave)                  # no echo, no line discipline: 0x00 and 0x0d pass
+        os.set_blocking(master, False)
+        self._master, self._slave = master, slave
+        tmp = self.port + ".tmp"
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+        os.symlink(os.ttyname(slave), tmp)
+        os.replace(tmp, self.port)
+        self._out.clear()
+        self._parser.reset()
+
+    def _close_pty(self) -> None:
+        if os.path.lexists(self.port):
+            os.unlink(self.port)
+        for fd in (self._master, self._slave):
+            if fd is not None:
+                try:
+                    os.close(fd)
+                except OSError:
+                    pass
+        self._master = self._slave = None
+        self._out.clear()
+
+    def _wake(self) -> None:
+        try:
+            os.write(self._wake_w, b"x")
+        except OSError:
+            pass
+
+    # --- firmware loop ---------------------------------------------------------------------
+    def _run(self) -> None:
+        try:
+            while True:
+                with self._lock:
+                    if not self._running:
+                        return
+                    now = self.clock.now_ns()
+                    if self._reconnect_at is not None and now >= self._reconnect_at:
+                        self.reconnect()
+                    stalled = now < self._stall_until
+                    if not stalled and self._stall_until:
+                        self._end_stall(now)
+                    if not stalled:
+                        self._tick(now)
+                        self._flush()
+                    wait_ns = self._wait_ns(now)
+                    fds = [self._wake_r] + ([self._master] if self._master is not None and not stalled else [])
+                    wfds = [self._master] if self._out and self._master is not None and not stalled else []
+                timeout = max(0.0, wait_ns * 1e-9 / self.clock.factor)
+                try:
+                    readable, _, _ = select.select(fds, wfds, [], timeout)
+                except (OSError, ValueError):   # the pty was closed under us (unplug): go round
+                    continue
+                with self._lock:
+                    if self._wake_r in readable:
+                        os.read(self._wake_r, 4096)
+                    if self._master is not None and self._master in readable:
+                        self._receive(self.clock.now_ns())
+        except Exception:                   # the emulator must say why it died, not vanish
+            log.exception("fake controller thread crashed")
+            raise
+
+    def _end_stall(self, now: int) -> None:
+        """Samples the frozen firmware never took are skipped, so the host sees the gap."""
+        self._stall_until = 0
+        if self._rate > 0 and self._next_tick <= now:
+            period = int(round(1e9 / self._rate))
+            skipped = (now - self._next_tick) // period + 1
+            self._next_tick += skipped * period
+            self._sample = (self._sample + skipped) & 0xFFFFFFFF
+        self._next_ctrl = max(self._next_ctrl, now)
+
+    def _wait_ns(self, now: int) -> int:
+        waits = [50_000_000]
+        if self._rate > 0:
+            waits.append(self._next_tick - now)
+        if self._traj:
+            waits.append(self._next_ctrl - now)
+        if self._stall_until > now:
+            waits.append(self._stall_until - now)
+        if self._reconnect_at is not None:
+            waits.append(self._reconnect_at - now)
+        return max(0, min(waits))
+
+    def _receive(self, now: int) -> None:
+        try:
+            data = os.read(self._master, 4096)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno == errno.EIO:     # no process holds the slave open: nothing to read
+                return
+            raise
+        if not data:
+            return
+        before = self._parser.stats.errors
+        for msg in self._parser.feed(data):
+            self.stats["rx_frames"] += 1
+            self._last_rx_ns = now
+            self._handle(msg, now)
+        if self._parser.stats.errors != before:
+            self.stats["rx_errors"] += self._parser.stats.errors - before
+            self._rx_error = True
+
+    def _tick(self, now: int) -> None:
+        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog \
+                and now - self._last_rx_ns > self.cfg.watchdog_s * 1e9:
+            self._watchdog = True
+            self._traj.clear()
+            self.motors.stop()
+            self._send(P.Event(0, P.EVENT_CODE["WATCHDOG"], 0xFF, 0))
+        if self._traj:
+            while self._next_ctrl <= now:
+                self._run_trajectory(self._next_ctrl)
+                self._next_ctrl += self.CONTROL_PERIOD_NS
+        else:
+            self._next_ctrl = now
+        if self._rate <= 0:
+            return
+        period = int(round(1e9 / self._rate))
+        while self._next_tick <= now:
+            t = self._next_tick
+            self._next_tick += period
+            self._report(t)
+
+    def _run_trajectory(self, t_ns: int) -> None:
+        if not self._traj:
+            return
+        mcu = self.mcu_time_us(t_ns)
+        while self._traj and self._traj[0][0] <= mcu:
+            self._traj_prev = self._traj.popleft()
+        if self._traj_prev is None:
+            return                          # not started yet
+        if self._traj:
+            (t0, c0), (t1, c1) = self._traj_prev, self._traj[0]
+            target = c0 + (c1 - c0) * ((mcu - t0) / max(1, t1 - t0))
+        else:
+            target = self._traj_prev[1]
+        self.motors.command(self._metres_of(target), self._max_speed / float(np.min(self.cfg.counts_per_m)))
+
+    def _report(self, t_ns: int) -> None:
+        sample = self._sample
+        self._sample = (self._sample + 1) & 0xFFFFFFFF
+        q = self.motors.position_at(t_ns)
+        cpm = np.asarray(self.cfg.counts_per_m)
+        raw = q * cpm + self._rng.normal(0.0, self.cfg.encoder_noise_counts, size=4)
+        counts = np.asarray(self.cfg.zero_counts) + np.asarray(self.cfg.sign) * np.round(raw).astype(np.int64)
+        currents = np.clip(np.round(self._rng.normal(150.0, self.cfg.current_noise_ma, 4)), -32767, 32767)
+        mcu = max(self._last_mcu_us, self.mcu_time_us(t_ns, jitter=True))
+        self._last_mcu_us = mcu
+        status = self._status(counts)
+        self._rx_error = self._tx_overflow = False
+        msg = P.EncoderReport(self._next_seq(), sample, mcu, tuple(int(c) for c in counts),
+                              tuple(int(c) for c in currents), status)
+        if self._master is None:
+            self.stats["lost_while_unplugged"] += 1
+            return
+        if self._drop > 0:
+            self._drop -= 1
+            self.stats["dropped"] += 1
+            return
+        frame = P.encode(msg)
+        if self._corrupt > 0:
+            self._corrupt -= 1
+            self.stats["corrupted"] += 1
+            buf = bytearray(frame)
+            i = int(self._rng.integers(1, len(buf) - 1))
+            buf[i] ^= int(self._rng.integers(1, 256))
+            frame = bytes(buf)
+        self._write(frame)
+        self.stats["reports"] += 1
+
+    def _status(self, counts: np.ndarray) -> int:
+        s = 0
+        s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
+        s |= P.STATUS_BITS["FAULT"] if self._fault else 0
+        s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
+        s |= P.STATUS_BITS["AT_LIMIT"] if np.any((counts <= self._min) | (counts >= self._max)) else 0
+        s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
+        s |= P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0
+        s |= P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0
+        s |= P.STATUS_BITS["WATCHDOG"] if self._watchdog else 0
+        return s
+
+    # --- output ----------------------------------------------------------------------------
+    def _next_seq(self) -> int:
+        seq = self._tx_seq
+        self._tx_seq = (self._tx_seq + 1) & 0xFFFF
+        return seq
+
+    def _send(self, msg: P.Message) -> None:
+        msg = dataclasses.replace(msg, seq=self._next_seq())
+        if self._master is not None:
+            self._write(P.encode(msg))
+
+    def _write(self, frame: bytes) -> None:
+        if self._garbage:
+            self._out += self._garbage
+            self.stats["garbage_bytes"] += len(self._garbage)
+            self._garbage.clear()
+        if len(self._out) + len(frame) > self.cfg.tx_buffer_bytes:
+            self.stats["tx_overflow"] += 1
+            self._tx_overflow = True
+            return
+        self._out += frame
+        self.stats["frames"] += 1
+
+    def _flush(self) -> None:
+        if not self._out or self._master is None:
+            return
+        try:
+            n = os.write(self._master, self._out)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            if exc.errno in (errno.EIO, errno.EAGAIN):
+                return
+            raise
+        del self._out[:n]
+
+    # --- command handling ------------------------------------------------------------------
+    def _ack(self, msg: P.Message, code: str) -> None:
+        self._send(P.Ack(0, msg.TYPE, msg.seq, P.ACK_CODE[code]))
+
+    def _handle(self, msg: P.Message, now: int) -> None:
+        mcu_rx = max(self._last_mcu_us, self.mcu_time_us(now, jitter=True))
+        self._last_mcu_us = mcu_rx
+        if isinstance(msg, P.Ping):
+            self._send(P.Pong(0, msg.token, mcu_rx))
+            return
+        if isinstance(msg, P.Hello):
+            if msg.major != P.PROTOCOL_MAJOR:
+                self._ack(msg, "ERR_VERSION")
+                return
+            self._ready = True
+            self._rate = 0.0
+            self._send(P.Info(0, P.PROTOCOL_MAJOR, P.PROTOCOL_MINOR, self.cfg.firmware, P.N_MOTORS,
+                              self.cfg.max_report_hz, 0, mcu_rx, self.cfg.device_id[:8].ljust(8, b"\0")))
+            return
+        if not isinstance(msg, (P.Move, P.Trajectory, P.Stop, P.EStop, P.Clear, P.SetRate, P.SetLimits)):
+            return                          # controller-to-host types sent to us: ignore
+        if not self._ready:
+            self._ack(msg, "ERR_NOT_READY")
+            return
+        if isinstance(msg, P.EStop):
+            self._do_estop()
+            self._ack(msg, "OK")
+        elif isinstance(msg, P.Stop):
+            self._traj.clear()
+            self._traj_prev = None
+            self.motors.stop()
+            self._ack(msg, "OK")
+        elif isinstance(msg, P.Clear):
+            self._estop = self._fault = self._watchdog = False
+            self._ack(msg, "OK")
+        elif isinstance(msg, P.SetRate):
+            if not 0 <= msg.report_hz <= self.cfg.max_report_hz:
+                self._ack(msg, "ERR_RATE")
+                return
+            self._rate = float(msg.report_hz)
+            self._next_tick = now
+            self._ack(msg, "OK")
+        elif isinstance(msg, P.SetLimits):
+            lo, hi = np.array(msg.min_counts), np.array(msg.max_counts)
+            if np.any(lo >= hi) or msg.max_speed <= 0 or msg.max_accel <= 0:
+                self._ack(msg, "ERR_BAD_ARG")
+                return
+            self._min, self._max = lo, hi
+            self._max_speed, self._max_accel = int(msg.max_speed), int(msg.max_accel)
+            self._ack(msg, "OK")
+        elif self._estop or self._fault:
+            self._ack(msg, "ERR_ESTOP" if self._estop else "ERR_FAULT")
+        elif isinstance(msg, P.Move):
+            target = np.array(msg.target)
+            if np.any(target < self._min) or np.any(target > self._max):
+                self._ack(msg, "ERR_LIMIT")
+                return
+            speed = msg.max_speed or self._max_speed
+            code = "OK_CLAMPED" if speed > self._max_speed else "OK"
+            speed = min(speed, self._max_speed)
+            self._traj.clear()
+            self._traj_prev = None
+            self._watchdog = False
+            self.motors.command(self._metres_of(target), speed / float(np.min(self.cfg.counts_per_m)))
+            self._ack(msg, code)
+        elif isinstance(msg, P.Trajectory):
+            self._trajectory(msg, mcu_rx)
+
+    def _trajectory(self, msg: P.Trajectory, mcu_rx: int) -> None:
+        times = [t for t, _ in msg.points]
+        pts = np.array([c for _, c in msg.points], dtype=np.int64)
+        if any(b <= a for a, b in zip(times, times[1:])):
+            self._ack(msg, "ERR_TRAJECTORY")
+            return
+        if np.any(pts < self._min) or np.any(pts > self._max):
+            self._ack(msg, "ERR_LIMIT")
+            return
+        start = msg.start_us or mcu_rx
+        rows = [(start + t, p) for t, p in zip(times, pts)]
+        if msg.append and self._traj and rows[0][0] <= self._traj[-1][0]:
+            self._ack(msg, "ERR_TRAJECTORY")
+            return
+        if not msg.append:
+            self._traj.clear()
+            self._traj_prev = None
+        if len(self._traj) + len(rows) > 256:
+            self._ack(msg, "ERR_QUEUE_FULL")
+            return
+        if self._traj_prev is None and not self._traj:
+            # start from where the motors are, so the first segment is a ramp, not a jump
+            here = self.counts_of(self.motors.position_at(self.clock.now_ns()))
+            self._traj_prev = (mcu_rx, here) if rows[0][0] > mcu_rx else None
+        self._traj.extend(rows)
+        self._watchdog = False
+        self._ack(msg, "OK")
+
+    def _do_estop(self) -> None:
+        self._estop = True
+        self._traj.clear()
+        self._traj_prev = None
+        self.motors.halt()

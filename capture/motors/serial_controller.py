@@ -1,0 +1,484 @@
+"""Host driver of the tendon motor controller over pyserial (docs/serial-protocol.md).
+
+One reader thread owns the port: it parses frames, turns encoder reports into EncoderSamples
+(counts -> metres, MCU time -> host time through the fitted clock model), answers the clock-sync
+schedule with pings, and reconnects when the port vanishes. Consumers never block it: callbacks
+must be cheap, the daemon drains samples and events from bounded queues at its own pace.
+
+Events (`events()` / `subscribe_events`) are tuples `(kind, t_ns, *detail)`:
+  ("disconnected", t_ns, reason)          the port failed or vanished
+  ("reconnected", t_ns, gap_ns)           back after gap_ns of host time
+  ("reconnect_timeout", t_ns, waited_ns)  still away after cfg.reconnect_timeout_s (keeps trying)
+  ("report_gap", t_ns, first_missing_seq, n_missing)   encoder reports lost on the link
+  ("crc_errors", t_ns, total)             frames rejected by the parser (at most once a second)
+  ("nack", t_ns, seq, kind, code_name)    a command the controller refused
+  ("controller_event", t_ns, code_name, motor, value)  asynchronous event from the firmware
+  ("clock_reset", t_ns, reason)           the MCU clock restarted; the fit starts over
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import logging
+import threading
+from collections import deque
+from typing import Callable
+
+import numpy as np
+import serial
+
+from capture.motors import protocol as P
+from capture.motors.base import ClockModel, ControllerConfig, EncoderSample
+from capture.motors.clock_sync import ClockSync, ClockSyncConfig
+from tdcr.clock import Clock, HostClock
+
+log = logging.getLogger(__name__)
+
+_KIND = {P.Move.TYPE: "position", P.Trajectory.TYPE: "trajectory", P.Stop.TYPE: "stop",
+         P.EStop.TYPE: "estop", P.Clear.TYPE: "clear", P.SetRate.TYPE: "set_rate",
+         P.SetLimits.TYPE: "set_limits", P.Hello.TYPE: "hello"}
+
+
+class ControllerError(RuntimeError):
+    """The controller cannot be opened or refused the handshake (message names the port)."""
+
+
+class SerialController:
+    """MotorController on a serial port, a pty path or any pyserial URL."""
+
+    def __init__(self, cfg: ControllerConfig | None = None, clock: Clock | None = None,
+                 sync_cfg: ClockSyncConfig | None = None) -> None:
+        self.cfg = cfg or ControllerConfig()
+        self.clock = clock or HostClock()
+        if not (len(self.cfg.counts_per_m) == len(self.cfg.zero_counts) == len(self.cfg.sign) == P.N_MOTORS):
+            raise ControllerError("ControllerConfig: counts_per_m, zero_counts and sign need 4 values each")
+        if any(c <= 0 for c in self.cfg.counts_per_m):
+            raise ControllerError(f"ControllerConfig.counts_per_m must be > 0, got {self.cfg.counts_per_m}")
+        self._cpm = np.asarray(self.cfg.counts_per_m, dtype=float)
+        self._zero = np.asarray(self.cfg.zero_counts, dtype=np.int64)
+        self._sign = np.asarray(self.cfg.sign, dtype=np.int64)
+        self.sync = ClockSync(sync_cfg)
+        self._ser: serial.SerialBase | None = None
+        self._parser = P.StreamParser()
+        self._wlock = threading.Lock()
+        self._lock = threading.Lock()
+        self._acks: dict[int, P.Ack] = {}
+        self._ack_cv = threading.Condition(self._lock)
+        self._ring: deque[EncoderSample] = deque(maxlen=self.cfg.ring_size)
+        self._queue: deque[EncoderSample] = deque(maxlen=self.cfg.ring_size)
+        self._events: deque[tuple] = deque(maxlen=1000)
+        self._callbacks: list[Callable[[EncoderSample], None]] = []
+        self._event_callbacks: list[Callable[[tuple], None]] = []
+        self._latest: EncoderSample | None = None
+        self._tx_seq = itertools.count()
+        self._tokens = itertools.count(1)
+        self._pending_pings: dict[int, int] = {}
+        self._next_ping_ns = 0
+        self._last_sample: int | None = None
+        self._last_rx_seq: int | None = None
+        self._last_crc_report = (0, 0)
+        self.info: P.Info | None = None
+        self._thread: threading.Thread | None = None
+        self._running = False
+        self._connected = False
+        self._lost_at = 0
+        self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
+                       "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
+                       "ring_overflow": 0, "controller_events": 0, "callback_errors": 0}
+
+    # --- lifecycle -------------------------------------------------------------------------
+    def open(self) -> None:
+        if self._running:
+            return
+        try:
+            self._connect()
+        except (serial.SerialException, OSError) as exc:
+            raise ControllerError(f"cannot open motor controller at {self.cfg.port!r}: {exc}") from exc
+        self._running = True
+        self._thread = threading.Thread(target=self._run, name="motor-reader", daemon=True)
+        self._thread.start()
+
+    def close(self) -> None:
+        self._running = False
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        if self._ser is not None and self._connected:
+            try:
+                self._write(P.SetRate(0, 0))
+            except (serial.SerialException, OSError):
+                pass
+        self._close_port()
+
+    def __enter__(self) -> "SerialController":
+        self.open()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def connected(self) -> bool:
+        return self._connected
+
+    # --- commands --------------------------------------------------------------------------
+    def counts_of(self, q) -> tuple[int, ...]:
+        q = np.asarray(q, dtype=float).reshape(-1)
+        if q.shape != (P.N_MOTORS,) or not np.all(np.isfinite(q)):
+            raise ValueError(f"tendon target must be {P.N_MOTORS} finite values in metres, got {q!r}")
+        return tuple(int(c) for c in self._zero + self._sign * np.round(q * self._cpm).astype(np.int64))
+
+    def _speed_cps(self, max_speed: float | None) -> int:
+        if max_speed is None or max_speed == 0:
+            return 0
+        if not max_speed > 0:
+            raise ValueError(f"max_speed must be > 0 m/s, got {max_speed!r}")
+        return max(1, int(round(max_speed * float(self._cpm.min()))))
+
+    def move_to(self, q: np.ndarray, max_speed: float | None = None) -> int:
+        return self._command(P.Move(0, self.counts_of(q), self._speed_cps(max_speed)))
+
+    def move_trajectory(self, times_s, q, start_ns: int | None = None) -> list[int]:
+        """Waypoints q (N, 4) in metres at times_s (N,) after start_ns (host clock; None = now).
+
+        The start is converted to MCU time through the clock model, so a trajectory lands on the
+        host timeline where it was planned. Sent in frames of up to 10 points; returns their seqs.
+        """
+        times = np.asarray(times_s, dtype=float).reshape(-1)
+        pts = np.asarray(q, dtype=float).reshape(len(times), -1) if len(times) else np.zeros((0, 4))
+        if len(times) == 0 or pts.shape[1] != P.N_MOTORS or np.any(np.diff(times) <= 0) or times[0] < 0:
+            raise ValueError("trajectory: need N >= 1 increasing times >= 0 and q of shape (N, 4)")
+        model = self.clock_model()
+        start_us = 0
+        if start_ns is not None:
+            if model.n_samples == 0:
+                raise ControllerError("trajectory with a host start time needs a fitted clock model")
+            start_us = int(round((start_ns - model.b) / (model.a * 1000.0)))
+        elif model.n_samples:
+            start_us = int(round((self.clock.now_ns() - model.b) / (model.a * 1000.0)))
+        seqs = []
+        for i in range(0, len(times), P.MAX_TRAJ_POINTS):
+            chunk = [(int(round(t * 1e6)), self.counts_of(p))
+                     for t, p in zip(times[i:i + P.MAX_TRAJ_POINTS], pts[i:i + P.MAX_TRAJ_POINTS])]
+            seqs.append(self._command(P.Trajectory(0, start_us, 1 if i else 0, tuple(chunk))))
+        return seqs
+
+    def stop(self) -> None:
+        self._command(P.Stop(0))
+
+    def estop(self) -> None:
+        self._command(P.EStop(0))
+
+    def clear(self) -> int:
+        return self._command(P.Clear(0))
+
+    def set_report_rate(self, hz: float) -> int:
+        return self._command(P.SetRate(0, int(round(hz))))
+
+    def set_limits(self, min_q, max_q, max_speed: float, max_accel: float) -> int:
+        lo, hi = np.array(self.counts_of(min_q)), np.array(self.counts_of(max_q))
+        cpm = float(self._cpm.min())
+        return self._command(P.SetLimits(0, tuple(np.minimum(lo, hi)), tuple(np.maximum(lo, hi)),
+                                         int(round(max_speed * cpm)), int(round(max_accel * cpm))))
+
+    def wait_ack(self, seq: int, timeout_s: float = 1.0) -> P.Ack | None:
+        """The controller's Ack of command `seq` (check `.ok`, `.code_name`), None on timeout."""
+        deadline = self.clock.now_ns() + int(timeout_s * 1e9)
+        with self._ack_cv:
+            while (seq & 0xFFFF) not in self._acks:
+                left = (deadline - self.clock.now_ns()) * 1e-9
+                if left <= 0:
+                    return None
+                self._ack_cv.wait(left / self.clock.factor)
+            return self._acks[seq & 0xFFFF]
+
+    def _command(self, msg: P.Message) -> int:
+        seq = next(self._tx_seq) & 0xFFFF
+        msg = dataclasses.replace(msg, seq=seq)
+        with self._lock:
+            self._acks.pop(seq, None)
+        try:
+            self._write(msg)
+        except (serial.SerialException, OSError) as exc:
+            raise ControllerError(f"motor controller at {self.cfg.port!r}: command not sent ({exc})") from exc
+        return seq
+
+    # --- data out --------------------------------------------------------------------------
+    def subscribe(self, callback: Callable[[EncoderSample], None]) -> None:
+        self._callbacks.append(callback)
+
+    def subscribe_events(self, callback: Callable[[tuple], None]) -> None:
+        self._event_callbacks.append(callback)
+
+    def latest(self) -> EncoderSample | None:
+        return self._latest
+
+    def recent(self, n: int | None = None) -> list[EncoderSample]:
+        with self._lock:
+            items = list(self._ring)
+        return items if n is None else items[-n:]
+
+    def drain(self) -> list[EncoderSample]:
+        """Samples since the last drain (bounded by cfg.ring_size; overflow is counted)."""
+        with self._lock:
+            items = list(self._queue)
+            self._queue.clear()
+        return items
+
+    def events(self) -> list[tuple]:
+        with self._lock:
+            items = list(self._events)
+            self._events.clear()
+        return items
+
+    def clock_model(self) -> ClockModel:
+        return self.sync.model
+
+    @property
+    def stats(self) -> dict:
+        s = dict(self._stats)
+        p = self._parser.stats
+        s.update(crc_errors=p.crc_errors, parse_errors=p.errors, frames=p.frames, bytes_in=p.bytes_in,
+                 connected=self._connected)
+        m = self.sync.model
+        s.update(clock_drift_ppm=m.drift_ppm, clock_residual_ns=m.residual_ns, clock_samples=m.n_samples)
+        return s
+
+    # --- port ------------------------------------------------------------------------------
+    def _open_port(self) -> None:
+        ser = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baudrate,
+                                    timeout=self.cfg.read_timeout_s, write_timeout=1.0)
+        try:
+            ser.reset_input_buffer()
+        except (serial.SerialException, OSError, AttributeError):
+            pass
+        self._ser = ser
+        self._parser.reset()
+
+    def _close_port(self) -> None:
+        ser, self._ser = self._ser, None
+        self._connected = False
+        if ser is not None:
+            try:
+                ser.close()
+            except (serial.SerialException, OSError):
+                pass
+
+    def _write(self, msg: P.Message) -> None:
+        ser = self._ser
+        if ser is None:
+            raise serial.SerialException("port not open (controller disconnected)")
+        data = P.encode(msg)
+        with self._wlock:
+            ser.write(data)
+
+    def _connect(self) -> None:
+        """Open, handshake, fit the clock on a ping burst, then start streaming."""
+        self._open_port()
+        self._last_rx_seq = None
+        self._pending_pings.clear()
+        timeout_ns = int(self.cfg.handshake_timeout_s * 1e9)
+        for attempt in range(3):
+            self.info = None
+            self._write(P.Hello(next(self._tx_seq) & 0xFFFF))
+            if self._pump_until(lambda: self.info is not None, timeout_ns):
+                break
+            log.warning("no Info from %s (attempt %d)", self.cfg.port, attempt + 1)
+        else:
+            self._close_port()
+            raise serial.SerialException(f"no reply to Hello within {self.cfg.handshake_timeout_s} s")
+        info = self.info
+        if info.major != P.PROTOCOL_MAJOR:
+            self._close_port()
+            raise ControllerError(f"motor controller at {self.cfg.port!r} speaks protocol "
+                                  f"{info.major}.{info.minor}, this driver {P.PROTOCOL_MAJOR}.{P.PROTOCOL_MINOR}")
+        if self.sync.fitted:
+            predicted = self.sync.model.to_host_ns(info.mcu_time_us)
+            if abs(predicted - self.clock.now_ns()) > 50_000_000:
+                self.sync.reset()
+                self._emit("clock_reset", "mcu clock does not match the fit (controller rebooted?)")
+                self._last_sample = None
+        self._connected = True
+        for _ in range(self.cfg.initial_pings):
+            t = self._send_ping()
+            self._pump_until(lambda t=t: t not in self._pending_pings, timeout_ns // 10)
+        seq = next(self._tx_seq) & 0xFFFF
+        self._write(P.SetRate(seq, int(round(self.cfg.report_hz))))
+        if not self._pump_until(lambda: (seq in self._acks), timeout_ns):
+            self._close_port()
+            raise serial.SerialException("SetRate was not acknowledged")
+        ack = self._acks[seq]
+        if not ack.ok:
+            self._close_port()
+            raise ControllerError(f"motor controller at {self.cfg.port!r} refused report rate "
+                                  f"{self.cfg.report_hz} Hz: {ack.code_name}")
+        self._next_ping_ns = self.clock.now_ns()
+        log.info("motor controller %s: protocol %d.%d firmware %06x id %r, %g Hz, clock %s",
+                 self.cfg.port, info.major, info.minor, info.firmware, info.device_id.rstrip(b"\0"),
+                 self.cfg.report_hz, self.sync.model)
+
+    def _pump_until(self, done: Callable[[], bool], timeout_ns: int) -> bool:
+        deadline = self.clock.now_ns() + timeout_ns
+        while not done():
+            if self.clock.now_ns() > deadline:
+                return False
+            self._read_once()
+        return True
+
+    def _read_once(self) -> None:
+        ser = self._ser
+        if ser is None:
+            raise serial.SerialException("port closed")
+        data = ser.read(max(1, ser.in_waiting))
+        if data:
+            t = self.clock.now_ns()
+            for msg in self._parser.feed(data):
+                self._dispatch(msg, t)
+            self._check_parser(t)
+
+    def _send_ping(self) -> int:
+        token = next(self._tokens) & 0xFFFFFFFF
+        if len(self._pending_pings) > 64:
+            self._pending_pings.clear()
+        t = self.clock.now_ns()
+        self._pending_pings[token] = t
+        self._write(P.Ping(next(self._tx_seq) & 0xFFFF, token))
+        self._stats["pings"] += 1
+        return token
+
+    # --- reader thread ---------------------------------------------------------------------
+    def _run(self) -> None:
+        period_ns = int(1e9 / self.cfg.ping_hz) if self.cfg.ping_hz > 0 else 0
+        while self._running:
+            if not self._connected:
+                self._reconnect_loop()
+                continue
+            try:
+                self._read_once()
+                if period_ns and self.clock.now_ns() >= self._next_ping_ns:
+                    self._next_ping_ns += period_ns
+                    self._next_ping_ns = max(self._next_ping_ns, self.clock.now_ns())
+                    self._send_ping()
+            except (serial.SerialException, OSError, TypeError) as exc:
+                # TypeError: pyserial reading a port closed by close() from another thread
+                if not self._running:
+                    break
+                self._lost(str(exc))
+
+    def _lost(self, reason: str) -> None:
+        self._close_port()
+        self._stats["disconnects"] += 1
+        self._lost_at = self.clock.now_ns()
+        log.warning("motor controller at %s lost: %s", self.cfg.port, reason)
+        self._emit("disconnected", reason)
+
+    def _reconnect_loop(self) -> None:
+        lost_at = self._lost_at
+        warned = False
+        while self._running:
+            try:
+                self._connect()
+            except (serial.SerialException, OSError, ControllerError) as exc:
+                self._close_port()
+                waited = self.clock.now_ns() - lost_at
+                if not warned and waited > self.cfg.reconnect_timeout_s * 1e9:
+                    warned = True
+                    log.error("motor controller at %s still away after %.1f s: %s",
+                              self.cfg.port, waited * 1e-9, exc)
+                    self._emit("reconnect_timeout", waited)
+                self.clock.sleep(0.05 * self.clock.factor)   # 50 ms of real time between tries
+                continue
+            gap = self.clock.now_ns() - lost_at
+            self._stats["reconnects"] += 1
+            log.warning("motor controller at %s back after %.3f s", self.cfg.port, gap * 1e-9)
+            self._emit("reconnected", gap)
+            return
+
+    # --- frames in -------------------------------------------------------------------------
+    def _dispatch(self, msg: P.Message, t: int) -> None:
+        if self._last_rx_seq is not None:
+            seq = P.unwrap(self._last_rx_seq, msg.seq, 16)
+            if seq > self._last_rx_seq + 1:
+                self._stats["link_lost_frames"] += seq - self._last_rx_seq - 1
+            self._last_rx_seq = max(seq, self._last_rx_seq)
+        else:
+            self._last_rx_seq = msg.seq
+        if isinstance(msg, P.EncoderReport):
+            self._on_report(msg, t)
+        elif isinstance(msg, P.Pong):
+            sent = self._pending_pings.pop(msg.token, None)
+            if sent is not None:
+                self._stats["pongs"] += 1
+                self.sync.add(sent, t, msg.mcu_time_us)
+        elif isinstance(msg, P.Ack):
+            with self._ack_cv:
+                self._acks[msg.acked_seq] = msg
+                if len(self._acks) > 4096:
+                    for k in list(self._acks)[:2048]:
+                        del self._acks[k]
+                self._ack_cv.notify_all()
+            if not msg.ok:
+                self._stats["nacks"] += 1
+                kind = _KIND.get(msg.acked_type, f"0x{msg.acked_type:02x}")
+                log.warning("controller refused %s seq %d: %s", kind, msg.acked_seq, msg.code_name)
+                self._emit("nack", msg.acked_seq, kind, msg.code_name, t=t)
+        elif isinstance(msg, P.Event):
+            self._stats["controller_events"] += 1
+            log.warning("controller event %s motor %d value %d", msg.code_name, msg.motor, msg.value)
+            self._emit("controller_event", msg.code_name, msg.motor, msg.value, t=t)
+        elif isinstance(msg, P.Info):
+            self.info = msg
+
+    def _on_report(self, msg: P.EncoderReport, t: int) -> None:
+        sample = P.unwrap(self._last_sample, msg.sample, 32)
+        if self._last_sample is not None:
+            if sample <= self._last_sample:
+                return                       # duplicate or stale: never hand it out twice
+            missing = sample - self._last_sample - 1
+            if missing > 0:
+                self._stats["gaps"] += 1
+                self._stats["lost_reports"] += missing
+                self._emit("report_gap", self._last_sample + 1, missing, t=t)
+        self._last_sample = sample
+        counts = np.array(msg.counts, dtype=np.int64)
+        q = self._sign * (counts - self._zero) / self._cpm
+        current = None
+        if all(c != P.CURRENT_NOT_MEASURED for c in msg.current_ma):
+            current = np.array(msg.current_ma, dtype=float) * 1e-3
+        model = self.sync.model
+        host = model.to_host_ns(msg.mcu_time_us) if model.n_samples else t
+        s = EncoderSample(seq=sample, mcu_time_us=msg.mcu_time_us, host_ns=host, arrival_ns=t,
+                          counts=counts, q=q, current=current, status=msg.status)
+        with self._lock:
+            if len(self._queue) == self._queue.maxlen:
+                self._stats["ring_overflow"] += 1
+            self._ring.append(s)
+            self._queue.append(s)
+        self._latest = s
+        self._stats["reports"] += 1
+        for cb in self._callbacks:
+            try:
+                cb(s)
+            except Exception:                # a consumer's bug must not stop the reader
+                self._stats["callback_errors"] += 1
+                log.exception("encoder sample callback failed")
+
+    def _check_parser(self, t: int) -> None:
+        total = self._parser.stats.errors
+        last_t, last_total = self._last_crc_report
+        if total != last_total and t - last_t >= 1_000_000_000:
+            log.warning("motor link: %d frames rejected so far (%d CRC errors)",
+                        total, self._parser.stats.crc_errors)
+            self._emit("crc_errors", total, t=t)
+            self._last_crc_report = (t, total)
+
+    def _emit(self, kind: str, *detail, t: int | None = None) -> None:
+        ev = (kind, self.clock.now_ns() if t is None else t, *detail)
+        with self._lock:
+            self._events.append(ev)
+        for cb in self._event_callbacks:
+            try:
+                cb(ev)
+            except Exception:
+                log.exception("event callback failed")

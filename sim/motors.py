@@ -1,0 +1,197 @@
+"""True dynamics of the four tendon motors, with a time-stamped history.
+
+The fake controller commands a MotorBank and reads encoder counts from it; the simulated world
+reads the same history for the camera's truth, so encoders and images agree on where the motors
+were at any host time. Integration is on a fixed grid (t0 + k*step) so `position_at` is an index
+computation plus a linear interpolation, and the result does not depend on who asked first.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from dataclasses import dataclass
+
+import numpy as np
+
+from tdcr.clock import Clock
+
+DYNAMICS = ("trapezoid", "first_order", "second_order")
+
+
+class MotorError(ValueError):
+    """Bad motor configuration or command."""
+
+
+class MotorHistoryError(MotorError):
+    """A time older than the kept history was asked for."""
+
+
+@dataclass(frozen=True)
+class MotorConfig:
+    """Motor displacement in metres (pull positive); limits apply to all four motors."""
+
+    n: int = 4
+    dynamics: str = "trapezoid"      # velocity/acceleration limited point-to-point tracking
+    max_speed: float = 0.02          # m/s
+    max_accel: float = 0.5           # m/s^2
+    tau_s: float = 0.02              # first_order: time constant
+    natural_hz: float = 12.0         # second_order: undamped natural frequency
+    damping: float = 0.9             # second_order: damping ratio
+    min_q: float = -0.03             # hard stops, m
+    max_q: float = 0.03
+    step_s: float = 0.001            # integration step (1 kHz)
+    history_s: float = 120.0         # kept history, host-clock seconds
+    initial: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0)
+
+    def validate(self) -> "MotorConfig":
+        if self.dynamics not in DYNAMICS:
+            raise MotorError(f"MotorConfig.dynamics: {self.dynamics!r} is not one of {DYNAMICS}")
+        for name in ("max_speed", "max_accel", "tau_s", "natural_hz", "damping", "step_s", "history_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise MotorError(f"MotorConfig.{name}: must be finite and > 0, got {value!r}")
+        if not self.min_q < self.max_q:
+            raise MotorError(f"MotorConfig: min_q {self.min_q} must be < max_q {self.max_q}")
+        if len(self.initial) != self.n:
+            raise MotorError(f"MotorConfig.initial: expected {self.n} values, got {len(self.initial)}")
+        return self
+
+
+class MotorBank:
+    """Thread-safe true motor state. All times are host-clock int nanoseconds."""
+
+    def __init__(self, cfg: MotorConfig | None = None, clock: Clock | None = None,
+                 start_ns: int | None = None) -> None:
+        from tdcr.clock import HostClock
+
+        self.cfg = (cfg or MotorConfig()).validate()
+        self.clock = clock or HostClock()
+        self._lock = threading.RLock()
+        self._step_ns = max(1, int(round(self.cfg.step_s * 1e9)))
+        self._dt = self._step_ns * 1e-9
+        self._cap = int(math.ceil(self.cfg.history_s / self.cfg.step_s)) + 2
+        self._t0 = int(self.clock.now_ns() if start_ns is None else start_ns)
+        self._q_hist = np.empty((self._cap, self.cfg.n))
+        self._k = 0                       # index of the newest step (time t0 + k*step)
+        x0 = np.clip(np.asarray(self.cfg.initial, float), self.cfg.min_q, self.cfg.max_q)
+        self._q_hist[0] = x0
+        self._x = x0.copy()
+        self._v = np.zeros(self.cfg.n)
+        self._target = x0.copy()
+        self._speed = self.cfg.max_speed
+
+    # --- commands --------------------------------------------------------------------------
+    def command(self, target, max_speed: float | None = None) -> None:
+        """New position target [n] in metres, taking effect from the current host time."""
+        tgt = np.asarray(target, dtype=float).reshape(-1)
+        if tgt.shape != (self.cfg.n,) or not np.all(np.isfinite(tgt)):
+            raise MotorError(f"MotorBank.command: target must be {self.cfg.n} finite values, got {target!r}")
+        if max_speed is not None and not (math.isfinite(max_speed) and max_speed > 0):
+            raise MotorError(f"MotorBank.command: max_speed must be > 0, got {max_speed!r}")
+        with self._lock:
+            self.advance_to(self.clock.now_ns())
+            self._target = np.clip(tgt, self.cfg.min_q, self.cfg.max_q)
+            self._speed = self.cfg.max_speed if max_speed is None else min(max_speed, self.cfg.max_speed)
+
+    def stop(self) -> None:
+        """Decelerate at max_accel and hold where the motors come to rest."""
+        with self._lock:
+            self.advance_to(self.clock.now_ns())
+            stop_at = self._x + self._v * np.abs(self._v) / (2 * self.cfg.max_accel)
+            self._target = np.clip(stop_at, self.cfg.min_q, self.cfg.max_q)
+
+    def halt(self) -> None:
+        """Emergency stop: drivers off, the motors stop where they are."""
+        with self._lock:
+            self.advance_to(self.clock.now_ns())
+            self._v[:] = 0.0
+            self._target = self._x.copy()
+
+    # --- state -----------------------------------------------------------------------------
+    @property
+    def target(self) -> np.ndarray:
+        with self._lock:
+            return self._target.copy()
+
+    def moving(self, tol: float = 1e-6) -> bool:
+        with self._lock:
+            return bool(np.any(np.abs(self._target - self._x) > tol) or np.any(np.abs(self._v) > tol))
+
+    def now_ns(self) -> int:
+        return self.clock.now_ns()
+
+    def oldest_ns(self) -> int:
+        with self._lock:
+            return self._t0 + max(0, self._k - self._cap + 1) * self._step_ns
+
+    def newest_ns(self) -> int:
+        with self._lock:
+            return self._t0 + self._k * self._step_ns
+
+    def advance_to(self, t_ns: int) -> None:
+        """Integrate until the newest step is at or after t_ns."""
+        with self._lock:
+            need = -(-(int(t_ns) - self._t0) // self._step_ns)
+            while self._k < need:
+                self._step()
+                self._k += 1
+                self._q_hist[self._k % self._cap] = self._x
+
+    def position_at(self, t_ns: int) -> np.ndarray:
+        """Motor displacement [n] at host time t_ns, linearly interpolated on the step grid."""
+        with self._lock:
+            t_ns = int(t_ns)
+            self.advance_to(t_ns)
+            k, rem = divmod(t_ns - self._t0, self._step_ns)
+            if k < 0 and self._k < self._cap:   # before the bank existed: at rest at its start
+                return self._q_hist[0].copy()
+            if t_ns < self.oldest_ns():
+                raise MotorHistoryError(
+                    f"MotorBank.position_at: t={t_ns} ns is before the kept history "
+                    f"(oldest {self.oldest_ns()} ns, history_s={self.cfg.history_s})")
+            q0 = self._q_hist[k % self._cap]
+            if rem == 0:
+                return q0.copy()
+            q1 = self._q_hist[(k + 1) % self._cap]
+            return q0 + (q1 - q0) * (rem / self._step_ns)
+
+    def history_between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """Steps covering [t0, t1] (the bracketing steps included): times_ns (M,), q (M, n)."""
+        if t1_ns < t0_ns:
+            raise MotorError(f"MotorBank.history_between: t1 {t1_ns} < t0 {t0_ns}")
+        with self._lock:
+            self.advance_to(t1_ns)
+            if t0_ns < self.oldest_ns():
+                raise MotorHistoryError(
+                    f"MotorBank.history_between: t0={t0_ns} ns is before the kept history "
+                    f"(oldest {self.oldest_ns()} ns)")
+            k0 = max(0, (int(t0_ns) - self._t0) // self._step_ns)
+            k1 = max(k0, -(-(int(t1_ns) - self._t0) // self._step_ns))
+            ks = np.arange(k0, k1 + 1)
+            return self._t0 + ks * self._step_ns, self._q_hist[ks % self._cap].copy()
+
+    # --- dynamics --------------------------------------------------------------------------
+    def _step(self) -> None:
+        cfg, dt = self.cfg, self._dt
+        x, v = self._x, self._v
+        e = self._target - x
+        amax, vmax = cfg.max_accel, self._speed
+        if cfg.dynamics == "trapezoid":
+            v_des = np.sign(e) * np.minimum(vmax, np.sqrt(2.0 * amax * np.abs(e)))
+            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
+        elif cfg.dynamics == "first_order":
+            v_des = np.clip(e / cfg.tau_s, -vmax, vmax)
+            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
+        else:
+            wn = 2.0 * math.pi * cfg.natural_hz
+            acc = np.clip(wn * wn * e - 2.0 * cfg.damping * wn * v, -amax, amax)
+            v_new = np.clip(v + acc * dt, -vmax, vmax)
+        x_new = x + 0.5 * (v + v_new) * dt
+        # land exactly instead of chattering by a fraction of a micrometre around the target
+        settle = (np.abs(self._target - x_new) < amax * dt * dt) & (np.abs(v_new) < amax * dt)
+        x_new = np.where(settle, self._target, x_new)
+        v_new = np.where(settle, 0.0, v_new)
+        hit = (x_new <= cfg.min_q) | (x_new >= cfg.max_q)
+        self._x = np.clip(x_new, cfg.min_q, cfg.max_q)
+        self._v = np.where(hit, 0.0, v_new)
