@@ -1,0 +1,162 @@
+"""Numba kernels of the silhouette fit (small arrays, many frames: Python overhead would dominate)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+
+@njit(cache=True)
+def _basis(d):
+    if abs(d[1]) < 0.9:
+        a = np.array([0.0, 1.0, 0.0])
+    else:
+        a = np.array([1.0, 0.0, 0.0])
+    e1 = np.array([d[1] * a[2] - d[2] * a[1], d[2] * a[0] - d[0] * a[2], d[0] * a[1] - d[1] * a[0]])
+    e1 /= np.sqrt(e1 @ e1)
+    e2 = np.array([d[1] * e1[2] - d[2] * e1[1], d[2] * e1[0] - d[0] * e1[2], d[0] * e1[1] - d[1] * e1[0]])
+    return e1, e2
+
+
+@njit(cache=True)
+def _gnomonic(rays, d, e1, e2):
+    n = rays.shape[0]
+    x = np.empty(n)
+    y = np.empty(n)
+    for i in range(n):
+        w = rays[i, 0] * d[0] + rays[i, 1] * d[1] + rays[i, 2] * d[2]
+        x[i] = (rays[i, 0] * e1[0] + rays[i, 1] * e1[1] + rays[i, 2] * e1[2]) / w
+        y[i] = (rays[i, 0] * e2[0] + rays[i, 1] * e2[1] + rays[i, 2] * e2[2]) / w
+    return x, y
+
+
+@njit(cache=True)
+def _kasa(x, y, keep):
+    # normal equations of [x y 1] s = x^2 + y^2
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for i in range(x.size):
+        if not keep[i]:
+            continue
+        v0, v1 = x[i], y[i]
+        rhs = v0 * v0 + v1 * v1
+        A[0, 0] += v0 * v0; A[0, 1] += v0 * v1; A[0, 2] += v0
+        A[1, 1] += v1 * v1; A[1, 2] += v1; A[2, 2] += 1.0
+        b[0] += v0 * rhs; b[1] += v1 * rhs; b[2] += rhs
+    A[1, 0] = A[0, 1]; A[2, 0] = A[0, 2]; A[2, 1] = A[1, 2]
+    s = np.linalg.solve(A, b)
+    cx, cy = s[0] / 2, s[1] / 2
+    r2 = s[2] + cx * cx + cy * cy
+    return cx, cy, np.sqrt(max(r2, 1e-18))
+
+
+@njit(cache=True)
+def _refine(x, y, keep, cx, cy, r, fixed, iters):
+    for _ in range(iters):
+        nf = 2 if fixed else 3
+        A = np.zeros((3, 3))
+        g = np.zeros(3)
+        for i in range(x.size):
+            if not keep[i]:
+                continue
+            dx, dy = x[i] - cx, y[i] - cy
+            rho = np.sqrt(dx * dx + dy * dy) + 1e-18
+            j0, j1, j2 = -dx / rho, -dy / rho, -1.0
+            res = rho - r
+            A[0, 0] += j0 * j0; A[0, 1] += j0 * j1; A[0, 2] += j0 * j2
+            A[1, 1] += j1 * j1; A[1, 2] += j1 * j2; A[2, 2] += j2 * j2
+            g[0] -= j0 * res; g[1] -= j1 * res; g[2] -= j2 * res
+        A[1, 0] = A[0, 1]; A[2, 0] = A[0, 2]; A[2, 1] = A[1, 2]
+        if nf == 2:
+            det = A[0, 0] * A[1, 1] - A[0, 1] * A[0, 1]
+            if abs(det) < 1e-30:
+                break
+            s0 = (A[1, 1] * g[0] - A[0, 1] * g[1]) / det
+            s1 = (A[0, 0] * g[1] - A[0, 1] * g[0]) / det
+            s2 = 0.0
+        else:
+            if abs(np.linalg.det(A)) < 1e-30:
+                break
+            s = np.linalg.solve(A, g)
+            s0, s1, s2 = s[0], s[1], s[2]
+        cx += s0; cy += s1; r += s2
+        if max(abs(s0), abs(s1), abs(s2)) < 1e-10:
+            break
+    return cx, cy, r
+
+
+@njit(cache=True)
+def _coverage(x, y, keep, cx, cy):
+    bins = np.zeros(36, dtype=np.bool_)
+    for i in range(x.size):
+        if keep[i]:
+            a = np.arctan2(y[i] - cy, x[i] - cx)
+            k = int((a + np.pi) / (2 * np.pi) * 36) % 36
+            bins[k] = True
+    return bins.sum() / 36.0
+
+
+@njit(cache=True)
+def fit_cone(rays, f, inner_tol, outer_tol, expected_tan, min_cov_free):
+    """Robust fit of a circular cone (a sphere's silhouette) to unit contour rays.
+
+    Returns (ok, d[3], tan_alpha, coverage, rms_px, fixed)."""
+    n = rays.shape[0]
+    d = np.zeros(3)
+    if n < 6:
+        return False, d, 0.0, 0.0, 0.0, False
+    for i in range(n):
+        d += rays[i]
+    d /= np.sqrt(d @ d)
+    keep = np.ones(n, dtype=np.bool_)
+    fixed = False
+    r = 0.0
+    for it in range(4):
+        e1, e2 = _basis(d)
+        x, y = _gnomonic(rays, d, e1, e2)
+        if keep.sum() < 6:
+            return False, d, 0.0, 0.0, 0.0, False
+        cx, cy = 0.0, 0.0
+        if it == 0:
+            cx, cy, r = _kasa(x, y, keep)
+        use_fixed = False
+        if expected_tan > 0:
+            if _coverage(x, y, keep, cx, cy) < min_cov_free:
+                use_fixed = True
+                fixed = True
+                r = expected_tan
+        cx, cy, r = _refine(x, y, keep, cx, cy, r, use_fixed, 4 if it == 0 else 2)
+        for i in range(n):
+            res = (np.sqrt((x[i] - cx) ** 2 + (y[i] - cy) ** 2) - r) * f
+            keep[i] = res > -inner_tol and res < outer_tol
+        d = d + cx * e1 + cy * e2
+        d /= np.sqrt(d @ d)
+    e1, e2 = _basis(d)
+    x, y = _gnomonic(rays, d, e1, e2)
+    ss = 0.0
+    m = 0
+    for i in range(n):
+        res = (np.sqrt(x[i] ** 2 + y[i] ** 2) - r) * f
+        keep[i] = res > -inner_tol and res < outer_tol
+        if keep[i]:
+            ss += res * res
+            m += 1
+    if m < 6:
+        return False, d, 0.0, 0.0, 0.0, False
+    cov = _coverage(x, y, keep, 0.0, 0.0)
+    return True, d, r, cov, np.sqrt(ss / m), fixed
+
+
+@njit(cache=True)
+def lut_mask(rgb, lut, stride, shift, bits):
+    """uint8 mask of rgb[::stride, ::stride] through the colour table (see labeling.colour)."""
+    H = (rgb.shape[0] + stride - 1) // stride
+    W = (rgb.shape[1] + stride - 1) // stride
+    out = np.empty((H, W), dtype=np.uint8)
+    for i in range(H):
+        for j in range(W):
+            r = rgb[i * stride, j * stride, 0] >> shift
+            g = rgb[i * stride, j * stride, 1] >> shift
+            b = rgb[i * stride, j * stride, 2] >> shift
+            out[i, j] = lut[(np.int64(r) << (2 * bits)) | (np.int64(g) << bits) | np.int64(b)]
+    return out

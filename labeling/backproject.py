@@ -1,0 +1,87 @@
+"""Depth -> the 3D centre of a marker sphere, i.e. the backbone point it sits on.
+
+Each valid depth pixel of the blob's central region is a point on the sphere's visible surface;
+with the centre constrained to the fitted centre ray d and the radius known from the robot
+description, every pixel gives its own closed-form centre range t_i (the surface point lies at
+distance R from t_i * d). A trimmed mean of the t_i is the estimate: zeros are ignored, edge and
+occluder pixels are outvoted, and the surface-to-centreline correction (R along the viewing ray,
+exactly, for a sphere) is part of the model rather than an afterthought.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from labeling.camera import CameraModel
+
+
+@dataclass(frozen=True)
+class DepthParams:
+    core_fraction: float = 0.8      # use pixels within this share of the silhouette radius
+    min_pixels: int = 6             # fewer valid depth pixels than this: DEPTH_INVALID
+    trim_sigma: float = 2.5         # reject t_i beyond this many robust sigmas
+    max_spread_m: float = 0.004     # robust spread of t_i above this: depth unreliable
+
+
+@dataclass
+class DepthFit:
+    ok: bool
+    range_m: float                  # |centre|, along the unit centre ray
+    n_used: int
+    n_valid: int
+    n_total: int
+    spread_m: float                 # robust sigma of per-pixel ranges
+    sigma_m: float                  # standard error of the estimate
+
+
+def to_metres(raw: np.ndarray, scale_m: float, bias_m: float) -> np.ndarray:
+    z = raw.astype(np.float64) * scale_m - bias_m
+    return np.where(raw > 0, z, np.nan)
+
+
+def sphere_centre(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,
+                  xs: np.ndarray, ys: np.ndarray, d: np.ndarray, tan_alpha: float,
+                  radius_m: float, p: DepthParams) -> DepthFit:
+    n_total = int(xs.size)
+    if n_total == 0:
+        return DepthFit(False, float("nan"), 0, 0, 0, float("nan"), float("nan"))
+    u = cam.rays_unit[ys, xs].astype(np.float64)
+    cosang = u @ d
+    core = cosang >= np.cos(np.arctan(tan_alpha) * p.core_fraction)
+    raw = depth_raw[ys, xs]
+    valid = raw > 0
+    n_valid = int(valid.sum())
+    sel = core & valid
+    if sel.sum() < p.min_pixels:
+        sel = valid            # small or heavily occluded blob: all valid interior pixels
+    if sel.sum() < p.min_pixels:
+        return DepthFit(False, float("nan"), int(sel.sum()), n_valid, n_total, float("nan"), float("nan"))
+    z = raw[sel].astype(np.float64) * scale_m - bias_m
+    uu = u[sel]
+    P = uu * (z / uu[:, 2])[:, None]
+    b = P @ d
+    perp2 = np.maximum((P * P).sum(axis=1) - b * b, 0.0)
+    t = b + np.sqrt(np.maximum(radius_m * radius_m - perp2, 0.0))
+    med = float(np.median(t))
+    mad = 1.4826 * float(np.median(np.abs(t - med)))
+    sig = max(mad, 1e-5)
+    keep = np.abs(t - med) <= p.trim_sigma * sig
+    tk = t[keep]
+    est = float(tk.mean()) if tk.size else med
+    spread = float(tk.std()) if tk.size > 1 else sig
+    ok = tk.size >= p.min_pixels and spread <= p.max_spread_m
+    return DepthFit(ok, est, int(tk.size), n_valid, n_total, spread,
+                    spread / np.sqrt(max(tk.size, 1)))
+
+
+def naive_point(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,
+                mean_uv: np.ndarray) -> np.ndarray:
+    """The baseline to beat: one depth pixel at the blob mean, deprojected, no correction."""
+    u, v = int(round(mean_uv[0])), int(round(mean_uv[1]))
+    if not (0 <= u < cam.width and 0 <= v < cam.height) or depth_raw[v, u] == 0:
+        return np.full(3, np.nan)
+    z = float(depth_raw[v, u]) * scale_m - bias_m
+    xy = cam.pixel_to_xy(np.array([mean_uv]))[0]
+    return np.array([xy[0] * z, xy[1] * z, z])

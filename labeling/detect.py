@@ -1,0 +1,145 @@
+"""Marker blobs -> sub-pixel viewing directions of the sphere centres.
+
+Two passes keep the per-frame work small: a strided look-up of the colour table over the whole
+frame finds candidate regions, then each region is segmented at full resolution. The centre comes
+from the blob's outer contour, not its pixel mean, so a spacer disk or the loading wire cutting
+into a marker moves the contour points it hides out of the fit instead of dragging the centre:
+contour points are mapped through the undistorted ray table and fitted, in a gnomonic projection
+about the current centre estimate, by a circle. A sphere's silhouette is a right circular cone
+around the ray to its centre, so this fit returns the centre's ray directly; the off-axis
+projected-ellipse centre bias of an image-plane fit never arises.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from labeling.camera import CameraModel
+from labeling._fit import fit_cone
+from labeling.colour import apply_lut
+
+
+@dataclass(frozen=True)
+class DetectParams:
+    stride: int = 2                 # coarse search subsampling
+    min_coarse_px: int = 2          # coarse blob area (in strided pixels) worth a look
+    min_area_px: int = 12           # full-resolution blob area to be a marker candidate
+    pad_px: int = 6                 # ROI margin around a coarse blob
+    close_px: int = 2               # closing radius: bridges the loading wire across a marker
+    inner_tol_px: float = 0.9       # contour points this far inside the circle are occluder edges
+    outer_tol_px: float = 1.6
+    min_coverage_free: float = 0.55  # below this, fit the centre with the expected radius
+    edge_offset_px: float = 0.5     # boundary pixel centres lie about half a pixel inside the edge
+    max_radius_ratio: float = 1.8   # blob radius vs expected: larger is not one marker
+
+
+@dataclass
+class Blob:
+    direction: np.ndarray       # unit ray to the sphere centre, camera_color
+    tan_alpha: float            # fitted silhouette half-angle (tangent), boundary-pixel level
+    uv: np.ndarray              # distorted pixel of the centre ray
+    mean_uv: np.ndarray         # blob pixel mean (the naive baseline's centroid)
+    area: int
+    coverage: float             # share of the circle's perimeter supported by contour inliers
+    fit_rms_px: float
+    fixed_radius: bool
+    xs: np.ndarray              # full-resolution pixel coordinates of the blob's eroded interior
+    ys: np.ndarray
+    bbox: tuple[int, int, int, int]  # x0, y0, x1, y1
+
+
+def _kernel(r: int) -> np.ndarray:
+    return cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+
+
+def coarse_regions(rgb: np.ndarray, lut: np.ndarray, p: DetectParams) -> list[tuple[int, int, int, int]]:
+    """Candidate ROIs (x0, y0, x1, y1), overlapping ones merged."""
+    s = p.stride
+    small = apply_lut(lut, rgb, s)
+    n, _, stats, _ = cv2.connectedComponentsWithStats(small, connectivity=8)
+    H, W = rgb.shape[:2]
+    boxes = []
+    for i in range(1, n):
+        x, y, w, h, a = stats[i]
+        if a < p.min_coarse_px:
+            continue
+        boxes.append([max(x * s - p.pad_px, 0), max(y * s - p.pad_px, 0),
+                      min((x + w) * s + p.pad_px, W), min((y + h) * s + p.pad_px, H)])
+    merged = True
+    while merged and len(boxes) > 1:
+        merged = False
+        out: list[list[int]] = []
+        for b in boxes:
+            for o in out:
+                if b[0] < o[2] and o[0] < b[2] and b[1] < o[3] and o[1] < b[3]:
+                    o[0], o[1] = min(o[0], b[0]), min(o[1], b[1])
+                    o[2], o[3] = max(o[2], b[2]), max(o[3], b[3])
+                    merged = True
+                    break
+            else:
+                out.append(list(b))
+        boxes = out
+    return [tuple(b) for b in boxes]
+
+
+def fit_sphere_silhouette(rays: np.ndarray, f: float, p: DetectParams,
+                          expected_tan: float | None = None):
+    """Robust cone fit to contour rays (Nx3 unit). Returns (direction, tan_alpha, coverage,
+    rms_px, fixed) or None."""
+    ok, d, tan_a, cov, rms, fixed = fit_cone(
+        np.ascontiguousarray(rays, dtype=np.float64), float(f), p.inner_tol_px, p.outer_tol_px,
+        -1.0 if expected_tan is None else float(expected_tan), p.min_coverage_free)
+    if not ok:
+        return None
+    return d, float(tan_a), float(cov), float(rms), bool(fixed)
+
+
+def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
+           expected_tan_fn=None) -> list[Blob]:
+    """All marker-coloured blobs of a frame with their fitted centre rays.
+
+    expected_tan_fn(xs, ys) -> tan(alpha) or None gives the expected silhouette size from depth,
+    used when too little of the outline is visible to fit the radius too.
+    """
+    blobs: list[Blob] = []
+    kern = _kernel(p.close_px) if p.close_px > 0 else None
+    erode_k = np.ones((3, 3), np.uint8)
+    for x0, y0, x1, y1 in coarse_regions(rgb, lut, p):
+        m = apply_lut(lut, rgb[y0:y1, x0:x1])
+        if kern is not None:
+            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kern)
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        for i in range(1, n):
+            if stats[i, cv2.CC_STAT_AREA] < p.min_area_px:
+                continue
+            bx, by, bw, bh, area = stats[i]
+            sub = (labels[by:by + bh, bx:bx + bw] == i).astype(np.uint8)
+            cnts, _ = cv2.findContours(np.pad(sub, 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            if not cnts:
+                continue
+            c = max(cnts, key=len).reshape(-1, 2)
+            cxp = c[:, 0] - 1 + bx + x0
+            cyp = c[:, 1] - 1 + by + y0
+            rays = cam.rays_unit[cyp, cxp].astype(np.float64)
+            inner = cv2.erode(np.pad(sub, 1), erode_k)[1:-1, 1:-1]
+            iy, ix = np.nonzero(inner)
+            ix = ix + bx + x0
+            iy = iy + by + y0
+            ay, ax = np.nonzero(sub)
+            mean_uv = np.array([ax.mean() + bx + x0, ay.mean() + by + y0])
+            exp_tan = expected_tan_fn(ix, iy) if expected_tan_fn is not None and ix.size else None
+            if exp_tan is not None:
+                exp_tan = max(exp_tan - p.edge_offset_px / cam.f, 1e-4)
+            fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
+            if fit is None:
+                continue
+            d, tan_a, cov, rms, fixed = fit
+            if exp_tan is not None and tan_a > p.max_radius_ratio * exp_tan:
+                continue
+            uv = cam.project(d[None, :])[0]
+            blobs.append(Blob(d, tan_a, uv, mean_uv, int(area), cov, rms, fixed, ix, iy,
+                              (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh))))
+    return blobs
