@@ -256,10 +256,13 @@ def _build_trajectory(prog: Program, r: float) -> Trajectory:
         target = _target(step, r)
         if step.kind == "bend":
             dist = math.degrees(float(np.linalg.norm(_bend_vector(target, r) - _bend_vector(q[-1], r))))
-            # a bend step between antagonistic states; co-contraction changes are taken at
-            # tendon speed so an explicit tendons step before it cannot make this one jump
+            # timed by the bend; a pure co-contraction change (after a tendons step) at the
+            # tendon speed limit, so it never jumps
             dist_q = float(np.max(np.abs(target - q[-1])))
-            dt = max(dist / step.speed, dist_q / prog.limits.max_speed_m_s if prog.limits.max_speed_m_s else 0)
+            if dist > 1e-12:
+                dt = dist / step.speed
+            else:
+                dt = dist_q / prog.limits.max_speed_m_s if prog.limits.max_speed_m_s > 0 else 0.0
         else:
             dt = float(np.max(np.abs(target - q[-1]))) / step.speed
         if dt > 0:

@@ -1,0 +1,652 @@
+"""The capture daemon: drives a motion program while recording camera, encoders and commands.
+
+Threads (each owns one job; queues between them are bounded, their depth and every drop counted):
+
+  camera    camera.read() -> frame queue (full: the frame is dropped, counted, logged)
+  serial    the controller's reader calls back per encoder report -> history + light queue
+  program   streams the program's tendon targets to the controller at rate_hz
+  encode    frame -> tendon state at mid-exposure (sync) -> JPEG / depth / sim truth -> write queue
+  writer    the only owner of the MCAP file; closes a chunk at least every flush_interval_s
+  status    live status line, disk space, device gaps and timeouts
+
+The session window is [t_start, t_start + duration) on the host clock; the program starts at
+t_start. Everything stops cleanly (file finished and renamed) on duration, Ctrl-C/SIGTERM, disk
+nearly full, or a device gone longer than its timeout; a device gap is recorded in /rig/events.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import signal
+import socket
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from capture import writer as W
+from capture.cameras.base import CameraConfig, RGBDFrame
+from capture.motors.base import EncoderSample
+from capture.program import Program, Trajectory, load_program
+from capture.status import Stats, StatusPrinter, disk_free_bytes, format_status, thread_cpu_seconds
+from capture.sync import CameraClockFit, EncoderHistory
+from tdcr import messages as M
+from tdcr.clock import Clock
+
+log = logging.getLogger(__name__)
+
+
+class CaptureError(RuntimeError):
+    """A session could not start or had to stop on an error; the message says why."""
+
+
+@dataclass
+class SessionConfig:
+    rig: str = "fake"                       # "fake" or a rig.yaml path
+    program: str = "programs/cycles.yaml"
+    load: str = "free"                      # free | fe1 | fe2 | fe3 (sim.loads presets)
+    out_dir: str = "recordings"
+    duration_s: float | None = None         # None: the program's duration + tail_s
+    tail_s: float = 0.5                     # recorded after the program ends (robot at rest)
+    operator: str = ""
+    note: str = ""
+    fast: bool = False                      # simulated rig only: run on a ScaledClock
+    fast_factor: float = 4.0
+    calibration: str | None = None          # calibration.json (else the rig's / sim truth)
+    color_format: str = "jpeg"
+    jpeg_quality: int = 90
+    fps: int = 30
+    width: int = 640
+    height: int = 480
+    session_name: str | None = None         # default: <UTC time>_<load>_<program>
+    min_free_mb: float = 1024.0             # stop (cleanly) below this much free disk
+    device_timeout_s: float = 10.0          # a device gone this long ends the session
+    gap_after_s: float = 0.5                # no data this long counts as a device gap
+    sync_wait_s: float = 0.1                # how long a frame waits for an encoder sample after it
+    frame_queue: int = 32
+    write_queue: int = 32
+    flush_interval_s: float = 0.5
+    status: bool = True
+    status_interval_s: float = 1.0
+    seed: int = 0
+
+    def writer_config(self) -> W.WriterConfig:
+        return W.WriterConfig(color_format=self.color_format, jpeg_quality=self.jpeg_quality,
+                              flush_interval_s=self.flush_interval_s)
+
+    def camera_config(self, serial: str | None = None) -> CameraConfig:
+        return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
+                            reconnect_timeout_s=self.device_timeout_s)
+
+
+@dataclass
+class SessionSummary:
+    path: str
+    session: str
+    stop_reason: str
+    frames: int
+    dropped_frames: int
+    dropped_camera: int
+    dropped_queue: int
+    frame_gaps: int                     # frame-number jumps not reported by anyone (expect 0)
+    first_frame: int
+    last_frame: int
+    encoder_samples: int
+    encoder_rate_hz: float
+    commands: int
+    events: int
+    duration_s: float                   # host-clock seconds recorded
+    wall_s: float
+    fps: float
+    bytes: int
+    mb_per_s: float                     # per recorded second
+    frame_q_max: int
+    write_q_max: int
+    sync_flags: dict = field(default_factory=dict)
+    thread_cpu_s: dict = field(default_factory=dict)   # daemon thread name -> CPU seconds
+    daemon_cpu_s: float = 0.0
+    process_cpu_s: float = 0.0
+    clock_factor: float = 1.0
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def line(self) -> str:
+        return (f"{self.path}: {self.frames} frames in {self.duration_s:.1f} s ({self.fps:.1f} fps), "
+                f"{self.dropped_frames} dropped, encoders {self.encoder_rate_hz:.0f} Hz, "
+                f"{self.bytes / 1e6:.1f} MB, stop: {self.stop_reason}")
+
+
+_STOP = object()
+
+
+class _Session:
+    """One recording; `run()` blocks until it ended and returns the summary."""
+
+    def __init__(self, cfg: SessionConfig, rig: Any, program: Program, traj: Trajectory,
+                 stop: threading.Event) -> None:
+        self.cfg, self.rig, self.program, self.traj = cfg, rig, program, traj
+        self.clock: Clock = rig.clock
+        self.stop_request = stop
+        self.stats = Stats()
+        self.history = EncoderHistory(nominal_period_ns=2_000_000)
+        self.cam_fit = CameraClockFit()
+        self.frame_q: queue.Queue = queue.Queue(maxsize=cfg.frame_queue)
+        self.heavy_q: queue.Queue = queue.Queue(maxsize=cfg.write_queue)
+        self.light_q: queue.Queue = queue.Queue(maxsize=200_000)
+        self.event_lock = threading.Lock()
+        self.last_event_ns = 0
+        self.last_state_ns = 0
+        self.stop_reason = ""
+        self.reason_lock = threading.Lock()
+        self.ending = threading.Event()        # stop acquiring (camera, program)
+        self.camera_done = threading.Event()
+        self.encode_done = threading.Event()
+        self.serial_open = True
+        self.thread_ids: dict[str, int] = {}
+        self.t_start = 0
+        self.t_end = 0
+        self.last_frame_ns: int | None = None
+        self.first_frame = -1
+        self.last_frame = -1
+        self.writer: W.RecordingWriter | None = None
+        self.error: BaseException | None = None
+
+    # ------------------------------------------------------------ helpers
+    def _register_thread(self, name: str) -> None:
+        self.thread_ids[name] = threading.get_native_id()
+
+    def request_stop(self, reason: str) -> None:
+        with self.reason_lock:
+            if not self.stop_reason:
+                self.stop_reason = reason
+                log.info("stopping: %s", reason)
+        self.ending.set()
+
+    def event(self, level: str, name: str, text: str) -> None:
+        """Queue a /rig/events entry; times strictly increase across all threads."""
+        with self.event_lock:
+            t = max(self.clock.now_ns(), self.last_event_ns + 1)
+            self.last_event_ns = t
+            self.light_q.put((M.TOPIC_EVENTS, W.event_message(t, level, name, text), t))
+        self.stats.add("events")
+        getattr(log, "warning" if level in ("warning", "error", "fatal") else "info")("event %s: %s", name, text)
+
+    def _fail(self, where: str, exc: BaseException) -> None:
+        log.exception("%s failed", where)
+        if self.error is None:
+            self.error = exc
+        self.request_stop(f"error in {where}: {exc}")
+
+    # ------------------------------------------------------------ serial
+    def on_sample(self, s: EncoderSample) -> None:
+        """Controller reader thread: must not block."""
+        if "serial" not in self.thread_ids:
+            self._register_thread("serial")
+        if not self.serial_open:
+            return
+        t = self.history.add(s)
+        if self.t_start and self.t_start <= t < self.t_end:
+            self.stats.add("encoder_samples")
+        if t <= self.last_state_ns:
+            t = self.last_state_ns + 1
+        self.last_state_ns = t
+        msg = M.TendonState(timestamp=t, seq=int(s.seq), mcu_time_us=int(s.mcu_time_us),
+                            arrival_ns=int(s.arrival_ns), q=[float(v) for v in s.q],
+                            counts=[int(c) for c in s.counts],
+                            current=[] if s.current is None else [float(c) for c in s.current],
+                            status=int(s.status))
+        try:
+            self.light_q.put_nowait((M.TOPIC_TENDON_STATE, msg, t))
+        except queue.Full:
+            self.stats.add("state_drops")
+
+    # ------------------------------------------------------------ camera
+    def camera_loop(self) -> None:
+        self._register_thread("camera")
+        cam = self.rig.camera
+        gap_ns = int(max(self.cfg.gap_after_s, 10 / self.cfg.fps) * 1e9)
+        last_seen = self.clock.now_ns()
+        in_gap = False
+        try:
+            while not self.ending.is_set():
+                try:
+                    frame = cam.read(timeout_s=0.2)
+                except Exception as exc:  # a driver error is a gap, not the end
+                    log.debug("camera read: %s", exc)
+                    frame = None
+                    self.clock.sleep(0.05)
+                now = self.clock.now_ns()
+                if frame is None:
+                    if not in_gap and now - last_seen > gap_ns:
+                        in_gap = True
+                        self.event("error", "camera_gap", f"no camera frame for {(now - last_seen) / 1e9:.2f} s")
+                    if now - last_seen > self.cfg.device_timeout_s * 1e9:
+                        self.event("error", "camera_timeout",
+                                   f"camera gone {(now - last_seen) / 1e9:.1f} s > {self.cfg.device_timeout_s} s")
+                        self.request_stop("camera lost")
+                    continue
+                if in_gap:
+                    in_gap = False
+                    self.event("warning", "camera_back",
+                               f"camera frames again after {(now - last_seen) / 1e9:.2f} s (frame {frame.frame_number})")
+                last_seen = now
+                if frame.timestamp_ns < self.t_start:
+                    continue
+                if frame.timestamp_ns >= self.t_end:
+                    self.request_stop("duration reached")
+                    break
+                self.stats.add("frames_in")
+                if frame.dropped_before:
+                    self.stats.add("dropped_camera", int(frame.dropped_before))
+                    self.event("warning", "frame_drop",
+                               f"camera lost {frame.dropped_before} frame(s) before frame {frame.frame_number}")
+                try:
+                    self.frame_q.put_nowait(frame)
+                    self.stats.peak("frame_q_max", self.frame_q.qsize())
+                except queue.Full:
+                    self.stats.add("dropped_queue")
+                    self.event("warning", "frame_drop",
+                               f"frame {frame.frame_number} dropped: frame queue full ({self.cfg.frame_queue}), "
+                               f"encoder/writer behind")
+        except BaseException as exc:
+            self._fail("camera thread", exc)
+        finally:
+            self.camera_done.set()
+            self.frame_q.put(_STOP)
+
+    # ------------------------------------------------------------ program
+    def program_loop(self) -> None:
+        self._register_thread("program")
+        ctrl = self.rig.controller
+        step_ns = int(1e9 / self.program.rate_hz)
+        last_q: np.ndarray | None = None
+        last_sent = 0
+        max_speed = float(self.program.limits.max_speed_m_s) or None
+        try:
+            k = 0
+            while not self.ending.is_set():
+                t = self.t_start + k * step_ns
+                if t >= self.t_end:
+                    break
+                self.clock.sleep_until_ns(t)
+                rel = (t - self.t_start) / 1e9
+                if rel > self.traj.duration_s + 1.0 / self.program.rate_hz:
+                    k += 1
+                    continue
+                q = self.traj.q_at(rel)
+                now = self.clock.now_ns()
+                if last_q is None or np.max(np.abs(q - last_q)) > 1e-8 or now - last_sent > 5e8:
+                    seq = ctrl.move_to(q, max_speed=max_speed)
+                    now = max(self.clock.now_ns(), last_sent + 1)
+                    self.light_q.put((M.TOPIC_TENDON_COMMAND, M.TendonCommand(
+                        timestamp=now, seq=int(seq or 0), kind="position", target=[float(v) for v in q],
+                        max_speed=max_speed or 0.0), now))
+                    self.stats.add("commands")
+                    last_q, last_sent = q, now
+                k += 1
+        except BaseException as exc:
+            self._fail("program thread", exc)
+        finally:
+            try:
+                ctrl.stop()
+                now = max(self.clock.now_ns(), last_sent + 1)
+                self.light_q.put((M.TOPIC_TENDON_COMMAND, M.TendonCommand(timestamp=now, kind="stop"), now))
+            except Exception as exc:
+                log.warning("controller stop failed: %s", exc)
+
+    # ------------------------------------------------------------ encode
+    def encode_loop(self) -> None:
+        self._register_thread("encode")
+        wcfg = self.cfg.writer_config()
+        wait_ns = int(self.cfg.sync_wait_s * 1e9)
+        last_t = 0
+        try:
+            while True:
+                frame = self.frame_q.get()
+                if frame is _STOP:
+                    break
+                self._encode_one(frame, wcfg, wait_ns, last_t)
+                last_t = max(last_t, frame.timestamp_ns)
+        except BaseException as exc:
+            self._fail("encode thread", exc)
+            while self.frame_q.get() is not _STOP:   # keep the camera thread unblocked
+                pass
+        finally:
+            self.heavy_q.put(_STOP)
+            self.encode_done.set()
+
+    def _encode_one(self, frame: RGBDFrame, wcfg: W.WriterConfig, wait_ns: int, last_t: int) -> None:
+        t = int(frame.timestamp_ns)
+        if t <= last_t:
+            self.stats.add("frames_nonmonotonic")
+            self.event("warning", "frame_drop", f"frame {frame.frame_number} at {t} not after the previous "
+                                                 f"frame ({last_t}); dropped")
+            self.stats.add("dropped_queue")
+            return
+        flags = 0
+        if self.last_frame >= 0:
+            jump = frame.frame_number - self.last_frame - 1
+            if jump > 0:
+                flags |= M.SYNC_FLAGS["FRAME_DROP_BEFORE"]
+        while True:
+            res = self.history.resolve(t, self.clock.now_ns(), wait_ns)
+            if res is not None:
+                break
+            self.clock.sleep(0.002)
+        self.history.trim_before(t - 1_000_000_000)
+        flags |= res.flags
+        model = self.rig.controller.clock_model()
+        if model.n_samples == 0:
+            flags |= M.SYNC_FLAGS["CLOCK_UNFIT"]
+        for name, bit in M.SYNC_FLAGS.items():
+            if flags & bit:
+                self.stats.flag(name)
+        residual = frame.meta.get("sync_residual_ns")
+        if residual is None:
+            residual = self.cam_fit.residual_ns(frame.camera_time_ns, t)
+        rel = (t - self.t_start) / 1e9
+        cycle = self.traj.cycle_at(rel) + 1 if 0 <= rel <= self.traj.duration_s else 0
+        sync = M.FrameSync(timestamp=t, frame_number=int(frame.frame_number),
+                           camera_time_ns=int(frame.camera_time_ns), q=[float(v) for v in res.q],
+                           before_seq=int(res.before_seq), after_seq=int(res.after_seq),
+                           before_ns=int(res.before_ns), after_ns=int(res.after_ns),
+                           sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
+        msgs = [(M.TOPIC_COLOR, W.color_message(frame.color, t, wcfg)),
+                (M.TOPIC_DEPTH, W.depth_message(frame.depth, t)),
+                (M.TOPIC_FRAME_SYNC, sync)]
+        truth_fn: Callable | None = getattr(self.rig, "truth", None)
+        if truth_fn is not None:
+            truth = truth_fn(frame)
+            if truth is not None:
+                msgs.append((M.TOPIC_SIM_TRUTH, truth))
+        self.heavy_q.put([(topic, msg, t) for topic, msg in msgs])
+        self.stats.peak("write_q_max", self.heavy_q.qsize())
+        if self.first_frame < 0:
+            self.first_frame = int(frame.frame_number)
+        self.last_frame = int(frame.frame_number)
+        self.last_frame_ns = t
+
+    # ------------------------------------------------------------ writer
+    def writer_loop(self) -> None:
+        self._register_thread("writer")
+        w = self.writer
+        assert w is not None
+        done = False
+        try:
+            while True:
+                try:
+                    bundle = self.heavy_q.get(timeout=0.05)
+                except queue.Empty:
+                    bundle = None
+                if bundle is _STOP:
+                    done = True
+                    bundle = None
+                self._drain_light(w)
+                if bundle:
+                    for topic, msg, t in bundle:
+                        w.write(topic, msg, t)
+                        if topic == M.TOPIC_COLOR:
+                            self.stats.add("frames_written")
+                if done:
+                    break
+        except BaseException as exc:
+            self._fail("writer thread", exc)
+            if not done:
+                while self.heavy_q.get() is not _STOP:
+                    pass
+
+    def _drain_light(self, w: W.RecordingWriter) -> None:
+        while True:
+            try:
+                topic, msg, t = self.light_q.get_nowait()
+            except queue.Empty:
+                return
+            w.write(topic, msg, t)
+
+    # ------------------------------------------------------------ status
+    def status_loop(self, printer: StatusPrinter) -> None:
+        self._register_thread("status")
+        cfg = self.cfg
+        min_free = int(cfg.min_free_mb * 1e6)
+        prev = self.stats.snapshot()
+        prev_t = self.clock.now_ns()
+        prev_ctrl = dict(getattr(self.rig.controller, "stats", {}) or {})
+        serial_gap = False
+        gap_ns = int(cfg.gap_after_s * 1e9)
+        try:
+            while not self.encode_done.is_set():
+                self.clock.sleep(cfg.status_interval_s)
+                now = self.clock.now_ns()
+                c = self.stats.snapshot()
+                dt = max(1e-9, (now - prev_t) / 1e9)
+                fps = (c.frames_written - prev.frames_written) / dt
+                enc = (c.encoder_samples - prev.encoder_samples) / dt
+                w = self.writer
+                mb = (w.bytes_written if w else 0) / 1e6
+                free = disk_free_bytes(cfg.out_dir)
+                printer.show(format_status((now - self.t_start) / 1e9, c, fps, enc, mb, free,
+                                           self.frame_q.qsize(), self.heavy_q.qsize()))
+                prev, prev_t = c, now
+                if self.ending.is_set():
+                    continue
+                if free < min_free:
+                    self.event("error", "disk_full", f"{free / 1e6:.0f} MB free < {cfg.min_free_mb:.0f} MB")
+                    self.request_stop(f"disk nearly full ({free / 1e6:.0f} MB free in {cfg.out_dir})")
+                latest = self.history.latest_ns()
+                age = now - (latest if latest is not None else self.t_start)
+                if not serial_gap and age > gap_ns:
+                    serial_gap = True
+                    self.event("error", "serial_gap", f"no encoder report for {age / 1e9:.2f} s")
+                elif serial_gap and age <= gap_ns:
+                    serial_gap = False
+                    self.event("warning", "serial_back", "encoder reports again")
+                if age > cfg.device_timeout_s * 1e9:
+                    self.event("error", "serial_timeout",
+                               f"controller gone {age / 1e9:.1f} s > {cfg.device_timeout_s} s")
+                    self.request_stop("controller lost")
+                cur = dict(getattr(self.rig.controller, "stats", {}) or {})
+                for key in ("crc_errors", "gaps", "reconnects", "disconnects", "nacks", "errors"):
+                    n = cur.get(key, 0) - prev_ctrl.get(key, 0)
+                    if isinstance(n, (int, float)) and n > 0:
+                        self.event("warning", f"serial_{key}", f"{int(n)} new {key} (total {cur.get(key)})")
+                prev_ctrl = cur
+                drain = getattr(self.rig, "drain_events", None)
+                if drain is not None:
+                    for level, name, text in drain():
+                        self.event(level, name, text)
+        except BaseException as exc:
+            self._fail("status thread", exc)
+        finally:
+            printer.done()
+
+
+def _software_version() -> str:
+    try:
+        from importlib.metadata import version
+        return version("tdcr-shape")
+    except Exception:
+        return "unknown"
+
+
+def session_metadata(cfg: SessionConfig, rig: Any, program: Program, traj: Trajectory, name: str,
+                     t_start: int, duration_s: float) -> dict[str, Any]:
+    return {
+        "session": name,
+        "rig_id": rig.rig_id,
+        "rig_kind": rig.kind,
+        "load": rig.load_name,
+        "load_detail": rig.load_detail,
+        "program": program.name,
+        "program_sha256": program.sha256,
+        "program_file": Path(program.path).name,
+        "program_duration_s": f"{traj.duration_s:.6f}",
+        "program_cycles": str(len(traj.cycle_starts)),
+        "tendon_radius_m": repr(rig.tendon_radius_m),
+        "calibration_id": rig.calibration_id,
+        "calibration_source": rig.calibration_source,
+        "software_version": _software_version(),
+        "operator": cfg.operator,
+        "note": cfg.note,
+        "start_ns": str(t_start),
+        "start_utc": datetime.fromtimestamp(t_start / 1e9, timezone.utc).isoformat(),
+        "duration_s": f"{duration_s:.6f}",
+        "fps": str(cfg.fps),
+        "width": str(cfg.width),
+        "height": str(cfg.height),
+        "color_format": cfg.color_format,
+        "jpeg_quality": str(cfg.jpeg_quality),
+        "depth_scale_m": repr(rig.depth_scale_m),
+        "clock": type(rig.clock).__name__,
+        "clock_factor": repr(float(rig.clock.factor)),
+        "host": socket.gethostname(),
+        "format": "tdcr-recording/1",
+    }
+
+
+def _session_name(cfg: SessionConfig, program: Program, t_ns: int) -> str:
+    if cfg.session_name:
+        return cfg.session_name
+    stamp = datetime.fromtimestamp(t_ns / 1e9, timezone.utc).strftime("%Y%m%dT%H%M%SZ")
+    return f"{stamp}_{cfg.load}_{program.name}"
+
+
+def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = None,
+           handle_signals: bool = False) -> SessionSummary:
+    """Record one session; returns when it has ended and the file is complete.
+
+    `rig`: an unopened rig (capture.rig.Rig); default: capture.rig.make_rig(cfg). The program is
+    validated against the rig's robot before any device opens.
+    """
+    program = load_program(cfg.program)
+    if rig is None:
+        from capture.rig import make_rig
+        rig = make_rig(cfg)
+    traj = program.compile(rig.tendon_radius_m)      # validation: raises before anything moves
+    duration_s = cfg.duration_s if cfg.duration_s is not None else traj.duration_s + cfg.tail_s
+    if not (math.isfinite(duration_s) and duration_s > 0):
+        raise CaptureError(f"duration must be > 0 s, got {duration_s}")
+    out = Path(cfg.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    free = disk_free_bytes(str(out))
+    if free < cfg.min_free_mb * 1e6:
+        raise CaptureError(f"{out}: only {free / 1e6:.0f} MB free, need at least {cfg.min_free_mb:.0f} MB "
+                           f"(--min-free-mb)")
+    stop = stop or threading.Event()
+    clock = rig.clock
+    sess = _Session(cfg, rig, program, traj, stop)
+    sess._register_thread("main")
+    old_handlers: dict[int, Any] = {}
+    if handle_signals and threading.current_thread() is threading.main_thread():
+        def _on_signal(signum: int, _frame: Any) -> None:
+            sess.request_stop(f"signal {signal.Signals(signum).name}")
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            old_handlers[sig] = signal.signal(sig, _on_signal)
+    wall0 = time.monotonic()
+    cpu0 = thread_cpu_seconds()
+    rig.open()
+    threads: list[threading.Thread] = []
+    try:
+        rig.controller.subscribe(sess.on_sample)
+        intr = rig.intrinsics()
+        name = _session_name(cfg, program, clock.now_ns())
+        path = out / f"{name}.mcap"
+        sess.writer = W.RecordingWriter(path, cfg.writer_config())
+        sess.writer.open()
+        # wait (bounded) for the first encoder report so the program starts from a known state
+        deadline = clock.now_ns() + int(cfg.device_timeout_s * 1e9)
+        while sess.history.latest_ns() is None and clock.now_ns() < deadline and not stop.is_set():
+            clock.sleep(0.01)
+        if sess.history.latest_ns() is None:
+            raise CaptureError(f"no encoder report from the controller within {cfg.device_timeout_s} s")
+        sess.t_start = clock.now_ns() + int(0.05 * 1e9)
+        sess.t_end = sess.t_start + int(duration_s * 1e9)
+        meta = session_metadata(cfg, rig, program, traj, name, sess.t_start, duration_s)
+        w = sess.writer
+        w.add_metadata("session", meta)
+        if rig.calibration_json:
+            w.add_attachment("calibration.json", rig.calibration_json, "application/json", sess.t_start)
+        w.add_attachment(Path(program.path).name, program.source, "application/yaml", sess.t_start)
+        w.add_attachment("robot.json", rig.robot_json, "application/json", sess.t_start)
+        t0 = sess.t_start
+        w.write(M.TOPIC_CAMERA_CALIBRATION, W.calibration_message(intr, t0), t0)
+        if rig.base_T_camera is not None:
+            w.write(M.TOPIC_TF, W.tf_message(rig.base_T_camera, t0), t0)
+        sess.event("info", "session_start", f"session {name}: program {program.name} "
+                                            f"({program.sha256[:12]}), load {rig.load_name}, "
+                                            f"{duration_s:.1f} s")
+        printer = StatusPrinter(enabled=cfg.status)
+        for fn, tname in ((sess.writer_loop, "cap-writer"), (sess.encode_loop, "cap-encode"),
+                          (sess.camera_loop, "cap-camera"), (sess.program_loop, "cap-program"),
+                          (lambda: sess.status_loop(printer), "cap-status")):
+            th = threading.Thread(target=fn, name=tname, daemon=True)
+            th.start()
+            threads.append(th)
+        while not sess.ending.is_set():
+            if stop.is_set():
+                sess.request_stop("stop requested")
+                break
+            if clock.now_ns() >= sess.t_end + int(max(1.0, 10 / cfg.fps) * 1e9):
+                sess.request_stop("duration reached (no frame at the end)")  # camera stalled at the end
+            time.sleep(0.02)
+        for th in threads:
+            th.join(timeout=30.0)
+            if th.is_alive():
+                log.error("thread %s did not finish", th.name)
+        sess.serial_open = False
+        c = sess.stats.snapshot()
+        sess.event("info", "session_end", f"stop: {sess.stop_reason}; {c.frames_written} frames, "
+                                          f"{c.dropped_frames} dropped")
+        sess._drain_light(w)
+        end_ns = clock.now_ns()
+        recorded_s = (min(end_ns, sess.t_end) - sess.t_start) / 1e9
+        cpu1 = thread_cpu_seconds()
+        thread_cpu = {n: cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0) for n, tid in sess.thread_ids.items()}
+        proc_cpu = sum(cpu1.values()) - sum(v for k, v in cpu0.items() if k in cpu1)
+        w.add_metadata("session_end", {
+            "stop_reason": sess.stop_reason, "end_ns": str(end_ns), "frames": str(c.frames_written),
+            "dropped_frames": str(c.dropped_frames), "encoder_samples": str(c.encoder_samples),
+            "events": str(c.events), "sync_flags": c.sync_flags,
+        })
+        final = w.close()
+    except BaseException:
+        sess.request_stop("error")
+        for th in threads:
+            th.join(timeout=5.0)
+        if sess.writer is not None and sess.writer._w is not None:
+            try:
+                final_err = sess.writer.close()
+                log.error("session ended on an error; what was recorded is in %s", final_err)
+            except Exception:
+                log.exception("could not finish %s", sess.writer.part_path)
+        raise
+    finally:
+        sess.serial_open = False
+        try:
+            rig.close()
+        finally:
+            for sig, h in old_handlers.items():
+                signal.signal(sig, h)
+    if sess.error is not None:
+        raise CaptureError(f"session {name} ended on an error ({sess.stop_reason}); "
+                           f"what was recorded is in {final}") from sess.error
+    wall = time.monotonic() - wall0
+    daemon_cpu = sum(thread_cpu.values())
+    return SessionSummary(
+        path=str(final), session=name, stop_reason=sess.stop_reason, frames=c.frames_written,
+        dropped_frames=c.dropped_frames, dropped_camera=c.dropped_camera, dropped_queue=c.dropped_queue,
+        frame_gaps=max(0, (sess.last_frame - sess.first_frame + 1) - c.frames_written - c.dropped_frames)
+        if sess.first_frame >= 0 else 0,
+        first_frame=sess.first_frame, last_frame=sess.last_frame,
+        encoder_samples=c.encoder_samples, encoder_rate_hz=c.encoder_samples / max(recorded_s, 1e-9),
+        commands=c.commands, events=c.events, duration_s=recorded_s, wall_s=wall,
+        fps=c.frames_written / max(recorded_s, 1e-9), bytes=w.bytes_written,
+        mb_per_s=w.bytes_written / 1e6 / max(recorded_s, 1e-9), frame_q_max=c.frame_q_max,
+        write_q_max=c.write_q_max, sync_flags=c.sync_flags, thread_cpu_s=thread_cpu,
+        daemon_cpu_s=daemon_cpu, process_cpu_s=proc_cpu, clock_factor=float(clock.factor))

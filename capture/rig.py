@@ -1,0 +1,313 @@
+"""Opening a rig: the real one from rig.yaml, or the simulated one (`fake`).
+
+A Rig bundles what the daemon needs: the clock, a camera and a motor controller (not yet opened),
+the robot description, the calibration to embed, and for the simulated rig the per-frame ground
+truth. Building a Rig touches no device, so the motion program is validated against the robot
+before anything moves; `open()` starts the devices.
+
+rig.yaml (paths relative to the file):
+
+    rig_id: lab-rig-1
+    camera: {serial: "123456789012", fps: 30, width: 640, height: 480, depth_unit_m: 0.0001}
+    controller: {port: /dev/ttyACM0, baudrate: 1000000}
+    calibration: calib/lab-rig-1.json
+    robot: robot.json            # or an inline mapping of sim.robot.RobotConfig fields
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+import yaml
+
+from capture.cameras.base import CameraConfig, Intrinsics, RGBDFrame
+from capture.motors.base import ControllerConfig
+from tdcr import messages as M
+from tdcr.clock import Clock, HostClock, ScaledClock
+
+log = logging.getLogger(__name__)
+
+SIM_TRUTH = "simulator truth"
+
+
+class RigError(ValueError):
+    """A rig description that cannot be used; names the file and the field."""
+
+
+@dataclass
+class Rig:
+    rig_id: str
+    kind: str                                  # "real" | "fake"
+    clock: Clock
+    camera: Any                                # capture.cameras.base.Camera
+    controller: Any                            # capture.motors.base.MotorController
+    robot: dict                                # robot description (RobotConfig.to_dict())
+    tendon_radius_m: float
+    load_name: str = "none"
+    load_detail: str = "{}"                    # JSON: mass, direction, ...
+    calibration_json: bytes | None = None
+    calibration_id: str = "none"
+    calibration_source: str = "none"           # file path | "simulator truth" | "none"
+    base_T_camera: np.ndarray | None = None
+    calibrated_intrinsics: Intrinsics | None = None
+    depth_scale_m: float = float("nan")
+    truth: Callable[[RGBDFrame], Any] | None = None   # frame -> tdcr.SimTruth (fake rig only)
+    on_open: list[Callable[[], None]] = field(default_factory=list)
+    on_close: list[Callable[[], None]] = field(default_factory=list)
+    drain_events: Callable[[], list[tuple[str, str, str]]] | None = None
+
+    @property
+    def robot_json(self) -> bytes:
+        return (json.dumps(self.robot, indent=1, sort_keys=True) + "\n").encode()
+
+    def open(self) -> None:
+        for fn in self.on_open:
+            fn()
+        self.camera.open()
+        try:
+            self.controller.open()
+        except BaseException:
+            self.camera.close()
+            raise
+        if not math.isfinite(self.depth_scale_m):
+            self.depth_scale_m = float(self.camera.depth_scale())
+
+    def intrinsics(self) -> Intrinsics:
+        """Calibrated intrinsics when there are some, else the camera's factory ones."""
+        return self.calibrated_intrinsics or self.camera.intrinsics()
+
+    def close(self) -> None:
+        errors = []
+        for fn in (self.controller.close, self.camera.close, *reversed(self.on_close)):
+            try:
+                fn()
+            except Exception as exc:  # close everything even if one fails
+                errors.append(exc)
+                log.warning("closing rig: %s", exc)
+
+
+def apply_calibration(rig: Rig, cal: Any, source: str) -> None:
+    """Embed a calibration.model.Calibration: attachment bytes, id, extrinsics, intrinsics."""
+    rig.calibration_json = cal.to_json()
+    rig.calibration_id = cal.id
+    rig.calibration_source = source
+    if cal.extrinsics is not None:
+        rig.base_T_camera = cal.extrinsics.matrix()
+    if cal.intrinsics is not None:
+        rig.calibrated_intrinsics = cal.intrinsics.to_intrinsics()
+    if cal.depth is not None:
+        rig.depth_scale_m = float(cal.depth.depth_scale_m)
+
+
+def _load_calibration(path: Path) -> Any:
+    from calibration.model import load_calibration
+    return load_calibration(path)
+
+
+def _tendon_radius(robot: dict, where: str) -> float:
+    r = robot.get("tendon_offset")
+    if not isinstance(r, (int, float)) or not r > 0:
+        raise RigError(f"{where}: robot description needs a positive 'tendon_offset' (m), got {r!r}")
+    return float(r)
+
+
+# ---------------------------------------------------------------- the real rig
+
+def load_rig_yaml(path: str | Path, cfg: Any, clock: Clock | None = None) -> Rig:
+    p = Path(path)
+    try:
+        doc = yaml.safe_load(p.read_text())
+    except OSError as exc:
+        raise RigError(f"{p}: cannot read rig file: {exc}") from exc
+    except yaml.YAMLError as exc:
+        raise RigError(f"{p}: not valid YAML: {exc}") from exc
+    if not isinstance(doc, dict):
+        raise RigError(f"{p}: a rig file is a mapping (rig_id, camera, controller, calibration, robot)")
+    known = {"rig_id", "camera", "controller", "calibration", "robot"}
+    if set(doc) - known:
+        raise RigError(f"{p}: unknown field(s) {sorted(set(doc) - known)}; known: {sorted(known)}")
+    rig_id = doc.get("rig_id")
+    if not isinstance(rig_id, str) or not rig_id:
+        raise RigError(f"{p}: 'rig_id' must be a non-empty string")
+    cam_doc = doc.get("camera") or {}
+    ctrl_doc = doc.get("controller") or {}
+    cam_cfg = _dataclass_from(CameraConfig, cam_doc, f"{p}: camera",
+                              base=cfg.camera_config())
+    ctrl_cfg = _dataclass_from(ControllerConfig, ctrl_doc, f"{p}: controller")
+    robot = _robot_from(doc.get("robot"), p)
+    clock = clock or HostClock()
+    from capture.cameras.realsense import RealSenseCamera
+    from capture.motors.serial_controller import SerialController
+    cal_path = cfg.calibration or doc.get("calibration")
+    cal = None
+    if cal_path:
+        cal_file = Path(cal_path) if cfg.calibration else (p.parent / cal_path)
+        cal = _load_calibration(cal_file)
+        if cal.encoders is not None:
+            ctrl_cfg = cal.encoders.controller_config(ctrl_cfg)
+    rig = Rig(rig_id=rig_id, kind="real", clock=clock, camera=RealSenseCamera(cam_cfg, clock),
+              controller=SerialController(ctrl_cfg, clock), robot=robot,
+              tendon_radius_m=_tendon_radius(robot, f"{p}: robot"))
+    _set_load(rig, cfg.load)
+    if cal is not None:
+        apply_calibration(rig, cal, str(cal_file))
+    else:
+        log.warning("%s: no calibration; the recording carries none (calibrate, then label)", p)
+    return rig
+
+
+def _dataclass_from(cls: type, doc: Any, where: str, base: Any = None) -> Any:
+    if not isinstance(doc, dict):
+        raise RigError(f"{where}: must be a mapping")
+    names = {f.name for f in fields(cls)}
+    bad = set(doc) - names
+    if bad:
+        raise RigError(f"{where}: unknown field(s) {sorted(bad)}; known: {sorted(names)}")
+    conv = {k: (tuple(v) if isinstance(v, list) else v) for k, v in doc.items()}
+    try:
+        return replace(base, **conv) if base is not None else cls(**conv)
+    except (TypeError, ValueError) as exc:
+        raise RigError(f"{where}: {exc}") from exc
+
+
+def _robot_from(value: Any, rig_path: Path) -> dict:
+    from sim.robot import RobotConfig
+    where = f"{rig_path}: robot"
+    if value is None:
+        return RobotConfig().to_dict()
+    if isinstance(value, str):
+        rp = rig_path.parent / value
+        try:
+            value = yaml.safe_load(rp.read_text())      # JSON is YAML
+        except (OSError, yaml.YAMLError) as exc:
+            raise RigError(f"{rp}: cannot read robot description: {exc}") from exc
+        where = str(rp)
+    if not isinstance(value, dict):
+        raise RigError(f"{where}: robot description must be a mapping of RobotConfig fields")
+    try:
+        return RobotConfig.from_dict(value).to_dict()
+    except Exception as exc:
+        raise RigError(f"{where}: {exc}") from exc
+
+
+def _set_load(rig: Rig, load: str) -> None:
+    rig.load_name = load
+    try:
+        from sim.loads import as_load
+        rig.load_detail = json.dumps(as_load(load).to_dict(), sort_keys=True)
+    except Exception:            # a real rig may name a load the simulator has no preset for
+        rig.load_detail = json.dumps({"name": load})
+
+
+# ---------------------------------------------------------------- the simulated rig
+
+def make_fake_rig(cfg: Any, clock: Clock | None = None) -> Rig:
+    """The simulated rig: one SimWorld, the fake D435 and the fake controller on one clock."""
+    from capture.cameras.fake_d435 import FakeD435
+    from capture.motors.fake_controller import FakeController
+    from capture.motors.serial_controller import SerialController
+    from sim.loads import as_load
+    from sim.world import SimWorld, WorldConfig
+
+    if clock is None:
+        clock = ScaledClock(cfg.fast_factor) if cfg.fast else HostClock()
+    load = as_load(cfg.load)
+    world = SimWorld(_world_config(WorldConfig, load, cfg), clock)
+    robot = world.config.robot.to_dict() if hasattr(world, "config") else _robot_of(world)
+    cam_cfg = cfg.camera_config()
+    fake_cam = FakeD435(world, clock, cam_cfg)
+    fake_ctrl = FakeController(world.motors, clock)
+    ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
+    rig = Rig(rig_id="sim", kind="fake", clock=clock, camera=_camera_of(fake_cam, cam_cfg, clock),
+              controller=SerialController(ctrl_cfg, clock), robot=robot,
+              tendon_radius_m=_tendon_radius(robot, "simulated robot"))
+    _set_load(rig, cfg.load)
+    rig.on_open.append(lambda: fake_ctrl.start())
+    rig.on_close.append(fake_ctrl.stop)
+    rig.truth = lambda frame: truth_message(fake_cam, frame, cfg.load)
+    if cfg.calibration:
+        apply_calibration(rig, _load_calibration(Path(cfg.calibration)), cfg.calibration)
+    else:
+        cal = _sim_calibration(world, fake_cam)
+        if cal is not None:
+            apply_calibration(rig, cal, SIM_TRUTH)
+        else:
+            rig.calibration_source = SIM_TRUTH
+            rig.calibration_id = "sim-truth"
+    rig.fake_world = world            # type: ignore[attr-defined]  (tests, benchmarks)
+    rig.fake_camera = fake_cam        # type: ignore[attr-defined]
+    rig.fake_controller = fake_ctrl   # type: ignore[attr-defined]
+    return rig
+
+
+def _world_config(WorldConfig: type, load: Any, cfg: Any) -> Any:
+    names = {f.name for f in fields(WorldConfig)}
+    kw: dict[str, Any] = {}
+    if "load" in names:
+        kw["load"] = load
+    if "seed" in names:
+        kw["seed"] = cfg.seed
+    return WorldConfig(**kw)
+
+
+def _robot_of(world: Any) -> dict:
+    robot = getattr(world, "robot", None)
+    return robot.to_dict() if robot is not None else {}
+
+
+def _camera_of(fake_cam: Any, cam_cfg: CameraConfig, clock: Clock) -> Any:
+    """The Camera the daemon reads: the fake itself if it implements the interface, else the
+    RealSense driver over its software device (the same code path as the real camera)."""
+    if all(hasattr(fake_cam, m) for m in ("open", "read", "intrinsics", "depth_scale", "close")):
+        return fake_cam
+    from capture.cameras.realsense import RealSenseCamera
+    return RealSenseCamera(cam_cfg, clock, device=fake_cam)
+
+
+def _sim_calibration(world: Any, fake_cam: Any) -> Any:
+    """The calibration engineer's simulator-truth calibration, when it exists."""
+    try:
+        from calibration import sim as calsim
+    except ImportError:
+        return None
+    for name in ("truth_calibration", "sim_truth_calibration", "calibration_from_world"):
+        fn = getattr(calsim, name, None)
+        if fn is not None:
+            return fn(world)
+    return None
+
+
+def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
+    """tdcr.SimTruth of one frame, from the fake camera's per-frame truth."""
+    truth = fake_cam.truth(frame.frame_number) if hasattr(fake_cam, "truth") else frame.meta.get("truth")
+    if truth is None:
+        return None
+    if isinstance(truth, M.SimTruth):
+        return truth
+    get = truth.get if isinstance(truth, dict) else (lambda k, d=None: getattr(truth, k, d))
+    msg = M.SimTruth(timestamp=int(frame.timestamp_ns), frame_number=int(frame.frame_number),
+                     load=str(get("load", load) or load))
+    for name, kind, repeated in M.SCHEMAS["SimTruth"]:
+        if not repeated:
+            continue
+        v = get(name)
+        if v is None:
+            continue
+        arr = np.asarray(v).ravel()
+        getattr(msg, name).extend(bool(x) for x in arr) if kind == "bool" else \
+            getattr(msg, name).extend(float(x) for x in arr)
+    return msg
+
+
+def make_rig(cfg: Any, clock: Clock | None = None) -> Rig:
+    if cfg.rig == "fake":
+        return make_fake_rig(cfg, clock)
+    if cfg.fast:
+        raise RigError("--fast runs the simulated rig faster than real time; a real rig cannot (use --rig fake)")
+    return load_rig_yaml(cfg.rig, cfg, clock)
