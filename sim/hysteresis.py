@@ -30,14 +30,15 @@ from sim.robot import ConfigError
 class HysteresisConfig:
     """Per-tendon hysteresis, metres of tendon displacement.
 
-    Defaults: 0.10 mm of drive backlash and up to 0.15 mm of friction play per tendon. On the
-    default robot a tendon displacement of 1 mm turns the tip by ~10 deg, so these give a tip
-    position difference of ~3-4 mm between the up and down sweeps of a +-45 deg bend (measured
-    by sim.checks.hysteresis_tip_mm): visible to a camera, like the rig's.
+    Defaults: 0.25 mm of drive backlash and up to 0.30 mm of friction play per tendon (the
+    tendon lags the motor by ~0.2 mm after a reversal). On the default robot 1 mm of tendon
+    turns the tip by ~10 deg, so these give ~3.4 mm of tip position difference between the up
+    and down sweeps of a 0..45 deg bend (sim.checks.hysteresis_tip_mm): a few mm, visible to the
+    camera, as on the paper's rig. Set both to zero for an ideal drive.
     """
 
-    backlash_m: tuple[float, ...] = (0.10e-3,) * 4     # full dead-band width per tendon, m
-    friction_m: tuple[float, ...] = (0.15e-3,) * 4     # largest friction play (full width), m
+    backlash_m: tuple[float, ...] = (0.25e-3,) * 4     # full dead-band width per tendon, m
+    friction_m: tuple[float, ...] = (0.30e-3,) * 4     # largest friction play (full width), m
     friction_elements: int = 8                          # play operators in the friction model
 
     def validate(self, source: str | None = None) -> "HysteresisConfig":
@@ -101,6 +102,7 @@ class TendonHysteresis:
         self._radii = fr[None, :] * (np.arange(1, n + 1)[:, None] / n)   # (n, 4)
         self._weights = np.full((n, 1), 1.0 / n)
         self._backlash = 0.5 * np.asarray(self.cfg.backlash_m, dtype=float)
+        self._no_friction = fr == 0.0          # exact identity, no rounding from the sum
         self.reset()
 
     def reset(self, q: np.ndarray | None = None) -> None:
@@ -114,7 +116,7 @@ class TendonHysteresis:
         """Feed the next motor sample (4,), m; returns the effective tendon displacement (4,)."""
         q = self._check(q_motor)
         self._fric = _play(q[None, :], self._fric, self._radii)
-        mid = (self._weights * self._fric).sum(axis=0)
+        mid = np.where(self._no_friction, q, (self._weights * self._fric).sum(axis=0))
         self._out = _play(mid, self._out, self._backlash)
         self._last_motor = q
         return self._out.copy()
@@ -131,7 +133,7 @@ class TendonHysteresis:
         """An independent copy of the state (for look-ahead without disturbing this one)."""
         other = TendonHysteresis.__new__(TendonHysteresis)
         other.cfg, other._radii, other._weights = self.cfg, self._radii, self._weights
-        other._backlash = self._backlash
+        other._backlash, other._no_friction = self._backlash, self._no_friction
         other._fric, other._out = self._fric.copy(), self._out.copy()
         other._last_motor = self._last_motor.copy()
         return other
