@@ -157,12 +157,15 @@ class MotorBank:
             return q0 + (q1 - q0) * (rem / self._step_ns)
 
     def history_between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
-        """Steps covering [t0, t1] (the bracketing steps included): times_ns (M,), q (M, n)."""
+        """Steps covering [t0, t1] (the bracketing steps included): times_ns (M,), q (M, n).
+
+        Times before the bank existed are clipped to its first step (it was at rest there).
+        """
         if t1_ns < t0_ns:
             raise MotorError(f"MotorBank.history_between: t1 {t1_ns} < t0 {t0_ns}")
         with self._lock:
             self.advance_to(t1_ns)
-            if t0_ns < self.oldest_ns():
+            if t0_ns < self.oldest_ns() and self._k >= self._cap:
                 raise MotorHistoryError(
                     f"MotorBank.history_between: t0={t0_ns} ns is before the kept history "
                     f"(oldest {self.oldest_ns()} ns)")

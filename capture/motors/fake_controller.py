@@ -108,6 +108,8 @@ class FakeController:
         self._drop = 0
         self._stall_until = 0
         self._reconnect_at: int | None = None
+        # what the firmware sampled, whether or not it reached the wire: (sample, mcu_us, counts, host_ns)
+        self.sent: deque[tuple[int, int, tuple[int, ...], int]] = deque(maxlen=200_000)
         self.stats = {"reports": 0, "frames": 0, "dropped": 0, "corrupted": 0, "garbage_bytes": 0,
                       "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
                       "lost_while_unplugged": 0}
@@ -395,6 +397,7 @@ class FakeController:
         self._rx_error = self._tx_overflow = False
         msg = P.EncoderReport(self._next_seq(), sample, mcu, tuple(int(c) for c in counts),
                               tuple(int(c) for c in currents), status)
+        self.sent.append((sample, mcu, msg.counts, t_ns))
         if self._master is None:
             self.stats["lost_while_unplugged"] += 1
             return

@@ -1,0 +1,226 @@
+"""The real serial driver against the firmware emulator behind a pty (the same code as on the rig)."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import numpy as np
+import pytest
+
+from capture.motors.base import ControllerConfig
+from capture.motors.fake_controller import FakeController, FakeControllerConfig
+from capture.motors.serial_controller import ControllerError, SerialController
+from sim.motors import MotorBank, MotorConfig
+from tdcr.clock import HostClock, ScaledClock
+
+CPM = 200_000.0
+
+
+@pytest.fixture
+def make_rig():
+    opened = []
+
+    def make(clock=None, fake_cfg=None, **ctl):
+        clock = clock or HostClock()
+        bank = MotorBank(MotorConfig(), clock)
+        fake = FakeController(bank, clock, fake_cfg or FakeControllerConfig())
+        port = fake.start()
+        drv = SerialController(ControllerConfig(port=port, **ctl), clock)
+        opened.append((drv, fake))
+        drv.open()
+        return clock, bank, fake, drv
+
+    yield make
+    for drv, fake in opened:
+        drv.close()
+        fake.stop()
+
+
+def _wait(clock, cond, timeout_s):
+    deadline = clock.now_ns() + int(timeout_s * 1e9)
+    while clock.now_ns() < deadline:
+        if cond():
+            return True
+        clock.sleep(0.01)
+    return cond()
+
+
+def _check_against_sent(fake, samples):
+    """Every sample the driver handed out is exactly what the firmware sampled under that number."""
+    sent = {s: (mcu, counts) for s, mcu, counts, _ in fake.sent}
+    for s in samples:
+        mcu, counts = sent[s.seq]
+        assert s.mcu_time_us == mcu and tuple(s.counts) == counts, s
+
+
+def test_commands_move_the_simulated_motors(make_rig):
+    clock, bank, fake, drv = make_rig()
+    target = np.array([0.006, -0.004, 0.0015, 0.0])
+    seq = drv.move_to(target, max_speed=0.015)
+    ack = drv.wait_ack(seq, 1.0)
+    assert ack is not None and ack.ok and ack.code_name == "OK"
+    assert _wait(clock, lambda: not bank.moving(), 3.0)
+    np.testing.assert_allclose(bank.position_at(clock.now_ns()), target, atol=1e-9)
+    clock.sleep(0.05)
+    np.testing.assert_allclose(drv.latest().q, target, atol=2.5 / CPM)  # noise + quantisation
+    # the speed cap was honoured by the motors (counts/s -> m/s through the encoder resolution)
+    t, q = bank.history_between(clock.now_ns() - 2_000_000_000, clock.now_ns())
+    assert np.abs(np.diff(q, axis=0) / 1e-3).max() <= 0.015 + 1e-9
+
+
+def test_reports_arrive_without_loss_at_500_hz(make_rig):
+    clock, bank, fake, drv = make_rig()
+    drv.drain()
+    drv.move_to([0.004, 0.002, -0.003, 0.001])
+    clock.sleep(2.0)
+    samples = drv.drain()
+    seqs = np.array([s.seq for s in samples])
+    assert np.all(np.diff(seqs) == 1)
+    assert drv.stats["lost_reports"] == 0 and drv.stats["crc_errors"] == 0
+    host = np.array([s.host_ns for s in samples])
+    rate = (len(samples) - 1) / ((host[-1] - host[0]) * 1e-9)
+    assert abs(rate - 500.0) < 5.0
+    assert len(samples) > 0.95 * 2.0 * 500
+    _check_against_sent(fake, samples)
+    # counts -> metres against the true motor positions at the samples' mapped host times
+    err = np.array([np.abs(s.q - bank.position_at(s.host_ns)).max() for s in samples])
+    assert err.max() < 4.0 / CPM
+
+
+def test_fitted_clock_matches_injected_offset_and_drift(make_rig):
+    fake_cfg = FakeControllerConfig(mcu_offset_us=123_456_789, mcu_drift_ppm=-60.0, mcu_jitter_us=3.0)
+    clock, bank, fake, drv = make_rig(fake_cfg=fake_cfg, ping_hz=50.0)
+    clock.sleep(3.0)
+    model, truth = drv.clock_model(), fake.true_clock_model()
+    now_mcu = fake.mcu_time_us(clock.now_ns())
+    for mcu in (now_mcu - 2_500_000, now_mcu, now_mcu + 1_000_000):
+        assert abs(model.to_host_ns(mcu) - truth.to_host_ns(mcu)) < 200_000      # 0.2 ms
+    assert abs(model.drift_ppm - truth.drift_ppm) < 20.0
+    assert model.n_samples >= 10
+
+
+def test_garbage_corruption_and_drops_are_counted_never_misread(make_rig):
+    clock, bank, fake, drv = make_rig()
+    drv.move_to([0.003, 0.0, 0.0, -0.002])
+    clock.sleep(0.2)
+    drv.drain()
+    for k in range(5):
+        fake.inject_garbage(40 + k)
+        clock.sleep(0.05)
+    fake.inject_garbage(b"\x00\x00\x17\x00" + bytes(range(1, 200)))
+    fake.corrupt_next(5)
+    clock.sleep(0.1)
+    fake.drop_next(3)
+    clock.sleep(0.4)
+    samples = drv.drain()
+    stats = drv.stats
+    _check_against_sent(fake, samples)
+    # exactly the 5 corrupted and 3 dropped reports are missing: garbage cost no frame at all
+    assert stats["lost_reports"] == 8
+    assert stats["parse_errors"] >= 5 + 1
+    assert len({s.seq for s in samples}) == len(samples)
+    kinds = [e[0] for e in drv.events()]
+    assert "report_gap" in kinds
+
+
+def test_unplug_replug_is_survived_and_the_gap_reported(make_rig):
+    clock, bank, fake, drv = make_rig()
+    clock.sleep(0.2)
+    before = drv.latest().seq
+    fake.unplug(0.4)
+    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 5.0)
+    clock.sleep(0.2)
+    events = drv.events()
+    kinds = [e[0] for e in events]
+    assert kinds.index("disconnected") < kinds.index("reconnected")
+    gap_ns = next(e[2] for e in events if e[0] == "reconnected")
+    assert 0.35e9 < gap_ns < 2.0e9
+    gap = next(e for e in events if e[0] == "report_gap")
+    assert gap[2] == before + 1 or gap[2] > before and gap[3] >= 150   # ~0.4 s x 500 Hz lost
+    assert drv.latest().seq > before + gap[3]
+    assert drv.stats["connected"]
+    seq = drv.move_to([0.001, 0.001, 0.0, 0.0])
+    assert drv.wait_ack(seq, 1.0).ok
+
+
+def test_stall_gap_and_recovery(make_rig):
+    clock, bank, fake, drv = make_rig()
+    clock.sleep(0.1)
+    fake.stall(0.2)
+    clock.sleep(0.5)
+    stats = drv.stats
+    assert stats["disconnects"] == 0 and 80 <= stats["lost_reports"] <= 130
+    assert drv.latest().host_ns > clock.now_ns() - 50_000_000
+
+
+def test_limits_estop_and_refusals(make_rig):
+    clock, bank, fake, drv = make_rig()
+    seq = drv.move_to([0.1, 0.0, 0.0, 0.0])            # 20000 counts, beyond the 5000 soft limit
+    ack = drv.wait_ack(seq, 1.0)
+    assert ack is not None and not ack.ok and ack.code_name == "ERR_LIMIT"
+    drv.move_to([0.02, 0.0, 0.0, 0.0])
+    clock.sleep(0.3)
+    drv.estop()
+    clock.sleep(0.05)
+    here = bank.position_at(clock.now_ns())
+    clock.sleep(0.2)
+    np.testing.assert_allclose(bank.position_at(clock.now_ns()), here, atol=1e-9)
+    assert drv.latest().status & 1                      # ESTOP bit
+    ack = drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0)
+    assert ack.code_name == "ERR_ESTOP"
+    assert drv.wait_ack(drv.clear(), 1.0).ok
+    assert drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0).ok
+    fake.inject_fault(2, "OVERCURRENT", 2500)
+    clock.sleep(0.05)
+    events = drv.events()
+    assert ("nack" in [e[0] for e in events])
+    assert any(e[0] == "controller_event" and e[2] == "OVERCURRENT" and e[3] == 2 for e in events)
+    assert drv.wait_ack(drv.set_report_rate(5000), 1.0).code_name == "ERR_RATE"
+
+
+def test_trajectory_lands_on_the_host_timeline(make_rig):
+    clock, bank, fake, drv = make_rig()
+    clock.sleep(0.3)                                   # a few pings into the clock fit
+    start = clock.now_ns() + 200_000_000
+    times = np.array([0.0, 0.2, 0.4])
+    pts = np.array([[0, 0, 0, 0], [0.002, 0, 0, 0], [0.002, 0.001, 0, 0]], float)
+    for seq in drv.move_trajectory(times, pts, start_ns=start):
+        assert drv.wait_ack(seq, 1.0).ok
+    clock.sleep_until_ns(start + 700_000_000)
+    np.testing.assert_allclose(bank.position_at(clock.now_ns()), pts[-1], atol=1e-6)
+    # motor 0 follows the 10 mm/s ramp of the first segment: halfway at start + 0.1 s (lag < 20 ms)
+    t, q = bank.history_between(start, start + 400_000_000)
+    t_half = t[np.argmax(q[:, 0] >= 0.001)]
+    assert 0.1e9 <= t_half - start < 0.12e9
+
+
+def test_runs_on_a_scaled_clock(make_rig):
+    clock, bank, fake, drv = make_rig(clock=ScaledClock(4.0))
+    drv.drain()
+    drv.move_to([0.004, -0.004, 0.002, 0.0])
+    clock.sleep(4.0)                                   # one second of wall time
+    samples = drv.drain()
+    assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
+    host = np.array([s.host_ns for s in samples])
+    assert abs((len(samples) - 1) / ((host[-1] - host[0]) * 1e-9) - 500.0) < 10.0
+    _check_against_sent(fake, samples)
+    truth = fake.true_clock_model()
+    assert abs(drv.clock_model().to_host_ns(samples[-1].mcu_time_us)
+               - truth.to_host_ns(samples[-1].mcu_time_us)) < 2_000_000
+
+
+def test_open_errors_name_the_port(tmp_path):
+    missing = str(tmp_path / "ttyNOPE")
+    with pytest.raises(ControllerError, match="ttyNOPE"):
+        SerialController(ControllerConfig(port=missing)).open()
+    master, slave = os.openpty()                       # a port where nobody answers
+    try:
+        cfg = ControllerConfig(port=os.ttyname(slave), handshake_timeout_s=0.1)
+        with pytest.raises(ControllerError, match="Hello"):
+            SerialController(cfg).open()
+    finally:
+        os.close(master)
+        os.close(slave)
+    with pytest.raises(ControllerError, match="counts_per_m"):
+        SerialController(dataclasses.replace(ControllerConfig(), counts_per_m=(0.0,) * 4))

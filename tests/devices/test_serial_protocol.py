@@ -1,0 +1,133 @@
+"""Wire codec: round trips, reference vectors, and a parser that survives any byte stream."""
+
+from __future__ import annotations
+
+import random
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from capture.motors import protocol as P
+
+EXAMPLES = [
+    P.Hello(0),
+    P.Ping(1, 0xDEADBEEF),
+    P.Move(2, (1, -2, 300000, -2**31), 4000),
+    P.Trajectory(3, 123456789, 1, tuple((i * 1000, (i, -i, 2 * i, 0)) for i in range(10))),
+    P.Stop(4), P.EStop(5), P.Clear(6), P.SetRate(7, 500),
+    P.SetLimits(8, (-5000,) * 4, (5000,) * 4, 4000, 100000),
+    P.Info(9, 1, 0, 0x000301, 4, 2000, 0, 2**40, b"ABCDEFGH"),
+    P.Pong(10, 7, 2**63),
+    P.Ack(11, 0x03, 2, 0x20),
+    P.EncoderReport(0xFFFF, 2**32 - 1, 7345678, (1, 2, -3, 2**31 - 1), (150, -1, 0, P.CURRENT_NOT_MEASURED), 0x05),
+    P.Event(13, 0x03, 2, -17),
+]
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_round_trip(msg):
+    wire = P.encode(msg)
+    assert wire[0] == 0 and wire[-1] == 0 and 0 not in wire[1:-1]
+    assert P.StreamParser().feed(wire) == [msg]
+
+
+def test_reference_vectors():
+    # CRC-32/ISO-HDLC check value, and the COBS examples of the protocol document
+    assert P.crc32(b"123456789") == 0xCBF43926
+    assert P.cobs_encode(b"\x00") == b"\x01\x01"
+    assert P.cobs_encode(b"\x11\x22\x00\x33") == b"\x03\x11\x22\x02\x33"
+    assert P.cobs_encode(bytes(range(1, 255))) == b"\xff" + bytes(range(1, 255)) + b"\x01"
+    # the worked example in docs/serial-protocol.md
+    assert P.encode(P.Ping(5, 1)).hex(" ") == "00 03 02 05 02 01 01 01 05 81 38 82 e2 00"
+
+
+def test_bad_messages_raise_protocol_error():
+    with pytest.raises(P.ProtocolError):
+        P.encode(P.Move(0, (1, 2, 3), 0))
+    with pytest.raises(P.ProtocolError):
+        P.encode(P.Ping(70000, 1))
+    with pytest.raises(P.ProtocolError):
+        P.encode(P.Trajectory(0, 0, 0, tuple((i, (0, 0, 0, 0)) for i in range(11))))
+    with pytest.raises(P.ProtocolError):
+        P.encode(P.SetRate(0, -1))
+
+
+def test_wrong_length_and_unknown_type_are_counted_not_decoded():
+    parser = P.StreamParser()
+    raw = bytes([P.SetRate.TYPE, 1, 0, 0xF4, 0x01, 0x00])           # body one byte too long
+    bad_len = b"\x00" + P.cobs_encode(raw + P.crc32(raw).to_bytes(4, "little")) + b"\x00"
+    raw = bytes([0x55, 1, 0])
+    unknown = b"\x00" + P.cobs_encode(raw + P.crc32(raw).to_bytes(4, "little")) + b"\x00"
+    assert parser.feed(bad_len + unknown + P.encode(P.Stop(3))) == [P.Stop(3)]
+    assert parser.stats.length_errors == 1 and parser.stats.unknown_types == 1
+
+
+def test_oversize_run_is_discarded_and_parser_recovers():
+    parser = P.StreamParser()
+    out = parser.feed(b"\x01" * 5000 + P.encode(P.Ping(1, 2)))
+    assert out == [P.Ping(1, 2)]
+    assert parser.stats.oversize == 1
+
+
+def test_unwrap_counters():
+    assert P.unwrap(None, 5, 16) == 5
+    assert P.unwrap(65534, 1, 16) == 65537
+    assert P.unwrap(65537, 65535, 16) == 65535
+    assert P.unwrap(2**32 - 1, 0, 32) == 2**32
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.binary(max_size=3000), cuts=st.lists(st.integers(0, 3000), max_size=8))
+def test_garbage_never_crashes_and_never_yields_a_message(data, cuts):
+    parser = P.StreamParser()
+    out = []
+    last = 0
+    for c in sorted(cuts) + [len(data)]:
+        out += parser.feed(data[last:max(last, min(c, len(data)))])
+        last = max(last, min(c, len(data)))
+    assert out == []                       # random bytes passing length + CRC-32 + type: ~2^-32
+    assert parser.stats.bytes_in == len(data)
+
+
+reports = st.builds(
+    P.EncoderReport,
+    seq=st.integers(0, 0xFFFF), sample=st.integers(0, 2**32 - 1), mcu_time_us=st.integers(0, 2**64 - 1),
+    counts=st.tuples(*[st.integers(-2**31, 2**31 - 1)] * 4),
+    current_ma=st.tuples(*[st.integers(-2**15, 2**15 - 1)] * 4), status=st.integers(0, 0xFFFF))
+other = st.sampled_from(EXAMPLES)
+
+
+@settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(msgs=st.lists(st.one_of(reports, other), min_size=1, max_size=25),
+       faults=st.lists(st.tuples(st.sampled_from(["garbage", "flip", "drop_byte", "insert"]),
+                                 st.binary(min_size=1, max_size=60), st.integers(0, 10_000)),
+                       max_size=12),
+       chunk=st.integers(1, 97), seed=st.integers(0, 2**16))
+def test_faulty_stream_yields_exactly_the_untouched_frames(msgs, faults, chunk, seed):
+    """Garbage between frames costs nothing; a damaged frame costs itself and nothing else."""
+    rng = random.Random(seed)
+    frames = [bytearray(P.encode(m)) for m in msgs]
+    damaged = [False] * len(frames)
+    gaps = [b""] * (len(frames) + 1)        # garbage before frame i (and after the last one)
+    for kind, payload, where in faults:
+        i = where % len(frames)
+        body = frames[i]
+        if kind == "garbage":
+            gaps[where % len(gaps)] += payload
+            continue
+        pos = rng.randrange(1, len(body) - 1)   # inside the frame, delimiters kept
+        if kind == "flip":
+            body[pos] ^= payload[0] or 0x01
+        elif kind == "drop_byte":
+            del body[pos]
+        else:
+            body[pos:pos] = payload
+        damaged[i] = True
+    wire = b"".join(bytes(g) + bytes(f) for g, f in zip(gaps, frames)) + gaps[-1]
+    parser = P.StreamParser()
+    out = []
+    for k in range(0, len(wire), chunk):
+        out += parser.feed(wire[k:k + chunk])
+    expected = [m for m, bad in zip(msgs, damaged) if not bad]
+    assert out == expected
