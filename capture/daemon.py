@@ -420,20 +420,22 @@ class _Session:
         prev_ctrl = dict(getattr(self.rig.controller, "stats", {}) or {})
         serial_gap = False
         gap_ns = int(cfg.gap_after_s * 1e9)
+        tick = min(cfg.status_interval_s, cfg.gap_after_s / 4, 0.25)   # device checks: often
         try:
             while not self.encode_done.is_set():
-                self.clock.sleep(cfg.status_interval_s)
+                self.clock.sleep(tick)
                 now = self.clock.now_ns()
-                c = self.stats.snapshot()
-                dt = max(1e-9, (now - prev_t) / 1e9)
-                fps = (c.frames_written - prev.frames_written) / dt
-                enc = (c.encoder_samples - prev.encoder_samples) / dt
-                w = self.writer
-                mb = (w.bytes_written if w else 0) / 1e6
                 free = disk_free_bytes(cfg.out_dir)
-                printer.show(format_status((now - self.t_start) / 1e9, c, fps, enc, mb, free,
-                                           self.frame_q.qsize(), self.heavy_q.qsize()))
-                prev, prev_t = c, now
+                if now - prev_t >= cfg.status_interval_s * 1e9:
+                    c = self.stats.snapshot()
+                    dt = max(1e-9, (now - prev_t) / 1e9)
+                    fps = (c.frames_written - prev.frames_written) / dt
+                    enc = (c.encoder_samples - prev.encoder_samples) / dt
+                    w = self.writer
+                    mb = (w.bytes_written if w else 0) / 1e6
+                    printer.show(format_status((now - self.t_start) / 1e9, c, fps, enc, mb, free,
+                                               self.frame_q.qsize(), self.heavy_q.qsize()))
+                    prev, prev_t = c, now
                 if self.ending.is_set():
                     continue
                 if free < min_free:
