@@ -1,0 +1,388 @@
+"""One labelled session read into per-frame tables, and the tendon history of its frames.
+
+Reads the raw recording and its `.labels.mcap` sidecar through `tdcr.recording` (so a recording
+cut short by a crash gives what it holds), keeping only the small topics: frame sync, encoder
+states, calibration, transforms, labels, and the timestamps of the colour images. Images are
+decoded later, only for the frames that become samples.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from tdcr import messages as M
+from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
+
+from .dataset_format import sha256_file
+from .export_crop import CameraModel
+
+log = logging.getLogger(__name__)
+
+
+class SessionError(ValueError):
+    """A session that cannot be exported; the message names the file and the field."""
+
+
+def stamp_ns(msg, log_time: int) -> int:
+    ts = getattr(msg, "timestamp", None)
+    if ts is not None and hasattr(ts, "seconds"):
+        v = int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
+        return v if v else int(log_time)
+    return int(ts) if ts else int(log_time)
+
+
+def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    n = np.sqrt(x * x + y * y + z * z + w * w)
+    if not n > 0:
+        raise ValueError("zero quaternion")
+    x, y, z, w = x / n, y / n, z / n, w / n
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+@dataclass
+class SessionData:
+    raw: Path
+    labels: Path
+    raw_sha256: str
+    labels_sha256: str
+    meta: dict[str, str]                    # metadata record `session`
+    labels_meta: dict[str, dict[str, str]]  # every metadata record of the sidecar
+    attachments: dict[str, bytes]
+    truncated: bool
+    camera: CameraModel | None
+    # per frame of /rig/frame_sync, sorted by time
+    frame_t: np.ndarray                     # int64 [F]
+    frame_number: np.ndarray                # int64 [F]
+    frame_q: np.ndarray                     # float64 [F, 4]
+    frame_flags: np.ndarray                 # uint32 [F]
+    frame_cycle: np.ndarray                 # int64 [F]
+    # /tendons/state, sorted by time
+    enc_t: np.ndarray                       # int64 [E]
+    enc_q: np.ndarray                       # float64 [E, 4]
+    image_t: np.ndarray                     # int64, sorted: times of /camera/color messages
+    # /labels/markers_3d, sorted by time
+    lab_t: np.ndarray                       # int64 [L]
+    lab_frame_number: np.ndarray            # int64 [L]
+    lab_points: np.ndarray                  # float64 [L, K, 3]
+    lab_valid: np.ndarray                   # bool [L, K]
+    lab_conf: np.ndarray                    # float32 [L, K]
+    lab_flags: np.ndarray                   # uint32 [L, K]
+    qc_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    qc_flags: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint32))
+
+    # -- provenance -----------------------------------------------------------------------
+
+    def calibration_doc(self) -> dict | None:
+        data = self.attachments.get("calibration.json")
+        if data is None:
+            return None
+        try:
+            doc = json.loads(data)
+        except ValueError as exc:
+            raise SessionError(f"{self.raw}: attachment calibration.json is not valid JSON: {exc}") from exc
+        return doc if isinstance(doc, dict) else None
+
+    @property
+    def rig_id(self) -> str:
+        if self.meta.get("rig_id"):
+            return self.meta["rig_id"]
+        doc = self.calibration_doc() or {}
+        return str(doc.get("rig_id", "")) or "unknown"
+
+    @property
+    def calibration_id(self) -> str:
+        if self.meta.get("calibration_id"):
+            return self.meta["calibration_id"]
+        doc = self.calibration_doc() or {}
+        return str(doc.get("id", "")) or "unknown"
+
+    @property
+    def load(self) -> str:
+        raw = self.meta.get("load")
+        if raw is None or raw == "":
+            raise SessionError(f"{self.raw}: metadata 'session' has no field 'load' (the load condition)")
+        try:
+            val = json.loads(raw)
+        except ValueError:
+            return raw
+        if isinstance(val, dict):
+            for key in ("name", "preset", "id"):
+                if val.get(key):
+                    return str(val[key])
+            raise SessionError(f"{self.raw}: metadata 'session' field 'load' has no name: {raw!r}")
+        return str(val) if not isinstance(val, str) else val
+
+    @property
+    def labeller_version(self) -> str:
+        for name in sorted(self.labels_meta):
+            rec = self.labels_meta[name]
+            for key in ("labeller_version", "labeler_version", "version", "software_version"):
+                if rec.get(key):
+                    return str(rec[key])
+        return "unknown"
+
+    def robot(self) -> dict:
+        data = self.attachments.get("robot.json")
+        if data is None:
+            raise SessionError(f"{self.raw}: no attachment 'robot.json' (the robot description, needed "
+                               f"for the workspace crop); give --crop or --workspace-radius")
+        try:
+            doc = json.loads(data)
+        except ValueError as exc:
+            raise SessionError(f"{self.raw}: attachment robot.json is not valid JSON: {exc}") from exc
+        if isinstance(doc, dict) and isinstance(doc.get("robot"), dict):
+            doc = doc["robot"]
+        if not isinstance(doc, dict):
+            raise SessionError(f"{self.raw}: attachment robot.json is not a JSON object")
+        return doc
+
+    def workspace_radius(self) -> float:
+        doc = self.robot()
+        length = doc.get("length")
+        if not isinstance(length, (int, float)) or not length > 0:
+            raise SessionError(f"{self.raw}: attachment robot.json field 'length' must be a positive "
+                               f"number of metres, got {length!r}")
+        extra = max(float(doc.get("disk_radius", 0.0) or 0.0), float(doc.get("marker_radius", 0.0) or 0.0))
+        return float(length) + extra
+
+    @property
+    def n_markers(self) -> int:
+        return int(self.lab_points.shape[1])
+
+    @property
+    def duration_s(self) -> float:
+        return float(self.frame_t[-1] - self.frame_t[0]) * 1e-9 if len(self.frame_t) > 1 else 0.0
+
+
+def _camera_from_messages(cal, tf, path: Path, cal_doc: dict | None) -> CameraModel | None:
+    K = D = None
+    width = height = 0
+    if cal is not None and len(cal.K) == 9:
+        K = np.asarray(cal.K, dtype=np.float64).reshape(3, 3)
+        D = np.asarray(cal.D, dtype=np.float64)
+        width, height = int(cal.width), int(cal.height)
+    elif cal_doc and isinstance(cal_doc.get("intrinsics"), dict):
+        intr = cal_doc["intrinsics"]
+        try:
+            K = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1]], float)
+            D = np.asarray(intr.get("coeffs", ()), dtype=np.float64)
+            width, height = int(intr["width"]), int(intr["height"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SessionError(f"{path}: attachment calibration.json field 'intrinsics' is incomplete: {exc}") from exc
+    cam_T_base = None
+    if tf is not None:
+        R = _quat_to_matrix(tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
+        T = np.eye(4)
+        T[:3, :3] = R
+        T[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
+        # Foxglove: the pose of child in parent, i.e. parent_T_child
+        if tf.parent_frame_id == M.FRAME_CAMERA and tf.child_frame_id == M.FRAME_BASE:
+            cam_T_base = T
+        elif tf.parent_frame_id == M.FRAME_BASE and tf.child_frame_id == M.FRAME_CAMERA:
+            cam_T_base = np.linalg.inv(T)
+    if cam_T_base is None and cal_doc and isinstance(cal_doc.get("extrinsics"), dict):
+        try:
+            base_T_cam = np.asarray(cal_doc["extrinsics"]["base_T_camera"], dtype=np.float64).reshape(4, 4)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SessionError(f"{path}: attachment calibration.json field 'extrinsics.base_T_camera' "
+                               f"is not a 4x4 matrix: {exc}") from exc
+        cam_T_base = np.linalg.inv(base_T_cam)
+    if K is None or cam_T_base is None or width <= 0 or height <= 0:
+        return None
+    return CameraModel(width, height, K, D, cam_T_base)
+
+
+def resolve_inputs(paths: list[str | Path]) -> list[tuple[Path, Path]]:
+    """Raw session paths (directories expanded; sidecars given by a glob skipped) + sidecar paths."""
+    raws: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            raws += sorted(q for q in p.glob("*.mcap") if not q.name.endswith(".labels.mcap"))
+        elif p.name.endswith(".labels.mcap"):
+            continue
+        else:
+            raws.append(p)
+    seen: set[Path] = set()
+    out = []
+    for r in raws:
+        key = r.resolve()
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append((r, sidecar_path(r)))
+    return out
+
+
+def read_session(raw: Path, labels: Path) -> SessionData:
+    """Read the small topics of a session and its labels; SessionError on anything unusable."""
+    if not raw.is_file():
+        raise SessionError(f"{raw}: no such recording")
+    if not labels.is_file():
+        raise SessionError(f"{raw}: no labels sidecar {labels} (run `tdcr label {raw}` first)")
+    rec = Recording(raw)
+    frames, enc, image_t = [], [], []
+    cal = tf = None
+    topics = (M.TOPIC_FRAME_SYNC, M.TOPIC_TENDON_STATE, M.TOPIC_COLOR, M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_TF)
+    try:
+        for m in iter_messages(rec, topics):
+            if m.topic == M.TOPIC_FRAME_SYNC:
+                p = m.proto
+                if len(p.q) != 4:
+                    raise SessionError(f"{raw}: /rig/frame_sync at log time {m.log_time} has q of length "
+                                       f"{len(p.q)}, expected 4")
+                frames.append((stamp_ns(p, m.log_time), int(p.frame_number), tuple(p.q), int(p.flags),
+                               int(getattr(p, "cycle", 0))))
+            elif m.topic == M.TOPIC_TENDON_STATE:
+                p = m.proto
+                if len(p.q) != 4:
+                    raise SessionError(f"{raw}: /tendons/state seq {p.seq} has q of length {len(p.q)}, expected 4")
+                enc.append((stamp_ns(p, m.log_time), tuple(p.q)))
+            elif m.topic == M.TOPIC_COLOR:
+                image_t.append(stamp_ns(m.proto, m.log_time))
+            elif m.topic == M.TOPIC_CAMERA_CALIBRATION and cal is None:
+                cal = m.proto
+            elif m.topic == M.TOPIC_TF and tf is None:
+                if {m.proto.parent_frame_id, m.proto.child_frame_id} == {M.FRAME_CAMERA, M.FRAME_BASE}:
+                    tf = m.proto
+    except RecordingError as exc:
+        raise SessionError(str(exc)) from exc
+    if not frames:
+        raise SessionError(f"{raw}: no /rig/frame_sync messages (is this a rig recording?)")
+    if not enc:
+        raise SessionError(f"{raw}: no /tendons/state messages")
+    if not image_t:
+        raise SessionError(f"{raw}: no /camera/color images")
+
+    lrec = Recording(labels)
+    labs, qcs = [], []
+    try:
+        for m in iter_messages(lrec, (M.TOPIC_LABELS_3D, M.TOPIC_LABELS_QC)):
+            p = m.proto
+            if m.topic == M.TOPIC_LABELS_QC:
+                qcs.append((stamp_ns(p, m.log_time), int(p.flags)))
+                continue
+            k = len(p.valid)
+            t = stamp_ns(p, m.log_time)
+            if k == 0 or len(p.points_base) != 3 * k:
+                raise SessionError(f"{labels}: /labels/markers_3d at {t} ns has {len(p.points_base)} "
+                                   f"points_base values for {k} markers (expected 3 per marker)")
+            conf = list(p.confidence) if len(p.confidence) == k else [1.0] * k
+            flags = list(p.flags) if len(p.flags) == k else [0] * k
+            labs.append((t, int(p.frame_number), tuple(p.points_base), tuple(p.valid), conf, flags))
+    except RecordingError as exc:
+        raise SessionError(str(exc)) from exc
+    if not labs:
+        raise SessionError(f"{labels}: no /labels/markers_3d messages")
+    ks = {len(x[3]) for x in labs}
+    if len(ks) != 1:
+        raise SessionError(f"{labels}: /labels/markers_3d marker counts differ between frames: {sorted(ks)}")
+
+    frames.sort(key=lambda r: r[0])
+    enc.sort(key=lambda r: r[0])
+    labs.sort(key=lambda r: r[0])
+    k = ks.pop()
+    cal_doc = None
+    if "calibration.json" in rec.attachments:
+        try:
+            cal_doc = json.loads(rec.attachments["calibration.json"])
+        except ValueError as exc:
+            raise SessionError(f"{raw}: attachment calibration.json is not valid JSON: {exc}") from exc
+    data = SessionData(
+        raw=raw, labels=labels, raw_sha256=sha256_file(raw), labels_sha256=sha256_file(labels),
+        meta=dict(rec.session), labels_meta={k_: dict(v) for k_, v in lrec.metadata.items()},
+        attachments=dict(rec.attachments), truncated=bool(rec.truncated or lrec.truncated),
+        camera=_camera_from_messages(cal, tf, raw, cal_doc if isinstance(cal_doc, dict) else None),
+        frame_t=np.array([f[0] for f in frames], np.int64),
+        frame_number=np.array([f[1] for f in frames], np.int64),
+        frame_q=np.array([f[2] for f in frames], np.float64).reshape(-1, 4),
+        frame_flags=np.array([f[3] for f in frames], np.uint32),
+        frame_cycle=np.array([f[4] for f in frames], np.int64),
+        enc_t=np.array([e[0] for e in enc], np.int64),
+        enc_q=np.array([e[1] for e in enc], np.float64).reshape(-1, 4),
+        image_t=np.unique(np.array(image_t, np.int64)),
+        lab_t=np.array([x[0] for x in labs], np.int64),
+        lab_frame_number=np.array([x[1] for x in labs], np.int64),
+        lab_points=np.array([x[2] for x in labs], np.float64).reshape(-1, k, 3),
+        lab_valid=np.array([x[3] for x in labs], bool).reshape(-1, k),
+        lab_conf=np.array([x[4] for x in labs], np.float32).reshape(-1, k),
+        lab_flags=np.array([x[5] for x in labs], np.uint32).reshape(-1, k),
+        qc_t=np.array([q[0] for q in qcs], np.int64), qc_flags=np.array([q[1] for q in qcs], np.uint32),
+    )
+    if np.any(np.diff(data.frame_t) <= 0):
+        raise SessionError(f"{raw}: /rig/frame_sync timestamps are not strictly increasing")
+    if data.truncated:
+        log.warning("%s: truncated recording or sidecar; exporting what was read", raw)
+    return data
+
+
+# -- tendon history ---------------------------------------------------------------------------
+
+HISTORY_GAP = 1  # a history window crossing a dropped frame or an encoder gap
+
+
+@dataclass
+class History:
+    ok: np.ndarray          # bool [F]: the frame has a full window inside the session
+    q: np.ndarray           # float64 [F, T, 4]
+    t: np.ndarray           # int64 [F, T]
+    sync_flags: np.ndarray  # uint32 [F]: OR of SYNC_FLAGS over the window
+    gap: np.ndarray         # bool [F]
+    spacing_ns: float       # nominal spacing of the window rows
+
+
+def frame_history(s: SessionData, length: int) -> History:
+    """Windows of the last `length` synchronised frame states (/rig/frame_sync q), ending at the frame."""
+    F = len(s.frame_t)
+    ok = np.arange(F) >= length - 1
+    idx = np.clip(np.arange(F)[:, None] - np.arange(length - 1, -1, -1)[None, :], 0, F - 1)
+    q = s.frame_q[idx]
+    t = s.frame_t[idx]
+    flags = np.bitwise_or.reduce(s.frame_flags[idx], axis=1).astype(np.uint32)
+    gap = np.zeros(F, bool)
+    if length > 1:
+        fn = s.frame_number[idx]
+        if np.any(s.frame_number):
+            gap |= np.any(np.diff(fn, axis=1) != 1, axis=1)
+        drop = (s.frame_flags[idx[:, 1:]] & M.SYNC_FLAGS["FRAME_DROP_BEFORE"]) != 0
+        gap |= np.any(drop, axis=1)
+    spacing = float(np.median(np.diff(s.frame_t))) if F > 1 else 0.0
+    return History(ok, q, t, flags, gap, spacing)
+
+
+def encoder_period_ns(s: SessionData) -> float:
+    if len(s.enc_t) < 2:
+        raise SessionError(f"{s.raw}: fewer than two /tendons/state samples")
+    return float(np.median(np.diff(s.enc_t)))
+
+
+def encoder_history(s: SessionData, length: int, spacing_ns: float) -> History:
+    """Windows of `length` tendon states interpolated from /tendons/state every `spacing_ns`.
+
+    Linear interpolation between the bracketing encoder samples, never extrapolated: a window
+    reaching before the first or after the last sample is not ok. A bracket longer than two
+    encoder periods marks the window as crossing a gap.
+    """
+    F = len(s.frame_t)
+    offs = np.rint(np.arange(length - 1, -1, -1) * spacing_ns).astype(np.int64)
+    t = s.frame_t[:, None] - offs[None, :]
+    ok = (t[:, 0] >= s.enc_t[0]) & (t[:, -1] <= s.enc_t[-1])
+    base = s.enc_t[0]
+    x = (s.enc_t - base).astype(np.float64)
+    tf = (t - base).astype(np.float64)
+    q = np.stack([np.interp(tf, x, s.enc_q[:, i]) for i in range(4)], axis=-1)
+    after = np.clip(np.searchsorted(s.enc_t, t, side="left"), 1, len(s.enc_t) - 1)
+    exact = s.enc_t[np.clip(after, 0, len(s.enc_t) - 1)] == t
+    bracket = s.enc_t[after] - s.enc_t[after - 1]
+    period = encoder_period_ns(s)
+    gap = np.any((bracket > 2 * period) & ~exact, axis=1)
+    # the frame's own sync flags still tell whether its clocks were fitted
+    return History(ok, q, t, s.frame_flags.astype(np.uint32), gap, float(spacing_ns))

@@ -1,0 +1,218 @@
+"""Train/test split policies for exported datasets.
+
+Neighbouring camera frames of a TDCR recording are nearly identical and every sample carries a
+history window of past tendon states, so a random per-frame split leaks: a test sample's window
+holds the very tendon samples a training sample was built from. The default policy therefore
+splits whole blocks (motion cycles, or fixed time blocks when the recording has no cycle index)
+and then drops the samples at block borders whose window would reach into the other split.
+The paper's random 8:2 split stays available for comparison; the manifest records which was used.
+
+Everything here is pure numpy on per-sample tables, deterministic for a given seed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+POLICIES = ("blocked", "random", "per-load", "leave-one-load-out")
+
+
+class SplitError(ValueError):
+    """A split policy that cannot be applied to the given samples."""
+
+
+@dataclass(frozen=True)
+class SplitPolicy:
+    kind: str = "blocked"            # one of POLICIES
+    test_fraction: float = 0.2       # the paper's 8:2
+    seed: int = 0
+    block_by: str = "auto"           # "auto" (cycles if recorded, else time), "cycle", "time"
+    block_s: float = 5.0             # time-block length when blocking by time
+    test_load: str | None = None     # leave-one-load-out: the held-out load condition
+
+    def validate(self) -> None:
+        if self.kind not in POLICIES:
+            raise SplitError(f"split policy {self.kind!r} unknown (choose from {', '.join(POLICIES)})")
+        if not 0.0 < self.test_fraction < 1.0 and self.kind in ("blocked", "random", "per-load"):
+            raise SplitError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        if self.block_by not in ("auto", "cycle", "time"):
+            raise SplitError(f"block_by must be auto, cycle or time, got {self.block_by!r}")
+        if not self.block_s > 0:
+            raise SplitError(f"block_s must be > 0, got {self.block_s}")
+        if self.kind == "leave-one-load-out" and not self.test_load:
+            raise SplitError("leave-one-load-out needs the held-out load (test_load, --test-load)")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SampleTable:
+    """What a split needs to know about each candidate sample (all arrays length N)."""
+
+    session: np.ndarray      # int, index of the source session
+    load: np.ndarray         # str, load condition name
+    t_ns: np.ndarray         # int64, frame time
+    t0_ns: np.ndarray        # int64, start of the sample's history window (<= t_ns)
+    cycle: np.ndarray        # int, motion-cycle index (1-based; 0 = none)
+
+    def __len__(self) -> int:
+        return len(self.t_ns)
+
+
+@dataclass
+class SplitResult:
+    names: list[str]                 # split names, in manifest order
+    assign: np.ndarray               # int [N]: index into names, -1 = dropped at a block border
+    block: np.ndarray                # int [N]: block id (unique over the whole export)
+    block_kind: dict[int, str]       # session -> "cycle" | "time" | "sample"
+    purged: int = 0                  # samples dropped so that windows do not cross splits
+    overlapping: int = 0             # test samples whose window overlaps a training window (random)
+    info: dict = field(default_factory=dict)
+
+
+def _blocks(table: SampleTable, policy: SplitPolicy) -> tuple[np.ndarray, dict[int, str]]:
+    """Block id per sample: runs of one motion cycle, or fixed time blocks, per session."""
+    block = np.full(len(table), -1, dtype=np.int64)
+    kinds: dict[int, str] = {}
+    next_id = 0
+    block_ns = int(round(policy.block_s * 1e9))
+    for s in np.unique(table.session):
+        idx = np.flatnonzero(table.session == s)
+        idx = idx[np.argsort(table.t_ns[idx], kind="stable")]
+        cycles = table.cycle[idx]
+        has_cycles = len(np.unique(cycles[cycles > 0])) >= 2
+        use_cycles = policy.block_by == "cycle" or (policy.block_by == "auto" and has_cycles)
+        if use_cycles and not has_cycles:
+            raise SplitError(f"session {int(s)}: block_by=cycle but the recording has fewer than two "
+                             f"motion cycles in /rig/frame_sync.cycle; use block_by=time")
+        if use_cycles:
+            key = cycles
+        else:
+            key = (table.t_ns[idx] - table.t_ns[idx[0]]) // block_ns
+        kinds[int(s)] = "cycle" if use_cycles else "time"
+        # a block is a maximal run of one key in time order (cycle-0 stretches before and after
+        # the program become their own blocks)
+        starts = np.r_[True, key[1:] != key[:-1]]
+        run = np.cumsum(starts) - 1
+        block[idx] = next_id + run
+        next_id += int(run[-1]) + 1 if len(run) else 0
+    return block, kinds
+
+
+def _pick_test_blocks(block_ids: np.ndarray, sizes: np.ndarray, frac: float,
+                      rng: np.random.Generator, what: str) -> set[int]:
+    """Seeded choice of whole blocks whose sample count is closest to frac of the total."""
+    if len(block_ids) < 2:
+        raise SplitError(f"{what}: only {len(block_ids)} block(s); a blocked split needs at least two "
+                         f"(record more motion cycles, use a shorter --block-s, or --split random)")
+    order = rng.permutation(len(block_ids))
+    target = frac * sizes.sum()
+    chosen: list[int] = []
+    total = 0
+    for j in order:
+        if chosen and abs(total + sizes[j] - target) >= abs(total - target):
+            break
+        if len(chosen) == len(block_ids) - 1:
+            break
+        chosen.append(j)
+        total += sizes[j]
+    return {int(block_ids[j]) for j in chosen}
+
+
+def _purge(table: SampleTable, assign: np.ndarray) -> int:
+    """Drop samples whose window [t0, t] reaches a sample of another split (per session).
+
+    Windows end at their frame time, so for two samples in time order they overlap iff the later
+    one's window start is at or before the earlier one's frame time: scanning in time order and
+    remembering each split's latest kept frame time is enough. The later sample is the one dropped.
+    """
+    purged = 0
+    for s in np.unique(table.session):
+        idx = np.flatnonzero(table.session == s)
+        idx = idx[np.argsort(table.t_ns[idx], kind="stable")]
+        last: dict[int, int] = {}
+        for i in idx:
+            a = int(assign[i])
+            if a < 0:
+                continue
+            t0 = int(table.t0_ns[i])
+            if any(t >= t0 for b, t in last.items() if b != a):
+                assign[i] = -1
+                purged += 1
+                continue
+            last[a] = int(table.t_ns[i])
+    return purged
+
+
+def count_overlaps(table: SampleTable, assign: np.ndarray, test: set[int]) -> int:
+    """Number of test samples whose history window overlaps any non-test sample's window."""
+    n = 0
+    for s in np.unique(table.session):
+        idx = np.flatnonzero((table.session == s) & (assign >= 0))
+        idx = idx[np.argsort(table.t_ns[idx], kind="stable")]
+        t = table.t_ns[idx]
+        t0 = table.t0_ns[idx]
+        is_test = np.isin(assign[idx], list(test))
+        tr_t, tr_t0 = t[~is_test], t0[~is_test]
+        if not len(tr_t):
+            continue
+        for k in np.flatnonzero(is_test):
+            # intervals [t0, t] intersect iff t0_a <= t_b and t0_b <= t_a
+            if np.any((t0[k] <= tr_t) & (tr_t0 <= t[k])):
+                n += 1
+    return n
+
+
+def assign_splits(table: SampleTable, policy: SplitPolicy) -> SplitResult:
+    """Give every sample a split (or -1 when dropped at a block border)."""
+    policy.validate()
+    n = len(table)
+    rng = np.random.default_rng(policy.seed)
+    loads = sorted({str(x) for x in table.load})
+    assign = np.full(n, -1, dtype=np.int64)
+
+    if policy.kind == "random":
+        names = ["train", "test"]
+        perm = rng.permutation(n)
+        n_test = int(round(policy.test_fraction * n))
+        if n >= 2:
+            n_test = min(max(n_test, 1), n - 1)
+        assign[:] = 0
+        assign[perm[:n_test]] = 1
+        block = np.arange(n, dtype=np.int64)
+        res = SplitResult(names, assign, block, {int(s): "sample" for s in np.unique(table.session)})
+        res.overlapping = count_overlaps(table, assign, {1})
+        return res
+
+    if policy.kind == "leave-one-load-out":
+        if policy.test_load not in loads:
+            raise SplitError(f"held-out load {policy.test_load!r} is not among the sessions' loads {loads}")
+        if len(loads) < 2:
+            raise SplitError(f"leave-one-load-out needs sessions of at least two loads, have {loads}")
+        names = ["train", "test"]
+        assign[:] = np.where(table.load.astype(str) == policy.test_load, 1, 0)
+        block, kinds = _blocks(table, policy)
+        res = SplitResult(names, assign, block, kinds, info={"test_load": policy.test_load})
+        res.purged = _purge(table, assign)  # no-op unless one session mixes loads
+        return res
+
+    block, kinds = _blocks(table, policy)
+    if policy.kind == "blocked":           # stratified by load: each load gives its test share
+        names = ["train", "test"]
+    else:                                   # per-load: a train/test pair per load condition
+        names = [f"{part}_{load}" for load in loads for part in ("train", "test")]
+    test_blocks_all: list[int] = []
+    for load in loads:
+        sel = table.load.astype(str) == load
+        ids, sizes = np.unique(block[sel], return_counts=True)
+        test_blocks = _pick_test_blocks(ids, sizes, policy.test_fraction, rng, f"load {load!r}")
+        test_blocks_all += sorted(test_blocks)
+        train_i = 0 if policy.kind == "blocked" else names.index(f"train_{load}")
+        is_test = np.isin(block[sel], sorted(test_blocks))
+        assign[sel] = np.where(is_test, train_i + 1, train_i)
+    res = SplitResult(names, assign, block, kinds, info={"test_blocks": test_blocks_all})
+    res.purged = _purge(table, assign)
+    return res
