@@ -124,6 +124,11 @@ class SessionSummary:
 
 
 _STOP = object()
+CONTROLLER_EVENT_LEVELS = {"disconnected": "error", "reconnect_timeout": "error", "controller_event": "error",
+                           "reconnected": "warning", "clock_reset": "warning", "nack": "warning",
+                           "report_gap": "warning", "crc_errors": "warning"}
+# driver threads that are the daemon's work (the sim's own threads, fake-d435/fake-controller, are not)
+DRIVER_THREADS = ("realsense-reader", "motor-reader")
 
 
 class _Session:
@@ -155,6 +160,7 @@ class _Session:
         self.last_frame_ns: int | None = None
         self.first_frame = -1
         self.last_frame = -1
+        self.queue_drops_pending = 0           # frames the daemon dropped since the last written one
         self.writer: W.RecordingWriter | None = None
         self.error: BaseException | None = None
 
@@ -207,6 +213,16 @@ class _Session:
         except queue.Full:
             self.stats.add("state_drops")
 
+    def on_controller_event(self, ev: tuple) -> None:
+        """The driver's (kind, t_ns, *detail): disconnects, reconnects, NACKs, faults, CRC errors."""
+        if not self.serial_open or not ev:
+            return
+        kind, detail = str(ev[0]), " ".join(str(d) for d in ev[2:])
+        level = CONTROLLER_EVENT_LEVELS.get(kind, "warning")
+        self.event(level, f"controller_{kind}", detail or kind)
+        if kind == "reconnect_timeout":
+            self.request_stop("controller lost")
+
     # ------------------------------------------------------------ camera
     def camera_loop(self) -> None:
         self._register_thread("camera")
@@ -252,6 +268,8 @@ class _Session:
                     self.stats.peak("frame_q_max", self.frame_q.qsize())
                 except queue.Full:
                     self.stats.add("dropped_queue")
+                    with self.reason_lock:
+                        self.queue_drops_pending += 1
                     self.event("warning", "frame_drop",
                                f"frame {frame.frame_number} dropped: frame queue full ({self.cfg.frame_queue}), "
                                f"encoder/writer behind")
@@ -331,10 +349,22 @@ class _Session:
             self.stats.add("dropped_queue")
             return
         flags = 0
-        if self.last_frame >= 0:
+        with self.reason_lock:
+            explained = int(frame.dropped_before) + self.queue_drops_pending
+            self.queue_drops_pending = 0
+        if self.last_frame >= 0 and frame.frame_number > self.last_frame:
             jump = frame.frame_number - self.last_frame - 1
             if jump > 0:
                 flags |= M.SYNC_FLAGS["FRAME_DROP_BEFORE"]
+            if jump > explained:          # frames missing that nobody reported: say so
+                self.stats.add("frame_gaps", jump - explained)
+                self.event("warning", "frame_gap", f"{jump - explained} frame(s) missing before frame "
+                                                   f"{frame.frame_number}, not reported by the camera")
+        elif self.last_frame >= 0:
+            self.event("warning", "frame_counter_reset",
+                       f"camera frame counter restarted ({self.last_frame} -> {frame.frame_number})")
+        if explained:
+            flags |= M.SYNC_FLAGS["FRAME_DROP_BEFORE"]
         while True:
             res = self.history.resolve(t, self.clock.now_ns(), wait_ns)
             if res is not None:
@@ -454,7 +484,7 @@ class _Session:
                                f"controller gone {age / 1e9:.1f} s > {cfg.device_timeout_s} s")
                     self.request_stop("controller lost")
                 cur = dict(getattr(self.rig.controller, "stats", {}) or {})
-                for key in ("crc_errors", "gaps", "reconnects", "disconnects", "nacks", "errors"):
+                for key in () if hasattr(self.rig.controller, "subscribe_events") else ("crc_errors", "gaps", "reconnects", "disconnects", "nacks", "errors"):
                     n = cur.get(key, 0) - prev_ctrl.get(key, 0)
                     if isinstance(n, (int, float)) and n > 0:
                         self.event("warning", f"serial_{key}", f"{int(n)} new {key} (total {cur.get(key)})")
@@ -556,6 +586,8 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     threads: list[threading.Thread] = []
     try:
         rig.controller.subscribe(sess.on_sample)
+        if hasattr(rig.controller, "subscribe_events"):
+            rig.controller.subscribe_events(sess.on_controller_event)
         intr = rig.intrinsics()
         name = _session_name(cfg, program, clock.now_ns())
         path = out / f"{name}.mcap"
@@ -609,7 +641,12 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         end_ns = clock.now_ns()
         recorded_s = (min(end_ns, sess.t_end) - sess.t_start) / 1e9
         cpu1 = thread_cpu_seconds()
-        thread_cpu = {n: cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0) for n, tid in sess.thread_ids.items()}
+        ids = dict(sess.thread_ids)
+        for th in threading.enumerate():
+            if th.name in DRIVER_THREADS and th.native_id is not None:
+                ids.setdefault(th.name, th.native_id)
+        by_tid = {tid: n for n, tid in reversed(list(ids.items()))}   # one name per thread
+        thread_cpu = {n: cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0) for tid, n in by_tid.items()}
         proc_cpu = sum(cpu1.values()) - sum(v for k, v in cpu0.items() if k in cpu1)
         w.add_metadata("session_end", {
             "stop_reason": sess.stop_reason, "end_ns": str(end_ns), "frames": str(c.frames_written),
@@ -643,8 +680,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     return SessionSummary(
         path=str(final), session=name, stop_reason=sess.stop_reason, frames=c.frames_written,
         dropped_frames=c.dropped_frames, dropped_camera=c.dropped_camera, dropped_queue=c.dropped_queue,
-        frame_gaps=max(0, (sess.last_frame - sess.first_frame + 1) - c.frames_written - c.dropped_frames)
-        if sess.first_frame >= 0 else 0,
+        frame_gaps=c.frame_gaps,
         first_frame=sess.first_frame, last_frame=sess.last_frame,
         encoder_samples=c.encoder_samples, encoder_rate_hz=c.encoder_samples / max(recorded_s, 1e-9),
         commands=c.commands, events=c.events, duration_s=recorded_s, wall_s=wall,
