@@ -13,6 +13,7 @@ import math
 import time
 
 import numpy as np
+from numba import njit
 
 from sim.hysteresis import HysteresisConfig, TendonHysteresis
 from sim.loads import LOAD_PRESETS, Load
@@ -199,3 +200,170 @@ def fast_path_error(n_segments: int = DEFAULT_SEGMENTS, ref_segments: int = 1024
     return {"n_segments": n_segments, "ref_segments": ref_segments, "cases": len(tip),
             "tip_max_mm": float(tip_a.max()), "tip_rms_mm": float(np.sqrt((tip_a ** 2).mean())),
             "marker_max_mm": float(m_a.max()), "marker_rms_mm": float(np.sqrt((m_a ** 2).mean()))}
+
+
+# --------------------------------------------------------------------------- energy reference
+
+
+@njit(cache=True)
+def _exp_step(R, w, h):
+    """(R exp(h[w]x), R * int_0^h exp(s[w]x) e3 ds) for a constant body curvature w."""
+    wx, wy, wz = w[0] * h, w[1] * h, w[2] * h
+    t2 = wx * wx + wy * wy + wz * wz
+    if t2 < 1e-8:
+        a = 1.0 - t2 / 6.0
+        b = 0.5 - t2 / 24.0
+        c = 1.0 / 6.0 - t2 / 120.0
+    else:
+        t = np.sqrt(t2)
+        a = np.sin(t) / t
+        b = (1.0 - np.cos(t)) / t2
+        c = (t - np.sin(t)) / (t2 * t)
+    W = np.array([[0.0, -wz, wy], [wz, 0.0, -wx], [-wy, wx, 0.0]])
+    W2 = W @ W
+    E = np.eye(3) + a * W + b * W2
+    d = h * (np.array([0.0, 0.0, 1.0]) + b * W[:, 2] + c * W2[:, 2])
+    return R @ E, R @ d
+
+
+@njit(cache=True)
+def _energy(x, h, K, r, k_t, q, length, f_node, f_mid):
+    """Total potential energy of a piecewise-constant-curvature rod: bending/torsion, tendon
+    springs k/2 max(0, e)^2, minus the work of the (constant) nodal and mid-segment forces."""
+    n = f_mid.shape[0]
+    R = np.eye(3)
+    p = np.zeros(3)
+    U = 0.0
+    ell = np.zeros(4)
+    for k in range(n):
+        u = x[3 * k:3 * k + 3]
+        U += 0.5 * h * (K[0] * u[0] ** 2 + K[1] * u[1] ** 2 + K[2] * u[2] ** 2)
+        for i in range(4):
+            dx = u[1] * r[i, 2] - u[2] * r[i, 1]
+            dy = u[2] * r[i, 0] - u[0] * r[i, 2]
+            dz = 1.0 + u[0] * r[i, 1] - u[1] * r[i, 0]
+            ell[i] += h * np.sqrt(dx * dx + dy * dy + dz * dz)
+        _, dm = _exp_step(R, u, 0.5 * h)
+        pm = p + dm
+        U -= f_mid[k, 0] * pm[0] + f_mid[k, 1] * pm[1] + f_mid[k, 2] * pm[2]
+        R, dp = _exp_step(R, u, h)
+        p = p + dp
+        U -= f_node[k + 1, 0] * p[0] + f_node[k + 1, 1] * p[1] + f_node[k + 1, 2] * p[2]
+    for i in range(4):
+        e = q[i] - (length - ell[i])
+        if e > 0.0:
+            U += 0.5 * k_t * e * e
+    return U
+
+
+@njit(cache=True)
+def _energy_grad(x, h, K, r, k_t, q, length, f_node, f_mid, eps):
+    g = np.empty(x.shape[0])
+    xp = x.copy()
+    for j in range(x.shape[0]):
+        xp[j] = x[j] + eps
+        up = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid)
+        xp[j] = x[j] - eps
+        um = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid)
+        xp[j] = x[j]
+        g[j] = (up - um) / (2.0 * eps)
+    return g
+
+
+def energy_reference(robot: RobotConfig, load: Load | str, q: np.ndarray, n_segments: int = 20,
+                     gravity: float = 9.81) -> np.ndarray:
+    """Backbone nodes (n+1, 3) of the displacement-input problem by minimising the total
+    potential energy over piecewise-constant curvatures: an independent discretisation (no
+    shooting, no moment balance, tendon loads only through the path lengths), robot upright.
+
+    Disks are lumped to the nearest node, rod weight to segment midpoints, the wire force to
+    the node nearest attach_s; choose n_segments a multiple of n_disks for exact disk places."""
+    from scipy.optimize import minimize
+
+    from sim.loads import as_load
+
+    ld = as_load(load)
+    L, n = robot.length, n_segments
+    h = L / n
+    g = np.array([0.0, 0.0, -gravity])
+    f_node = np.zeros((n + 1, 3))
+    for s in robot.disk_s:
+        f_node[int(round(s / h))] += robot.disk_mass * g
+    if not ld.is_free:
+        f_node[int(round(ld.attach_arc(L) / h))] += ld.force_world(gravity)
+    f_mid = np.repeat((robot.mass_per_length * h * g)[None, :], n, axis=0)
+    K = np.array([robot.bending_stiffness, robot.bending_stiffness, robot.torsional_stiffness])
+    r = np.ascontiguousarray(robot.tendon_offsets)
+    q = np.asarray(q, dtype=float)
+    # scale the unknowns to ~1 (curvature for one radian over the length)
+    scale = 1.0 / L
+    args = (h, K, r, robot.tendon_stiffness, q, L, f_node, f_mid)
+    u0 = np.zeros(3 * n)
+    u0[1::3] = 0.0
+    e0 = _energy(u0, *args)
+    fun = lambda z: _energy(z * scale, *args) / abs(e0 or 1e-3)  # noqa: E731
+    jac = lambda z: _energy_grad(z * scale, *args, 1e-7 * scale) * scale / abs(e0 or 1e-3)  # noqa: E731
+    # start from the unloaded arc of the closed form (keeps BFGS in the right basin)
+    tau = arc_tensions_from_displacements(robot, q)
+    u_arc = arc_curvature_from_tensions(robot, tau)
+    z0 = np.tile([u_arc[0] / scale, u_arc[1] / scale, 0.0], n)
+    res = minimize(fun, z0, jac=jac, method="BFGS", options={"gtol": 1e-10, "maxiter": 5000})
+    u = res.x * scale
+    R = np.eye(3)
+    pts = [np.zeros(3)]
+    for k in range(n):
+        R, dp = _exp_step(R, u[3 * k:3 * k + 3].copy(), h)
+        pts.append(pts[-1] + dp)
+    return np.array(pts)
+
+
+ENERGY_CASES = (("fe1", 50.0, 120.0), ("fe2", 40.0, 30.0), ("fe3", 60.0, 45.0), ("free", 30.0, 10.0))
+
+
+def energy_error_mm(n_segments: int = DEFAULT_SEGMENTS, ref_segments: int = 40,
+                    cases=ENERGY_CASES, exact_tendon_direction: bool = True) -> float:
+    """Largest tip distance (mm) between the shooting solver and the energy-minimisation
+    reference over loaded, out-of-plane (twisting) cases (load, bend deg, direction deg)."""
+    rb = RobotConfig()
+    worst = 0.0
+    for name, th, ph in cases:
+        q = bend_to_q(rb, math.radians(th), math.radians(ph))
+        ref = energy_reference(rb, name, q, ref_segments)[-1]
+        tip = StaticsModel(rb, name, n_segments=n_segments,
+                           exact_tendon_direction=exact_tendon_direction).solve_displacements(q).tip
+        worst = max(worst, float(np.linalg.norm(tip - ref)))
+    return worst * 1e3
+
+
+def load_tip_shift_mm(n_segments: int = DEFAULT_SEGMENTS, max_deg: float = 60.0) -> dict:
+    """Mean tip displacement (mm) each preset causes relative to free, over the bend set."""
+    rb = RobotConfig()
+    free = StaticsModel(rb, "free", n_segments=n_segments)
+    out = {}
+    for name in LOAD_PRESETS:
+        if name == "free":
+            continue
+        model = StaticsModel(rb, name, n_segments=n_segments)
+        d = [np.linalg.norm(model.solve_displacements(q).tip - free.solve_displacements(q).tip)
+             for q in (bend_to_q(rb, t, p) for t, p in _bend_set(rb, max_deg))]
+        out[name] = float(np.mean(d) * 1e3)
+    return out
+
+
+def physics_figures(quick: bool = False) -> dict:
+    """Every physics figure of the sim benchmark in one JSON-able dict (quick: fewer solves)."""
+    n = 100 if quick else 1000
+    fast = fast_path_error(ref_segments=256 if quick else 1024)
+    return {
+        "solve_hz": solve_hz(n=n),
+        "cold_solve_ms": cold_solve_ms(),
+        "n_segments": DEFAULT_SEGMENTS,
+        "arc_error_rel": arc_error_rel(),
+        "cantilever_error_rel": cantilever_error_rel(),
+        "hysteresis_tip_mm": hysteresis_tip_mm(),
+        "fast_vs_fine_tip_max_mm": fast["tip_max_mm"],
+        "fast_vs_fine_marker_rms_mm": fast["marker_rms_mm"],
+        "fine_ref_segments": fast["ref_segments"],
+        "energy_ref_tip_max_mm": energy_error_mm(),
+        "load_tip_shift_mm": load_tip_shift_mm(),
+    }

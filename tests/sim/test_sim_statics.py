@@ -138,3 +138,15 @@ def test_bad_model_configuration_names_the_field():
     with pytest.raises(ConfigError) as ei:
         StaticsModel(RobotConfig(), world_T_base=np.zeros((4, 4)))
     assert ei.value.field == "world_T_base"
+
+
+def test_shooting_agrees_with_independent_energy_minimisation():
+    """Loaded, out-of-plane bends (torsion appears): the moment-balance shooting solution and a
+    potential-energy minimiser over piecewise-constant curvatures find the same shape; the test
+    has the power to see the tendon-direction term (the tangent approximation is 10x off)."""
+    case = (("fe2", 40.0, 30.0),)
+    exact = checks.energy_error_mm(n_segments=N, ref_segments=20, cases=case)
+    approx = checks.energy_error_mm(n_segments=N, ref_segments=20, cases=case,
+                                    exact_tendon_direction=False)
+    assert exact < 0.02
+    assert approx > 2 * exact
