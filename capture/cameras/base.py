@@ -12,6 +12,10 @@ from typing import Protocol
 import numpy as np
 
 
+class CameraError(RuntimeError):
+    """A camera that cannot be used: no such device, no such profile, bad recording (names it)."""
+
+
 @dataclass(frozen=True)
 class Intrinsics:
     width: int
@@ -50,7 +54,11 @@ class CameraConfig:
     depth_width: int = 640            # 848x480 allowed; aligned to colour anyway
     depth_height: int = 480
     depth_unit_m: float = 0.0001      # 0.1 mm
-    reconnect_timeout_s: float = 10.0
+    reconnect_timeout_s: float = 10.0  # open() waits this long for the device to appear
+    stall_timeout_s: float = 1.0      # no frame for this long (host time): reopen the device
+    latency_s: float = 0.004          # readout start -> host arrival, minimum (calibrated constant)
+    queue_size: int = 8               # frames buffered for read(); the oldest is dropped when full
+    clock_window: int = 900           # frames in the camera-clock fit (30 s at 30 fps)
 
 
 class Camera(Protocol):

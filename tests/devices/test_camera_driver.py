@@ -1,0 +1,219 @@
+"""The RealSense driver against the fake D435 (a librealsense software_device): intrinsics,
+aligned depth, mid-exposure timestamps, drops, stalls, unplug/replug, fast mode."""
+
+from __future__ import annotations
+
+import time
+import types
+
+import numpy as np
+import pytest
+
+from capture.cameras.base import CameraConfig, CameraError, Intrinsics
+from capture.cameras.fake_d435 import FakeD435, FakeD435Config
+from capture.cameras.realsense import RealSenseCamera
+from tdcr.clock import ScaledClock
+
+INTR = Intrinsics(640, 480, 612.5, 611.0, 314.25, 238.75, "brown_conrady", (0.01, -0.02, 0.0, 0.0, 0.003))
+
+
+class _Cam:
+    depth_unit_m = 1e-3          # the world renders in mm; the driver asks for 0.1 mm
+
+    def intrinsics(self) -> Intrinsics:
+        return INTR
+
+
+class StandInWorld:
+    """Tiny stand-in for sim.world.SimWorld: images that encode the instant they show."""
+
+    def __init__(self) -> None:
+        self.camera = _Cam()
+        yy, xx = np.mgrid[0:INTR.height, 0:INTR.width]
+        self._base = (300 + xx // 4 + yy // 8).astype(np.int64)      # 0.30 .. 0.52 m in mm
+        self._hole = (xx - 400) ** 2 + (yy - 100) ** 2 < 30 ** 2
+
+    def observe(self, t_ns: int):
+        ms = (t_ns // 1_000_000) % 100_000
+        color = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+        color[..., 0] = ms % 251
+        color[..., 1] = (ms // 251) % 251
+        color[..., 2] = np.arange(INTR.width, dtype=np.uint8)[None, :]
+        depth = (self._base + ms % 7).astype(np.uint16)
+        depth[self._hole] = 0
+        return types.SimpleNamespace(color=color, depth=depth, truth={"t_ns": t_ns})
+
+
+def rig(cfg: CameraConfig | None = None, fake_cfg: FakeD435Config | None = None, factor: float = 1.0,
+        keep_images: bool = False):
+    clock = ScaledClock(factor)
+    cfg = cfg or CameraConfig(stall_timeout_s=0.4)
+    fake_cfg = fake_cfg or FakeD435Config(latency_jitter_s=0.0005)
+    fake = FakeD435(StandInWorld(), clock, cfg, fake_cfg, keep_images=keep_images)
+    cam = RealSenseCamera(cfg, clock, device=fake)
+    return clock, fake, cam
+
+
+@pytest.fixture
+def opened(request):
+    made = []
+
+    def make(*a, **kw):
+        clock, fake, cam = rig(*a, **kw)
+        made.append((fake, cam))
+        cam.open()
+        return clock, fake, cam
+    yield make
+    for fake, cam in made:
+        cam.close()
+        fake.stop()
+        assert fake.error is None, fake.error
+
+
+def frames(cam, n, timeout_s=2.0):
+    out = []
+    while len(out) < n:
+        f = cam.read(timeout_s)
+        assert f is not None, f"no frame after {len(out)} (stats {cam.stats})"
+        out.append(f)
+    return out
+
+
+def test_camera_intrinsics_depth_unit_extrinsics(opened):
+    _, fake, cam = opened(keep_images=True)
+    got = cam.intrinsics()
+    assert (got.width, got.height, got.model) == (INTR.width, INTR.height, INTR.model)
+    assert (got.fx, got.fy, got.cx, got.cy) == pytest.approx((INTR.fx, INTR.fy, INTR.cx, INTR.cy), rel=1e-7)
+    assert got.coeffs == pytest.approx(INTR.coeffs, abs=1e-8)      # librealsense keeps float32
+    assert cam.depth_scale() == pytest.approx(1e-4, rel=1e-6)       # the driver set 0.1 mm
+    assert cam.extrinsics_depth_to_color_rotation == (1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0)
+    for f in frames(cam, 5):
+        ft = fake.frame_truth(f.frame_number)
+        assert ft is not None and ft.depth_unit_m == pytest.approx(1e-4, rel=1e-6)
+        assert f.color.shape == (480, 640, 3) and f.color.dtype == np.uint8
+        assert np.array_equal(f.color, ft.color)                     # the very frame the fake rendered
+        assert fake.truth(f.frame_number) == {"t_ns": ft.host_mid_ns}
+        assert f.depth_scale == pytest.approx(1e-4, rel=1e-6)
+
+
+@pytest.mark.parametrize("depth_width", [640, 848])
+def test_camera_aligned_depth(opened, depth_width):
+    _, fake, cam = opened(CameraConfig(depth_width=depth_width), keep_images=True)
+    world = StandInWorld()
+    for f in frames(cam, 3):
+        ft = fake.frame_truth(f.frame_number)
+        want = world.observe(ft.host_mid_ns).depth.astype(np.int64) * 10    # mm -> 0.1 mm
+        assert f.depth.shape == (480, 640)
+        got = f.depth.astype(np.int64)
+        both = (got > 0) & (want > 0)
+        exact = both & (got == want)
+        assert exact.sum() > 0.99 * both.sum()
+        # the rest is rs.align's splatting: a pixel takes a direct neighbour's depth, never more
+        pad = np.pad(want, 1)
+        near = np.zeros_like(both)
+        for dy in (-1, 0, 1):
+            for dx in (-1, 0, 1):
+                near |= got == pad[1 + dy:1 + dy + 480, 1 + dx:1 + dx + 640]
+        assert near[both].all()
+        assert both.sum() > 0.9 * (want > 0).sum()                      # rs.align leaves few gaps
+        hole = want == 0
+        assert (got[hole] == 0).mean() > 0.8                            # holes stay holes (edges splat)
+
+
+def test_camera_mid_exposure_timestamps(opened):
+    _, fake, cam = opened(CameraConfig(latency_s=FakeD435Config().readout_latency_s))
+    got = frames(cam, 75)
+    errs, prev = [], None
+    for f in got:
+        ft = fake.frame_truth(f.frame_number)
+        assert abs(f.camera_time_ns - ft.camera_mid_ns) < 1000       # metadata us resolution
+        errs.append(f.timestamp_ns - ft.host_mid_ns)
+        if prev is not None:
+            assert f.frame_number == prev + 1 and f.dropped_before == 0
+        prev = f.frame_number
+    errs = np.array(errs[30:]) / 1e6
+    # the residual bias is the software part of the latency (push, syncer, thread wake-ups)
+    assert np.abs(errs).max() < 4.0, errs
+    assert errs.std() < 1.0, errs
+    # not arrival time: the mapping is smooth even though arrivals jitter
+    assert cam.stats["clock"]["n"] >= 75
+
+
+def test_camera_forced_drops_counted(opened):
+    _, fake, cam = opened()
+    frames(cam, 5)
+    fake.drop_frames(3)
+    got = frames(cam, 6)
+    assert [f.dropped_before for f in got].count(3) == 1 and sum(f.dropped_before for f in got) == 3
+    i = next(i for i, f in enumerate(got) if f.dropped_before)
+    assert got[i].frame_number == got[i - 1].frame_number + 4 if i else True
+    fake.drop_frames(1, stream="color")           # depth alone reaches the syncer: a lost pair
+    got = frames(cam, 5)
+    assert sum(f.dropped_before for f in got) == 1
+    st = cam.stats
+    assert st["device_drops"] == 4 and st["drops"] == 4 and st["reconnects"] == 0
+
+
+def test_camera_short_stall_is_drops_not_reconnect(opened):
+    _, fake, cam = opened()
+    frames(cam, 3)
+    fake.stall(0.2)                               # < stall_timeout_s = 0.4
+    got = frames(cam, 10)
+    lost = sum(f.dropped_before for f in got)
+    assert 4 <= lost <= 8
+    assert cam.stats["reconnects"] == 0 and cam.stats["device_drops"] == lost
+
+
+def test_camera_disappear_reappear(opened):
+    _, fake, cam = opened()
+    before = frames(cam, 5)
+    fake.disappear(0.8)
+    t0 = time.monotonic()
+    got = frames(cam, 1, timeout_s=5.0)[0]
+    assert time.monotonic() - t0 > 0.6
+    assert got.meta.get("reconnected") is True
+    assert got.frame_number < before[-1].frame_number       # the replugged device restarted its counter
+    assert 20 <= got.dropped_before <= 40                   # ~0.8-1 s of frames at 30 fps
+    after = frames(cam, 5)
+    assert all(f.dropped_before == 0 for f in after)
+    assert all(b.timestamp_ns > a.timestamp_ns for a, b in zip([got] + after, after))
+    st = cam.stats
+    assert st["reconnects"] == 1 and st["connected"] and fake.stats["replugs"] == 1
+
+
+def test_camera_fast_mode_runs_faster_than_wall_time(opened):
+    _, fake, cam = opened(factor=2.0)
+    frames(cam, 5)
+    t0 = time.monotonic()
+    got = frames(cam, 40)
+    wall = time.monotonic() - t0
+    span = (got[-1].timestamp_ns - got[0].timestamp_ns) / 1e9
+    counted = got[-1].frame_number - got[0].frame_number
+    assert span == pytest.approx(counted / 30, rel=0.01)        # host time, not wall time
+    assert wall < span / 1.5
+    # a loaded host may lose frames at 2x; if so they are all accounted for
+    assert sum(f.dropped_before for f in got[1:]) == counted - (len(got) - 1)
+
+
+def test_camera_queue_overflow_counts_and_carries(opened):
+    _, fake, cam = opened(CameraConfig(queue_size=4))
+    frames(cam, 2)
+    time.sleep(0.5)                               # ~15 frames arrive, 4 fit
+    got = frames(cam, 6)
+    st = cam.stats
+    assert st["queue_drops"] >= 8
+    assert sum(f.dropped_before for f in got) == st["queue_drops"]
+    assert got[0].frame_number - 1 - got[0].dropped_before >= 0
+
+
+def test_camera_errors_name_the_problem():
+    clock, fake, _ = rig()
+    fake.unplug()
+    cam = RealSenseCamera(CameraConfig(reconnect_timeout_s=0.3), clock, device=fake)
+    with pytest.raises(CameraError, match="no RealSense device 000000435001"):
+        cam.open()
+    fake.replug()
+    cam = RealSenseCamera(CameraConfig(fps=25), clock, device=fake)
+    with pytest.raises(CameraError, match=r"profile 640x480@25.*offers.*640x480@30"):
+        cam.open()
+    fake.stop()
