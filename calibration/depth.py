@@ -1,0 +1,139 @@
+"""Depth unit, scale and bias, checked against the board plane.
+
+The board's pose from PnP (colour image, intrinsics) predicts, for every pixel on the board, the
+depth z the camera should report. Comparing the aligned depth image with that prediction gives
+the depth bias (a constant offset, what a D435 shows after a poor on-chip calibration), and, when
+views span a range of distances, the scale. A plane fitted to the depth points themselves is
+compared with the PnP plane too: a tilt between them means misaligned depth, not a bias.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from calibration.boards import BoardSpec
+from calibration.model import CalibrationError, DepthCal, IntrinsicsCal
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class DepthConfig:
+    inset_squares: float = 0.5       # ignore this much of the board's rim (edge fattening, holes)
+    min_pixels: int = 500
+    outlier_sigma: float = 4.0       # robust rejection of depth residuals (MAD-based)
+    max_tilt_deg: float = 3.0        # refuse when depth plane and PnP plane disagree this much
+    correlation_px: float = 5.0      # depth noise correlation length, for the 1-view error bar
+    min_scale_span_m: float = 0.08   # views spanning this range of z also fit the scale
+
+
+@dataclass(frozen=True)
+class DepthView:
+    bias_m: float                    # robust mean of measured - PnP-predicted depth
+    resid_rms_m: float               # RMS about the bias
+    n_pixels: int
+    tilt_deg: float                  # angle between the depth-fitted plane and the PnP plane
+    mean_z_m: float
+    z_pred: np.ndarray               # per-pixel predicted and measured depth (for the scale fit)
+    z_meas: np.ndarray
+
+
+def board_mask(spec: BoardSpec, intr: IntrinsicsCal, camera_T_board: np.ndarray,
+               inset_m: float) -> np.ndarray:
+    """Pixels inside the board pattern, shrunk by inset_m on each side."""
+    w, h = spec.size_m
+    n = 16       # sample the outline densely: straight edges bend under distortion
+    s = np.linspace(0, 1, n, endpoint=False)
+    x0, x1, y0, y1 = inset_m, w - inset_m, inset_m, h - inset_m
+    if x1 <= x0 or y1 <= y0:
+        raise CalibrationError("depth: board inset leaves no area")
+    outline = np.concatenate([
+        np.stack([x0 + (x1 - x0) * s, np.full(n, y0)], 1), np.stack([np.full(n, x1), y0 + (y1 - y0) * s], 1),
+        np.stack([x1 - (x1 - x0) * s, np.full(n, y1)], 1), np.stack([np.full(n, x0), y1 - (y1 - y0) * s], 1)])
+    obj = np.concatenate([outline, np.zeros((len(outline), 1))], axis=1)
+    rvec, _ = cv2.Rodrigues(camera_T_board[:3, :3])
+    img, _ = cv2.projectPoints(obj, rvec, camera_T_board[:3, 3], intr.K(), intr.dist())
+    mask = np.zeros((intr.height, intr.width), np.uint8)
+    cv2.fillPoly(mask, [np.round(img.reshape(-1, 2) * 16).astype(np.int32)], 1, shift=4)
+    return mask.astype(bool)
+
+
+def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, intr: IntrinsicsCal,
+               camera_T_board: np.ndarray, config: DepthConfig = DepthConfig()) -> DepthView:
+    if depth_raw.shape != (intr.height, intr.width):
+        raise CalibrationError(
+            f"depth image is {depth_raw.shape[1]}x{depth_raw.shape[0]}, colour intrinsics are "
+            f"{intr.width}x{intr.height}: depth must be aligned to colour")
+    mask = board_mask(spec, intr, camera_T_board, config.inset_squares * spec.square_m)
+    mask &= depth_raw > 0
+    v, u = np.nonzero(mask)
+    if len(u) < config.min_pixels:
+        raise CalibrationError(
+            f"depth: only {len(u)} valid depth pixels on the board, need {config.min_pixels}")
+    pix = np.stack([u, v], axis=1).astype(np.float64).reshape(-1, 1, 2)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
+    xy = cv2.undistortPoints(pix, intr.K(), intr.dist(), None, None, None, crit).reshape(-1, 2)
+    rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
+    n = camera_T_board[:3, 2]
+    d = float(n @ camera_T_board[:3, 3])
+    z_pred = d / (rays @ n)
+    z_meas = depth_raw[v, u].astype(np.float64) * depth_scale_m
+    r = z_meas - z_pred
+    med = np.median(r)
+    mad = 1.4826 * np.median(np.abs(r - med)) + 1e-9
+    keep = np.abs(r - med) < config.outlier_sigma * mad
+    r_k = r[keep]
+    bias = float(np.mean(r_k))
+    # plane through the measured points (z = a x + b y + c in normalised coordinates, i.e.
+    # 1/z linear in the ray): compare its normal with the PnP normal
+    P = rays[keep] * z_meas[keep, None]
+    c = P.mean(axis=0)
+    normal = np.linalg.svd(P - c, full_matrices=False)[2][2]
+    tilt = float(np.degrees(np.arccos(min(1.0, abs(float(normal @ n))))))
+    return DepthView(bias, float(np.sqrt(np.mean((r_k - bias) ** 2))), int(keep.sum()), tilt,
+                     float(np.mean(z_pred)), z_pred[keep], z_meas[keep])
+
+
+def calibrate_depth(views: Sequence[tuple[np.ndarray, np.ndarray]], depth_scale_m: float,
+                    spec: BoardSpec, intr: IntrinsicsCal, config: DepthConfig = DepthConfig(),
+                    pose_depth_std_m: float = 0.0) -> tuple[DepthCal, dict]:
+    """views: (raw aligned depth, camera_T_board from PnP) pairs. Returns the section and figures.
+
+    pose_depth_std_m: the PnP pose's own depth uncertainty (PoseEstimate.point_depth_std plus the
+    intrinsics' focal-length error times distance); it bounds how well any bias can be known.
+    """
+    if not views:
+        raise CalibrationError("depth: no views")
+    res = [depth_view(d, depth_scale_m, spec, intr, T, config) for d, T in views]
+    tilts = [r.tilt_deg for r in res]
+    if max(tilts) > config.max_tilt_deg:
+        raise CalibrationError(
+            f"depth refused: the depth plane is tilted {max(tilts):.2f} deg against the board's PnP "
+            f"plane (limit {config.max_tilt_deg} deg): depth not aligned to colour, or wrong intrinsics")
+    biases = np.array([r.bias_m for r in res])
+    bias = float(biases.mean())
+    if len(res) >= 3:
+        err = float(biases.std(ddof=1) / np.sqrt(len(res)))
+    else:   # noise is spatially correlated: count independent patches, not pixels
+        n_eff = sum(r.n_pixels for r in res) / config.correlation_px ** 2
+        err = float(np.sqrt(np.mean([r.resid_rms_m ** 2 for r in res])) / np.sqrt(max(n_eff, 1.0)))
+    z = np.array([r.mean_z_m for r in res])
+    err = float(np.hypot(err, pose_depth_std_m))
+    figures = {"depth_bias_m": bias, "depth_bias_err_m": err, "depth_plane_tilt_deg": max(tilts),
+               "depth_views": len(res), "depth_scale_ratio": None}
+    if z.max() - z.min() >= config.min_scale_span_m:
+        zp = np.concatenate([r.z_pred for r in res])
+        zm = np.concatenate([r.z_meas for r in res])
+        slope, intercept = np.polyfit(zp, zm, 1)
+        figures["depth_scale_ratio"] = float(slope)
+        if abs(slope - 1.0) > 0.02:
+            log.warning("depth scale off by %.1f %%: check the depth unit", (slope - 1) * 100)
+    plane_rms = float(np.sqrt(np.mean([r.resid_rms_m ** 2 for r in res])))
+    cal = DepthCal(depth_scale_m=depth_scale_m, depth_bias_m=bias, depth_bias_err_m=err,
+                   plane_rms_m=plane_rms, n_views=len(res), method="board_plane")
+    return cal, figures
