@@ -1,0 +1,138 @@
+"""One frame in, five labelled markers out: detection -> depth -> identity -> QC."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+
+from labeling.backproject import DepthParams, naive_point, sphere_centre
+from labeling.calib import LabelCalibration, RobotGeometry
+from labeling.camera import transform
+from labeling.detect import DetectParams, detect
+from labeling.identity import IdentityParams, IdentityTracker
+from labeling import qc
+
+
+@dataclass(frozen=True)
+class LabelParams:
+    detect: DetectParams = field(default_factory=DetectParams)
+    depth: DepthParams = field(default_factory=DepthParams)
+    identity: IdentityParams = field(default_factory=IdentityParams)
+    qc: qc.QCParams = field(default_factory=qc.QCParams)
+    smooth_half_window: int = 0       # frames each side; 0 = no smoothing
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class FrameLabel:
+    timestamp: int
+    frame_number: int
+    points_base: np.ndarray           # K x 3, NaN where not valid
+    points_camera: np.ndarray
+    pixels: np.ndarray                # K x 2, NaN where missing
+    radius_px: np.ndarray             # K
+    valid: np.ndarray                 # K bool
+    confidence: np.ndarray            # K float32
+    flags: np.ndarray                 # K uint32
+    naive_camera: np.ndarray          # K x 3 (baseline: one depth pixel at the blob mean)
+    n_blobs: int = 0
+
+    @property
+    def frame_flags(self) -> int:
+        return int(np.bitwise_or.reduce(self.flags)) if self.flags.size else 0
+
+
+class FrameLabeller:
+    """Stateful over one session (identity tracks, jump detector): feed frames in time order."""
+
+    def __init__(self, cal: LabelCalibration, robot: RobotGeometry, params: LabelParams | None = None):
+        self.cal, self.robot = cal, robot
+        self.p = params or LabelParams()
+        self.K = len(robot.marker_s)
+        self.s = np.asarray(robot.marker_s, dtype=float)
+        self.camera_T_base = np.linalg.inv(cal.base_T_camera)
+        cam = cal.camera
+        # marker 0's pixel when the robot is straight; at the base it does not move at all
+        p0 = transform(self.camera_T_base, np.array([[0.0, 0.0, self.s[0]]]))[0]
+        base_uv = cam.project(p0[None])[0] if p0[2] > 0 else None
+        gate = 0.0
+        if base_uv is not None:
+            gate = cam.f * (self.s[0] + 2 * robot.marker_radius) / p0[2] + 8.0
+        self.tracker = IdentityTracker(self.s, self.p.identity, base_uv, gate)
+        self.jumps = qc.JumpDetector(self.K, self.p.qc)
+
+    def _expected_tan(self, depth_raw: np.ndarray):
+        cal, R = self.cal, self.robot.marker_radius
+        rays = cal.camera.rays_unit
+
+        def fn(xs: np.ndarray, ys: np.ndarray):
+            z = depth_raw[ys, xs]
+            ok = z > 0
+            if ok.sum() < 3:
+                return None
+            zm = float(np.median(z[ok])) * cal.depth_scale_m - cal.depth_bias_m
+            rng = zm / float(np.median(rays[ys[ok], xs[ok], 2])) + R
+            return float(np.tan(np.arcsin(min(R / max(rng, 1e-3), 0.5))))
+        return fn
+
+    def label(self, t_ns: int, image: np.ndarray, order: str, depth_raw: np.ndarray,
+              frame_number: int = 0) -> FrameLabel:
+        cal, K, R = self.cal, self.K, self.robot.marker_radius
+        cam = cal.camera
+        if image.shape[:2] != (cam.height, cam.width) or depth_raw.shape != (cam.height, cam.width):
+            from labeling.errors import LabelError
+            raise LabelError(f"frame t={t_ns}: image {image.shape[:2]} / depth {depth_raw.shape} "
+                             f"do not match the calibration's {cam.width}x{cam.height}")
+        blobs = detect(image, cal.lut(order), cam, self.p.detect, self._expected_tan(depth_raw))
+        J = len(blobs)
+        cam_pts = np.full((J, 3), np.nan)
+        fits = []
+        for j, b in enumerate(blobs):
+            fit = sphere_centre(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.xs, b.ys,
+                                b.direction, b.tan_alpha, R, self.p.depth)
+            fits.append(fit)
+            if fit.ok:
+                cam_pts[j] = b.direction * fit.range_m
+        base_pts = transform(cal.base_T_camera, cam_pts) if J else np.zeros((0, 3))
+        dist = np.linalg.norm(base_pts, axis=1) if J else np.zeros(0)
+        uv = np.array([b.uv for b in blobs]).reshape(-1, 2)
+        assign, uncertain = self.tracker.assign(t_ns, uv, dist)
+
+        P_b = np.full((K, 3), np.nan)
+        P_c = np.full((K, 3), np.nan)
+        pix = np.full((K, 2), np.nan)
+        rad = np.full(K, np.nan)
+        naive = np.full((K, 3), np.nan)
+        cov = np.zeros(K)
+        dsig = np.full(K, np.nan)
+        rms = np.full(K, np.nan)
+        flags = np.zeros(K, dtype=np.uint32)
+        valid = np.zeros(K, dtype=bool)
+        for k in range(K):
+            j = assign[k]
+            if j < 0:
+                flags[k] |= qc.MISSING
+                continue
+            b, fit = blobs[j], fits[j]
+            pix[k] = b.uv
+            rad[k] = b.tan_alpha * cam.f
+            cov[k], rms[k] = b.coverage, b.fit_rms_px
+            naive[k] = naive_point(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.mean_uv)
+            if b.coverage < self.p.qc.occluded_coverage or b.fixed_radius:
+                flags[k] |= qc.OCCLUDED
+            if uncertain[k]:
+                flags[k] |= qc.IDENTITY_UNCERTAIN
+            if not fit.ok:
+                flags[k] |= qc.DEPTH_INVALID
+                continue
+            valid[k] = True
+            P_c[k], P_b[k] = cam_pts[j], base_pts[j]
+            dsig[k] = fit.sigma_m
+        flags |= qc.workspace_flags(P_b, valid, self.s, self.p.qc)
+        flags |= self.jumps(t_ns, P_b, valid)
+        conf = qc.confidence(flags, cov, dsig, rms)
+        return FrameLabel(int(t_ns), int(frame_number), P_b, P_c, pix, rad, valid, conf, flags,
+                          naive, J)

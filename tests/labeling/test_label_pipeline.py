@@ -1,0 +1,110 @@
+"""End to end: synthetic recordings -> `tdcr label` -> sidecar contents, errors, truncation."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from labeling import cli
+from labeling.errors import LabelError
+from labeling.pipeline import label_session, label_sessions
+from labeling.qc import MISSING
+from tdcr import messages as M
+
+from label_fixture import write_recording
+
+
+@pytest.fixture(scope="module")
+def session(tmp_path_factory):
+    d = tmp_path_factory.mktemp("rec")
+    return write_recording(d / "s1.mcap", n=8, hide={5: (2,)})
+
+
+def _read_sidecar(path):
+    out = {"3d": [], "qc": [], "2d": 0, "meta": {}}
+    with open(path, "rb") as fh:
+        r = make_reader(fh)
+        for m in r.iter_metadata():
+            out["meta"][m.name] = dict(m.metadata)
+        for _, ch, msg in r.iter_messages():
+            if ch.topic == M.TOPIC_LABELS_3D:
+                x = M.Markers3D(); x.ParseFromString(msg.data); out["3d"].append(x)
+            elif ch.topic == M.TOPIC_LABELS_QC:
+                x = M.LabelQC(); x.ParseFromString(msg.data); out["qc"].append(x)
+            elif ch.topic == M.TOPIC_LABELS_2D:
+                out["2d"] += 1
+    return out
+
+
+def test_label_session_writes_sidecar_and_is_accurate(session):
+    raw_before = session.read_bytes()
+    res = label_session(session)
+    assert session.read_bytes() == raw_before                  # the raw file is untouched
+    side = session.with_name("s1.labels.mcap")
+    assert res.output == str(side) and side.exists()
+    assert res.frames == 8 and res.error is None
+    a = res.accuracy.summary()
+    assert a["marker_error_rms_mm"] < 0.35 and a["marker_error_max_mm"] < 1.0
+    assert a["identity_swaps"] == 0
+    assert a["naive_error_rms_mm"] > 2.0
+    sc = _read_sidecar(side)
+    assert len(sc["3d"]) == 8 and len(sc["qc"]) == 8 and sc["2d"] == 8
+    # frame 5 had marker 2 hidden: flagged MISSING, kept, others still valid
+    m5 = sc["3d"][5]
+    assert m5.flags[2] & MISSING and not m5.valid[2] and np.isnan(m5.points_base[6])
+    assert sum(m5.valid) == 4 and "MISSING" in list(sc["qc"][5].reasons)
+    assert res.by_reason["MISSING"] == 1
+    meta = sc["meta"]["labels"]
+    assert meta["version"] and "detect" in json.loads(meta["params"])
+    # no leftover temporary files beside the output
+    assert not [p for p in os.listdir(session.parent) if p.endswith(".tmp")]
+
+
+def test_missing_calibration_is_a_clear_error(tmp_path):
+    p = write_recording(tmp_path / "nocal.mcap", n=2, calibration=False)
+    with pytest.raises(LabelError, match="no calibration"):
+        label_session(p)
+    assert cli.main([str(p), "--no-progress"]) == 1
+    assert not (tmp_path / "nocal.labels.mcap").exists()
+
+
+def test_not_a_recording(tmp_path, session):
+    junk = tmp_path / "junk.mcap"
+    junk.write_bytes(b"hello, not an mcap file at all")
+    with pytest.raises(LabelError, match="not an MCAP file"):
+        label_session(junk)
+    # an MCAP file without camera topics: the labels sidecar itself
+    label_session(session)
+    with pytest.raises(LabelError, match="sidecar|not a rig recording"):
+        label_session(session.with_name("s1.labels.mcap"))
+
+
+def test_truncated_recording_labels_what_is_readable(tmp_path, session):
+    data = session.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    res = label_session(cut)
+    assert res.truncated and res.stopped_at is not None and 0 < res.stopped_at < len(data)
+    assert 0 < res.frames < 8
+    # the frames it did label agree with the complete file's labels
+    full = _read_sidecar(session.with_name("s1.labels.mcap")) if session.with_name("s1.labels.mcap").exists() \
+        else _read_sidecar(label_session(session).output)
+    part = _read_sidecar(tmp_path / "cut.labels.mcap")
+    assert part["meta"]["labels"]["truncated"] == "True"
+    for a, b in zip(part["3d"], full["3d"]):
+        assert a.timestamp == b.timestamp
+        np.testing.assert_allclose(np.nan_to_num(a.points_base), np.nan_to_num(b.points_base))
+
+
+def test_cli_parallel_two_sessions(tmp_path, capsys):
+    a = write_recording(tmp_path / "a.mcap", n=3, seed=1)
+    b = write_recording(tmp_path / "b.mcap", n=3, seed=2, color_format="raw")
+    rc = cli.main([str(a), str(b), "-j", "2", "--no-progress"])
+    out = capsys.readouterr().out
+    assert rc == 0
+    assert "a.mcap" in out and "b.mcap" in out and "accuracy vs /sim/truth" in out
+    assert (tmp_path / "a.labels.mcap").exists() and (tmp_path / "b.labels.mcap").exists()
+    summ = label_sessions([a], jobs=1, progress=False)
+    assert summ.ok and summ.sessions[0].frames == 3
