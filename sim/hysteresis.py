@@ -121,6 +121,16 @@ class TendonHysteresis:
         self._last_motor = q
         return self._out.copy()
 
+    def update_many(self, q_motor_seq) -> np.ndarray:
+        """Feed (T, 4) samples in time order; returns (T, 4) effective displacements.
+
+        The operators only see the samples: a reversal between two samples is cut off at the
+        samples, so feed the motor history at its own rate (encoder reports), not at frame rate."""
+        seq = np.asarray(q_motor_seq, dtype=float)
+        if seq.ndim != 2 or seq.shape[1] != 4:
+            raise ValueError(f"q_motor_seq: expected shape (T, 4), got {seq.shape}")
+        return np.array([self.update(q) for q in seq]).reshape(-1, 4)
+
     @property
     def q_eff(self) -> np.ndarray:
         return self._out.copy()

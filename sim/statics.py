@@ -49,7 +49,7 @@ class SolveError(RuntimeError):
 # compiled kernels
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _curvature(R, Mx, My, Mz, tau, r, kinv, n_fix):
     # moment in the body frame
     mx = R[0, 0] * Mx + R[1, 0] * My + R[2, 0] * Mz
@@ -88,7 +88,7 @@ def _curvature(R, Mx, My, Mz, tau, r, kinv, n_fix):
     return ux, uy, uz
 
 
-@njit(cache=True, inline="always")
+@njit(cache=True)
 def _step(R, ux, uy, uz, h, Rout):
     """Rout = R exp(h [u]x); returns the position increment R * int_0^h exp(s [u]x) e3 ds."""
     wx = ux * h

@@ -60,3 +60,12 @@ def test_reset_and_copy():
     assert c.q_eff[0] < 3e-3 and c.q_eff[0] > 2.5e-3        # the copy kept its own state
     with pytest.raises(ValueError, match="q_motor"):
         h.update([0.0, 1.0])
+
+
+def test_update_many_matches_sample_by_sample():
+    rng = np.random.default_rng(3)
+    seq = np.cumsum(rng.normal(0, 2e-4, size=(60, 4)), axis=0)
+    a, b = TendonHysteresis(), TendonHysteresis()
+    np.testing.assert_array_equal(a.update_many(seq), np.array([b.update(q) for q in seq]))
+    with pytest.raises(ValueError, match="q_motor_seq"):
+        a.update_many(np.zeros((3, 5)))
