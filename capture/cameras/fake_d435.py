@@ -328,7 +328,7 @@ class FakeD435:
                 dprof, cprof = inc.active()
                 if dprof is None and cprof is None:
                     inc.next_k = None
-                    self._sleep_until(self.clock.now_ns() + 10_000_000)
+                    self._sleep_until(self.clock.now_ns() + 50_000_000)
                     continue
                 self._one_frame(inc, dprof, cprof)
         except BaseException as exc:  # surfaced to tests; the driver sees a stalled device

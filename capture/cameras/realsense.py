@@ -245,7 +245,7 @@ class RealSenseCamera:
         self._clock_model = CameraClockModel(self.cfg.clock_window)
         self._last_fn: int | None = None
         self._last_host_ns: int | None = None
-        self._ts_prev: dict[str, int | None] = {"sensor": None, "frame": None}
+        self._ts_prev: dict[str, int] = {}
         self._after_reconnect = False
         self._fps_times: deque[int] = deque(maxlen=64)
         self._error: BaseException | None = None
@@ -380,7 +380,7 @@ class RealSenseCamera:
         self._removed.clear()
         self._clock_model.reset()
         self._last_fn = None
-        self._ts_prev = {"sensor": None, "frame": None}
+        self._ts_prev = {}
         log.info("camera %s streaming colour %dx%d depth %dx%d at %d fps, depth unit %.6g m", serial,
                  cfg.width, cfg.height, cfg.depth_width, cfg.depth_height, cfg.fps, scale)
         return True
@@ -454,7 +454,7 @@ class RealSenseCamera:
             self._stats["unpaired"] += 1
             return False
         fn = int(color.get_frame_number())
-        cam_mid, delay_ns, meta = self._camera_time(color)
+        cam_mid, delay_ns, meta = frame_camera_time(color, self._ts_prev)
         # arrival minus the in-camera mid-exposure -> readout delay: what is left is transfer
         self._clock_model.add(cam_mid, arrival_ns - delay_ns)
         host_mid = self._clock_model.to_host(cam_mid) - int(self.cfg.latency_s * 1e9)
@@ -494,34 +494,38 @@ class RealSenseCamera:
             self._cond.notify()
         return True
 
-    def _camera_time(self, f: Any) -> tuple[int, int, dict]:
-        """(mid-exposure on the camera clock ns, mid-exposure -> readout ns, metadata)."""
-        def md(key: Any) -> int | None:
-            try:
-                return int(f.get_frame_metadata(key)) if f.supports_frame_metadata(key) else None
-            except RuntimeError:
-                return None
-        sensor_us, frame_us, exposure_us = md(META.sensor_timestamp), md(META.frame_timestamp), md(META.actual_exposure)
-        meta: dict = {"timestamp_ms": float(f.get_timestamp()),
-                      "timestamp_domain": getattr(f.get_frame_timestamp_domain(), "name", str(f.get_frame_timestamp_domain())),
-                      "exposure_us": exposure_us}
-        if frame_us is not None:
-            frame_us = unwrap(self._ts_prev["frame"], frame_us)
-            self._ts_prev["frame"] = frame_us
-            meta["frame_timestamp_us"] = frame_us
-        if sensor_us is not None:
-            sensor_us = unwrap(self._ts_prev["sensor"], sensor_us)
-            self._ts_prev["sensor"] = sensor_us
-            meta["sensor_timestamp_us"] = sensor_us
-            delay = (frame_us - sensor_us) * 1000 if frame_us is not None else (exposure_us or 0) * 500
-            meta["time_source"] = "sensor_timestamp"
-            return sensor_us * 1000, int(delay), meta
-        half = (exposure_us or 0) * 500
-        if frame_us is not None:
-            meta["time_source"] = "frame_timestamp"
-            return frame_us * 1000 - half, half, meta
-        meta["time_source"] = "frame.get_timestamp"
-        return int(round(f.get_timestamp() * 1e6)) - half, half, meta
+
+def frame_camera_time(f: Any, prev: dict) -> tuple[int, int, dict]:
+    """(mid-exposure on the camera clock ns, mid-exposure -> readout ns, metadata) of a frame.
+
+    `prev` carries the last unwrapped us counters between calls ({} to start)."""
+    def md(key: Any) -> int | None:
+        try:
+            return int(f.get_frame_metadata(key)) if f.supports_frame_metadata(key) else None
+        except RuntimeError:
+            return None
+    sensor_us, frame_us, exposure_us = md(META.sensor_timestamp), md(META.frame_timestamp), md(META.actual_exposure)
+    domain = f.get_frame_timestamp_domain()
+    meta: dict = {"timestamp_ms": float(f.get_timestamp()),
+                  "timestamp_domain": getattr(domain, "name", str(domain)),
+                  "exposure_us": exposure_us}
+    if frame_us is not None:
+        frame_us = unwrap(prev.get("frame"), frame_us)
+        prev["frame"] = frame_us
+        meta["frame_timestamp_us"] = frame_us
+    if sensor_us is not None:
+        sensor_us = unwrap(prev.get("sensor"), sensor_us)
+        prev["sensor"] = sensor_us
+        meta["sensor_timestamp_us"] = sensor_us
+        delay = (frame_us - sensor_us) * 1000 if frame_us is not None else (exposure_us or 0) * 500
+        meta["time_source"] = "sensor_timestamp"
+        return sensor_us * 1000, int(delay), meta
+    half = (exposure_us or 0) * 500
+    if frame_us is not None:
+        meta["time_source"] = "frame_timestamp"
+        return frame_us * 1000 - half, half, meta
+    meta["time_source"] = "frame.get_timestamp"
+    return int(round(f.get_timestamp() * 1e6)) - half, half, meta
 
 
 def _safe(fn: Callable[[], Any]) -> None:

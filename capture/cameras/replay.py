@@ -1,0 +1,315 @@
+"""Recordings as a camera, for debugging without the rig (a laptop, CI).
+
+- `McapReplayCamera`: one of our MCAP sessions: /camera/color (foxglove.CompressedImage jpeg or
+  RawImage rgb8), /camera/depth (RawImage 16UC1), /camera/calibration (intrinsics), and, when
+  present, /rig/frame_sync for frame numbers and camera times; the depth unit comes from the
+  `session` metadata (depth_scale_m). Colour and depth are paired by timestamp.
+- `RealSenseFileCamera`: a librealsense recording (.bag from older SDKs, .db3 from 2.56 on)
+  played through rs.config.enable_device_from_file + rs.pipeline, aligned like the live camera.
+
+Frames keep their recorded timestamps (a replay does not pretend to be live). With
+`realtime=True` read() paces them on the injected clock at the recorded rate. At the end of the
+file read() returns None and `stats["eof"]` is True. The raw file is only ever read.
+"""
+
+from __future__ import annotations
+
+import logging
+import struct
+from pathlib import Path
+from typing import Any, Iterator
+
+import cv2
+import numpy as np
+import pyrealsense2 as rs
+from mcap.exceptions import McapError
+
+from capture.cameras.base import CameraError, Intrinsics, RGBDFrame
+from capture.cameras.realsense import frame_camera_time
+from tdcr import messages as M
+from tdcr.clock import Clock, HostClock
+
+log = logging.getLogger(__name__)
+
+REALSENSE_SUFFIXES = (".bag", ".db3")
+
+
+class _Pacer:
+    """Sleep so that recorded times come out at the recorded rate on the injected clock."""
+
+    def __init__(self, clock: Clock, realtime: bool) -> None:
+        self.clock, self.realtime = clock, realtime
+        self._anchor: tuple[int, int] | None = None
+
+    def wait(self, t_ns: int) -> None:
+        if not self.realtime:
+            return
+        if self._anchor is None:
+            self._anchor = (t_ns, self.clock.now_ns())
+            return
+        self.clock.sleep_until_ns(self._anchor[1] + (t_ns - self._anchor[0]))
+
+
+# ---------------------------------------------------------------- MCAP sessions
+
+def _image_rgb(msg: Any, where: str) -> np.ndarray:
+    if hasattr(msg, "format"):                          # CompressedImage
+        buf = np.frombuffer(msg.data, np.uint8)
+        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise CameraError(f"{where}: cannot decode {msg.format!r} image")
+        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    if msg.encoding not in ("rgb8", "bgr8"):
+        raise CameraError(f"{where}: colour encoding {msg.encoding!r} (want rgb8, bgr8 or jpeg)")
+    img = _raw(msg, 3, np.uint8, where)
+    return img if msg.encoding == "rgb8" else img[..., ::-1].copy()
+
+
+def _raw(msg: Any, channels: int, dtype: Any, where: str) -> np.ndarray:
+    item = np.dtype(dtype).itemsize * channels
+    if msg.step < msg.width * item or len(msg.data) < msg.step * msg.height:
+        raise CameraError(f"{where}: {msg.width}x{msg.height} image with step {msg.step} "
+                          f"needs {msg.step * msg.height} bytes, has {len(msg.data)}")
+    rows = np.frombuffer(msg.data, np.uint8)[:msg.step * msg.height].reshape(msg.height, msg.step)
+    img = rows[:, :msg.width * item].copy().view(np.dtype(dtype).newbyteorder("<"))   # writer: little-endian
+    img = img.astype(dtype, copy=False)
+    return img.reshape(msg.height, msg.width, channels) if channels > 1 else img.reshape(msg.height, msg.width)
+
+
+def _intrinsics_of(cal: Any) -> Intrinsics:
+    K = list(cal.K)
+    if len(K) != 9:
+        raise CameraError(f"/camera/calibration: K has {len(K)} values, want 9")
+    model = "brown_conrady" if cal.distortion_model in ("plumb_bob", "brown_conrady", "") else cal.distortion_model
+    D = tuple(float(d) for d in cal.D) or (0.0,) * 5
+    return Intrinsics(int(cal.width), int(cal.height), float(K[0]), float(K[4]), float(K[2]), float(K[5]), model, D)
+
+
+class McapReplayCamera:
+    """A recorded session as a Camera."""
+
+    TOPICS = (M.TOPIC_COLOR, M.TOPIC_DEPTH, M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_FRAME_SYNC)
+
+    def __init__(self, path: str | Path, clock: Clock | None = None, *, realtime: bool = False,
+                 depth_scale_m: float | None = None) -> None:
+        self.path = Path(path)
+        self.clock = clock or HostClock()
+        self._pacer = _Pacer(self.clock, realtime)
+        self._depth_scale = depth_scale_m
+        self._intr: Intrinsics | None = None
+        self._fh: Any = None
+        self._it: Iterator[RGBDFrame] | None = None
+        self._stats = {"frames": 0, "read": 0, "drops": 0, "unpaired": 0, "reconnects": 0, "eof": False}
+
+    def open(self) -> None:
+        from mcap.reader import make_reader
+        from mcap_protobuf.decoder import DecoderFactory
+        try:
+            self._fh = open(self.path, "rb")
+        except OSError as exc:
+            raise CameraError(f"{self.path}: cannot open recording: {exc}") from exc
+        try:
+            reader = make_reader(self._fh, decoder_factories=[DecoderFactory()])
+            if self._depth_scale is None:
+                for rec in reader.iter_metadata():
+                    if rec.name == "session" and "depth_scale_m" in rec.metadata:
+                        self._depth_scale = float(rec.metadata["depth_scale_m"])
+            self._fh.seek(0)
+            reader = make_reader(self._fh, decoder_factories=[DecoderFactory()])
+            msgs = reader.iter_decoded_messages(topics=list(self.TOPICS), log_time_order=True)
+        except CameraError:
+            raise
+        except Exception as exc:
+            raise CameraError(f"{self.path}: not a readable MCAP recording: {exc}") from exc
+        if self._depth_scale is None or not self._depth_scale > 0:
+            raise CameraError(f"{self.path}: no depth unit (session metadata 'depth_scale_m'); pass depth_scale_m")
+        self._it = self._frames(msgs)
+
+    def _frames(self, msgs: Iterator[Any]) -> Iterator[RGBDFrame]:
+        color: dict[int, np.ndarray] = {}
+        depth: dict[int, np.ndarray] = {}
+        sync: dict[int, Any] = {}
+        index = 0
+
+        def ready(up_to: int) -> Iterator[RGBDFrame]:
+            nonlocal index
+            for t in sorted(k for k in set(color) | set(depth) if k < up_to):
+                c, d, s = color.pop(t, None), depth.pop(t, None), sync.pop(t, None)
+                if c is None or d is None:
+                    self._stats["unpaired"] += 1
+                    continue
+                fn = int(s.frame_number) if s is not None else index
+                cam_t = int(s.camera_time_ns) if s is not None else t
+                dropped = int(bool(s.flags & M.SYNC_FLAGS["FRAME_DROP_BEFORE"])) if s is not None else 0
+                index += 1
+                yield RGBDFrame(frame_number=fn, timestamp_ns=t, camera_time_ns=cam_t, color=c, depth=d,
+                                depth_scale=float(self._depth_scale), dropped_before=dropped,
+                                meta={"source": str(self.path), "frame_sync": s is not None})
+        try:
+            for _schema, channel, message, pb in msgs:
+                topic = channel.topic
+                where = f"{self.path}: {topic} at log_time {message.log_time}"
+                if topic == M.TOPIC_CAMERA_CALIBRATION:
+                    self._intr = _intrinsics_of(pb)
+                    continue
+                t = int(pb.timestamp.ToNanoseconds()) if topic != M.TOPIC_FRAME_SYNC else int(pb.timestamp)
+                if topic == M.TOPIC_COLOR:
+                    color[t] = _image_rgb(pb, where)
+                elif topic == M.TOPIC_DEPTH:
+                    if pb.encoding != "16UC1":
+                        raise CameraError(f"{where}: depth encoding {pb.encoding!r}, want 16UC1")
+                    depth[t] = _raw(pb, 1, np.uint16, where)
+                else:
+                    sync[t] = pb
+                # a frame is complete once the log time has moved 1 s past it (writers may lag)
+                yield from ready(message.log_time - 1_000_000_000)
+        except (McapError, EOFError, struct.error) as exc:   # a crashed session: keep what was read
+            log.warning("%s: recording ends early: %s", self.path, exc)
+        yield from ready(1 << 62)
+
+    def close(self) -> None:
+        if self._fh is not None:
+            self._fh.close()
+        self._fh = None
+        self._it = None
+
+    def intrinsics(self) -> Intrinsics:
+        if self._intr is None:
+            raise CameraError(f"{self.path}: no /camera/calibration read yet (call read() first, or the "
+                              "recording has none)")
+        return self._intr
+
+    def depth_scale(self) -> float:
+        if self._depth_scale is None:
+            raise CameraError(f"{self.path}: replay not open")
+        return float(self._depth_scale)
+
+    def read(self, timeout_s: float = 1.0) -> RGBDFrame | None:
+        if self._it is None:
+            if self._stats["eof"]:
+                return None
+            raise CameraError(f"{self.path}: replay not open")
+        frame = next(self._it, None)
+        if frame is None:
+            self._stats["eof"] = True
+            self._it = None
+            return None
+        self._pacer.wait(frame.timestamp_ns)
+        self._stats["frames"] += 1
+        self._stats["read"] += 1
+        self._stats["drops"] += frame.dropped_before
+        return frame
+
+    @property
+    def stats(self) -> dict:
+        return dict(self._stats, queue_depth=0)
+
+
+# ---------------------------------------------------------------- librealsense recordings
+
+class RealSenseFileCamera:
+    """A .bag/.db3 librealsense recording as a Camera, depth aligned to colour."""
+
+    def __init__(self, path: str | Path, clock: Clock | None = None, *, realtime: bool = False) -> None:
+        self.path = Path(path)
+        self.clock = clock or HostClock()
+        self.realtime = realtime
+        self._pipe: Any = None
+        self._align = rs.align(rs.stream.color)
+        self._intr: Intrinsics | None = None
+        self._scale: float | None = None
+        self._prev: dict = {}
+        self._last_fn: int | None = None
+        self._stats = {"frames": 0, "read": 0, "drops": 0, "unpaired": 0, "reconnects": 0, "eof": False}
+
+    def open(self) -> None:
+        if self.path.suffix not in REALSENSE_SUFFIXES:
+            raise CameraError(f"{self.path}: a librealsense recording ends in {' or '.join(REALSENSE_SUFFIXES)}")
+        if not self.path.is_file():
+            raise CameraError(f"{self.path}: no such recording")
+        cfg = rs.config()
+        try:
+            cfg.enable_device_from_file(str(self.path), repeat_playback=False)
+            cfg.enable_stream(rs.stream.depth)
+            cfg.enable_stream(rs.stream.color)
+            self._pipe = rs.pipeline()
+            profile = self._pipe.start(cfg)
+        except RuntimeError as exc:
+            raise CameraError(f"{self.path}: cannot play recording (needs depth and colour): {exc}") from exc
+        profile.get_device().as_playback().set_real_time(self.realtime)
+        cprof = profile.get_stream(rs.stream.color).as_video_stream_profile()
+        i = cprof.get_intrinsics()
+        self._intr = Intrinsics(i.width, i.height, float(i.fx), float(i.fy), float(i.ppx), float(i.ppy),
+                                getattr(i.model, "name", "brown_conrady"), tuple(float(c) for c in i.coeffs))
+        self._scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+
+    def close(self) -> None:
+        if self._pipe is not None:
+            try:
+                self._pipe.stop()
+            except RuntimeError:
+                pass
+        self._pipe = None
+
+    def intrinsics(self) -> Intrinsics:
+        if self._intr is None:
+            raise CameraError(f"{self.path}: replay not open")
+        return self._intr
+
+    def depth_scale(self) -> float:
+        if self._scale is None:
+            raise CameraError(f"{self.path}: replay not open")
+        return self._scale
+
+    def read(self, timeout_s: float = 1.0) -> RGBDFrame | None:
+        if self._pipe is None:
+            if self._stats["eof"]:
+                return None
+            raise CameraError(f"{self.path}: replay not open")
+        wait_ms = int(max(timeout_s, 0.05) * 1000 / self.clock.factor) if self.realtime else 2000
+        while True:
+            ok, fs = self._pipe.try_wait_for_frames(wait_ms)
+            if not ok:
+                if not self.realtime:          # nothing within 2 s of a non-real-time playback: the end
+                    self._stats["eof"] = True
+                    self.close()
+                return None
+            aligned = self._align.process(fs)
+            color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
+            if color and depth:
+                break
+            self._stats["unpaired"] += 1
+        cam_mid, delay_ns, meta = frame_camera_time(color, self._prev)
+        fn = int(color.get_frame_number())
+        dropped = fn - self._last_fn - 1 if self._last_fn is not None and fn > self._last_fn + 1 else 0
+        self._last_fn = fn
+        domain = color.get_frame_timestamp_domain()
+        # global/system time is already the host's wall clock; a hardware clock cannot be mapped here
+        if domain in (rs.timestamp_domain.global_time, rs.timestamp_domain.system_time):
+            t_ns = int(round(color.get_timestamp() * 1e6)) - delay_ns      # readout -> mid-exposure
+            meta["time_mapping"] = "recorded global time"
+        else:
+            t_ns = cam_mid
+            meta["time_mapping"] = "camera clock (unmapped)"
+        meta["source"] = str(self.path)
+        self._stats["frames"] += 1
+        self._stats["read"] += 1
+        self._stats["drops"] += dropped
+        return RGBDFrame(frame_number=fn, timestamp_ns=t_ns, camera_time_ns=cam_mid,
+                         color=np.array(np.asanyarray(color.get_data()), dtype=np.uint8, copy=True),
+                         depth=np.array(np.asanyarray(depth.get_data()), dtype=np.uint16, copy=True),
+                         depth_scale=float(depth.get_units()), dropped_before=dropped, meta=meta)
+
+    @property
+    def stats(self) -> dict:
+        return dict(self._stats, queue_depth=0)
+
+
+def open_replay(path: str | Path, clock: Clock | None = None, *, realtime: bool = False) -> Any:
+    """The replay camera for a file: .mcap -> McapReplayCamera, .bag/.db3 -> RealSenseFileCamera."""
+    p = Path(path)
+    if p.suffix == ".mcap":
+        return McapReplayCamera(p, clock, realtime=realtime)
+    if p.suffix in REALSENSE_SUFFIXES:
+        return RealSenseFileCamera(p, clock, realtime=realtime)
+    raise CameraError(f"{p}: cannot replay {p.suffix!r} files (want .mcap, .bag or .db3)")
