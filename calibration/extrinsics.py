@@ -98,7 +98,11 @@ def board_pose(detections: Detection | Sequence[Detection], intr: IntrinsicsCal,
         dt, dr = pose_difference(to_T(rv, tv), to_T(sols[1][1], sols[1][2]))
         # the mirror solution refined into the same minimum: the view decides; its unrefined
         # error says by how much. Otherwise two distinct minima compete.
-        alt = sols[1][3] * rms / max(raw_best, 1e-9) if (dt < 1e-4 and dr < 0.01) else sols[1][0]
+        if dt < 1e-4 and dr < 0.01:
+            raws = sorted((sols[0][3], sols[1][3]))
+            alt = rms * raws[1] / max(raws[0], 1e-9)
+        else:
+            alt = sols[1][0]
     # independent check: a non-planar-specific solver must agree with the chosen solution
     ok, rv2, tv2 = cv2.solvePnP(obj, img, K, dist, flags=cv2.SOLVEPNP_SQPNP)
     if ok:
