@@ -27,8 +27,10 @@ class ClockSyncConfig:
     bins: int = 8                  # the window is cut into this many time bins ...
     keep_fraction: float = 0.25    # ... and the fastest fraction of each bin is fitted
     min_samples: int = 6           # fewer exchanges: offset only (a = 1) from the fastest one
-    min_span_s: float = 0.5        # MCU-time span needed before the drift is fitted
+    min_span_s: float = 2.0        # MCU-time span needed before the drift is fitted
     max_rtt_s: float = 0.050       # slower exchanges are ignored outright
+    max_drift_ppm: float = 2000.0  # a fitted drift beyond this is a bad fit: offset only
+    reject_sigma: float = 3.0      # kept exchanges this far off the line (robust sigma) are dropped
 
 
 class ClockSync:
@@ -86,12 +88,31 @@ class ClockSync:
             keep = np.array([i])
         else:
             keep = self._select(x, rtt)
-            a, c = np.polyfit(x[keep], y[keep], 1)
+            a, c, keep = self._robust_line(x, y, rtt, keep)
+            if abs(a - 1.0) * 1e6 > self.cfg.max_drift_ppm:
+                log.debug("clock fit drift %.0f ppm rejected; offset only", (a - 1.0) * 1e6)
+                i = int(np.argmin(rtt))
+                a, c = 1.0, float(y[i] - x[i])
+                keep = np.array([i])
         resid = y[keep] - (a * x[keep] + c)
         # host = host_ref + c + a * (mcu_ns - mcu_ref) = a * mcu_ns + b
         b = float(host_ref - mcu_ref) + (c + (1.0 - a) * mcu_ref)
         return ClockModel(a=float(a), b=float(b), residual_ns=float(np.sqrt(np.mean(resid ** 2))),
                           n_samples=int(len(keep)))
+
+    def _robust_line(self, x, y, rtt, keep):
+        """Weighted least squares (the midpoint error scales with the round trip), then drop
+        exchanges far off the line and refit: one slow-but-kept exchange must not tilt it."""
+        for _ in range(3):
+            w = 1.0 / (rtt[keep] + max(1.0, float(rtt[keep].min()))).astype(float)
+            a, c = np.polyfit(x[keep], y[keep], 1, w=w)
+            r = y[keep] - (a * x[keep] + c)
+            sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+            ok = np.abs(r) <= max(self.cfg.reject_sigma * sigma, 2_000.0)
+            if ok.all() or ok.sum() < 3:
+                break
+            keep = keep[ok]
+        return float(a), float(c), keep
 
     def _select(self, x: np.ndarray, rtt: np.ndarray) -> np.ndarray:
         edges = np.linspace(x[0], x[-1], self.cfg.bins + 1)

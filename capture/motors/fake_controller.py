@@ -224,6 +224,11 @@ class FakeController:
         b = self._boot_ns - self.cfg.mcu_offset_us * 1000.0 / k
         return ClockModel(a=a, b=b, residual_ns=self.cfg.mcu_jitter_us * 1000.0, n_samples=0)
 
+    def sent_reports(self) -> list[tuple[int, int, tuple[int, ...], int]]:
+        """(sample, mcu_time_us, counts, host_ns) of every report sampled, sent or not."""
+        with self._lock:
+            return list(self.sent)
+
     def mcu_time_us(self, host_ns: int, jitter: bool = False) -> int:
         dt = (host_ns - self._boot_ns) * (1.0 + self.cfg.mcu_drift_ppm * 1e-6)
         if jitter and self.cfg.mcu_jitter_us > 0:

@@ -48,7 +48,7 @@ def _wait(clock, cond, timeout_s):
 
 def _check_against_sent(fake, samples):
     """Every sample the driver handed out is exactly what the firmware sampled under that number."""
-    sent = {s: (mcu, counts) for s, mcu, counts, _ in fake.sent}
+    sent = {s: (mcu, counts) for s, mcu, counts, _ in fake.sent_reports()}
     for s in samples:
         mcu, counts = sent[s.seq]
         assert s.mcu_time_us == mcu and tuple(s.counts) == counts, s
@@ -83,9 +83,13 @@ def test_reports_arrive_without_loss_at_500_hz(make_rig):
     assert abs(rate - 500.0) < 5.0
     assert len(samples) > 0.95 * 2.0 * 500
     _check_against_sent(fake, samples)
-    # counts -> metres against the true motor positions at the samples' mapped host times
-    err = np.array([np.abs(s.q - bank.position_at(s.host_ns)).max() for s in samples])
+    # counts -> metres against the true motor positions at the instants the firmware sampled
+    when = {s: t for s, _, _, t in fake.sent_reports()}
+    err = np.array([np.abs(s.q - bank.position_at(when[s.seq])).max() for s in samples])
     assert err.max() < 4.0 / CPM
+    # and the mapped host times put the samples where they were taken (clock model, median)
+    t_err = np.abs(np.array([s.host_ns - when[s.seq] for s in samples]))
+    assert np.median(t_err) < 300_000
 
 
 def test_fitted_clock_matches_injected_offset_and_drift(make_rig):

@@ -131,3 +131,23 @@ def test_faulty_stream_yields_exactly_the_untouched_frames(msgs, faults, chunk, 
         out += parser.feed(wire[k:k + chunk])
     expected = [m for m, bad in zip(msgs, damaged) if not bad]
     assert out == expected
+
+
+def test_protocol_document_examples_decode():
+    """Every byte dump in docs/serial-protocol.md section 6 is a valid frame of this codec."""
+    import pathlib
+    import re
+
+    doc = (pathlib.Path(__file__).resolve().parents[2] / "docs" / "serial-protocol.md").read_text()
+    block = doc[doc.index("## 6."):doc.index("## 7.")]
+    frames, cur = [], []
+    for line in (ln.strip() for ln in block.splitlines()):
+        if re.fullmatch(r"([0-9a-f]{2} ?)+", line):
+            cur.append(line)
+        elif cur:
+            frames.append(bytes.fromhex(" ".join(cur)))
+            cur = []
+    assert len(frames) >= 8
+    for wire in frames:
+        parser = P.StreamParser()
+        assert len(parser.feed(wire)) == 1 and parser.stats.errors == 0, wire.hex(" ")
