@@ -434,11 +434,12 @@ class StaticsModel:
             raise ConfigError("world_T_base", "must be a 4x4 rigid transform")
         if not (isinstance(gravity, (int, float)) and np.isfinite(gravity) and gravity >= 0):
             raise ConfigError("gravity", f"must be a finite value >= 0 m/s^2, got {gravity!r}")
-        if not (isinstance(n_segments, int) and n_segments >= 2):
+        if isinstance(n_segments, bool) or not isinstance(n_segments, (int, np.integer)) \
+                or n_segments < 2:
             raise ConfigError("n_segments", f"must be an integer >= 2, got {n_segments!r}")
         self.world_T_base = T
         self.gravity = float(gravity)
-        self.n_segments = n_segments
+        self.n_segments = n_segments = int(n_segments)
         self.tol = float(tol)
         self.max_iter = int(max_iter)
         self._n_fix = 2 if exact_tendon_direction else 0
