@@ -56,7 +56,7 @@ class CameraConfig:
     depth_unit_m: float = 0.0001      # 0.1 mm
     reconnect_timeout_s: float = 10.0  # open() waits this long for the device to appear
     stall_timeout_s: float = 1.0      # no frame for this long (host time): reopen the device
-    latency_s: float = 0.004          # readout start -> host arrival, minimum (calibrated constant)
+    latency_s: float = 0.030          # readout start -> host arrival, minimum (nominal; calibrate it)
     queue_size: int = 8               # frames buffered for read(); the oldest is dropped when full
     clock_window: int = 900           # frames in the camera-clock fit (30 s at 30 fps)
 

@@ -59,6 +59,7 @@ def camera_figures(duration_s: float = 5.0, fps: int = 30, world: str = "auto", 
     """Stream for `duration_s` of host time; figures as a flat dict (SI units, ms where named)."""
     clock = HostClock() if factor == 1.0 else ScaledClock(factor)
     w, world_kind = _make_world(world, clock)
+    w.observe(clock.now_ns())          # compile/warm the renderer before anything is timed
     fake_cfg = FakeD435Config(drift_ppm=drift_ppm)
     cfg = CameraConfig(fps=fps, latency_s=fake_cfg.readout_latency_s)
     fake = FakeD435(w, clock, cfg, fake_cfg)
@@ -115,6 +116,7 @@ def camera_figures(duration_s: float = 5.0, fps: int = 30, world: str = "auto", 
         "camera_duration_s": duration_s,
         "camera_wall_s": time.perf_counter() - wall0,
         "camera_fake_skipped_late": int(fake.stats["skipped_late"]),
+        "camera_fake_error": None if fake.error is None else repr(fake.error),
     }
 
 

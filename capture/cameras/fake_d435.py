@@ -52,7 +52,7 @@ class FakeD435Config:
     name: str = "Intel RealSense D435 (simulated)"
     firmware: str = "5.16.0.1"
     exposure_s: float = 0.010         # colour and depth exposure (mid-exposure = readout - exposure/2)
-    readout_latency_s: float = 0.004  # readout start -> frame in librealsense, minimum
+    readout_latency_s: float = 0.030  # readout start -> frame in librealsense, minimum (USB, ISP)
     latency_jitter_s: float = 0.001   # mean of the exponential extra latency
     drift_ppm: float = 40.0           # camera clock rate error vs the host clock
     drop_probability: float = 0.0     # random whole-frame drops (USB)
@@ -357,7 +357,7 @@ class FakeD435:
             self.stats["skipped_late"] += skip
             inc.next_k = k + skip
             return
-        if not self._sleep_until(inc.host_ns(readout_cam)):
+        if not self._sleep_until(mid_host):       # the world can show an instant once it has passed
             return                                 # a fault or stop: re-plan this frame
         inc.next_k = k + 1
         with self._lock:
