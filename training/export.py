@@ -231,14 +231,17 @@ def _session_crop(s: SessionData, opts: ExportOptions) -> tuple[int, int, int, i
 # pass 2: images
 
 
+_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)   # OpenCV >= 4.10 decodes to RGB
+
+
 def decode_image(proto, where: str) -> np.ndarray:
     """foxglove CompressedImage (jpeg/png) or RawImage (rgb8/bgr8) -> HxWx3 uint8 RGB."""
     if hasattr(proto, "format"):
         buf = np.frombuffer(proto.data, dtype=np.uint8)
-        img = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-        if img is None:
+        img = cv2.imdecode(buf, _IMREAD_RGB) if buf.size else None
+        if img is None or img.ndim != 3:
             raise ExportError(f"{where}: cannot decode {proto.format or 'compressed'} image")
-        return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return img if _IMREAD_RGB != cv2.IMREAD_COLOR else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
     w, h, step, enc = int(proto.width), int(proto.height), int(proto.step), proto.encoding
     if enc not in ("rgb8", "bgr8"):
         raise ExportError(f"{where}: RawImage encoding {enc!r} is not rgb8 or bgr8")
@@ -299,12 +302,20 @@ def _stats(chunks: Iterable[np.ndarray], axis_keep: int) -> dict:
     return {"mean": mean.tolist(), "std": std.tolist(), "count": int(n)}
 
 
-def _image_stats(arrays: list[np.ndarray], chunk: int = 256) -> dict:
-    def gen():
-        for a in arrays:
-            for i in range(0, a.shape[0], chunk):
-                yield np.asarray(a[i:i + chunk]) / 255.0
-    return _stats(gen(), 1)
+def _image_stats(arrays: list[np.ndarray]) -> dict:
+    """Per-channel mean and std of uint8 images in [0, 1] units, exactly, from histograms."""
+    hist = np.zeros((3, 256), np.int64)
+    for a in arrays:
+        for img in a:
+            for c in range(3):
+                hist[c] += cv2.calcHist([np.ascontiguousarray(img)], [c], None, [256], [0, 256]).ravel().astype(np.int64)
+    n = int(hist[0].sum())
+    if n == 0:
+        return {"mean": None, "std": None, "count": 0}
+    v = np.arange(256, dtype=np.float64) / 255.0
+    mean = (hist * v).sum(1) / n
+    std = np.sqrt(np.maximum((hist * v ** 2).sum(1) / n - mean ** 2, 0.0))
+    return {"mean": mean.tolist(), "std": std.tolist(), "count": n}
 
 
 def _fsync_dir(path: Path) -> None:

@@ -92,8 +92,15 @@ def crop_resize(image: np.ndarray, box: tuple[int, int, int, int], out_size: tup
         region = np.zeros((h, w, 3), dtype=np.uint8)
         if ax1 > ax0 and ay1 > ay0:
             region[ay0 - y0:ay1 - y0, ax0 - x0:ax1 - x0] = image[ay0:ay1, ax0:ax1]
-    if (w, h) == tuple(out_size):
-        return np.ascontiguousarray(region)
-    shrink = w >= out_size[0] and h >= out_size[1]
-    return cv2.resize(np.ascontiguousarray(region), tuple(int(v) for v in out_size),
-                      interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    region = np.ascontiguousarray(region)
+    out_w, out_h = (int(v) for v in out_size)
+    if (w, h) == (out_w, out_h):
+        return region
+    # Area averaging is the right filter for shrinking but slow at fractional ratios: scale
+    # linearly to an integer multiple of the output first, then area-average by that integer.
+    k = int(np.ceil(max(w / out_w, h / out_h) - 1e-9))
+    if k <= 1:
+        return cv2.resize(region, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
+    if (w, h) != (k * out_w, k * out_h):
+        region = cv2.resize(region, (k * out_w, k * out_h), interpolation=cv2.INTER_LINEAR)
+    return cv2.resize(region, (out_w, out_h), interpolation=cv2.INTER_AREA)

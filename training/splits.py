@@ -122,29 +122,51 @@ def _pick_test_blocks(block_ids: np.ndarray, sizes: np.ndarray, frac: float,
     return {int(block_ids[j]) for j in chosen}
 
 
-def _purge(table: SampleTable, assign: np.ndarray) -> int:
-    """Drop samples whose window [t0, t] reaches a sample of another split (per session).
+def _purge(table: SampleTable, assign: np.ndarray, names: list[str]) -> int:
+    """Drop training samples whose window [t0, t] intersects a test sample's window (per session).
 
-    Windows end at their frame time, so for two samples in time order they overlap iff the later
-    one's window start is at or before the earlier one's frame time: scanning in time order and
-    remembering each split's latest kept frame time is enough. The later sample is the one dropped.
+    Test samples are all kept (the test set is the scarce one); a training sample is dropped when
+    it shares any instant with a test window, so afterwards no tendon sample or frame is seen by
+    both sides. Returns the number dropped.
     """
+    protected = np.array([n.startswith("test") for n in names])
     purged = 0
     for s in np.unique(table.session):
-        idx = np.flatnonzero(table.session == s)
-        idx = idx[np.argsort(table.t_ns[idx], kind="stable")]
-        last: dict[int, int] = {}
-        for i in idx:
-            a = int(assign[i])
-            if a < 0:
-                continue
-            t0 = int(table.t0_ns[i])
-            if any(t >= t0 for b, t in last.items() if b != a):
-                assign[i] = -1
-                purged += 1
-                continue
-            last[a] = int(table.t_ns[i])
+        sel = (table.session == s) & (assign >= 0)
+        is_test = np.zeros(len(assign), bool)
+        is_test[sel] = protected[assign[sel]]
+        te = np.flatnonzero(sel & is_test)
+        tr = np.flatnonzero(sel & ~is_test)
+        if not len(te) or not len(tr):
+            continue
+        # merge the test windows into disjoint intervals, then test each training window
+        order = np.argsort(table.t0_ns[te], kind="stable")
+        lo, hi = table.t0_ns[te][order], table.t_ns[te][order]
+        m_lo, m_hi = [int(lo[0])], [int(hi[0])]
+        for a, b in zip(lo[1:].tolist(), hi[1:].tolist()):
+            if a <= m_hi[-1]:
+                m_hi[-1] = max(m_hi[-1], b)
+            else:
+                m_lo.append(a)
+                m_hi.append(b)
+        m_lo_a, m_hi_a = np.array(m_lo, np.int64), np.array(m_hi, np.int64)
+        # the last merged interval starting at or before the training window's end
+        k = np.searchsorted(m_lo_a, table.t_ns[tr], side="right") - 1
+        hit = (k >= 0) & (m_hi_a[np.clip(k, 0, None)] >= table.t0_ns[tr])
+        assign[tr[hit]] = -1
+        purged += int(hit.sum())
     return purged
+
+
+def _require_both(table: SampleTable, assign: np.ndarray, names: list[str], loads: list[str]) -> None:
+    for load in loads:
+        present = {names[a] for a in np.unique(assign[(table.load.astype(str) == load) & (assign >= 0)])}
+        kinds = {n.split("_", 1)[0] for n in present}
+        if kinds != {"train", "test"}:
+            raise SplitError(f"load {load!r}: after dropping the samples whose history windows reach "
+                             f"across the block borders, no {'train' if 'train' not in kinds else 'test'} "
+                             f"sample is left; the blocks are too short for the history window "
+                             f"(record longer motion cycles, use a longer --block-s or a shorter history)")
 
 
 def count_overlaps(table: SampleTable, assign: np.ndarray, test: set[int]) -> int:
@@ -196,7 +218,7 @@ def assign_splits(table: SampleTable, policy: SplitPolicy) -> SplitResult:
         assign[:] = np.where(table.load.astype(str) == policy.test_load, 1, 0)
         block, kinds = _blocks(table, policy)
         res = SplitResult(names, assign, block, kinds, info={"test_load": policy.test_load})
-        res.purged = _purge(table, assign)  # no-op unless one session mixes loads
+        res.purged = _purge(table, assign, names)  # no-op unless one session mixes loads
         return res
 
     block, kinds = _blocks(table, policy)
@@ -214,5 +236,6 @@ def assign_splits(table: SampleTable, policy: SplitPolicy) -> SplitResult:
         is_test = np.isin(block[sel], sorted(test_blocks))
         assign[sel] = np.where(is_test, train_i + 1, train_i)
     res = SplitResult(names, assign, block, kinds, info={"test_blocks": test_blocks_all})
-    res.purged = _purge(table, assign)
+    res.purged = _purge(table, assign, names)
+    _require_both(table, assign, names, loads)
     return res

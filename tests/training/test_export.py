@@ -75,7 +75,7 @@ def test_counts_match_frames_and_exclusions(sessions, dataset):
             assert loads.count(load) == c
     assert manifest["counts"]["test"]["total"] > 0 and manifest["counts"]["train"]["total"] > 0
     frac = manifest["counts"]["test"]["total"] / summary["samples"]
-    assert 0.1 < frac < 0.35
+    assert 0.1 < frac < 0.45                            # one of 3 cycles (+ lead-in) per session
 
 
 def test_blocked_split_has_no_window_overlap(dataset):
@@ -198,13 +198,15 @@ def test_manifest_traces_sources_and_statistics(sessions, dataset):
     np.testing.assert_allclose(m["normalisation"]["tendon_history"]["std"], hist.std(0), rtol=1e-6)
     np.testing.assert_allclose(m["normalisation"]["targets"]["mean"],
                                train["targets"].astype(np.float64).mean(0), atol=1e-9)
+    pix = train["images"].reshape(-1, 3) / 255.0
+    np.testing.assert_allclose(m["normalisation"]["images"]["mean"], pix.mean(0), atol=1e-9)
+    np.testing.assert_allclose(m["normalisation"]["images"]["std"], pix.std(0), atol=1e-9)
 
 
-def test_crop_keeps_the_robot_where_the_calibration_puts_it(dataset):
-    """Markers projected with the calibration land on the red marker discs of the dataset images."""
-    root, _ = dataset
+def _marker_hits(root: Path, session: int) -> tuple[int, int]:
+    """Markers projected with the calibration, mapped into the dataset images: how many land on red."""
     m = F.read_manifest(root)
-    src = m["sources"][1]
+    src = m["sources"][session]
     x0, y0, w, h = src["crop"]
     cal = json.loads(_attachment(Path(src["path"]), "calibration.json"))
     K = np.array([[cal["intrinsics"]["fx"], 0, cal["intrinsics"]["cx"]],
@@ -213,17 +215,29 @@ def test_crop_keeps_the_robot_where_the_calibration_puts_it(dataset):
     arr = _split(root, "train")
     Wo, Ho = m["dims"]["W"], m["dims"]["H"]
     hits = total = 0
-    for k in np.flatnonzero(arr["session"] == 1)[::5]:
+    for k in np.flatnonzero(arr["session"] == session)[::5]:
         pc = arr["targets"][k].astype(float) @ cTb[:3, :3].T + cTb[:3, 3]
         uv = (pc @ K.T)[:, :2] / pc[:, 2:3]
-        o = (uv - (x0, y0)) * (Wo / w, Ho / h)
+        o = (uv + 0.5 - (x0, y0)) * (Wo / w, Ho / h)          # pixel centres -> output pixels
         assert np.all((o >= 0) & (o < (Wo, Ho)))
         img = arr["images"][k].astype(int)
         for u, v in o.astype(int):
             r, g, b = img[v, u]
             hits += int(r > g + 40)
             total += 1
-    assert hits >= 0.9 * total
+    return hits, total
+
+
+def test_crop_keeps_the_robot_where_the_calibration_puts_it(dataset):
+    hits, total = _marker_hits(dataset[0], 1)
+    assert total > 20 and hits >= 0.9 * total
+
+
+def test_raw_rgb_images(tmp_path):
+    raw = write_synthetic_session(tmp_path / "raw.mcap", size=SIZE, cycles=2, cycle_s=0.8, color_format="raw")
+    E.export_dataset([raw], tmp_path / "ds", _opts(history=3, image_size=(40, 40)))
+    hits, total = _marker_hits(tmp_path / "ds", 0)
+    assert total > 20 and hits >= 0.9 * total
 
 
 def _attachment(path: Path, name: str) -> bytes:
