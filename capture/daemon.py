@@ -148,6 +148,7 @@ class _Session:
         self.event_lock = threading.Lock()
         self.last_event_ns = 0
         self.last_state_ns = 0
+        self.reorder_reported = False
         self.stop_reason = ""
         self.reason_lock = threading.Lock()
         self.ending = threading.Event()        # stop acquiring (camera, program)
@@ -155,6 +156,7 @@ class _Session:
         self.encode_done = threading.Event()
         self.serial_open = True
         self.thread_ids: dict[str, int] = {}
+        self.thread_cpu: dict[str, float] = {}
         self.t_start = 0
         self.t_end = 0
         self.last_frame_ns: int | None = None
@@ -167,6 +169,18 @@ class _Session:
     # ------------------------------------------------------------ helpers
     def _register_thread(self, name: str) -> None:
         self.thread_ids[name] = threading.get_native_id()
+
+    def _thread_done(self, name: str) -> None:
+        """A pipeline thread's own CPU time, taken as it ends (psutil cannot see dead threads)."""
+        self.thread_cpu[name] = time.thread_time()
+
+    def _run_thread(self, name: str, fn: Callable[[], None]) -> Callable[[], None]:
+        def body() -> None:
+            try:
+                fn()
+            finally:
+                self._thread_done(name)
+        return body
 
     def request_stop(self, reason: str) -> None:
         with self.reason_lock:
@@ -197,10 +211,15 @@ class _Session:
             self._register_thread("serial")
         if not self.serial_open:
             return
-        t = self.history.add(s)
+        t = int(s.host_ns)
+        if not self.history.add(s) and not self.reorder_reported:
+            self.reorder_reported = True
+            self.event("warning", "encoder_time_not_increasing",
+                       f"encoder report {s.seq} at {t} ns is not after the previous one; such reports "
+                       f"are kept in /tendons/state (time nudged by 1 ns) but not used for frame sync")
         if self.t_start and self.t_start <= t < self.t_end:
             self.stats.add("encoder_samples")
-        if t <= self.last_state_ns:
+        if t <= self.last_state_ns:                  # the topic's times strictly increase
             t = self.last_state_ns + 1
         self.last_state_ns = t
         msg = M.TendonState(timestamp=t, seq=int(s.seq), mcu_time_us=int(s.mcu_time_us),
@@ -230,6 +249,7 @@ class _Session:
         gap_ns = int(max(self.cfg.gap_after_s, 10 / self.cfg.fps) * 1e9)
         last_seen = self.clock.now_ns()
         in_gap = False
+        first_in_window = True
         try:
             while not self.ending.is_set():
                 try:
@@ -259,6 +279,9 @@ class _Session:
                     self.request_stop("duration reached")
                     break
                 self.stats.add("frames_in")
+                if frame.dropped_before and first_in_window:     # lost before the session began
+                    frame.dropped_before = 0
+                first_in_window = False
                 if frame.dropped_before:
                     self.stats.add("dropped_camera", int(frame.dropped_before))
                     self.event("warning", "frame_drop",
@@ -582,6 +605,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
             old_handlers[sig] = signal.signal(sig, _on_signal)
     wall0 = time.monotonic()
     cpu0 = thread_cpu_seconds()
+    main_cpu0, proc_cpu0 = time.thread_time(), time.process_time()
     rig.open()
     threads: list[threading.Thread] = []
     try:
@@ -616,10 +640,10 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
                                             f"({program.sha256[:12]}), load {rig.load_name}, "
                                             f"{duration_s:.1f} s")
         printer = StatusPrinter(enabled=cfg.status)
-        for fn, tname in ((sess.writer_loop, "cap-writer"), (sess.encode_loop, "cap-encode"),
-                          (sess.camera_loop, "cap-camera"), (sess.program_loop, "cap-program"),
-                          (lambda: sess.status_loop(printer), "cap-status")):
-            th = threading.Thread(target=fn, name=tname, daemon=True)
+        for fn, tname in ((sess.writer_loop, "writer"), (sess.encode_loop, "encode"),
+                          (sess.camera_loop, "camera"), (sess.program_loop, "program"),
+                          (lambda: sess.status_loop(printer), "status")):
+            th = threading.Thread(target=sess._run_thread(tname, fn), name=f"cap-{tname}", daemon=True)
             th.start()
             threads.append(th)
         while not sess.ending.is_set():
@@ -640,14 +664,20 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         sess._drain_light(w)
         end_ns = clock.now_ns()
         recorded_s = (min(end_ns, sess.t_end) - sess.t_start) / 1e9
+        # CPU: pipeline threads measured themselves; driver threads (alive until rig.close)
+        # and the serial callback's thread through psutil; the sim's own threads not at all
         cpu1 = thread_cpu_seconds()
-        ids = dict(sess.thread_ids)
+        thread_cpu = dict(sess.thread_cpu)
+        thread_cpu["main"] = time.thread_time() - main_cpu0
+        seen = {sess.thread_ids[n] for n in thread_cpu if n in sess.thread_ids}
         for th in threading.enumerate():
-            if th.name in DRIVER_THREADS and th.native_id is not None:
-                ids.setdefault(th.name, th.native_id)
-        by_tid = {tid: n for n, tid in reversed(list(ids.items()))}   # one name per thread
-        thread_cpu = {n: cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0) for tid, n in by_tid.items()}
-        proc_cpu = sum(cpu1.values()) - sum(v for k, v in cpu0.items() if k in cpu1)
+            if th.name in DRIVER_THREADS and th.native_id is not None and th.native_id not in seen:
+                thread_cpu[th.name] = cpu1.get(th.native_id, 0.0) - cpu0.get(th.native_id, 0.0)
+                seen.add(th.native_id)
+        tid = sess.thread_ids.get("serial")
+        if tid is not None and tid not in seen:
+            thread_cpu["serial"] = cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0)
+        proc_cpu = time.process_time() - proc_cpu0
         w.add_metadata("session_end", {
             "stop_reason": sess.stop_reason, "end_ns": str(end_ns), "frames": str(c.frames_written),
             "dropped_frames": str(c.dropped_frames), "encoder_samples": str(c.encoder_samples),

@@ -207,19 +207,22 @@ def _set_load(rig: Rig, load: str) -> None:
 
 # ---------------------------------------------------------------- the simulated rig
 
-def make_fake_rig(cfg: Any, clock: Clock | None = None) -> Rig:
-    """The simulated rig: one SimWorld, the fake D435 and the fake controller on one clock."""
+def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Rig:
+    """The simulated rig: one SimWorld, the fake D435 and the fake controller on one clock.
+
+    `world`: anything with `motors` (sim.motors.MotorBank), `camera` and `observe(t_ns)` on
+    `clock` (default: a sim.world.SimWorld for cfg.load)."""
     from capture.cameras.fake_d435 import FakeD435
     from capture.motors.fake_controller import FakeController
     from capture.motors.serial_controller import SerialController
-    from sim.loads import as_load
-    from sim.world import SimWorld, WorldConfig
 
     if clock is None:
         clock = ScaledClock(cfg.fast_factor) if cfg.fast else HostClock()
-    load = as_load(cfg.load)
-    world = SimWorld(_world_config(WorldConfig, load, cfg), clock)
-    robot = world.config.robot.to_dict() if hasattr(world, "config") else _robot_of(world)
+    if world is None:
+        from sim.loads import as_load
+        from sim.world import SimWorld, WorldConfig
+        world = SimWorld(_world_config(WorldConfig, as_load(cfg.load), cfg), clock)
+    robot = _robot_of(world)
     cam_cfg = cfg.camera_config()
     fake_cam = FakeD435(world, clock, cam_cfg)
     fake_ctrl = FakeController(world.motors, clock)
@@ -257,8 +260,11 @@ def _world_config(WorldConfig: type, load: Any, cfg: Any) -> Any:
 
 
 def _robot_of(world: Any) -> dict:
-    robot = getattr(world, "robot", None)
-    return robot.to_dict() if robot is not None else {}
+    robot = getattr(getattr(world, "config", None), "robot", None) or getattr(world, "robot", None)
+    if robot is None:
+        from sim.robot import RobotConfig
+        robot = RobotConfig()
+    return robot.to_dict() if hasattr(robot, "to_dict") else dict(robot)
 
 
 def _camera_of(fake_cam: Any, cam_cfg: CameraConfig, clock: Clock) -> Any:

@@ -48,17 +48,18 @@ class EncoderHistory:
         self.count = 0
         self.reordered = 0          # samples whose host time did not increase (clock refit steps)
 
-    def add(self, s: EncoderSample) -> int:
-        """Append; returns the host time used (forced strictly increasing, see `reordered`)."""
+    def add(self, s: EncoderSample) -> bool:
+        """Append; False (sample not used for interpolation, counted in `reordered`) when its
+        host time does not increase: a clock-model step back, or a burst stamped alike."""
         with self._lock:
             t = int(s.host_ns)
+            self.count += 1
             if self._t and t <= self._t[-1]:
                 self.reordered += 1
-                t = self._t[-1] + 1
+                return False
             self._t.append(t)
             self._s.append(s)
-            self.count += 1
-            return t
+            return True
 
     def latest_ns(self) -> int | None:
         with self._lock:

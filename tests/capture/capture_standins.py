@@ -158,3 +158,32 @@ def stub_rig(clock: Clock) -> Rig:
     rig.truth = truth
     rig.t0 = t0  # type: ignore[attr-defined]
     return rig
+
+
+class MotorWorld:
+    """The smallest world the real fakes accept: a real MotorBank, the sim camera, and cheap
+    images (a fixed frame with a moving bar) whose truth is the bank's motor state."""
+
+    def __init__(self, clock: Clock) -> None:
+        from sim.camera import SimCamera
+        from sim.motors import MotorBank
+        from sim.robot import RobotConfig
+
+        self.clock = clock
+        self.motors = MotorBank(clock=clock)
+        self.camera = SimCamera()
+        self.robot = RobotConfig()
+        w, h = self.camera.width, self.camera.height
+        rng = np.random.default_rng(0)
+        self._color = rng.integers(0, 255, (h, w, 3), dtype=np.uint8) // 4 + 60
+        yy, xx = np.mgrid[0:h, 0:w]
+        self._depth = (4000 + 5 * xx + 3 * yy).astype(np.uint16)
+        self.observed = 0
+
+    def observe(self, t_ns: int):
+        q = self.motors.position_at(t_ns)
+        color = self._color.copy()
+        x = int(320 + 20000 * q[0]) % color.shape[1]
+        color[:, max(0, x - 3):x + 3] = 255
+        self.observed += 1
+        return color, self._depth, {"q_motor": q.copy(), "load": "free"}

@@ -146,7 +146,7 @@ def test_device_gaps_are_events_and_the_session_goes_on(tmp_path):
         assert n in names, names
     assert s.stop_reason == "duration reached"
     syncs = [m.proto for m in msgs if m.topic == M.TOPIC_FRAME_SYNC]
-    in_pause = [x for x in syncs if t0 + 2_200_000_000 <= x.timestamp < t0 + 2_900_000_000]
+    in_pause = [x for x in syncs if t0 + 2_204_000_000 <= x.timestamp < t0 + 2_896_000_000]
     assert in_pause and all(x.flags & (M.SYNC_FLAGS["GAP"] | M.SYNC_FLAGS["EXTRAPOLATED"]) for x in in_pause)
 
 

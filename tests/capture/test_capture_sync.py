@@ -58,9 +58,10 @@ def test_gap_and_no_encoder_flags():
 
 def test_history_forces_increasing_time_and_trims():
     h = EncoderHistory()
-    assert h.add(sample(0, T0 + 10, [0] * 4)) == T0 + 10
-    assert h.add(sample(1, T0 + 5, [0] * 4)) == T0 + 11        # a clock-model refit step back
-    assert h.reordered == 1
+    assert h.add(sample(0, T0 + 10, [0] * 4))
+    assert not h.add(sample(1, T0 + 5, [0] * 4))              # a clock-model refit step back
+    assert not h.add(sample(1, T0 + 10, [1] * 4))             # stamped like the previous one
+    assert h.reordered == 2 and h.count == 3
     for k in range(2, 100):
         h.add(sample(k, T0 + k * 1000, [0] * 4))
     h.trim_before(T0 + 50_000)
