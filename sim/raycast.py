@@ -1,0 +1,477 @@
+"""Compiled ray casting of the rig's solids (spheres, capsules, flat cylinders, boxes).
+
+Why ray casting and not triangles: every solid of the rig is a quadric with a closed-form ray
+intersection, so a marker sphere is exactly round at any distance and its image centroid is
+exact up to the supersampling of its boundary pixels. Each primitive only visits the pixels of
+its small screen-space bounding box, so a frame costs a few thousand ray tests, not W*H*P.
+
+All geometry is in the `camera_color` frame. The ray of pixel (u, v) is (xn[v,u], yn[v,u], 1), the
+undistorted normalised coordinates, so the ray parameter t of a hit *is* its depth z, and lens
+distortion costs nothing. Pixel centres sit at integer coordinates (OpenCV convention).
+
+Primitive rows (float64, `NCOL` columns): see the `C_*` column indices below.
+"""
+
+from __future__ import annotations
+
+import numba as nb
+import numpy as np
+
+SPHERE, CAPSULE, CYLINDER, BOX = 0, 1, 2, 3
+
+# column layout of one primitive row
+C_TYPE = 0
+C_A = 1          # 1..3: sphere centre / segment start / box centre
+C_B = 4          # 4..6: segment end / box half extents
+C_R = 7          # radius
+C_ALBEDO = 8     # 8..10: linear RGB albedo
+C_KS = 11        # specular strength
+C_SHINE = 12     # specular exponent
+C_FLAGS = 13     # F_* bits
+C_LABEL = 14     # object label (sim.render.LABEL_*)
+C_ROT = 15       # 15..23: box rotation, row-major, box-local -> camera
+NCOL = 24
+
+F_DEPTH = 1      # seen by the depth camera (thin fishing line is not)
+F_THIN = 2       # thinner than a pixel: force supersampling of its whole footprint
+F_PRECISE = 4    # boundary pixels get the fine supersampling (markers: sub-pixel centroids)
+
+_INF = np.float32(np.inf)
+GAMMA = 2.2
+
+
+@nb.njit(cache=True, fastmath=False)
+def _hit_sphere(p, dx, dy, dz):
+    cx, cy, cz, r = p[1], p[2], p[3], p[7]
+    dd = dx * dx + dy * dy + dz * dz
+    b = dx * cx + dy * cy + dz * cz
+    c = cx * cx + cy * cy + cz * cz - r * r
+    h = b * b - dd * c
+    if h < 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    t = (b - np.sqrt(h)) / dd
+    if t <= 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    return t, (t * dx - cx) / r, (t * dy - cy) / r, (t * dz - cz) / r
+
+
+@nb.njit(cache=True)
+def _hit_segment_body(p, dx, dy, dz):
+    """Ray against the infinite cylinder around segment a-b; returns (t_in, t_out, y_in scale)."""
+    ax, ay, az = p[1], p[2], p[3]
+    bax, bay, baz = p[4] - ax, p[5] - ay, p[6] - az
+    r = p[7]
+    oax, oay, oaz = -ax, -ay, -az
+    baba = bax * bax + bay * bay + baz * baz
+    bard = bax * dx + bay * dy + baz * dz
+    baoa = bax * oax + bay * oay + baz * oaz
+    rdoa = dx * oax + dy * oay + dz * oaz
+    oaoa = oax * oax + oay * oay + oaz * oaz
+    dd = dx * dx + dy * dy + dz * dz
+    a = baba * dd - bard * bard
+    b = baba * rdoa - baoa * bard
+    c = baba * oaoa - baoa * baoa - r * r * baba
+    return a, b, c, baba, bard, baoa
+
+
+@nb.njit(cache=True)
+def _hit_capsule(p, dx, dy, dz):
+    a, b, c, baba, bard, baoa = _hit_segment_body(p, dx, dy, dz)
+    r = p[7]
+    if a > 1e-18 * baba:
+        h = b * b - a * c
+        if h >= 0.0:
+            t = (-b - np.sqrt(h)) / a
+            y = baoa + t * bard
+            if t > 0.0 and 0.0 < y < baba:
+                # normal: (w - ba*y/baba)/r with w = t*d - a
+                k = y / baba
+                nx = (t * dx - p[1] - (p[4] - p[1]) * k) / r
+                ny = (t * dy - p[2] - (p[5] - p[2]) * k) / r
+                nz = (t * dz - p[3] - (p[6] - p[3]) * k) / r
+                return t, nx, ny, nz
+    # end caps: the nearer hemisphere along the axis
+    best = np.inf
+    bnx = bny = bnz = 0.0
+    for end in range(2):
+        o = 1 + 3 * end
+        cx, cy, cz = p[o], p[o + 1], p[o + 2]
+        dd = dx * dx + dy * dy + dz * dz
+        bb = dx * cx + dy * cy + dz * cz
+        cc = cx * cx + cy * cy + cz * cz - r * r
+        h = bb * bb - dd * cc
+        if h >= 0.0:
+            t = (bb - np.sqrt(h)) / dd
+            if 0.0 < t < best:
+                best = t
+                bnx, bny, bnz = (t * dx - cx) / r, (t * dy - cy) / r, (t * dz - cz) / r
+    return best, bnx, bny, bnz
+
+
+@nb.njit(cache=True)
+def _hit_cylinder(p, dx, dy, dz):
+    """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
+    a, b, c, baba, bard, baoa = _hit_segment_body(p, dx, dy, dz)
+    r = p[7]
+    if a > 1e-18 * baba:
+        h = b * b - a * c
+        if h < 0.0:
+            return np.inf, 0.0, 0.0, 0.0
+        sh = np.sqrt(h)
+        t0 = (-b - sh) / a
+        t1 = (-b + sh) / a
+    else:  # ray parallel to the axis
+        if c > 0.0:
+            return np.inf, 0.0, 0.0, 0.0
+        t0, t1 = -np.inf, np.inf
+    # slab 0 <= baoa + t*bard <= baba
+    if abs(bard) < 1e-300:
+        if not (0.0 <= baoa <= baba):
+            return np.inf, 0.0, 0.0, 0.0
+        s0, s1 = -np.inf, np.inf
+    else:
+        s0 = (0.0 - baoa) / bard
+        s1 = (baba - baoa) / bard
+        if s0 > s1:
+            s0, s1 = s1, s0
+    tin = max(t0, s0)
+    tout = min(t1, s1)
+    if tin > tout or tin <= 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    ln = np.sqrt(baba)
+    if s0 >= t0:  # entered through a cap
+        sgn = -1.0 if bard > 0.0 else 1.0
+        return tin, sgn * (p[4] - p[1]) / ln, sgn * (p[5] - p[2]) / ln, sgn * (p[6] - p[3]) / ln
+    y = baoa + tin * bard
+    k = y / baba
+    nx = (tin * dx - p[1] - (p[4] - p[1]) * k) / r
+    ny = (tin * dy - p[2] - (p[5] - p[2]) * k) / r
+    nz = (tin * dz - p[3] - (p[6] - p[3]) * k) / r
+    return tin, nx, ny, nz
+
+
+@nb.njit(cache=True)
+def _hit_box(p, dx, dy, dz):
+    # into box coordinates: local = R^T (x - c)
+    tin = -np.inf
+    tout = np.inf
+    axis = -1
+    sgn = 1.0
+    for i in range(3):
+        rx, ry, rz = p[15 + i], p[18 + i], p[21 + i]   # column i of R
+        o = -(rx * p[1] + ry * p[2] + rz * p[3])
+        d = rx * dx + ry * dy + rz * dz
+        hlf = p[4 + i]
+        if abs(d) < 1e-300:
+            if abs(o) > hlf:
+                return np.inf, 0.0, 0.0, 0.0
+            continue
+        ta = (-hlf - o) / d
+        tb = (hlf - o) / d
+        s = -1.0
+        if ta > tb:
+            ta, tb = tb, ta
+            s = 1.0
+        if ta > tin:
+            tin = ta
+            axis = i
+            sgn = s
+        if tb < tout:
+            tout = tb
+    if tin > tout or tin <= 0.0 or axis < 0:
+        return np.inf, 0.0, 0.0, 0.0
+    return tin, sgn * p[15 + axis], sgn * p[18 + axis], sgn * p[21 + axis]
+
+
+@nb.njit(cache=True)
+def _hit(p, dx, dy, dz):
+    k = int(p[0])
+    if k == 0:
+        return _hit_sphere(p, dx, dy, dz)
+    if k == 1:
+        return _hit_capsule(p, dx, dy, dz)
+    if k == 2:
+        return _hit_cylinder(p, dx, dy, dz)
+    return _hit_box(p, dx, dy, dz)
+
+
+@nb.njit(cache=True)
+def _shade(p, dx, dy, dz, nx, ny, nz, lights, ambient):
+    """Lambert + Blinn-Phong in linear RGB; lights rows are (direction to light xyz, intensity)."""
+    dn = np.sqrt(dx * dx + dy * dy + dz * dz)
+    vx, vy, vz = -dx / dn, -dy / dn, -dz / dn
+    if nx * vx + ny * vy + nz * vz < 0.0:   # seen from inside (never for closed solids)
+        nx, ny, nz = -nx, -ny, -nz
+    diff = ambient
+    spec = 0.0
+    for i in range(lights.shape[0]):
+        lx, ly, lz, li = lights[i, 0], lights[i, 1], lights[i, 2], lights[i, 3]
+        ndl = nx * lx + ny * ly + nz * lz
+        if ndl > 0.0:
+            diff += li * ndl
+            hx, hy, hz = lx + vx, ly + vy, lz + vz
+            hn = np.sqrt(hx * hx + hy * hy + hz * hz)
+            ndh = (nx * hx + ny * hy + nz * hz) / hn
+            if ndh > 0.0:
+                # Schlick's rational stand-in for ndh**n: no pow in the inner loop
+                n = p[12]
+                spec += li * ndh / (n - n * ndh + ndh)
+    ks = p[11]
+    return p[8] * diff + ks * spec, p[9] * diff + ks * spec, p[10] * diff + ks * spec
+
+
+ENC_N = 4096
+# linear [0, 1] -> sRGB-ish 8 bit (gamma 2.2), and back; tables instead of pow per pixel
+ENCODE = np.rint(255.0 * (np.arange(ENC_N + 1) / ENC_N) ** (1.0 / GAMMA)).astype(np.uint8)
+DECODE = ((np.arange(256) / 255.0) ** GAMMA).astype(np.float64)
+
+
+@nb.njit(cache=True)
+def _to_u8(x):
+    if x <= 0.0:
+        return ENCODE[0]
+    if x >= 1.0:
+        return ENCODE[ENC_N]
+    return ENCODE[int(x * ENC_N + 0.5)]
+
+
+@nb.njit(cache=True)
+def _ray(xn, yn, u, v, fu, fv):
+    """Ray through the sub-pixel point (u + fu, v + fv), from the per-pixel grid by first order."""
+    h, w = xn.shape
+    u1 = u + 1 if u + 1 < w else u - 1
+    v1 = v + 1 if v + 1 < h else v - 1
+    su = 1.0 if u1 > u else -1.0
+    sv = 1.0 if v1 > v else -1.0
+    dxu = (xn[v, u1] - xn[v, u]) * su
+    dyu = (yn[v, u1] - yn[v, u]) * su
+    dxv = (xn[v1, u] - xn[v, u]) * sv
+    dyv = (yn[v1, u] - yn[v, u]) * sv
+    return xn[v, u] + fu * dxu + fv * dxv, yn[v, u] + fu * dyu + fv * dyv
+
+
+@nb.njit(cache=True)
+def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
+                 rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats):
+    """Draw `prims` over a base layer, z-tested, with supersampled boundary pixels.
+
+    In/out: rgb (H,W,3) uint8 sRGB, zcol (H,W) colour z-buffer, zdep (H,W) depth-camera z-buffer,
+    pid (H,W) int32 winning primitive index (< 0: base layer). Read-only: base_rgb/base_z, the
+    layer underneath (for boundary supersamples that miss every primitive). Boundary pixels near an
+    F_PRECISE primitive get ss_hi^2 samples, others ss_lo^2. Returns nothing;
+    stats (P, 5) gets per primitive: [visible coverage px, sum u, sum v, unoccluded px,
+    boundary pixels it was a candidate for].
+    """
+    h, w = zcol.shape
+    npr = prims.shape[0]
+    force = np.zeros((h, w), dtype=np.uint8)
+    x0 = w
+    y0 = h
+    x1 = -1
+    y1 = -1
+    for k in range(npr):
+        p = prims[k]
+        flags = int(p[13])
+        bu0, bv0, bu1, bv1 = bbox[k, 0], bbox[k, 1], bbox[k, 2], bbox[k, 3]
+        if bu1 < bu0 or bv1 < bv0:
+            continue
+        x0 = min(x0, bu0)
+        y0 = min(y0, bv0)
+        x1 = max(x1, bu1)
+        y1 = max(y1, bv1)
+        thin = (flags & 2) != 0
+        fat = p
+        if thin:
+            # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
+            fat = p.copy()
+            um = min(bu0 + 1, w - 1)
+            pix = abs(xn[bv0, um] - xn[bv0, um - 1]) if um > 0 else 1e-3
+            zmid = max(0.5 * (p[3] + p[6]), 1e-3)
+            fat[7] = p[7] + 1.0 * pix * zmid
+        for v in range(bv0, bv1 + 1):
+            for u in range(bu0, bu1 + 1):
+                dx = xn[v, u]
+                dy = yn[v, u]
+                if thin and force[v, u] == 0:
+                    tf, _a, _b, _c = _hit(fat, dx, dy, 1.0)
+                    if tf < np.inf:
+                        force[v, u] = 1
+                t, nx, ny, nz = _hit(p, dx, dy, 1.0)
+                if t == np.inf:
+                    continue
+                stats[k, 3] += 1.0
+                if flags & 1 and t < zdep[v, u]:
+                    zdep[v, u] = t
+                if t < zcol[v, u]:
+                    zcol[v, u] = t
+                    pid[v, u] = k
+                    r, g, b = _shade(p, dx, dy, 1.0, nx, ny, nz, lights, ambient)
+                    s = vig[v, u]
+                    rgb[v, u, 0] = _to_u8(r * s)
+                    rgb[v, u, 1] = _to_u8(g * s)
+                    rgb[v, u, 2] = _to_u8(b * s)
+    if x1 < 0 or ss_hi <= 0:
+        return
+    # boundary pass: pixels whose 8-neighbourhood mixes primitives get ss x ss samples
+    x0 = max(x0 - 1, 0)
+    y0 = max(y0 - 1, 0)
+    x1 = min(x1 + 1, w - 1)
+    y1 = min(y1 + 1, h - 1)
+    cand = np.empty(npr, dtype=np.int64)
+    for v in range(y0, y1 + 1):
+        for u in range(x0, x1 + 1):
+            me = pid[v, u]
+            edge = force[v, u] == 1
+            if not edge:
+                # 4-neighbours across a silhouette: another solid, or the same kind of solid
+                # at a different depth (joints between backbone segments are not edges)
+                zm = zcol[v, u]
+                lm = prims[me, 14] if me >= 0 else -1.0
+                for nb_i in range(4):
+                    vv = v + (nb_i == 1) - (nb_i == 0)
+                    uu = u + (nb_i == 3) - (nb_i == 2)
+                    if vv < 0 or vv >= h or uu < 0 or uu >= w:
+                        continue
+                    o = pid[vv, uu]
+                    if o == me or (o < 0 and me < 0):
+                        continue
+                    lo = prims[o, 14] if o >= 0 else -2.0
+                    if lo != lm or abs(zcol[vv, uu] - zm) > 0.002:
+                        edge = True
+                        break
+            if not edge:
+                if me >= 0:
+                    stats[me, 0] += 1.0
+                    stats[me, 1] += u
+                    stats[me, 2] += v
+                continue
+            nc = 0
+            precise = False
+            for k in range(npr):
+                if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
+                    cand[nc] = k
+                    nc += 1
+                    stats[k, 4] += 1.0
+                    if int(prims[k, 13]) & 4:
+                        precise = True
+            ss = ss_hi if precise else ss_lo
+            inv = 1.0 / (ss * ss)
+            zb = base_z[v, u]
+            br = DECODE[base_rgb[v, u, 0]]
+            bg = DECODE[base_rgb[v, u, 1]]
+            bb = DECODE[base_rgb[v, u, 2]]
+            s = vig[v, u]
+            ar = 0.0
+            ag = 0.0
+            ab = 0.0
+            for i in range(ss):
+                fv = (i + 0.5) / ss - 0.5
+                for j in range(ss):
+                    fu = (j + 0.5) / ss - 0.5
+                    dx, dy = _ray(xn, yn, u, v, fu, fv)
+                    best = zb
+                    bk = -1
+                    bnx = bny = bnz = 0.0
+                    for c in range(nc):
+                        k = cand[c]
+                        t, nx, ny, nz = _hit(prims[k], dx, dy, 1.0)
+                        if t < best:
+                            best = t
+                            bk = k
+                            bnx, bny, bnz = nx, ny, nz
+                    if bk < 0:
+                        ar += br
+                        ag += bg
+                        ab += bb
+                    else:
+                        r, g, b = _shade(prims[bk], dx, dy, 1.0, bnx, bny, bnz, lights, ambient)
+                        ar += r * s
+                        ag += g * s
+                        ab += b * s
+                        stats[bk, 0] += inv
+                        stats[bk, 1] += (u + fu) * inv
+                        stats[bk, 2] += (v + fv) * inv
+            rgb[v, u, 0] = _to_u8(ar * inv)
+            rgb[v, u, 1] = _to_u8(ag * inv)
+            rgb[v, u, 2] = _to_u8(ab * inv)
+
+
+def empty_prims(n: int = 0) -> np.ndarray:
+    return np.zeros((n, NCOL), dtype=np.float64)
+
+
+# --- primitive rows (numpy, any frame) ----------------------------------------------------------
+def _row(kind, a, b, r, albedo, ks, shine, flags, label) -> np.ndarray:
+    row = np.zeros(NCOL)
+    row[C_TYPE] = kind
+    row[C_A:C_A + 3] = a
+    row[C_B:C_B + 3] = b
+    row[C_R] = r
+    row[C_ALBEDO:C_ALBEDO + 3] = albedo
+    row[C_KS], row[C_SHINE], row[C_FLAGS], row[C_LABEL] = ks, shine, flags, label
+    row[C_ROT:C_ROT + 9] = np.eye(3).ravel()
+    return row
+
+
+def sphere(c, r, albedo, label, ks=0.05, shine=20.0, flags=F_DEPTH) -> np.ndarray:
+    return _row(SPHERE, c, c, r, albedo, ks, shine, flags, label)
+
+
+def capsule(a, b, r, albedo, label, ks=0.05, shine=20.0, flags=F_DEPTH) -> np.ndarray:
+    return _row(CAPSULE, a, b, r, albedo, ks, shine, flags, label)
+
+
+def cylinder(a, b, r, albedo, label, ks=0.05, shine=20.0, flags=F_DEPTH) -> np.ndarray:
+    return _row(CYLINDER, a, b, r, albedo, ks, shine, flags, label)
+
+
+def box(centre, half, R, albedo, label, ks=0.05, shine=20.0, flags=F_DEPTH) -> np.ndarray:
+    row = _row(BOX, centre, half, 0.0, albedo, ks, shine, flags, label)
+    row[C_ROT:C_ROT + 9] = np.asarray(R, float).ravel()
+    row[C_R] = float(np.linalg.norm(half))
+    return row
+
+
+def transform_prims(prims: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """Rows in frame B -> rows in frame A, for A_T_B = T."""
+    out = prims.copy()
+    R, t = T[:3, :3], T[:3, 3]
+    out[:, C_A:C_A + 3] = prims[:, C_A:C_A + 3] @ R.T + t
+    is_box = prims[:, C_TYPE] == BOX
+    seg = ~is_box
+    out[seg, C_B:C_B + 3] = prims[seg, C_B:C_B + 3] @ R.T + t
+    if is_box.any():
+        rots = prims[is_box, C_ROT:C_ROT + 9].reshape(-1, 3, 3)
+        out[is_box, C_ROT:C_ROT + 9] = np.einsum("ij,njk->nik", R, rots).reshape(-1, 9)
+    return out
+
+
+def aabb(prims: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned bounds (P,3), (P,3) of each primitive in its own frame."""
+    a = prims[:, C_A:C_A + 3]
+    b = prims[:, C_B:C_B + 3]
+    r = prims[:, C_R:C_R + 1]
+    lo = np.minimum(a, b) - r
+    hi = np.maximum(a, b) + r
+    is_box = prims[:, C_TYPE] == BOX
+    if is_box.any():
+        R = prims[is_box, C_ROT:C_ROT + 9].reshape(-1, 3, 3)
+        ext = np.einsum("nij,nj->ni", np.abs(R), b[is_box])
+        lo[is_box] = a[is_box] - ext
+        hi[is_box] = a[is_box] + ext
+    return lo, hi
+
+
+def rows(kind: int, a, b, r, albedo, label, ks=0.05, shine=20.0, flags=F_DEPTH) -> np.ndarray:
+    """Many primitives of one kind at once: a, b (n, 3); r, label scalars or (n,)."""
+    a = np.atleast_2d(np.asarray(a, float))
+    n = len(a)
+    out = np.zeros((n, NCOL))
+    out[:, C_TYPE] = kind
+    out[:, C_A:C_A + 3] = a
+    out[:, C_B:C_B + 3] = np.broadcast_to(np.asarray(b, float), (n, 3))
+    out[:, C_R] = r
+    out[:, C_ALBEDO:C_ALBEDO + 3] = np.broadcast_to(np.asarray(albedo, float), (n, 3))
+    out[:, C_KS], out[:, C_SHINE], out[:, C_FLAGS], out[:, C_LABEL] = ks, shine, flags, label
+    out[:, C_ROT:C_ROT + 9] = np.eye(3).ravel()
+    return out

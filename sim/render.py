@@ -1,0 +1,401 @@
+"""Z-buffered RGB-D rendering of the simulated rig, as the D435 colour camera sees it.
+
+Two layers: a static one (backdrop, breadboard table, base mount, pulley), rendered once per
+renderer with full boundary supersampling, and the per-frame solids (backbone, disks, tendons,
+markers, wire, mass) ray cast over their small bounding boxes on top of it (`sim.raycast`).
+Planar textured boards (a ChArUco target for calibration) go between the two, per frame.
+Colour noise and the D435 depth model (`sim.depth_noise`) are applied last, from a caller's
+generator, so a seeded world is reproducible.
+
+Colours are shaded in linear RGB and written as sRGB; albedos below are linear.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from sim import depth_noise, raycast
+from sim.camera import SimCamera, transform
+
+# object labels of the label image (`Frame.labels()`)
+LABEL_NONE, LABEL_WALL, LABEL_TABLE, LABEL_MOUNT = 0, 1, 2, 3
+LABEL_BACKBONE, LABEL_DISK, LABEL_TENDON, LABEL_WIRE = 4, 5, 6, 7
+LABEL_PULLEY, LABEL_MASS, LABEL_BOARD = 8, 9, 10
+LABEL_MARKER0 = 16                     # marker k has label LABEL_MARKER0 + k
+LABEL_NAMES = {LABEL_NONE: "none", LABEL_WALL: "wall", LABEL_TABLE: "table", LABEL_MOUNT: "mount",
+               LABEL_BACKBONE: "backbone", LABEL_DISK: "disk", LABEL_TENDON: "tendon",
+               LABEL_WIRE: "wire", LABEL_PULLEY: "pulley", LABEL_MASS: "mass", LABEL_BOARD: "board"}
+
+
+class RenderError(ValueError):
+    """Bad render input or option; the message names the field."""
+
+
+@dataclass
+class RenderOptions:
+    ss_marker: int = 4              # boundary supersampling (per axis) next to markers
+    ss_edge: int = 2                # ... elsewhere
+    ambient: float = 0.28
+    # direction towards each light in the world frame, and its intensity
+    lights: tuple[tuple[float, float, float, float], ...] = (
+        (-0.35, -0.55, 0.76, 0.72),   # key light: front-left, above
+        (0.70, -0.45, 0.25, 0.28),    # fill light: right
+    )
+    vignetting: float = 0.22        # relative darkening at the image corners
+    background: bool = True         # backdrop and table (off: nothing behind the rig, depth 0)
+    color_noise: bool = True
+    depth_noise: bool = True
+    wall_y_m: float = -0.25         # backdrop plane y = wall_y in the world (behind the robot)
+    table_z_m: float = -0.066       # table top z in the world
+
+    def __post_init__(self) -> None:
+        for name in ("ss_marker", "ss_edge"):
+            v = getattr(self, name)
+            if int(v) != v or not 1 <= v <= 8:
+                raise RenderError(f"render.{name} must be an integer in 1..8, got {v}")
+        if not 0 <= self.vignetting < 1:
+            raise RenderError(f"render.vignetting must be in [0, 1), got {self.vignetting}")
+
+
+@dataclass
+class Board:
+    """A planar textured target. Board frame: origin at the texture's top-left corner, x along
+    texture columns, y along rows, z into the board (its printed face looks along -z)."""
+
+    texture: np.ndarray                 # (h, w, 3) uint8 RGB (grey (h, w) accepted)
+    size_m: tuple[float, float]         # metric (width, height) of the whole texture
+    world_T_board: np.ndarray = field(default_factory=lambda: np.eye(4))
+
+    def __post_init__(self) -> None:
+        tex = np.asarray(self.texture)
+        if tex.ndim == 2:
+            tex = np.repeat(tex[:, :, None], 3, axis=2)
+        if tex.ndim != 3 or tex.shape[2] != 3 or tex.dtype != np.uint8:
+            raise RenderError(f"board.texture must be HxWx3 uint8, got {tex.shape} {tex.dtype}")
+        self.texture = np.ascontiguousarray(tex)
+        if len(self.size_m) != 2 or min(self.size_m) <= 0:
+            raise RenderError(f"board.size_m must be two positive lengths, got {self.size_m}")
+        self.world_T_board = np.asarray(self.world_T_board, float).reshape(4, 4)
+
+
+@dataclass
+class Frame:
+    """One noiseless render: colour (sRGB), true depth and what the solver knows about it."""
+
+    color: np.ndarray            # (H, W, 3) uint8, before sensor noise
+    depth_m: np.ndarray          # (H, W) float32 true depth seen by the depth camera, inf = none
+    pid: np.ndarray              # (H, W) int32 winning dynamic primitive (< 0: static/board)
+    prim_labels: np.ndarray      # (P,) label of each dynamic primitive
+    stats: np.ndarray            # (P, 5) visible px, sum u, sum v, unoccluded px, -
+    base_labels: np.ndarray      # (H, W) uint8 labels of the static + board layer
+
+    def labels(self) -> np.ndarray:
+        """(H, W) uint8 object label of every pixel centre (LABEL_*)."""
+        out = self.base_labels.copy()
+        m = self.pid >= 0
+        out[m] = self.prim_labels[self.pid[m]]
+        return out
+
+    def object_stats(self, label: int) -> tuple[float, np.ndarray, float]:
+        """(visible area px, visible centroid (u, v) or NaN, unoccluded area px) of one object."""
+        sel = self.prim_labels == label
+        area = float(self.stats[sel, 0].sum())
+        full = float(self.stats[sel, 3].sum())
+        if area <= 0:
+            return 0.0, np.full(2, np.nan), full
+        c = np.array([self.stats[sel, 1].sum(), self.stats[sel, 2].sum()]) / area
+        return area, c, full
+
+
+# --- static scene: backdrop and table -----------------------------------------------------------
+def _srgb_to_linear(x: np.ndarray) -> np.ndarray:
+    return (np.asarray(x, np.float32) / 255.0) ** 2.2
+
+
+def _linear_to_srgb_u8(x: np.ndarray) -> np.ndarray:
+    return (np.clip(x, 0, 1) ** (1 / 2.2) * 255 + 0.5).astype(np.uint8)
+
+
+def _blur_wrap(a: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of a periodic tile (OpenCV has no wrapping border for filters)."""
+    n, m = a.shape[:2]
+    big = cv2.GaussianBlur(np.tile(a, (3, 3)), (0, 0), sigma)
+    return big[n:2 * n, m:2 * m]
+
+
+def _fabric_tile(rng: np.random.Generator, n: int = 512) -> np.ndarray:
+    """Dark grey-blue backdrop cloth: weave, mottling and a few folds. Linear RGB (n, n, 3)."""
+    y, x = np.mgrid[0:n, 0:n].astype(np.float32)
+    weave = 0.5 + 0.25 * (np.sin(x * 2.2) * np.sin(y * 2.2))
+    mott = _blur_wrap(rng.standard_normal((n, n)).astype(np.float32), 18)
+    mott /= mott.std() + 1e-9
+    grain = _blur_wrap(rng.standard_normal((n, n)).astype(np.float32), 1.2)
+    grain /= grain.std() + 1e-9
+    folds = 0.5 + 0.5 * np.sin(x * (2 * np.pi * 3 / n) + 1.5 * np.sin(y * (2 * np.pi / n)))
+    lum = 0.050 * (1 + 0.10 * mott + 0.06 * grain + 0.08 * (weave - 0.5)) * (0.85 + 0.3 * folds)
+    tint = np.array([0.85, 0.95, 1.15], np.float32)
+    return np.clip(lum[..., None] * tint, 0, 1)
+
+
+def _breadboard(xw: np.ndarray, yw: np.ndarray, footprint: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Black-anodised optical breadboard: M6 holes on a 25 mm grid. Linear RGB."""
+    pitch, r_hole = 0.025, 0.0034
+    dx = np.abs((xw + pitch / 2) % pitch - pitch / 2)
+    dy = np.abs((yw + pitch / 2) % pitch - pitch / 2)
+    d = np.hypot(dx, dy)
+    hole = np.clip((r_hole - d) / np.maximum(footprint, 1e-5) + 0.5, 0, 1)
+    scratch = 1 + 0.06 * cv2.GaussianBlur(rng.standard_normal(xw.shape).astype(np.float32), (0, 0), 1.5)
+    lum = (0.035 * scratch) * (1 - hole) + 0.004 * hole
+    return np.clip(lum[..., None] * np.array([1.0, 1.0, 1.04], np.float32), 0, 1)
+
+
+class Renderer:
+    """Renders rig primitives (world-frame rows of `sim.raycast`) for one fixed camera."""
+
+    def __init__(self, camera: SimCamera, options: RenderOptions | None = None,
+                 static_prims: np.ndarray | None = None, seed: int = 0) -> None:
+        self.camera = camera
+        self.options = options or RenderOptions()
+        self.h, self.w = camera.height, camera.width
+        self.cTw = camera.camera_T_world()
+        xn, yn = camera.ray_grid()
+        self.xn, self.yn = np.ascontiguousarray(xn), np.ascontiguousarray(yn)
+        R = self.cTw[:3, :3]
+        ls = np.array(self.options.lights, float).reshape(-1, 4)
+        dirs = ls[:, :3] / np.linalg.norm(ls[:, :3], axis=1, keepdims=True)
+        self.lights = np.ascontiguousarray(np.column_stack([dirs @ R.T, ls[:, 3] * camera.exposure]))
+        self.ambient = float(self.options.ambient * camera.exposure)
+        r2 = ((np.arange(self.w) - camera.cx) / (self.w / 2)) ** 2 + ((np.arange(self.h)[:, None] - camera.cy) / (self.w / 2)) ** 2
+        self.vig = np.ascontiguousarray((1 - self.options.vignetting * np.clip(r2 / 1.6, 0, 1)).astype(np.float32))
+        rng = np.random.default_rng([seed, 7])
+        self._build_static(np.zeros((0, raycast.NCOL)) if static_prims is None else static_prims, rng)
+        self._noise_tiles(rng)
+        self._mips: dict[int, list[np.ndarray]] = {}
+
+    # --- static layer ---------------------------------------------------------------------------
+    def _build_static(self, static_prims: np.ndarray, rng: np.random.Generator) -> None:
+        h, w = self.h, self.w
+        rgb_lin = np.zeros((h, w, 3), np.float32)
+        z = np.full((h, w), np.inf, np.float32)
+        labels = np.zeros((h, w), np.uint8)
+        if self.options.background:
+            wTc = self.camera.world_T_camera
+            Rw, eye = wTc[:3, :3], wTc[:3, 3]
+            d = np.stack([self.xn, self.yn, np.ones_like(self.xn)], -1) @ Rw.T   # world rays, z_cam = 1
+            o = self.options
+            with np.errstate(divide="ignore", invalid="ignore"):
+                t_wall = (o.wall_y_m - eye[1]) / d[..., 1]
+                t_tab = (o.table_z_m - eye[2]) / d[..., 2]
+            hit_w = eye + t_wall[..., None] * d
+            hit_t = eye + t_tab[..., None] * d
+            ok_w = (t_wall > 0) & (hit_w[..., 2] >= o.table_z_m)
+            ok_t = (t_tab > 0) & ((hit_t[..., 1] - o.wall_y_m) * (eye[1] - o.wall_y_m) >= 0)
+            t_wall = np.where(ok_w, t_wall, np.inf)
+            t_tab = np.where(ok_t, t_tab, np.inf)
+            use_t = t_tab < t_wall
+            tile = _fabric_tile(rng)
+            n = tile.shape[0]
+            scale = n / 0.30                               # one tile = 0.3 m of cloth
+            mx = ((hit_w[..., 0] * scale) % n).astype(np.float32)
+            my = ((-hit_w[..., 2] * scale) % n).astype(np.float32)
+            wall = cv2.remap(tile, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_WRAP)
+            foot = np.abs(t_tab) / self.camera.fx * 1.5 / np.maximum(np.abs(d[..., 2]) / np.linalg.norm(d, axis=-1), 0.05)
+            table = _breadboard(hit_t[..., 0], hit_t[..., 1], foot.astype(np.float32), rng)
+            nrm_wall = self.cTw[:3, :3] @ np.array([0.0, np.sign(eye[1] - o.wall_y_m), 0.0])
+            nrm_tab = self.cTw[:3, :3] @ np.array([0.0, 0.0, 1.0])
+            sh_w = self.ambient + sum(li * max(0.0, float(nrm_wall @ l)) for *l, li in self.lights)
+            sh_t = self.ambient + sum(li * max(0.0, float(nrm_tab @ l)) for *l, li in self.lights)
+            rgb_lin = np.where(use_t[..., None], table * sh_t, wall * sh_w).astype(np.float32)
+            z = np.minimum(t_wall, t_tab).astype(np.float32)
+            labels = np.where(np.isfinite(z), np.where(use_t, LABEL_TABLE, LABEL_WALL), LABEL_NONE).astype(np.uint8)
+        rgb = _linear_to_srgb_u8(rgb_lin * self.vig[..., None])
+        zdep = z.copy()
+        pid = np.full((h, w), -1, np.int32)
+        prims = raycast.transform_prims(np.asarray(static_prims, float).reshape(-1, raycast.NCOL), self.cTw)
+        if len(prims):
+            bbox = self.bboxes(prims)
+            stats = np.zeros((len(prims), 5))
+            base_rgb, base_z = rgb.copy(), z.copy()
+            raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
+                                 rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats)
+            m = pid >= 0
+            labels[m] = prims[pid[m], raycast.C_LABEL].astype(np.uint8)
+            pid[m] = -2 - pid[m]
+        self.static_rgb, self.static_z, self.static_zdep = rgb, z, zdep
+        self.static_pid, self.static_labels = pid, labels
+
+    def _noise_tiles(self, rng: np.random.Generator) -> None:
+        std = self.camera.color_noise_std if self.options.color_noise else 0.0
+        self._pad = 32
+        if std <= 0:
+            self._tile_pos = self._tile_neg = None
+            return
+        n = np.rint(rng.normal(0, std, (self.h + self._pad, self.w + self._pad, 3)))
+        n = np.clip(n, -127, 127)
+        self._tile_pos = np.maximum(n, 0).astype(np.uint8)
+        self._tile_neg = np.maximum(-n, 0).astype(np.uint8)
+
+    # --- geometry helpers -----------------------------------------------------------------------
+    def bboxes(self, prims_cam: np.ndarray) -> np.ndarray:
+        """Conservative pixel bounding boxes (P, 4) [u0, v0, u1, v1] of camera-frame primitives."""
+        n = len(prims_cam)
+        if n == 0:
+            return np.zeros((0, 4), np.int64)
+        lo, hi = raycast.aabb(prims_cam)
+        corners = np.empty((n, 8, 3))
+        for i in range(8):
+            corners[:, i] = np.where([(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1], hi, lo)
+        z = corners[..., 2]
+        uv = self.camera.project(corners.reshape(-1, 3)).reshape(n, 8, 2)
+        near = (z <= 1e-3).any(axis=1)
+        bb = np.empty((n, 4), np.int64)
+        with np.errstate(invalid="ignore"):
+            bb[:, 0] = np.floor(uv[..., 0].min(axis=1)) - 2
+            bb[:, 1] = np.floor(uv[..., 1].min(axis=1)) - 2
+            bb[:, 2] = np.ceil(uv[..., 0].max(axis=1)) + 2
+            bb[:, 3] = np.ceil(uv[..., 1].max(axis=1)) + 2
+        behind = (z <= 1e-3).all(axis=1)
+        bb[near] = [0, 0, self.w - 1, self.h - 1]
+        bb[behind] = [1, 1, 0, 0]                               # empty
+        bb[:, [0, 2]] = np.clip(bb[:, [0, 2]], 0, self.w - 1)
+        bb[:, [1, 3]] = np.clip(bb[:, [1, 3]], 0, self.h - 1)
+        if any(self.camera.dist):
+            # distortion can bend a box's image outside its corners' hull: widen a little
+            bb[~behind] += np.array([-4, -4, 4, 4])
+            bb[:, [0, 2]] = np.clip(bb[:, [0, 2]], 0, self.w - 1)
+            bb[:, [1, 3]] = np.clip(bb[:, [1, 3]], 0, self.h - 1)
+        return np.ascontiguousarray(bb)
+
+    def _mark_thin(self, prims: np.ndarray) -> np.ndarray:
+        """Flag solids whose image is under ~1 px in radius: their whole footprint is supersampled."""
+        if not len(prims):
+            return prims
+        zmin = np.minimum(prims[:, raycast.C_A + 2], np.where(prims[:, 0] == raycast.BOX, np.inf, prims[:, raycast.C_B + 2]))
+        px = self.camera.fx * prims[:, raycast.C_R] / np.maximum(zmin, 1e-3)
+        thin = (px < 1.2) & (prims[:, 0] != raycast.BOX)
+        flags = prims[:, raycast.C_FLAGS].astype(np.int64)
+        prims[:, raycast.C_FLAGS] = np.where(thin, flags | raycast.F_THIN, flags)
+        return prims
+
+    # --- boards -----------------------------------------------------------------------------------
+    def _mip(self, board: Board, texels_per_px: float) -> tuple[np.ndarray, float]:
+        key = id(board.texture)
+        if key not in self._mips:
+            levels = [_srgb_to_linear(board.texture)]
+            while min(levels[-1].shape[:2]) > 8:
+                levels.append(cv2.resize(levels[-1], None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA))
+            self._mips = {key: levels}                 # keep the latest board's pyramid only
+        levels = self._mips[key]
+        lvl = int(np.clip(np.floor(np.log2(max(texels_per_px, 1.0))), 0, len(levels) - 1))
+        return levels[lvl], 2.0 ** -lvl
+
+    def _draw_board(self, board: Board, rgb, zcol, zdep, pid, labels) -> None:
+        cTb = self.cTw @ board.world_T_board
+        o, ex, ey, nz = cTb[:3, 3], cTb[:3, 0], cTb[:3, 1], cTb[:3, 2]
+        sx, sy = board.size_m
+        corners = np.array([o, o + ex * sx, o + ey * sy, o + ex * sx + ey * sy])
+        if (corners[:, 2] <= 1e-3).all():
+            return
+        if (corners[:, 2] <= 1e-3).any():
+            u0, v0, u1, v1 = 0, 0, self.w - 1, self.h - 1
+        else:
+            uv = self.camera.project(corners)
+            u0, v0 = np.floor(uv.min(0)).astype(int) - 2
+            u1, v1 = np.ceil(uv.max(0)).astype(int) + 2
+            u0, u1 = max(u0, 0), min(u1, self.w - 1)
+            v0, v1 = max(v0, 0), min(v1, self.h - 1)
+        if u1 < u0 or v1 < v0:
+            return
+        xn = self.xn[v0:v1 + 1, u0:u1 + 1]
+        yn = self.yn[v0:v1 + 1, u0:u1 + 1]
+        th, tw = board.texture.shape[:2]
+        n_o = float(nz @ o)
+        # texel footprint of one pixel at the board centre chooses the pyramid level
+        zc = max(float((o + ex * sx / 2 + ey * sy / 2)[2]), 1e-3)
+        tpp = (zc / self.camera.fx) / max(sx / tw, 1e-12) / max(abs(float(nz @ (o + ex * sx / 2 + ey * sy / 2))) / np.linalg.norm(o + ex * sx / 2 + ey * sy / 2), 0.2)
+        tex, s = self._mip(board, tpp)
+        tex_h, tex_w = tex.shape[:2]
+        gx = (self.xn[v0, min(u0 + 1, self.w - 1)] - self.xn[v0, u0]) if u1 > u0 else 1 / self.camera.fx
+        gy = (self.yn[min(v0 + 1, self.h - 1), u0] - self.yn[v0, u0]) if v1 > v0 else 1 / self.camera.fy
+        acc = np.zeros(xn.shape + (3,), np.float32)
+        cov = np.zeros(xn.shape, np.float32)
+        tc = np.full(xn.shape, np.inf, np.float32)
+        offs = (-0.25, 0.25)
+        for fv in offs:
+            for fu in offs:
+                dx, dy = xn + fu * gx, yn + fv * gy
+                den = nz[0] * dx + nz[1] * dy + nz[2]
+                with np.errstate(divide="ignore", invalid="ignore"):
+                    t = n_o / den
+                px, py, pz = t * dx - o[0], t * dy - o[1], t - o[2]
+                lx = px * ex[0] + py * ex[1] + pz * ex[2]
+                ly = px * ey[0] + py * ey[1] + pz * ey[2]
+                inside = (t > 0) & (lx >= 0) & (lx < sx) & (ly >= 0) & (ly < sy)
+                mx = (lx / sx * tex_w - 0.5).astype(np.float32)
+                my = (ly / sy * tex_h - 0.5).astype(np.float32)
+                smp = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+                acc += np.where(inside[..., None], smp, 0)
+                cov += inside
+                tc = np.where(inside, np.minimum(tc, t), tc)
+        sub = zcol[v0:v1 + 1, u0:u1 + 1]
+        draw = (cov > 0) & (tc < sub)
+        if not draw.any():
+            return
+        facing = nz if n_o < 0 else -nz          # normal towards the camera
+        shade = self.ambient + sum(li * max(0.0, float(facing @ l)) for *l, li in self.lights)
+        col = acc / np.maximum(cov, 1)[..., None] * shade * self.vig[v0:v1 + 1, u0:u1 + 1, None]
+        a = (cov / 4.0)[..., None]
+        under = _srgb_to_linear(rgb[v0:v1 + 1, u0:u1 + 1])
+        mixed = _linear_to_srgb_u8(a * col + (1 - a) * under)
+        view = rgb[v0:v1 + 1, u0:u1 + 1]
+        view[draw] = mixed[draw]
+        zcol[v0:v1 + 1, u0:u1 + 1][draw] = tc[draw]
+        zd = zdep[v0:v1 + 1, u0:u1 + 1]
+        zd[draw] = np.minimum(zd[draw], tc[draw])
+        pid[v0:v1 + 1, u0:u1 + 1][draw] = -1
+        labels[v0:v1 + 1, u0:u1 + 1][draw] = LABEL_BOARD
+
+    # --- per frame --------------------------------------------------------------------------------
+    def render(self, prims_world: np.ndarray, boards: tuple[Board, ...] | list[Board] = ()) -> Frame:
+        """Noiseless colour and true depth of the dynamic primitives over the static layer."""
+        prims = raycast.transform_prims(np.asarray(prims_world, float).reshape(-1, raycast.NCOL), self.cTw)
+        prims = np.ascontiguousarray(self._mark_thin(prims))
+        rgb = self.static_rgb.copy()
+        zcol = self.static_z.copy()
+        zdep = self.static_zdep.copy()
+        pid = self.static_pid.copy()
+        labels = self.static_labels
+        base_rgb, base_z = self.static_rgb, self.static_z
+        if boards:
+            labels = labels.copy()
+            for b in boards:
+                self._draw_board(b, rgb, zcol, zdep, pid, labels)
+            base_rgb, base_z = rgb.copy(), zcol.copy()
+        stats = np.zeros((len(prims), 5))
+        if len(prims):
+            bbox = self.bboxes(prims)
+            raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
+                                 rgb, zcol, zdep, pid, base_rgb, base_z,
+                                 int(self.options.ss_marker), int(self.options.ss_edge), stats)
+        return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels)
+
+    def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+        """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model)."""
+        color = frame.color
+        if self._tile_pos is not None:
+            oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
+            pos = self._tile_pos[oy:oy + self.h, ox:ox + self.w]
+            neg = self._tile_neg[oy:oy + self.h, ox:ox + self.w]
+            color = cv2.subtract(cv2.add(color, pos), neg)
+        cfg = self.camera.depth_noise
+        if not self.options.depth_noise:
+            cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})
+        depth = depth_noise.apply(frame.depth_m, self.camera.fx, self.camera.depth_unit_m,
+                                  self.camera.depth_bias_m, cfg, rng)
+        return color, depth
+
+    def project_world(self, points_world: np.ndarray) -> np.ndarray:
+        return self.camera.project(transform(self.cTw, points_world))

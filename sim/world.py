@@ -1,0 +1,271 @@
+"""The simulated rig: one world that the fake D435 and the fake motor controller are views of.
+
+`SimWorld(config, clock)` owns the true motors (`self.motors`, a `sim.motors.MotorBank` the fake
+controller commands and reads encoders from), the tendon hysteresis state, the Cosserat statics
+and the renderer. `observe(t_ns)` gives the colour image, aligned depth and the full truth for
+the instant t_ns (a frame's mid-exposure on the host clock): motor positions are interpolated
+from the motor history at t_ns, and hysteresis is integrated along that history in time order.
+
+Threading: the fake camera calls `observe` from its thread while the fake controller commands
+and samples `motors` from another. `MotorBank` has its own lock; everything the world itself
+mutates (hysteresis state, statics warm start, render buffers, frame counter) sits behind one
+re-entrant world lock, so observations are serialised. Observations asked for out of time order
+(an older t after a newer one) are answered from hysteresis snapshots and leave the main state
+untouched, so a late frame cannot rewind the tendons. Per-frame noise comes from a generator
+seeded by (config.seed, t_ns): the same world seed and instant give the same image.
+"""
+
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import logging
+import threading
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim import raycast
+from sim.camera import SimCamera, invert, transform
+from sim.hysteresis import HysteresisConfig, TendonHysteresis
+from sim.loads import Load, as_load
+from sim.motors import MotorBank, MotorConfig
+from sim.render import Board, Frame, Renderer, RenderOptions
+from sim.robot import ConfigError, RobotConfig
+from sim.scene import SceneStyle, load_dynamic_prims, load_geometry, load_static_prims, mount_prims, robot_prims
+from sim.statics import Shape, StaticsModel
+from tdcr import messages as M
+from tdcr.clock import Clock, HostClock
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class WorldConfig:
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    load: str | Load = "free"
+    camera: SimCamera = field(default_factory=SimCamera)
+    hysteresis: HysteresisConfig = field(default_factory=HysteresisConfig)
+    motors: MotorConfig = field(default_factory=MotorConfig)
+    render: RenderOptions = field(default_factory=RenderOptions)
+    scene: SceneStyle = field(default_factory=SceneStyle)
+    world_T_base: np.ndarray = field(default_factory=lambda: np.eye(4))
+    boards: tuple[Board, ...] = ()
+    seed: int = 0
+    n_segments: int | None = None        # statics discretisation (None: the physics default)
+    dense_points: int = 41               # points of the dense true backbone in the truth
+    visible_fraction: float = 0.9        # a marker is visible when this much of it is unoccluded
+
+    def validate(self) -> "WorldConfig":
+        if not isinstance(self.robot, RobotConfig):
+            raise ConfigError("world.robot", f"must be a RobotConfig, got {type(self.robot).__name__}")
+        self.robot.validate()
+        as_load(self.load).validate(length=self.robot.length)
+        if not isinstance(self.camera, SimCamera):
+            raise ConfigError("world.camera", f"must be a SimCamera, got {type(self.camera).__name__}")
+        T = np.asarray(self.world_T_base, float)
+        if T.shape != (4, 4):
+            raise ConfigError("world.world_T_base", f"must be 4x4, got shape {T.shape}")
+        if int(self.dense_points) < 2:
+            raise ConfigError("world.dense_points", f"must be >= 2, got {self.dense_points}")
+        if not 0 < self.visible_fraction <= 1:
+            raise ConfigError("world.visible_fraction", f"must be in (0, 1], got {self.visible_fraction}")
+        for i, b in enumerate(self.boards):
+            if not isinstance(b, Board):
+                raise ConfigError(f"world.boards[{i}]", f"must be a sim.render.Board, got {type(b).__name__}")
+        return self
+
+
+@dataclass
+class Truth:
+    """Everything true about one frame. Field names match tdcr.messages.SimTruth (arrays here)."""
+
+    timestamp: int
+    frame_number: int
+    markers_base: np.ndarray              # (K, 3) marker surface point facing the camera, robot_base
+    markers_camera: np.ndarray            # (K, 3) the same, camera_color
+    backbone_at_markers_base: np.ndarray  # (K, 3) backbone (= marker sphere centres), robot_base
+    backbone_base: np.ndarray             # (N, 3) dense backbone, robot_base
+    backbone_s: np.ndarray                # (N,) arc lengths
+    q_motor: np.ndarray                   # (4,) m
+    q_effective: np.ndarray               # (4,) m, after hysteresis
+    tension: np.ndarray                   # (4,) N
+    marker_visible: np.ndarray            # (K,) bool
+    load: str
+    # beyond the message
+    backbone_at_markers_camera: np.ndarray = None    # (K, 3)
+    base_T_camera: np.ndarray = None                 # (4, 4) camera_color -> robot_base
+    marker_pixels: np.ndarray = None                 # (K, 2) projected marker centres (u, v)
+    marker_visible_fraction: np.ndarray = None       # (K,) visible / unoccluded image area
+    marker_centroids: np.ndarray = None              # (K, 2) centroid of the visible part, px
+
+    def to_message(self) -> "M.SimTruth":
+        msg = M.SimTruth(timestamp=int(self.timestamp), frame_number=int(self.frame_number), load=self.load)
+        for name, kind, repeated in M.SCHEMAS["SimTruth"]:
+            if not repeated:
+                continue
+            value = getattr(self, name, None)
+            if value is None:
+                continue
+            arr = np.asarray(value).ravel()
+            if kind == "bool":
+                getattr(msg, name).extend(bool(x) for x in arr)
+            else:
+                getattr(msg, name).extend(float(x) for x in arr)
+        return msg
+
+
+@dataclass
+class Observation:
+    t_ns: int
+    color: np.ndarray        # (H, W, 3) uint8 RGB
+    depth: np.ndarray        # (H, W) uint16 in camera.depth_unit_m, aligned to colour, 0 invalid
+    truth: Truth
+    frame: Frame             # the noiseless render (label image, per-object coverage)
+    shape: Shape
+
+
+class SimWorld:
+    def __init__(self, config: WorldConfig | None = None, clock: Clock | None = None) -> None:
+        self.config = cfg = (config or WorldConfig()).validate()
+        self.clock = clock or HostClock()
+        self.robot = cfg.robot
+        self.load = as_load(cfg.load).validate(length=cfg.robot.length)
+        self.camera = cfg.camera
+        self.world_T_base = np.asarray(cfg.world_T_base, float)
+        self.base_T_camera = self.camera.base_T_camera(self.world_T_base)
+        self.camera_T_base = invert(self.base_T_camera)
+        self.motors = MotorBank(cfg.motors, self.clock)
+        self.hysteresis = TendonHysteresis(cfg.hysteresis)
+        kw = {} if cfg.n_segments is None else {"n_segments": int(cfg.n_segments)}
+        self.statics = StaticsModel(self.robot, self.load, self.world_T_base, **kw)
+        table_z = cfg.render.table_z_m
+        self._load_geom = load_geometry(self.load, self.robot, self.world_T_base, cfg.scene, table_z)
+        static = np.vstack([mount_prims(self.robot, self.world_T_base, cfg.scene, table_z),
+                            load_static_prims(self._load_geom, self.robot, cfg.scene, table_z)])
+        self.renderer = Renderer(self.camera, cfg.render, static, seed=cfg.seed)
+        self.boards: list[Board] = list(cfg.boards)
+        self._lock = threading.RLock()
+        t0 = self.motors.oldest_ns()
+        self.hysteresis.reset(self.motors.position_at(t0))
+        self._t_fed = t0
+        self._snaps: deque[tuple[int, TendonHysteresis]] = deque(maxlen=256)
+        self._snaps.append((t0, self.hysteresis.copy()))
+        self._frames = 0
+
+    # --- tendon state -----------------------------------------------------------------------
+    def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int) -> None:
+        times, qs = self.motors.history_between(t_from, t_to)
+        for t, q in zip(times, qs):
+            if t_from < t <= t_to:
+                hyst.update(q)
+        hyst.update(self.motors.position_at(t_to))
+
+    def tendon_state(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        """(q_motor, q_effective) at host time t_ns, hysteresis integrated in time order."""
+        t_ns = int(t_ns)
+        with self._lock:
+            q_motor = self.motors.position_at(t_ns)
+            if t_ns >= self._t_fed:
+                self._integrate(self.hysteresis, self._t_fed, t_ns)
+                self._t_fed = t_ns
+                self._snaps.append((t_ns, self.hysteresis.copy()))
+                return q_motor, self.hysteresis.q_eff
+            times = [t for t, _ in self._snaps]
+            i = bisect.bisect_right(times, t_ns) - 1
+            if i < 0:
+                log.warning("observe(t=%d): older than the kept hysteresis snapshots; using the oldest", t_ns)
+                i = 0
+            t_snap, snap = self._snaps[i]
+            h = snap.copy()
+            if t_ns > t_snap:
+                self._integrate(h, t_snap, t_ns)
+            return q_motor, h.q_eff
+
+    def solve(self, q_motor, q_eff=None) -> Shape:
+        """Shape for a tendon state, bypassing motors and hysteresis (q_eff defaults to q_motor)."""
+        with self._lock:
+            return self.statics.solve_displacements(q_motor if q_eff is None else q_eff)
+
+    # --- observations -----------------------------------------------------------------------
+    def set_boards(self, boards) -> None:
+        with self._lock:
+            self.boards = list(boards)
+
+    def observe(self, t_ns: int) -> Observation:
+        """Colour, aligned depth and truth for the instant t_ns (host clock)."""
+        with self._lock:
+            q_motor, q_eff = self.tendon_state(t_ns)
+            shape = self.statics.solve_displacements(q_eff)
+            return self._observe_shape(int(t_ns), shape, q_motor, q_eff)
+
+    def snapshot(self, q_motor, q_eff=None, t_ns: int = 0) -> Observation:
+        """An observation of a given tendon state, leaving motors and hysteresis alone."""
+        with self._lock:
+            q_motor = np.asarray(q_motor, float)
+            q_eff = q_motor if q_eff is None else np.asarray(q_eff, float)
+            shape = self.statics.solve_displacements(q_eff)
+            return self._observe_shape(int(t_ns), shape, q_motor, q_eff)
+
+    def scene_prims(self, shape: Shape) -> tuple[np.ndarray, np.ndarray]:
+        """World-frame primitive rows of the moving parts, and the row of each marker."""
+        cfg = self.config
+        prims, marker_rows = robot_prims(self.robot, shape, self.world_T_base, cfg.scene)
+        if self._load_geom is not None:
+            att = transform(self.world_T_base, shape.points_at([self._load_geom.attach_s]))[0]
+            prims = np.vstack([prims, load_dynamic_prims(self._load_geom, att, cfg.scene)])
+        return prims, marker_rows
+
+    def _observe_shape(self, t_ns: int, shape: Shape, q_motor, q_eff) -> Observation:
+        prims, marker_rows = self.scene_prims(shape)
+        frame = self.renderer.render(prims, self.boards)
+        rng = np.random.default_rng([self.config.seed & 0xFFFFFFFF, t_ns & 0x7FFFFFFFFFFFFFFF])
+        color, depth = self.renderer.sensor(frame, rng)
+        truth = self._truth(t_ns, shape, q_motor, q_eff, frame, marker_rows)
+        self._frames += 1
+        return Observation(t_ns, color, depth, truth, frame, shape)
+
+    def _truth(self, t_ns, shape, q_motor, q_eff, frame: Frame, marker_rows) -> Truth:
+        rb = self.robot
+        ms = np.asarray(rb.marker_s, float)
+        centres_b = shape.points_at(ms)
+        cTb = self.camera_T_base
+        centres_c = transform(cTb, centres_b)
+        # the marker surface point an RGB-D sensor measures: on the sphere, facing the camera
+        view = centres_c / np.linalg.norm(centres_c, axis=1, keepdims=True)
+        surf_c = centres_c - rb.marker_radius * view
+        surf_b = transform(self.base_T_camera, surf_c)
+        st = frame.stats[marker_rows]
+        full = st[:, 3]
+        vis_area = st[:, 0]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
+            cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
+        dense_s = np.linspace(0.0, rb.length, int(self.config.dense_points))
+        return Truth(
+            timestamp=t_ns, frame_number=self._frames,
+            markers_base=surf_b, markers_camera=surf_c,
+            backbone_at_markers_base=centres_b,
+            backbone_base=shape.points_at(dense_s), backbone_s=dense_s,
+            q_motor=np.asarray(q_motor, float).copy(), q_effective=np.asarray(q_eff, float).copy(),
+            tension=np.asarray(shape.tension, float).copy(),
+            marker_visible=frac >= self.config.visible_fraction,
+            load=self.load.name,
+            backbone_at_markers_camera=centres_c,
+            base_T_camera=self.base_T_camera.copy(),
+            marker_pixels=self.camera.project(centres_c),
+            marker_visible_fraction=frac,
+            marker_centroids=cent,
+        )
+
+    def truth_calibration(self) -> dict:
+        """The camera truth calibration must recover (intrinsics, base_T_camera, depth scale, bias)."""
+        return self.camera.truth(self.world_T_base)
+
+
+def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:
+    return dataclasses.replace(config, load=load)
+
+
+__all__ = ["WorldConfig", "SimWorld", "Observation", "Truth", "raycast"]
