@@ -80,6 +80,17 @@ class RobotConfig:
         return self.shear * 2.0 * self.second_moment
 
     @property
+    def axial_stiffness(self) -> float:
+        """EA, N."""
+        return self.youngs_modulus * self.area
+
+    @property
+    def shear_stiffness(self) -> float:
+        """k G A with Cowper's coefficient for a solid circle, N."""
+        nu = self.poisson_ratio
+        return 6.0 * (1.0 + nu) / (7.0 + 6.0 * nu) * self.shear * self.area
+
+    @property
     def mass_per_length(self) -> float:
         return self.backbone_density * self.area
 

@@ -50,47 +50,65 @@ class SolveError(RuntimeError):
 
 
 @njit(cache=True)
-def _curvature(R, Mx, My, Mz, tau, r, kinv, n_fix):
-    # moment in the body frame
+def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
+    """Body curvature u and (for a shearable/extensible rod) strain v from the cut loads M, N.
+
+    cinv = (1/EI, 1/EI, 1/GJ, 1/(k GA), 1/(k GA), 1/EA); zeros in the last three: Kirchhoff."""
     mx = R[0, 0] * Mx + R[1, 0] * My + R[2, 0] * Mz
     my = R[0, 1] * Mx + R[1, 1] * My + R[2, 1] * Mz
     mz = R[0, 2] * Mx + R[1, 2] * My + R[2, 2] * Mz
-    # tangent approximation t_i = e3: -tau r x e3 = tau (-ry, rx, 0)
+    nx = R[0, 0] * Nx + R[1, 0] * Ny + R[2, 0] * Nz
+    ny = R[0, 1] * Nx + R[1, 1] * Ny + R[2, 1] * Nz
+    nz = R[0, 2] * Nx + R[1, 2] * Ny + R[2, 2] * Nz
+    # tangent approximation t_i = e3: tendon moment -tau r x e3 = tau (-ry, rx, 0), force tau e3
     sx = 0.0
     sy = 0.0
+    st = 0.0
     for i in range(4):
         sx += tau[i] * -r[i, 1]
         sy += tau[i] * r[i, 0]
-    ux = kinv[0] * (mx + sx)
-    uy = kinv[1] * (my + sy)
-    uz = kinv[2] * mz
-    # fixed-point on the exact tendon direction (contraction ~ tau d^2 / EI, a few percent)
+        st += tau[i]
+    ux = cinv[0] * (mx + sx)
+    uy = cinv[1] * (my + sy)
+    uz = cinv[2] * mz
+    vx = cinv[3] * nx
+    vy = cinv[4] * ny
+    vz = 1.0 + cinv[5] * (nz - st)
+    # fixed point on the exact tendon directions t_i = (v + u x r_i) / |.| (contraction
+    # ~ tau d^2 / EI, a few percent)
     for _ in range(n_fix):
         ax = 0.0
         ay = 0.0
         az = 0.0
+        fx = 0.0
+        fy = 0.0
+        fz = 0.0
         for i in range(4):
             rx = r[i, 0]
             ry = r[i, 1]
             rz = r[i, 2]
-            # d = e3 + u x r
-            dx = uy * rz - uz * ry
-            dy = uz * rx - ux * rz
-            dz = 1.0 + ux * ry - uy * rx
+            dx = vx + uy * rz - uz * ry
+            dy = vy + uz * rx - ux * rz
+            dz = vz + ux * ry - uy * rx
             inv = tau[i] / np.sqrt(dx * dx + dy * dy + dz * dz)
-            # r x d
             ax += (ry * dz - rz * dy) * inv
             ay += (rz * dx - rx * dz) * inv
             az += (rx * dy - ry * dx) * inv
-        ux = kinv[0] * (mx - ax)
-        uy = kinv[1] * (my - ay)
-        uz = kinv[2] * (mz - az)
-    return ux, uy, uz
+            fx += dx * inv
+            fy += dy * inv
+            fz += dz * inv
+        ux = cinv[0] * (mx - ax)
+        uy = cinv[1] * (my - ay)
+        uz = cinv[2] * (mz - az)
+        vx = cinv[3] * (nx - fx)
+        vy = cinv[4] * (ny - fy)
+        vz = 1.0 + cinv[5] * (nz - fz)
+    return ux, uy, uz, vx, vy, vz
 
 
 @njit(cache=True)
-def _step(R, ux, uy, uz, h, Rout):
-    """Rout = R exp(h [u]x); returns the position increment R * int_0^h exp(s [u]x) e3 ds."""
+def _step(R, ux, uy, uz, vx, vy, vz, h, Rout):
+    """Rout = R exp(h [u]x); returns the position increment R * int_0^h exp(s [u]x) v ds."""
     wx = ux * h
     wy = uy * h
     wz = uz * h
@@ -116,10 +134,16 @@ def _step(R, ux, uy, uz, h, Rout):
     e20 = -a * wy + b * wx * wz
     e12 = -a * wx + b * wy * wz
     e21 = a * wx + b * wy * wz
-    # local displacement d = h (e3 + b W e3 + c W^2 e3), W e3 = (wy, -wx, 0)
-    dx = h * (b * wy + c * wx * wz)
-    dy = h * (-b * wx + c * wy * wz)
-    dz = h * (1.0 + c * (wz * wz - t2))
+    # local displacement d = h (v + b w x v + c w x (w x v))
+    cx = wy * vz - wz * vy
+    cy = wz * vx - wx * vz
+    cz = wx * vy - wy * vx
+    ccx = wy * cz - wz * cy
+    ccy = wz * cx - wx * cz
+    ccz = wx * cy - wy * cx
+    dx = h * (vx + b * cx + c * ccx)
+    dy = h * (vy + b * cy + c * ccy)
+    dz = h * (vz + b * cz + c * ccz)
     for i in range(3):
         r0 = R[i, 0]
         r1 = R[i, 1]
@@ -134,12 +158,12 @@ def _step(R, ux, uy, uz, h, Rout):
 
 
 @njit(cache=True)
-def _shoot(M0, tau, r, kinv, h, n_int, n_half, n_fix, out, P, RR, store):
+def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
     """Integrate base -> tip. out[0:3] = M(L), out[3:7] = tendon path lengths.
 
-    n_int[k] / n_half[k]: integral of N(s) over segment k / over its first half.
-    If store, node positions and frames go to P (n+1, 3) and RR (n+1, 3, 3)."""
-    n = n_int.shape[0]
+    loads[k] = (integral of N(s) over segment k, over its first half, N just after the segment
+    start, N at the midpoint). If store, node positions and frames go to P and RR."""
+    n = loads.shape[0]
     R = np.eye(3)
     Rh = np.empty((3, 3))
     Rn = np.empty((3, 3))
@@ -158,20 +182,22 @@ def _shoot(M0, tau, r, kinv, h, n_int, n_half, n_fix, out, P, RR, store):
     inv_half = 2.0 / h
     inv_h = 1.0 / h
     for k in range(n):
-        ux, uy, uz = _curvature(R, Mx, My, Mz, tau, r, kinv, n_fix)
-        dx, dy, dz = _step(R, ux, uy, uz, 0.5 * h, Rh)
+        ux, uy, uz, vx, vy, vz = _strains(R, Mx, My, Mz, loads[k, 2, 0], loads[k, 2, 1],
+                                          loads[k, 2, 2], tau, r, cinv, n_fix)
+        dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, 0.5 * h, Rh)
         # M at the midpoint: M' = -p' x N, p' ~ dp / (h/2), N averaged over the half segment
-        nx = n_half[k, 0] * inv_half
-        ny = n_half[k, 1] * inv_half
-        nz = n_half[k, 2] * inv_half
+        nx = loads[k, 1, 0] * inv_half
+        ny = loads[k, 1, 1] * inv_half
+        nz = loads[k, 1, 2] * inv_half
         Mhx = Mx - (dy * nz - dz * ny)
         Mhy = My - (dz * nx - dx * nz)
         Mhz = Mz - (dx * ny - dy * nx)
-        ux, uy, uz = _curvature(Rh, Mhx, Mhy, Mhz, tau, r, kinv, n_fix)
-        dx, dy, dz = _step(R, ux, uy, uz, h, Rn)
-        nx = n_int[k, 0] * inv_h
-        ny = n_int[k, 1] * inv_h
-        nz = n_int[k, 2] * inv_h
+        ux, uy, uz, vx, vy, vz = _strains(Rh, Mhx, Mhy, Mhz, loads[k, 3, 0], loads[k, 3, 1],
+                                          loads[k, 3, 2], tau, r, cinv, n_fix)
+        dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, h, Rn)
+        nx = loads[k, 0, 0] * inv_h
+        ny = loads[k, 0, 1] * inv_h
+        nz = loads[k, 0, 2] * inv_h
         Mx -= dy * nz - dz * ny
         My -= dz * nx - dx * nz
         Mz -= dx * ny - dy * nx
@@ -182,9 +208,9 @@ def _shoot(M0, tau, r, kinv, h, n_int, n_half, n_fix, out, P, RR, store):
             rx = r[i, 0]
             ry = r[i, 1]
             rz = r[i, 2]
-            ax = uy * rz - uz * ry
-            ay = uz * rx - ux * rz
-            az = 1.0 + ux * ry - uy * rx
+            ax = vx + uy * rz - uz * ry
+            ay = vy + uz * rx - ux * rz
+            az = vz + ux * ry - uy * rx
             ell[i] += h * np.sqrt(ax * ax + ay * ay + az * az)
         for i in range(3):
             for j in range(3):
@@ -202,7 +228,7 @@ def _shoot(M0, tau, r, kinv, h, n_int, n_half, n_fix, out, P, RR, store):
 
 
 @njit(cache=True)
-def _residual(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t, length,
+def _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length,
               d_ref, F, smooth, P, RR, store):
     """Scaled residual F and its smooth parts (scaled M(L), tendon stretch e / d_ref)."""
     M0 = np.empty(3)
@@ -216,7 +242,7 @@ def _residual(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_
         for i in range(4):
             tau[i] = x[3 + i] * s_t
     out = np.empty(7)
-    _shoot(M0, tau, r, kinv, h, n_int, n_half, n_fix, out, P, RR, store)
+    _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store)
     for i in range(3):
         smooth[i] = out[i] / s_m
         F[i] = smooth[i]
@@ -232,7 +258,7 @@ def _residual(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_
 
 
 @njit(cache=True)
-def _newton(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t, length, d_ref,
+def _newton(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
             tol, max_iter, P, RR, info):
     """Semismooth Newton with backtracking. x is updated in place.
 
@@ -245,7 +271,7 @@ def _newton(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
     J = np.empty((m, m))
     xt = np.empty(7)
     nshoot = 0
-    _residual(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t, length, d_ref,
+    _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
               F, S, P, RR, False)
     nshoot += 1
     it = 0
@@ -260,7 +286,7 @@ def _newton(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
                 xt[i] = x[i]
             step = 1e-7 * max(1.0, abs(x[j]))
             xt[j] += step
-            _residual(xt, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
+            _residual(xt, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t,
                       length, d_ref, Ft, St, P, RR, False)
             nshoot += 1
             for i in range(m):
@@ -286,7 +312,7 @@ def _newton(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
                 xt[i] = x[i]
             for i in range(m):
                 xt[i] = x[i] + alpha * dx[i]
-            _residual(xt, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
+            _residual(xt, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t,
                       length, d_ref, Ft, St, P, RR, False)
             nshoot += 1
             fn = 0.0
@@ -310,10 +336,10 @@ def _newton(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t,
 
 
 @njit(cache=True)
-def _store(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t, length, d_ref,
+def _store(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
            P, RR, smooth):
     F = np.empty(7)
-    _residual(x, mode, q, tau_in, r, kinv, h, n_int, n_half, n_fix, s_m, s_t, k_t, length, d_ref,
+    _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
               F, smooth, P, RR, True)
 
 
@@ -398,11 +424,11 @@ class Shape:
 # model
 
 
-def _load_integrals(s_nodes: np.ndarray, length: float, w_rod: np.ndarray,
-                    point_s: np.ndarray, point_f: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Integrals of N(s) (force of everything distal of s) over each segment and its first half.
-
-    N(s) = w_rod (L - s) + sum_j f_j [s < s_j], all vectors in robot_base."""
+def _load_table(s_nodes: np.ndarray, length: float, w_rod: np.ndarray,
+                point_s: np.ndarray, point_f: np.ndarray) -> np.ndarray:
+    """(n, 4, 3): per segment, the integral of N(s) over it and over its first half, N just after
+    its start and N at its midpoint, where N(s) = w_rod (L - s) + sum_j f_j [s < s_j] is the force
+    of everything distal of s (robot_base)."""
 
     def integral(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         rod = w_rod[None, :] * (length * (b - a) - 0.5 * (b ** 2 - a ** 2))[:, None]
@@ -410,8 +436,13 @@ def _load_integrals(s_nodes: np.ndarray, length: float, w_rod: np.ndarray,
             np.clip(point_s[None, :] - b[:, None], 0.0, None)           # |[a, b) ∩ [0, s_j)|
         return rod + span @ point_f
 
+    def value_after(s: np.ndarray) -> np.ndarray:
+        return w_rod[None, :] * (length - s)[:, None] + (point_s[None, :] > s[:, None]) @ point_f
+
     a, b = s_nodes[:-1], s_nodes[1:]
-    return integral(a, b), integral(a, 0.5 * (a + b))
+    m = 0.5 * (a + b)
+    return np.ascontiguousarray(np.stack([integral(a, b), integral(a, m), value_after(a),
+                                          value_after(m)], axis=1))
 
 
 class StaticsModel:
@@ -425,7 +456,7 @@ class StaticsModel:
     def __init__(self, robot: RobotConfig | None = None, load: Load | str | None = None,
                  world_T_base: np.ndarray | None = None, gravity: float = STANDARD_GRAVITY,
                  n_segments: int = DEFAULT_SEGMENTS, tol: float = 1e-10, max_iter: int = 40,
-                 exact_tendon_direction: bool = True) -> None:
+                 exact_tendon_direction: bool = True, shear_extension: bool = False) -> None:
         self.robot = (robot or RobotConfig()).validate()
         self.load = as_load(load).validate(length=self.robot.length)
         T = np.eye(4) if world_T_base is None else np.asarray(world_T_base, dtype=float)
@@ -454,12 +485,14 @@ class StaticsModel:
         if not self.load.is_free:
             point_s.append(self.load.attach_arc(L))
             point_f.append(base_R_world @ self.load.force_world(self.gravity))
-        self._n_int, self._n_half = _load_integrals(
-            self.s, L, rb.mass_per_length * g_base, np.asarray(point_s, float),
-            np.asarray(point_f, float).reshape(-1, 3))
+        self._loads = _load_table(self.s, L, rb.mass_per_length * g_base,
+                                  np.asarray(point_s, float), np.asarray(point_f, float).reshape(-1, 3))
         self._r = np.ascontiguousarray(rb.tendon_offsets)
-        self._kinv = 1.0 / np.array([rb.bending_stiffness, rb.bending_stiffness,
-                                     rb.torsional_stiffness])
+        self.shear_extension = bool(shear_extension)
+        se = (1.0 / rb.shear_stiffness, 1.0 / rb.shear_stiffness, 1.0 / rb.axial_stiffness) \
+            if shear_extension else (0.0, 0.0, 0.0)
+        self._cinv = np.array([1.0 / rb.bending_stiffness, 1.0 / rb.bending_stiffness,
+                               1.0 / rb.torsional_stiffness, *se])
         self._s_m = rb.bending_stiffness / L                   # moment for 1 rad over the length
         self._s_t = self._s_m / rb.tendon_offset               # tension for 1 rad
         self._k_t = rb.tendon_stiffness
@@ -496,7 +529,7 @@ class StaticsModel:
 
     def _run(self, x: np.ndarray, mode: int, q: np.ndarray, tau: np.ndarray) -> np.ndarray:
         info = np.zeros(3)
-        _newton(x, mode, q, tau, self._r, self._kinv, self._h, self._n_int, self._n_half,
+        _newton(x, mode, q, tau, self._r, self._cinv, self._h, self._loads,
                 self._n_fix, self._s_m, self._s_t, self._k_t, self.robot.length, self._d_ref,
                 self.tol, self.max_iter, self._dummy_p, self._dummy_r, info)
         return info
@@ -537,7 +570,7 @@ class StaticsModel:
         P = np.empty((n + 1, 3))
         RR = np.empty((n + 1, 3, 3))
         smooth = np.empty(7)
-        _store(x, mode, q, tau, self._r, self._kinv, self._h, self._n_int, self._n_half,
+        _store(x, mode, q, tau, self._r, self._cinv, self._h, self._loads,
                self._n_fix, self._s_m, self._s_t, self._k_t, self.robot.length, self._d_ref,
                P, RR, smooth)
         if mode == 1:

@@ -150,3 +150,19 @@ def test_shooting_agrees_with_independent_energy_minimisation():
                                     exact_tendon_direction=False)
     assert exact < 0.02
     assert approx > 2 * exact
+
+
+def test_extensible_rod_arc_is_shortened_by_the_tendon_compression():
+    """Cosserat with shear and extension: tendon tension tau compresses the rod by tau / EA and
+    the arc keeps its curvature per reference length, tau d / EI."""
+    rb = RobotConfig(youngs_modulus=2e9)               # a soft rod, so compression is visible
+    tau = 0.5
+    model = StaticsModel(rb, "free", gravity=0.0, n_segments=N, shear_extension=True)
+    shape = model.solve_tensions([tau, 0.0, 0.0, 0.0])
+    v3 = 1.0 - tau / rb.axial_stiffness
+    kappa = tau * rb.tendon_offset / rb.bending_stiffness
+    theta, rho = kappa * rb.length, v3 / kappa
+    np.testing.assert_allclose(shape.tip, [rho * (1 - math.cos(theta)), 0.0, rho * math.sin(theta)],
+                               atol=1e-9)
+    rigid = StaticsModel(rb, "free", gravity=0.0, n_segments=N).solve_tensions([tau, 0, 0, 0])
+    assert np.linalg.norm(shape.tip - rigid.tip) > 1e-6     # the option does something
