@@ -346,7 +346,9 @@ class _Session:
     def encode_loop(self) -> None:
         self._register_thread("encode")
         wcfg = self.cfg.writer_config()
-        wait_ns = int(self.cfg.sync_wait_s * 1e9)
+        # on a ScaledClock the wait is stretched so it stays sync_wait_s of wall time: a loaded
+        # machine delays the serial thread in wall time, not in simulated time
+        wait_ns = int(self.cfg.sync_wait_s * max(1.0, self.clock.factor) * 1e9)
         last_t = 0
         try:
             while True:
