@@ -20,7 +20,7 @@ from labeling.camera import CameraModel
 @dataclass(frozen=True)
 class DepthParams:
     core_fraction: float = 0.8      # use pixels within this share of the silhouette radius
-    min_pixels: int = 6             # fewer valid depth pixels than this: DEPTH_INVALID
+    min_pixels: int = 4             # fewer valid depth pixels than this: DEPTH_INVALID
     trim_sigma: float = 2.5         # reject t_i beyond this many robust sigmas
     max_spread_m: float = 0.004     # robust spread of t_i above this: depth unreliable
 

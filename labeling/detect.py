@@ -29,6 +29,7 @@ class DetectParams:
     min_area_px: int = 12           # full-resolution blob area to be a marker candidate
     pad_px: int = 6                 # ROI margin around a coarse blob
     close_px: int = 2               # closing radius: bridges the loading wire across a marker
+    group_px: int = 3               # fragments closer than 2x this are one marker (disk cut)
     inner_tol_px: float = 0.9       # contour points this far inside the circle are occluder edges
     outer_tol_px: float = 1.6
     min_coverage_free: float = 0.55  # below this, fit the centre with the expected radius
@@ -106,25 +107,33 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
     """
     blobs: list[Blob] = []
     kern = _kernel(p.close_px) if p.close_px > 0 else None
+    gkern = _kernel(p.group_px) if p.group_px > 0 else None
     erode_k = np.ones((3, 3), np.uint8)
     for x0, y0, x1, y1 in coarse_regions(rgb, lut, p):
-        m = apply_lut(lut, rgb[y0:y1, x0:x1])
-        if kern is not None:
-            m = cv2.morphologyEx(m, cv2.MORPH_CLOSE, kern)
-        n, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=8)
+        raw = apply_lut(lut, rgb[y0:y1, x0:x1])
+        m = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, kern) if kern is not None else raw
+        # fragments of one marker (cut by a spacer disk, a tendon or the wire) form one group
+        g = cv2.dilate(m, gkern) if gkern is not None else m
+        n, labels, stats, _ = cv2.connectedComponentsWithStats(g, connectivity=8)
         for i in range(1, n):
-            if stats[i, cv2.CC_STAT_AREA] < p.min_area_px:
+            bx, by, bw, bh, _ = stats[i]
+            sub = m[by:by + bh, bx:bx + bw] & (labels[by:by + bh, bx:bx + bw] == i).astype(np.uint8)
+            area = int(sub.sum())
+            if area < p.min_area_px:
                 continue
-            bx, by, bw, bh, area = stats[i]
-            sub = (labels[by:by + bh, bx:bx + bw] == i).astype(np.uint8)
             cnts, _ = cv2.findContours(np.pad(sub, 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cnts = [c for c in cnts if len(c) >= 3]
             if not cnts:
                 continue
-            c = max(cnts, key=len).reshape(-1, 2)
+            c = np.concatenate(cnts).reshape(-1, 2)
             cxp = c[:, 0] - 1 + bx + x0
             cyp = c[:, 1] - 1 + by + y0
             rays = cam.rays_unit[cyp, cxp].astype(np.float64)
-            inner = cv2.erode(np.pad(sub, 1), erode_k)[1:-1, 1:-1]
+            # depth pixels: the raw colour mask (not what closing bridged), one pixel in from the edge
+            core = raw[by:by + bh, bx:bx + bw] & sub
+            inner = cv2.erode(np.pad(core, 1), erode_k)[1:-1, 1:-1]
+            if inner.sum() < 12:          # a small cap: erosion would leave too few pixels
+                inner = core
             iy, ix = np.nonzero(inner)
             ix = ix + bx + x0
             iy = iy + by + y0
@@ -140,6 +149,6 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             if exp_tan is not None and tan_a > p.max_radius_ratio * exp_tan:
                 continue
             uv = cam.project(d[None, :])[0]
-            blobs.append(Blob(d, tan_a, uv, mean_uv, int(area), cov, rms, fixed, ix, iy,
+            blobs.append(Blob(d, tan_a, uv, mean_uv, area, cov, rms, fixed, ix, iy,
                               (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh))))
     return blobs

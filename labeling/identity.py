@@ -103,6 +103,38 @@ class IdentityTracker:
                 assign[k] = j
         return assign, total
 
+    def _fill_from_neighbours(self, uv: np.ndarray, assign: np.ndarray) -> None:
+        """Stage 2: leftover detections to leftover markers by their place in the image chain
+        (between, or in line with, the neighbours assigned in stage 1)."""
+        K = len(assign)
+        free_k = [k for k in range(K) if assign[k] < 0]
+        free_j = [j for j in range(uv.shape[0]) if j not in set(assign[assign >= 0].tolist())]
+        if not free_k or not free_j:
+            return
+        pred, spacing = {}, {}
+        for k in free_k:
+            a = lambda i: assign[i] if 0 <= i < K else -1  # noqa: E731
+            if a(k - 1) >= 0 and a(k + 1) >= 0:
+                p0, p1 = uv[a(k - 1)], uv[a(k + 1)]
+                pred[k], spacing[k] = 0.5 * (p0 + p1), 0.5 * np.linalg.norm(p1 - p0)
+            elif a(k - 1) >= 0 and a(k - 2) >= 0:
+                p0, p1 = uv[a(k - 2)], uv[a(k - 1)]
+                pred[k], spacing[k] = 2 * p1 - p0, np.linalg.norm(p1 - p0)
+            elif a(k + 1) >= 0 and a(k + 2) >= 0:
+                p0, p1 = uv[a(k + 2)], uv[a(k + 1)]
+                pred[k], spacing[k] = 2 * p1 - p0, np.linalg.norm(p1 - p0)
+        ks = [k for k in free_k if k in pred]
+        if not ks:
+            return
+        c = np.full((len(free_j), len(ks)), _BIG)
+        for b, k in enumerate(ks):
+            d = np.linalg.norm(uv[free_j] - pred[k], axis=1)
+            c[:, b] = np.where(d < 0.4 * spacing[k], d, _BIG)
+        rows, cols = linear_sum_assignment(c)
+        for r, cc in zip(rows, cols):
+            if c[r, cc] < _BIG:
+                assign[ks[cc]] = free_j[r]
+
     def assign(self, t_ns: int, uv: np.ndarray, dist_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """uv: J x 2 pixels; dist_base: J distances |p| to the base origin (NaN: no depth).
 
@@ -117,8 +149,10 @@ class IdentityTracker:
         tcost, known = self._track_cost(uv, pred)
         geo = self._geom_cost(dist_base)
         nominal = self._nominal_cost(dist_base)
-        # markers without a track lean on the nominal geometry to order themselves
-        cost = tcost + geo + np.where(known[None, :], 0.0, nominal)
+        # markers without a track lean on the nominal geometry to order themselves; a detection
+        # with neither depth nor a track to match has no identity cue here (stage 2 below)
+        no_cue = np.isnan(dist_base)[:, None] & ~known[None, :]
+        cost = tcost + geo + np.where(known[None, :], 0.0, nominal) + np.where(no_cue, _BIG, 0.0)
         unassigned = (self.p.gate_px / self.p.sigma_px) ** 2
         assign, best = self._solve(cost, unassigned)
         # margin test: forbid each chosen pair in turn
@@ -144,6 +178,7 @@ class IdentityTracker:
                 jt, jg = trk_only[k], geo_only[k]
                 if known[k] and jt >= 0 and jg >= 0 and jt != jg:
                     uncertain[k] = True
+        self._fill_from_neighbours(uv, assign)
         if self.base_uv is not None and assign[0] >= 0 and self.base_gate_px > 0:
             if np.linalg.norm(uv[assign[0]] - self.base_uv) > self.base_gate_px:
                 uncertain[0] = True
