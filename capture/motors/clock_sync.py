@@ -39,7 +39,7 @@ class ClockSync:
     def __init__(self, cfg: ClockSyncConfig | None = None) -> None:
         self.cfg = cfg or ClockSyncConfig()
         self._lock = threading.Lock()
-        self._rows: deque[tuple[int, int, int]] = deque(maxlen=self.cfg.window)
+        self._rows: deque[tuple[int, int, int, int]] = deque(maxlen=self.cfg.window)
         self._model = ClockModel(n_samples=0)
 
     def reset(self) -> None:
@@ -47,7 +47,10 @@ class ClockSync:
             self._rows.clear()
             self._model = ClockModel(n_samples=0)
 
-    def add(self, host_send_ns: int, host_recv_ns: int, mcu_time_us: int) -> ClockModel:
+    def add(self, host_send_ns: int, host_recv_ns: int, mcu_time_us: int, burst: bool = False) -> ClockModel:
+        """One exchange. `burst`: taken in the connect burst, whose link delays differ from the
+        streaming ones (an idle link is asymmetric in other ways); such exchanges only seed the
+        offset and leave the drift fit once enough streaming exchanges span min_span_s."""
         rtt = host_recv_ns - host_send_ns
         if rtt < 0 or rtt > self.cfg.max_rtt_s * 1e9:
             return self.model
@@ -56,7 +59,7 @@ class ClockSync:
                 log.warning("controller clock went backwards (%d -> %d us): clock fit restarted",
                             self._rows[-1][2], mcu_time_us)
                 self._rows.clear()
-            self._rows.append((int(host_send_ns), int(host_recv_ns), int(mcu_time_us)))
+            self._rows.append((int(host_send_ns), int(host_recv_ns), int(mcu_time_us), int(burst)))
             self._model = self._fit()
             return self._model
 
@@ -75,6 +78,10 @@ class ClockSync:
 
     def _fit(self) -> ClockModel:
         rows = np.array(self._rows, dtype=np.int64)
+        steady = rows[rows[:, 3] == 0]
+        if len(steady) >= self.cfg.min_samples and \
+                (steady[-1, 2] - steady[0, 2]) * 1e-6 >= self.cfg.min_span_s:
+            rows = steady
         send, recv, mcu_us = rows[:, 0], rows[:, 1], rows[:, 2]
         rtt = recv - send
         # integer reference point, so the fit runs on small numbers and keeps sub-ns precision
@@ -83,22 +90,25 @@ class ClockSync:
         x = (mcu_us * 1000 - mcu_ref).astype(float)        # MCU time, ns from the reference
         span_s = (x[-1] - x[0]) * 1e-9
         if len(rows) < self.cfg.min_samples or span_s < self.cfg.min_span_s:
-            i = int(np.argmin(rtt))
-            a, c = 1.0, float(y[i] - x[i])
-            keep = np.array([i])
+            a, c, keep = self._offset_only(x, y, rtt)
         else:
             keep = self._select(x, rtt)
             a, c, keep = self._robust_line(x, y, rtt, keep)
             if abs(a - 1.0) * 1e6 > self.cfg.max_drift_ppm:
                 log.debug("clock fit drift %.0f ppm rejected; offset only", (a - 1.0) * 1e6)
-                i = int(np.argmin(rtt))
-                a, c = 1.0, float(y[i] - x[i])
-                keep = np.array([i])
+                a, c, keep = self._offset_only(x, y, rtt)
         resid = y[keep] - (a * x[keep] + c)
         # host = host_ref + c + a * (mcu_ns - mcu_ref) = a * mcu_ns + b
         b = float(host_ref - mcu_ref) + (c + (1.0 - a) * mcu_ref)
         return ClockModel(a=float(a), b=float(b), residual_ns=float(np.sqrt(np.mean(resid ** 2))),
                           n_samples=int(len(keep)))
+
+    @staticmethod
+    def _offset_only(x, y, rtt):
+        """a = 1 through the fastest recent exchange: recent, so an unknown drift costs little."""
+        recent = np.flatnonzero(x >= x[-1] - 0.5e9)
+        i = int(recent[np.argmin(rtt[recent])])
+        return 1.0, float(y[i] - x[i]), np.array([i])
 
     def _robust_line(self, x, y, rtt, keep):
         """Weighted least squares (the midpoint error scales with the round trip), then drop

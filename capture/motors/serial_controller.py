@@ -83,6 +83,7 @@ class SerialController:
         self._running = False
         self._connected = False
         self._lost_at = 0
+        self._streaming = False
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
                        "ring_overflow": 0, "controller_events": 0, "callback_errors": 0}
@@ -300,6 +301,7 @@ class SerialController:
                 self._emit("clock_reset", "mcu clock does not match the fit (controller rebooted?)")
                 self._last_sample = None
         self._connected = True
+        self._streaming = False
         for _ in range(self.cfg.initial_pings):
             t = self._send_ping()
             self._pump_until(lambda t=t: t not in self._pending_pings, timeout_ns // 10)
@@ -314,6 +316,7 @@ class SerialController:
             raise ControllerError(f"motor controller at {self.cfg.port!r} refused report rate "
                                   f"{self.cfg.report_hz} Hz: {ack.code_name}")
         self._next_ping_ns = self.clock.now_ns()
+        self._streaming = True
         log.info("motor controller %s: protocol %d.%d firmware %06x id %r, %g Hz, clock %s",
                  self.cfg.port, info.major, info.minor, info.firmware, info.device_id.rstrip(b"\0"),
                  self.cfg.report_hz, self.sync.model)
@@ -410,7 +413,7 @@ class SerialController:
             sent = self._pending_pings.pop(msg.token, None)
             if sent is not None:
                 self._stats["pongs"] += 1
-                self.sync.add(sent, t, msg.mcu_time_us)
+                self.sync.add(sent, t, msg.mcu_time_us, burst=not self._streaming)
         elif isinstance(msg, P.Ack):
             with self._ack_cv:
                 self._acks[msg.acked_seq] = msg

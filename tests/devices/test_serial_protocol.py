@@ -108,7 +108,6 @@ def test_faulty_stream_yields_exactly_the_untouched_frames(msgs, faults, chunk, 
     """Garbage between frames costs nothing; a damaged frame costs itself and nothing else."""
     rng = random.Random(seed)
     frames = [bytearray(P.encode(m)) for m in msgs]
-    damaged = [False] * len(frames)
     gaps = [b""] * (len(frames) + 1)        # garbage before frame i (and after the last one)
     for kind, payload, where in faults:
         i = where % len(frames)
@@ -123,7 +122,7 @@ def test_faulty_stream_yields_exactly_the_untouched_frames(msgs, faults, chunk, 
             del body[pos]
         else:
             body[pos:pos] = payload
-        damaged[i] = True
+    damaged = [bytes(f) != P.encode(m) for f, m in zip(frames, msgs)]   # two flips may cancel
     wire = b"".join(bytes(g) + bytes(f) for g, f in zip(gaps, frames)) + gaps[-1]
     parser = P.StreamParser()
     out = []
