@@ -57,7 +57,7 @@ class SessionConfig:
     operator: str = ""
     note: str = ""
     fast: bool = False                      # simulated rig only: run on a ScaledClock
-    fast_factor: float = 4.0
+    fast_factor: float = 0.0                # x real time; 0: as fast as this machine renders (auto)
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"
     jpeg_quality: int = 90
@@ -720,3 +720,12 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         mb_per_s=w.bytes_written / 1e6 / max(recorded_s, 1e-9), frame_q_max=c.frame_q_max,
         write_q_max=c.write_q_max, sync_flags=c.sync_flags, thread_cpu_s=thread_cpu,
         daemon_cpu_s=daemon_cpu, process_cpu_s=proc_cpu, clock_factor=float(clock.factor))
+
+
+def record_fake(load: str = "free", out_dir: str = "recordings", program: str = "programs/cycles.yaml",
+                fast: bool = True, **overrides: Any) -> SessionSummary:
+    """One session on the simulated rig (the demo's and the benchmarks' entry point).
+
+    `overrides` are SessionConfig fields (duration_s, fast_factor, calibration, status, ...)."""
+    cfg = SessionConfig(rig="fake", load=load, out_dir=out_dir, program=program, fast=fast, **overrides)
+    return record(cfg)

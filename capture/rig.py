@@ -56,7 +56,8 @@ class Rig:
     calibration_source: str = "none"           # file path | "simulator truth" | "none"
     base_T_camera: np.ndarray | None = None
     calibrated_intrinsics: Intrinsics | None = None
-    depth_scale_m: float = float("nan")
+    depth_scale_m: float = float("nan")       # metres per depth unit, read from the camera on open
+    calibrated_depth_scale_m: float | None = None
     truth: Callable[[RGBDFrame], Any] | None = None   # frame -> tdcr.SimTruth (fake rig only)
     on_open: list[Callable[[], None]] = field(default_factory=list)
     on_close: list[Callable[[], None]] = field(default_factory=list)
@@ -75,8 +76,12 @@ class Rig:
         except BaseException:
             self.camera.close()
             raise
-        if not math.isfinite(self.depth_scale_m):
-            self.depth_scale_m = float(self.camera.depth_scale())
+        self.depth_scale_m = float(self.camera.depth_scale())    # what the depth images are in
+        cal = self.calibrated_depth_scale_m
+        if cal is not None and abs(cal - self.depth_scale_m) > 1e-9:
+            log.warning("camera depth unit %g m differs from the calibration's %g m; the recording "
+                        "says %g (depth images are in the camera's unit)", self.depth_scale_m, cal,
+                        self.depth_scale_m)
 
     def intrinsics(self) -> Intrinsics:
         """Calibrated intrinsics when there are some, else the camera's factory ones."""
@@ -101,8 +106,7 @@ def apply_calibration(rig: Rig, cal: Any, source: str) -> None:
         rig.base_T_camera = cal.extrinsics.matrix()
     if cal.intrinsics is not None:
         rig.calibrated_intrinsics = cal.intrinsics.to_intrinsics()
-    if cal.depth is not None:
-        rig.depth_scale_m = float(cal.depth.depth_scale_m)
+    rig.calibrated_depth_scale_m = float(cal.depth.depth_scale_m) if cal.depth is not None else None
 
 
 def _load_calibration(path: Path) -> Any:
@@ -216,12 +220,18 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     from capture.motors.fake_controller import FakeController
     from capture.motors.serial_controller import SerialController
 
-    if clock is None:
-        clock = ScaledClock(cfg.fast_factor) if cfg.fast else HostClock()
+    world_cfg = None
     if world is None:
         from sim.loads import as_load
         from sim.world import SimWorld, WorldConfig
-        world = SimWorld(_world_config(WorldConfig, as_load(cfg.load), cfg), clock)
+        world_cfg = _world_config(WorldConfig, as_load(cfg.load), cfg)
+    if clock is None:
+        factor = cfg.fast_factor
+        if cfg.fast and not factor > 0:
+            factor = auto_fast_factor(world_cfg, cfg.fps) if world_cfg is not None else 4.0
+        clock = ScaledClock(factor) if cfg.fast else HostClock()
+    if world is None:
+        world = SimWorld(world_cfg, clock)
     robot = _robot_of(world)
     cam_cfg = cfg.camera_config()
     fake_cam = FakeD435(world, clock, cam_cfg)
@@ -247,6 +257,35 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     rig.fake_camera = fake_cam        # type: ignore[attr-defined]
     rig.fake_controller = fake_ctrl   # type: ignore[attr-defined]
     return rig
+
+
+MAX_AUTO_FACTOR = 8.0
+RENDER_BUDGET = 0.5      # of one core for the simulated camera, so the pipeline keeps up
+
+
+def auto_fast_factor(world_cfg: Any, fps: float, max_factor: float = MAX_AUTO_FACTOR) -> float:
+    """How much faster than real time the simulated rig can run on this machine without the fake
+    camera falling behind: time a few renders of bent shapes, keep them within RENDER_BUDGET of
+    one core. May be below 1 (slower than real time, same timeline) on a slow or busy machine."""
+    import time as _time
+
+    from sim.world import SimWorld
+
+    world = SimWorld(world_cfg, HostClock())
+    world.snapshot(np.zeros(4))                      # compiles the kernels (cached afterwards)
+    r = float(world.robot.tendon_offset)
+    costs = []
+    for k in range(5):
+        q = r * math.radians(45) * np.cos(k * 1.3 - np.deg2rad([0.0, 90.0, 180.0, 270.0]))
+        t0 = _time.perf_counter()                   # CPU cost of a render, not the timeline
+        world.snapshot(q)
+        costs.append(_time.perf_counter() - t0)
+    per_frame = float(np.median(costs))
+    factor = RENDER_BUDGET / max(per_frame * fps, 1e-9)
+    factor = float(min(max_factor, max(0.1, round(factor, 2))))
+    log.info("simulated rig: a frame renders in %.1f ms here; --fast runs at %.2fx real time",
+             per_frame * 1e3, factor)
+    return factor
 
 
 def _world_config(WorldConfig: type, load: Any, cfg: Any) -> Any:
@@ -277,16 +316,22 @@ def _camera_of(fake_cam: Any, cam_cfg: CameraConfig, clock: Clock) -> Any:
 
 
 def _sim_calibration(world: Any, fake_cam: Any) -> Any:
-    """The calibration engineer's simulator-truth calibration, when it exists."""
-    try:
-        from calibration import sim as calsim
-    except ImportError:
+    """A Calibration holding the simulated camera's true figures, every section marked
+    `sim_truth` (a measured one comes from `tdcr calibrate` on the simulated rig, --calibration)."""
+    camera = getattr(world, "camera", None)
+    if camera is None or not hasattr(camera, "truth"):
         return None
-    for name in ("truth_calibration", "sim_truth_calibration", "calibration_from_world"):
-        fn = getattr(calsim, name, None)
-        if fn is not None:
-            return fn(world)
-    return None
+    from calibration.model import Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal
+
+    truth = camera.truth(getattr(world, "world_T_base", None))
+    intr = fake_cam.intrinsics if hasattr(fake_cam, "intrinsics") else camera.intrinsics()
+    return Calibration(
+        rig_id="sim", created_ns=0,
+        intrinsics=IntrinsicsCal.from_intrinsics(intr, source="sim_truth"),
+        depth=DepthCal(depth_scale_m=float(truth["depth_scale_m"]),
+                       depth_bias_m=float(truth.get("depth_bias_m", 0.0)), method="sim_truth"),
+        extrinsics=ExtrinsicsCal.from_matrix(np.asarray(truth["base_T_camera"], float), method="sim_truth"),
+        notes={"source": SIM_TRUTH, "by": "capture.rig (no --calibration given)"})
 
 
 def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
@@ -294,7 +339,11 @@ def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
     truth = fake_cam.truth(frame.frame_number) if hasattr(fake_cam, "truth") else frame.meta.get("truth")
     if truth is None:
         return None
+    if hasattr(truth, "to_message"):
+        truth = truth.to_message()
     if isinstance(truth, M.SimTruth):
+        truth.timestamp = int(frame.timestamp_ns)      # the frame's time on the recording's timeline
+        truth.frame_number = int(frame.frame_number)
         return truth
     get = truth.get if isinstance(truth, dict) else (lambda k, d=None: getattr(truth, k, d))
     msg = M.SimTruth(timestamp=int(frame.timestamp_ns), frame_number=int(frame.frame_number),

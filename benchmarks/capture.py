@@ -1,0 +1,111 @@
+"""`tdcr bench capture --json`: a real-time fake-rig session through the whole capture pipeline.
+
+The simulated rig (SimWorld, FakeD435 under RealSenseCamera, FakeController under SerialController)
+records `programs/cycles.yaml` for --duration seconds at each --fps. Reported per run:
+
+  fps, frames, dropped_frames, frame_gaps   what reached the file, what was lost (and reported)
+  encoder_rate_hz                           encoder reports per recorded second
+  sync_error_rms_us                         time-equivalent error of /rig/frame_sync q against the
+                                            simulator's true motor state at true mid-exposure
+                                            (|dq| / |dq/dt| on the fastest tendon, moving frames)
+  camera_time_error_rms_us                  driver's mid-exposure time vs the true one
+  encoder_sync_error_rms_us                 the same error at the driver's frame time (encoder
+                                            side alone: controller clock fit + interpolation)
+  daemon_cpu_percent                        CPU of the daemon's threads (pipeline, camera and serial
+                                            drivers) per wall second, % of one core; the simulated
+                                            world's rendering/physics threads are not counted
+  process_cpu_percent                       everything in the process, sim included
+  mb_per_s                                  file bytes per recorded second
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from capture.daemon import SessionConfig, record
+from capture.rig import make_fake_rig
+from tdcr import messages as M
+from tdcr.clock import HostClock
+from tdcr.recording import scan
+
+
+def _rms(x: list[float]) -> float | None:
+    return float(np.sqrt(np.mean(np.square(x)))) if x else None
+
+
+def sync_errors(path: str, rig) -> dict:
+    """Time-equivalent sync errors of a recording against the fake rig's truth."""
+    world, fake_cam = rig.fake_world, rig.fake_camera
+    _, msgs = scan(path, topics=[M.TOPIC_FRAME_SYNC])
+    full, enc, cam, flagged = [], [], [], 0
+    for m in msgs:
+        fs = m.proto
+        ft = fake_cam.frame_truth(fs.frame_number)
+        if ft is None:
+            continue
+        cam.append((fs.timestamp - ft.host_mid_ns) / 1e3)
+        if fs.flags & ~M.SYNC_FLAGS["FRAME_DROP_BEFORE"]:
+            flagged += 1
+            continue
+        q = np.asarray(fs.q)
+        for t, out in ((ft.host_mid_ns, full), (fs.timestamp, enc)):
+            v = (world.motors.position_at(t + 250_000) - world.motors.position_at(t - 250_000)) / 0.5e-3
+            i = int(np.argmax(np.abs(v)))
+            if abs(v[i]) < 2e-3:                      # not moving: no time-equivalent
+                continue
+            out.append((q[i] - world.motors.position_at(t)[i]) / v[i] * 1e6)
+    return {"sync_error_rms_us": _rms(full), "encoder_sync_error_rms_us": _rms(enc),
+            "camera_time_error_rms_us": _rms(cam), "sync_frames_moving": len(full),
+            "sync_frames_flagged": flagged}
+
+
+def run_one(fps: int, duration: float, out: Path, color_format: str) -> dict:
+    clock = HostClock()
+    cfg = SessionConfig(rig="fake", program="programs/cycles.yaml", out_dir=str(out), fps=fps,
+                        duration_s=duration, status=False, min_free_mb=100.0, color_format=color_format,
+                        session_name=f"bench_{fps}fps")
+    rig = make_fake_rig(cfg, clock)
+    s = record(cfg, rig)
+    res = {"fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
+           "frame_gaps": s.frame_gaps, "encoder_rate_hz": round(s.encoder_rate_hz, 1),
+           "daemon_cpu_percent": round(100 * s.daemon_cpu_s / s.wall_s, 1),
+           "process_cpu_percent": round(100 * s.process_cpu_s / s.wall_s, 1),
+           "mb_per_s": round(s.mb_per_s, 2), "duration_s": round(s.duration_s, 2),
+           "frame_queue_max": s.frame_q_max, "write_queue_max": s.write_q_max,
+           "sync_flags": s.sync_flags,
+           "thread_cpu_s": {k: round(v, 3) for k, v in s.thread_cpu_s.items()}}
+    res.update({k: (round(v, 1) if isinstance(v, float) else v) for k, v in sync_errors(s.path, rig).items()})
+    return res
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tdcr bench capture", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
+    ap.add_argument("--duration", type=float, default=10.0, help="seconds per session")
+    ap.add_argument("--fps", type=int, nargs="+", default=[30, 60], help="camera rates to run")
+    ap.add_argument("--color-format", choices=("jpeg", "raw"), default="jpeg")
+    ap.add_argument("--keep", default=None, help="keep the recordings in this folder")
+    args = ap.parse_args(argv)
+    logging.getLogger().setLevel(logging.WARNING)
+    runs = []
+    with tempfile.TemporaryDirectory(prefix="tdcr-bench-capture-") as tmp:
+        out = Path(args.keep) if args.keep else Path(tmp)
+        for fps in args.fps:
+            runs.append(run_one(fps, args.duration, out, args.color_format))
+    head = dict(runs[0])
+    head["runs"] = runs
+    head["note"] = ("real-time simulated rig on this machine; first run's figures at the top level; "
+                    "daemon_cpu_percent excludes the simulated world's threads")
+    print(json.dumps(head, sort_keys=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

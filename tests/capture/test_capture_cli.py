@@ -1,0 +1,32 @@
+import subprocess
+import sys
+from pathlib import Path
+
+from capture.cli import build_parser, config_from_args, main
+
+
+def test_help_and_defaults():
+    cfg = config_from_args(build_parser().parse_args([]))
+    assert (cfg.rig, cfg.program, cfg.load, cfg.out_dir, cfg.fast) == ("fake", "programs/cycles.yaml", "free",
+                                                                       "recordings", False)
+    cfg = config_from_args(build_parser().parse_args(["--fast", "--color-format", "raw", "--load", "fe2"]))
+    assert cfg.fast and cfg.fast_factor == 0.0 and cfg.color_format == "raw" and cfg.load == "fe2"
+    assert config_from_args(build_parser().parse_args(["--fast", "3"])).fast_factor == 3.0
+    out = subprocess.run([sys.executable, "-m", "tdcr.cli", "capture", "--help"], capture_output=True, text=True)
+    assert out.returncode == 0 and "--program" in out.stdout and "--fast" in out.stdout
+
+
+def test_bad_inputs_exit_nonzero_with_a_message(tmp_path, capsys):
+    bad = tmp_path / "p.yaml"
+    bad.write_text("name: p\nsteps:\n  - {bend_deg: 70, speed_deg_s: 10}\n")
+    assert main(["--program", str(bad), "--out", str(tmp_path), "--no-status"]) == 1
+    err = capsys.readouterr().err
+    assert "p.yaml" in err and "bend_deg 70" in err
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("rig_id: r\ncamera: {serial: '1', fsp: 30}\n")
+    assert main(["--rig", str(rig), "--out", str(tmp_path), "--no-status"]) == 1
+    assert "camera: unknown field(s) ['fsp']" in capsys.readouterr().err
+    assert main(["--rig", str(rig), "--fast", "--out", str(tmp_path)]) == 1
+    assert "--fast" in capsys.readouterr().err
+    assert main(["--duration", "-1"]) == 2
+    assert not list(Path(tmp_path).glob("*.mcap*"))
