@@ -340,6 +340,9 @@ class Renderer:
                 acc += np.where(inside[..., None], smp, 0)
                 cov += inside
                 tc = np.where(inside, np.minimum(tc, t), tc)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_mid = n_o / (nz[0] * xn + nz[1] * yn + nz[2])        # the plane's depth at pixel centres
+        tc = np.where(np.isfinite(t_mid) & (t_mid > 0), t_mid, tc).astype(np.float32)
         sub = zcol[v0:v1 + 1, u0:u1 + 1]
         draw = (cov > 0) & (tc < sub)
         if not draw.any():
