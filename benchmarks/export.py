@@ -52,13 +52,16 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
                             seed: int = 0, t0_ns: int = T0_NS, lead_s: float = 0.3,
                             drop_frames: tuple[int, ...] = (), bad_label_frames: dict[int, int] | None = None,
                             labels: bool = True, color_format: str = "jpeg",
-                            theta_max: float = math.radians(60)) -> Path:
+                            theta_max: float = math.radians(60), sync_flags: dict[int, int] | None = None,
+                            encoder_gap_s: tuple[float, float] | None = None) -> Path:
     """Write a synthetic labelled session (raw MCAP + `.labels.mcap` sidecar); returns the raw path.
 
     The program: `lead_s` at rest (cycle 0), then `cycles` cycles of `cycle_s` each, cycle c bending
     to theta_max * sin(pi u) towards phi = 2 pi (c - 1) / cycles. Frame numbers in `drop_frames`
     are never written (the next frame carries FRAME_DROP_BEFORE); `bad_label_frames` maps frame
-    numbers to the LABEL_FLAGS written on their last marker (and marks it invalid).
+    numbers to the LABEL_FLAGS written on their last marker (and marks it invalid); `sync_flags`
+    maps frame numbers to extra SYNC_FLAGS; no encoder report is written between the two times
+    (s from the start) of `encoder_gap_s`.
     """
     from capture.cameras.base import Intrinsics
     from capture.writer import (RecordingWriter, WriterConfig, calibration_message, color_message,
@@ -96,6 +99,11 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     enc_t = t0_ns + np.rint((np.arange(n_enc) + 0.37) * 1e9 / encoder_hz).astype(np.int64)
     enc_q = np.array([tendons(*pose((t - t0_ns) * 1e-9)[:2]) for t in enc_t])
     enc_q += rng.normal(0.0, 2e-7, enc_q.shape)
+    if encoder_gap_s is not None:
+        rel = (enc_t - t0_ns) * 1e-9
+        keep = (rel < encoder_gap_s[0]) | (rel > encoder_gap_s[1])
+        enc_t, enc_q = enc_t[keep], enc_q[keep]
+        n_enc = len(enc_t)
     n_frames = int((duration - 0.05) * fps)
     frame_t = t0_ns + np.rint((np.arange(n_frames) + 0.5) * 1e9 / fps
                               + rng.normal(0.0, 2e5, n_frames)).astype(np.int64)
@@ -147,7 +155,7 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
         for uv in px(markers):
             cv2.circle(img, (int(uv[0]), int(uv[1])), max(2, W // 100), (230, 40, 40), -1)
         w.write(M.TOPIC_COLOR, color_message(img, t, cfg), t)
-        flags = M.SYNC_FLAGS["FRAME_DROP_BEFORE"] if dropped else 0
+        flags = (M.SYNC_FLAGS["FRAME_DROP_BEFORE"] if dropped else 0) | (sync_flags or {}).get(k, 0)
         dropped = False
         b = int(np.searchsorted(enc_t, t) - 1)
         w.write(M.TOPIC_FRAME_SYNC, M.FrameSync(

@@ -39,7 +39,8 @@ log = logging.getLogger(__name__)
 
 DEFAULT_LABEL_EXCLUDE = ("MISSING", "OCCLUDED", "DEPTH_INVALID", "JUMP", "IDENTITY_UNCERTAIN",
                          "OUT_OF_WORKSPACE")
-DEFAULT_SYNC_EXCLUDE = ("EXTRAPOLATED", "GAP", "NO_ENCODER", "CLOCK_UNFIT")
+# GAP (a frame interpolated across a late encoder report) is kept: the state is still bracketed
+DEFAULT_SYNC_EXCLUDE = ("EXTRAPOLATED", "NO_ENCODER", "CLOCK_UNFIT")
 # exclusion reasons, in the order they are tested (a frame is counted under its first reason)
 REASONS = ("no_label", "no_image", "history_short", "label_invalid", "label_flags", "low_confidence",
            "qc_frame_flags", "sync_flags", "history_gap")
@@ -59,6 +60,7 @@ class QCPolicy:
     min_confidence: float = 0.0          # every target marker's confidence must reach this
     use_frame_flags: bool = False        # also test /labels/qc frame flags (all markers)
     exclude_history_gaps: bool = True    # windows crossing a dropped frame or an encoder gap
+    max_encoder_gap_s: float = 0.010     # encoder spacing: a longer interpolation bracket is a gap
 
     def label_mask(self) -> int:
         return _mask(self.exclude_label_flags, M.LABEL_FLAGS, "label flag")
@@ -107,6 +109,8 @@ class ExportOptions:
             raise ExportError(f"image_size must be positive, got {self.image_size}")
         if self.crop is not None and (len(self.crop) != 4 or self.crop[2] < 1 or self.crop[3] < 1):
             raise ExportError(f"crop must be (x0, y0, w, h) with w, h >= 1, got {self.crop}")
+        if not self.qc.max_encoder_gap_s > 0:
+            raise ExportError(f"max_encoder_gap_s must be > 0, got {self.qc.max_encoder_gap_s}")
         if not 0 <= self.crop_margin < 1:
             raise ExportError(f"crop_margin must be in [0, 1), got {self.crop_margin}")
         if self.markers is not None and (not self.markers or min(self.markers) < 1
@@ -146,7 +150,7 @@ def _history(s: SessionData, opts: ExportOptions) -> History:
     if opts.spacing == "frame":
         return frame_history(s, opts.history)
     spacing = encoder_period_ns(s) if opts.spacing == "encoder" else float(opts.spacing) * 1e9
-    return encoder_history(s, opts.history, spacing)
+    return encoder_history(s, opts.history, spacing, opts.qc.max_encoder_gap_s * 1e9)
 
 
 def _pick(i: int, s: SessionData, opts: ExportOptions, mk: np.ndarray) -> _Picked:
@@ -652,6 +656,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--use-frame-flags", action="store_true", help="also apply /labels/qc frame flags")
     g.add_argument("--keep-history-gaps", action="store_true",
                    help="keep windows that cross a dropped frame or an encoder gap")
+    g.add_argument("--max-encoder-gap", type=float, default=0.010,
+                   help="encoder spacing: interpolating across a longer gap between reports (s) "
+                   "makes the window a gap")
     g = ap.add_argument_group("inputs and output")
     g.add_argument("--allow-mixed-calibrations", action="store_true")
     g.add_argument("--allow-mixed-rigs", action="store_true")
@@ -678,7 +685,8 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
         qc=QCPolicy(exclude_label_flags=_names(args.exclude_flags),
                     exclude_sync_flags=_names(args.exclude_sync_flags), require_valid=not args.keep_invalid,
                     min_confidence=args.min_confidence, use_frame_flags=args.use_frame_flags,
-                    exclude_history_gaps=not args.keep_history_gaps),
+                    exclude_history_gaps=not args.keep_history_gaps,
+                    max_encoder_gap_s=args.max_encoder_gap),
         allow_mixed_calibrations=args.allow_mixed_calibrations, allow_mixed_rigs=args.allow_mixed_rigs,
         skip_unlabelled=args.skip_unlabelled, overwrite=args.overwrite, progress=not args.no_progress,
     )

@@ -326,9 +326,6 @@ def read_session(raw: Path, labels: Path) -> SessionData:
 
 # -- tendon history ---------------------------------------------------------------------------
 
-HISTORY_GAP = 1  # a history window crossing a dropped frame or an encoder gap
-
-
 @dataclass
 class History:
     ok: np.ndarray          # bool [F]: the frame has a full window inside the session
@@ -364,12 +361,12 @@ def encoder_period_ns(s: SessionData) -> float:
     return float(np.median(np.diff(s.enc_t)))
 
 
-def encoder_history(s: SessionData, length: int, spacing_ns: float) -> History:
+def encoder_history(s: SessionData, length: int, spacing_ns: float, max_gap_ns: float) -> History:
     """Windows of `length` tendon states interpolated from /tendons/state every `spacing_ns`.
 
     Linear interpolation between the bracketing encoder samples, never extrapolated: a window
-    reaching before the first or after the last sample is not ok. A bracket longer than two
-    encoder periods marks the window as crossing a gap.
+    reaching before the first or after the last sample is not ok. A row interpolated across a
+    bracket longer than `max_gap_ns` marks the window as crossing a gap.
     """
     F = len(s.frame_t)
     offs = np.rint(np.arange(length - 1, -1, -1) * spacing_ns).astype(np.int64)
@@ -382,7 +379,6 @@ def encoder_history(s: SessionData, length: int, spacing_ns: float) -> History:
     after = np.clip(np.searchsorted(s.enc_t, t, side="left"), 1, len(s.enc_t) - 1)
     exact = s.enc_t[np.clip(after, 0, len(s.enc_t) - 1)] == t
     bracket = s.enc_t[after] - s.enc_t[after - 1]
-    period = encoder_period_ns(s)
-    gap = np.any((bracket > 2 * period) & ~exact, axis=1)
+    gap = np.any((bracket > max_gap_ns) & ~exact, axis=1)
     # the frame's own sync flags still tell whether its clocks were fitted
     return History(ok, q, t, s.frame_flags.astype(np.uint32), gap, float(spacing_ns))

@@ -104,7 +104,11 @@ def _blocks(table: SampleTable, policy: SplitPolicy) -> tuple[np.ndarray, dict[i
 
 def _pick_test_blocks(block_ids: np.ndarray, sizes: np.ndarray, frac: float,
                       rng: np.random.Generator, what: str) -> set[int]:
-    """Seeded choice of whole blocks whose sample count is closest to frac of the total."""
+    """Seeded choice of whole blocks whose sample count comes close to frac of the total.
+
+    Blocks are visited in a seeded random order and taken when they bring the test count
+    closer to the target; at least one block goes to each side.
+    """
     if len(block_ids) < 2:
         raise SplitError(f"{what}: only {len(block_ids)} block(s); a blocked split needs at least two "
                          f"(record more motion cycles, use a shorter --block-s, or --split random)")
@@ -113,12 +117,13 @@ def _pick_test_blocks(block_ids: np.ndarray, sizes: np.ndarray, frac: float,
     chosen: list[int] = []
     total = 0
     for j in order:
-        if chosen and abs(total + sizes[j] - target) >= abs(total - target):
-            break
         if len(chosen) == len(block_ids) - 1:
             break
-        chosen.append(j)
-        total += sizes[j]
+        if abs(total + sizes[j] - target) < abs(total - target):
+            chosen.append(int(j))
+            total += sizes[j]
+    if not chosen:                       # every block alone overshoots: take the smallest
+        chosen = [int(order[np.argmin(sizes[order])])]
     return {int(block_ids[j]) for j in chosen}
 
 

@@ -294,3 +294,24 @@ def test_cli_summary(sessions, tmp_path, capsys):
     summary = json.loads(capsys.readouterr().out)
     assert summary["sessions"] == 2 and summary["dims"] == {"T": 4, "H": 16, "W": 24, "K": 3}
     assert math.isclose(sum(c["total"] for c in summary["counts"].values()), summary["samples"])
+
+
+def test_sync_flags_and_encoder_gaps_exclude_their_windows(tmp_path):
+    ext = {50: M.SYNC_FLAGS["EXTRAPOLATED"], 70: M.SYNC_FLAGS["GAP"]}
+    p = write_synthetic_session(tmp_path / "g.mcap", size=SIZE, cycles=3, cycle_s=1.0, sync_flags=ext,
+                                encoder_gap_s=(2.0, 2.03))
+    T = 5
+    s = E.export_dataset([p], tmp_path / "f", _opts(history=T, split=SplitPolicy(kind="random")))
+    # EXTRAPOLATED at frame 50 poisons the T windows containing it; GAP alone is kept
+    assert s["excluded"]["sync_flags"] == T
+    arr = np.concatenate([_split(tmp_path / "f", n)["frame_number"] for n in ("train", "test")])
+    assert not set(range(50, 50 + T)) & set(arr.tolist()) and 70 in arr
+    # encoder spacing: windows interpolated across the 30 ms hole in the reports are gaps
+    s = E.export_dataset([p], tmp_path / "e", _opts(history=T, spacing="encoder"))
+    rel = np.array([(m.timestamp - T0_NS) * 1e-9 for m in _read(p, M.TOPIC_FRAME_SYNC)])
+    span = (T - 1) * 2e-3                   # windows [t - span, t] that reach into the hole
+    crossing = int(np.sum((rel > 2.0) & (rel - span < 2.03)))
+    assert crossing >= 1 and s["excluded"]["history_gap"] == crossing
+    s_keep = E.export_dataset([p], tmp_path / "k", _opts(history=T, spacing="encoder",
+                                                        qc=E.QCPolicy(max_encoder_gap_s=0.05)))
+    assert s_keep["excluded"]["history_gap"] == 0

@@ -119,3 +119,13 @@ def test_blocks_shorter_than_the_window_are_refused():
     tab = table(sessions=1, loads=("free",), frames=40, cycles=6, window_frames=12)
     with pytest.raises(SplitError, match="too short for the history window"):
         assign_splits(tab, SplitPolicy(test_fraction=0.5, seed=1))
+
+
+def test_a_big_first_block_does_not_swallow_the_test_share():
+    # two cycles of very different length: the short one is the only sensible test block
+    frames = 240
+    tab = table(sessions=1, loads=("free",), frames=frames, cycles=1, window_frames=5)
+    tab.cycle[:] = np.where(np.arange(frames) < 180, 1, 2)
+    for seed in range(8):
+        res = assign_splits(tab, SplitPolicy(seed=seed))
+        assert set(tab.cycle[res.assign == 1]) == {2}
