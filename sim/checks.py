@@ -227,9 +227,11 @@ def _exp_step(R, w, h):
 
 
 @njit(cache=True)
-def _energy(x, h, K, r, k_t, q, length, f_node, f_mid):
+def _energy(x, h, K, r, k_t, q, length, f_node, f_mid, pulley, mg_pulley, att_node):
     """Total potential energy of a piecewise-constant-curvature rod: bending/torsion, tendon
-    springs k/2 max(0, e)^2, minus the work of the (constant) nodal and mid-segment forces."""
+    springs k/2 max(0, e)^2, minus the work of the (constant) nodal and mid-segment forces, plus
+    m g |pulley - p_att| for a wire over a stationary pulley (the mass rises as the attachment
+    moves away from the pulley; mg_pulley = 0 for none)."""
     n = f_mid.shape[0]
     R = np.eye(3)
     p = np.zeros(3)
@@ -249,6 +251,9 @@ def _energy(x, h, K, r, k_t, q, length, f_node, f_mid):
         R, dp = _exp_step(R, u, h)
         p = p + dp
         U -= f_node[k + 1, 0] * p[0] + f_node[k + 1, 1] * p[1] + f_node[k + 1, 2] * p[2]
+        if k + 1 == att_node and mg_pulley > 0.0:
+            U += mg_pulley * np.sqrt((pulley[0] - p[0]) ** 2 + (pulley[1] - p[1]) ** 2
+                                     + (pulley[2] - p[2]) ** 2)
     for i in range(4):
         e = q[i] - (length - ell[i])
         if e > 0.0:
@@ -257,14 +262,14 @@ def _energy(x, h, K, r, k_t, q, length, f_node, f_mid):
 
 
 @njit(cache=True)
-def _energy_grad(x, h, K, r, k_t, q, length, f_node, f_mid, eps):
+def _energy_grad(x, h, K, r, k_t, q, length, f_node, f_mid, pulley, mg_pulley, att_node, eps):
     g = np.empty(x.shape[0])
     xp = x.copy()
     for j in range(x.shape[0]):
         xp[j] = x[j] + eps
-        up = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid)
+        up = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid, pulley, mg_pulley, att_node)
         xp[j] = x[j] - eps
-        um = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid)
+        um = _energy(xp, h, K, r, k_t, q, length, f_node, f_mid, pulley, mg_pulley, att_node)
         xp[j] = x[j]
         g[j] = (up - um) / (2.0 * eps)
     return g
@@ -289,24 +294,25 @@ def energy_reference(robot: RobotConfig, load: Load | str, q: np.ndarray, n_segm
     f_node = np.zeros((n + 1, 3))
     for s in robot.disk_s:
         f_node[int(round(s / h))] += robot.disk_mass * g
-    if not ld.is_free:
-        f_node[int(round(ld.attach_arc(L) / h))] += ld.force_world(gravity)
+    att_node = int(round(ld.attach_arc(L) / h))
+    pulley = ld.pulley_world(np.array([0.0, 0.0, ld.attach_arc(L)]))
+    mg_pulley = ld.mass_kg * gravity if ld.follow_pulley else 0.0
+    if not ld.is_free and not ld.follow_pulley:
+        f_node[att_node] += ld.force_world(gravity)
     f_mid = np.repeat((robot.mass_per_length * h * g)[None, :], n, axis=0)
     K = np.array([robot.bending_stiffness, robot.bending_stiffness, robot.torsional_stiffness])
     r = np.ascontiguousarray(robot.tendon_offsets)
     q = np.asarray(q, dtype=float)
     # scale the unknowns to ~1 (curvature for one radian over the length)
     scale = 1.0 / L
-    args = (h, K, r, robot.tendon_stiffness, q, L, f_node, f_mid)
-    u0 = np.zeros(3 * n)
-    u0[1::3] = 0.0
-    e0 = _energy(u0, *args)
-    fun = lambda z: _energy(z * scale, *args) / abs(e0 or 1e-3)  # noqa: E731
-    jac = lambda z: _energy_grad(z * scale, *args, 1e-7 * scale) * scale / abs(e0 or 1e-3)  # noqa: E731
+    args = (h, K, r, robot.tendon_stiffness, q, L, f_node, f_mid, pulley, mg_pulley, att_node)
     # start from the unloaded arc of the closed form (keeps BFGS in the right basin)
     tau = arc_tensions_from_displacements(robot, q)
     u_arc = arc_curvature_from_tensions(robot, tau)
     z0 = np.tile([u_arc[0] / scale, u_arc[1] / scale, 0.0], n)
+    e_ref = robot.bending_stiffness / L                  # energy of a 1 rad bend, ~ 2x
+    fun = lambda z: _energy(z * scale, *args) / e_ref  # noqa: E731
+    jac = lambda z: _energy_grad(z * scale, *args, 1e-7 * scale) * scale / e_ref  # noqa: E731
     res = minimize(fun, z0, jac=jac, method="BFGS", options={"gtol": 1e-10, "maxiter": 5000})
     u = res.x * scale
     R = np.eye(3)
@@ -323,7 +329,8 @@ ENERGY_CASES = (("fe1", 50.0, 120.0), ("fe2", 40.0, 30.0), ("fe3", 60.0, 45.0), 
 def energy_error_mm(n_segments: int = DEFAULT_SEGMENTS, ref_segments: int = 40,
                     cases=ENERGY_CASES, exact_tendon_direction: bool = True) -> float:
     """Largest tip distance (mm) between the shooting solver and the energy-minimisation
-    reference over loaded, out-of-plane (twisting) cases (load, bend deg, direction deg)."""
+    reference over loaded, out-of-plane (twisting) cases (load name or Load, bend deg,
+    direction deg)."""
     rb = RobotConfig()
     worst = 0.0
     for name, th, ph in cases:

@@ -1,8 +1,11 @@
 """External loads: a mass on a wire over a stationary pulley, pulling along a fixed world direction.
 
 The paper loads its robot with a 10 g mass through a stationary pulley in three orientations
-(F_e1..F_e3). Here the pulley is taken as far enough away that the wire keeps its world direction
-while the tip moves, so the force is m*g along `direction_world`. The presets (robot upright,
+(F_e1..F_e3). By default (the founders' contract) the pulley is taken as far enough away that the
+wire keeps its world direction while the tip moves, so the force is m*g along `direction_world`.
+With `follow_pulley=True` the wire instead pulls towards the stationary pulley at
+`pulley_world(unbent attach point)` (where the renderer draws it), so its direction turns as the
+tip moves; the statics then solves for the force direction too. The presets (robot upright,
 base at the world origin, gravity -z world):
 
 - `free`: no external load.
@@ -33,7 +36,8 @@ class Load:
     mass_kg: float = 0.0
     direction_world: tuple[float, float, float] = (1.0, 0.0, 0.0)   # unit vector, world frame
     attach_s: float | None = None        # arc length of the wire attachment, m; None -> tip
-    pulley_distance: float = 0.12        # m from the attachment (unbent robot) to the pulley, drawing only
+    pulley_distance: float = 0.12        # m from the attachment (unbent robot) to the pulley
+    follow_pulley: bool = False          # True: the wire pulls towards the stationary pulley
 
     def validate(self, length: float | None = None, source: str | None = None) -> "Load":
         if not isinstance(self.mass_kg, (int, float)) or isinstance(self.mass_kg, bool) \
@@ -52,6 +56,8 @@ class Load:
                                   f"got {self.attach_s!r}", source)
         if not isinstance(self.pulley_distance, (int, float)) or not self.pulley_distance > 0:
             raise ConfigError("load.pulley_distance", f"must be > 0 m, got {self.pulley_distance!r}", source)
+        if not isinstance(self.follow_pulley, bool):
+            raise ConfigError("load.follow_pulley", f"must be true or false, got {self.follow_pulley!r}", source)
         return self
 
     def force_world(self, gravity: float = STANDARD_GRAVITY) -> np.ndarray:
@@ -73,13 +79,14 @@ class Load:
         return {"name": self.name, "mass_kg": float(self.mass_kg),
                 "direction_world": [float(x) for x in self.direction_world],
                 "attach_s": None if self.attach_s is None else float(self.attach_s),
-                "pulley_distance": float(self.pulley_distance)}
+                "pulley_distance": float(self.pulley_distance),
+                "follow_pulley": bool(self.follow_pulley)}
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str | None = None) -> "Load":
         if not isinstance(d, Mapping):
             raise ConfigError("load", f"must be a mapping or a preset name, got {d!r}", source)
-        known = {"name", "mass_kg", "direction_world", "attach_s", "pulley_distance"}
+        known = {"name", "mass_kg", "direction_world", "attach_s", "pulley_distance", "follow_pulley"}
         for key in d:
             if key not in known:
                 raise ConfigError(f"load.{key}", f"unknown key (known: {', '.join(sorted(known))})", source)

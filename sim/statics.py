@@ -157,13 +157,23 @@ def _step(R, ux, uy, uz, vx, vy, vz, h, Rout):
     return px, py, pz
 
 
-@njit(cache=True)
-def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
-    """Integrate base -> tip. out[0:3] = M(L), out[3:7] = tendon path lengths.
+# integer / float parameter slots of the kernels (one array each keeps the signatures short)
+_I_MODE, _I_FOLLOW, _I_NFIX, _I_ATTK = range(4)
+_P_H, _P_SM, _P_ST, _P_KT, _P_LEN, _P_DREF, _P_SF, _P_ATTT, _P_CX, _P_CY, _P_CZ = range(11)
 
-    loads[k] = (integral of N(s) over segment k, over its first half, N just after the segment
-    start, N at the midpoint). If store, node positions and frames go to P and RR."""
+
+@njit(cache=True)
+def _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store):
+    """Integrate base -> tip. out[0:3] = M(L), out[3:7] = tendon path lengths, out[7:10] = the
+    point at the wire attachment.
+
+    The cut force is N = loads[k, j] + fcoef[k, j] * Fw, j = (integral over segment k, over its
+    first half, value just after its start, value at its midpoint); Fw is the wire force.
+    If store, node positions and frames go to P and RR."""
     n = loads.shape[0]
+    h = par[_P_H]
+    n_fix = ipar[_I_NFIX]
+    att_k = ipar[_I_ATTK]
     R = np.eye(3)
     Rh = np.empty((3, 3))
     Rn = np.empty((3, 3))
@@ -174,6 +184,7 @@ def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
     My = M0[1]
     Mz = M0[2]
     ell = np.zeros(4)
+    att = np.zeros(12)          # p_k, t_k, p_k+1, t_k+1 around the attachment
     if store:
         P[0, 0] = 0.0
         P[0, 1] = 0.0
@@ -181,23 +192,34 @@ def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
         RR[0] = R
     inv_half = 2.0 / h
     inv_h = 1.0 / h
+    N = np.empty((4, 3))
     for k in range(n):
-        ux, uy, uz, vx, vy, vz = _strains(R, Mx, My, Mz, loads[k, 2, 0], loads[k, 2, 1],
-                                          loads[k, 2, 2], tau, r, cinv, n_fix)
+        for j in range(4):
+            for i in range(3):
+                N[j, i] = loads[k, j, i] + fcoef[k, j] * Fw[i]
+        if k == att_k:
+            att[0] = px
+            att[1] = py
+            att[2] = pz
+            att[3] = R[0, 2]
+            att[4] = R[1, 2]
+            att[5] = R[2, 2]
+        ux, uy, uz, vx, vy, vz = _strains(R, Mx, My, Mz, N[2, 0], N[2, 1], N[2, 2],
+                                          tau, r, cinv, n_fix)
         dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, 0.5 * h, Rh)
         # M at the midpoint: M' = -p' x N, p' ~ dp / (h/2), N averaged over the half segment
-        nx = loads[k, 1, 0] * inv_half
-        ny = loads[k, 1, 1] * inv_half
-        nz = loads[k, 1, 2] * inv_half
+        nx = N[1, 0] * inv_half
+        ny = N[1, 1] * inv_half
+        nz = N[1, 2] * inv_half
         Mhx = Mx - (dy * nz - dz * ny)
         Mhy = My - (dz * nx - dx * nz)
         Mhz = Mz - (dx * ny - dy * nx)
-        ux, uy, uz, vx, vy, vz = _strains(Rh, Mhx, Mhy, Mhz, loads[k, 3, 0], loads[k, 3, 1],
-                                          loads[k, 3, 2], tau, r, cinv, n_fix)
+        ux, uy, uz, vx, vy, vz = _strains(Rh, Mhx, Mhy, Mhz, N[3, 0], N[3, 1], N[3, 2],
+                                          tau, r, cinv, n_fix)
         dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, h, Rn)
-        nx = loads[k, 0, 0] * inv_h
-        ny = loads[k, 0, 1] * inv_h
-        nz = loads[k, 0, 2] * inv_h
+        nx = N[0, 0] * inv_h
+        ny = N[0, 1] * inv_h
+        nz = N[0, 2] * inv_h
         Mx -= dy * nz - dz * ny
         My -= dz * nx - dx * nz
         Mz -= dx * ny - dy * nx
@@ -215,6 +237,13 @@ def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
         for i in range(3):
             for j in range(3):
                 R[i, j] = Rn[i, j]
+        if k == att_k:
+            att[6] = px
+            att[7] = py
+            att[8] = pz
+            att[9] = R[0, 2]
+            att[10] = R[1, 2]
+            att[11] = R[2, 2]
         if store:
             P[k + 1, 0] = px
             P[k + 1, 1] = py
@@ -225,106 +254,135 @@ def _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store):
     out[2] = Mz
     for i in range(4):
         out[3 + i] = ell[i]
+    # cubic Hermite at the attachment (same interpolation as Shape.points_at)
+    t = par[_P_ATTT]
+    t2 = t * t
+    t3 = t2 * t
+    for i in range(3):
+        out[7 + i] = ((2 * t3 - 3 * t2 + 1) * att[i] + (t3 - 2 * t2 + t) * h * att[3 + i]
+                      + (-2 * t3 + 3 * t2) * att[6 + i] + (t3 - t2) * h * att[9 + i])
 
 
 @njit(cache=True)
-def _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length,
-              d_ref, F, smooth, P, RR, store):
-    """Scaled residual F and its smooth parts (scaled M(L), tendon stretch e / d_ref)."""
+def _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, P, RR, store):
+    """Scaled residual F (10,) and its smooth parts: M(L) / s_m, tendon stretch e / d_ref and,
+    for a wire towards a stationary pulley, F / (m g) - unit(pulley - attach point)."""
+    mode = ipar[_I_MODE]
+    s_m = par[_P_SM]
+    s_t = par[_P_ST]
+    d_ref = par[_P_DREF]
+    length = par[_P_LEN]
     M0 = np.empty(3)
     for i in range(3):
         M0[i] = x[i] * s_m
     tau = np.empty(4)
-    if mode == 0:
-        for i in range(4):
-            tau[i] = tau_in[i]
-    else:
-        for i in range(4):
-            tau[i] = x[3 + i] * s_t
-    out = np.empty(7)
-    _shoot(M0, tau, r, cinv, h, loads, n_fix, out, P, RR, store)
+    for i in range(4):
+        tau[i] = tau_in[i] if mode == 0 else x[3 + i] * s_t
+    Fw = np.empty(3)
+    for i in range(3):
+        Fw[i] = x[7 + i] * par[_P_SF] if ipar[_I_FOLLOW] == 1 else Fw_in[i]
+    out = np.empty(10)
+    _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store)
     for i in range(3):
         smooth[i] = out[i] / s_m
         F[i] = smooth[i]
-    if mode == 1:
-        for i in range(4):
-            e = (q[i] - (length - out[3 + i])) / d_ref
-            smooth[3 + i] = e
-            a = tau[i] / k_t / d_ref
-            F[3 + i] = min(a, a - e)
-    else:
-        for i in range(4):
-            smooth[3 + i] = (q[i] - (length - out[3 + i])) / d_ref
+    for i in range(4):
+        e = (q[i] - (length - out[3 + i])) / d_ref
+        smooth[3 + i] = e
+        a = tau[i] / par[_P_KT] / d_ref
+        F[3 + i] = min(a, a - e) if mode == 1 else 0.0
+    wx = par[_P_CX] - out[7]
+    wy = par[_P_CY] - out[8]
+    wz = par[_P_CZ] - out[9]
+    wn = np.sqrt(wx * wx + wy * wy + wz * wz)
+    if wn < 1e-12:
+        wn = 1e-12
+    smooth[7] = x[7] - wx / wn
+    smooth[8] = x[8] - wy / wn
+    smooth[9] = x[9] - wz / wn
+    for i in range(3):
+        F[7 + i] = smooth[7 + i] if ipar[_I_FOLLOW] == 1 else 0.0
 
 
 @njit(cache=True)
-def _newton(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
-            tol, max_iter, P, RR, info):
-    """Semismooth Newton with backtracking. x is updated in place.
+def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info):
+    """Semismooth Newton with backtracking over the active unknowns; x (10,) updated in place.
 
-    info[0] = iterations, info[1] = max |F| at exit, info[2] = shooting passes."""
-    m = 3 if mode == 0 else 7
-    F = np.empty(7)
-    S = np.empty(7)
-    Ft = np.empty(7)
-    St = np.empty(7)
+    Unknowns (scaled): M(0) always; tensions for displacement input; the wire force for a
+    stationary pulley. info[0] = iterations, info[1] = max |F| at exit, info[2] = passes."""
+    mode = ipar[_I_MODE]
+    act = np.empty(10, dtype=np.int64)
+    m = 0
+    for i in range(3):
+        act[m] = i
+        m += 1
+    if mode == 1:
+        for i in range(3, 7):
+            act[m] = i
+            m += 1
+    if ipar[_I_FOLLOW] == 1:
+        for i in range(7, 10):
+            act[m] = i
+            m += 1
+    F = np.empty(10)
+    S = np.empty(10)
+    Ft = np.empty(10)
+    St = np.empty(10)
     J = np.empty((m, m))
-    xt = np.empty(7)
+    xt = np.empty(10)
     nshoot = 0
-    _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
-              F, S, P, RR, False)
+    _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, S, P, RR, False)
     nshoot += 1
     it = 0
     fnorm = 0.0
-    for i in range(m):
-        fnorm = max(fnorm, abs(F[i]))
+    for a in range(m):
+        fnorm = max(fnorm, abs(F[act[a]]))
+    c = par[_P_ST] / par[_P_KT] / par[_P_DREF]
     while fnorm > tol and it < max_iter:
         it += 1
         # forward-difference Jacobian of the smooth parts
-        for j in range(m):
-            for i in range(7):
+        for b in range(m):
+            jb = act[b]
+            for i in range(10):
                 xt[i] = x[i]
-            step = 1e-7 * max(1.0, abs(x[j]))
-            xt[j] += step
-            _residual(xt, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t,
-                      length, d_ref, Ft, St, P, RR, False)
+            step = 1e-7 * max(1.0, abs(x[jb]))
+            xt[jb] += step
+            _residual(xt, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, Ft, St, P, RR, False)
             nshoot += 1
-            for i in range(m):
-                J[i, j] = (St[i] - S[i]) / step
+            for a in range(m):
+                J[a, b] = (St[act[a]] - S[act[a]]) / step
         if mode == 1:
-            # complementarity rows: phi = min(a, a - e), a = tau / (k d_ref) = x * c
-            c = s_t / k_t / d_ref
+            # complementarity rows (positions 3..6): phi = min(a, a - e), a = tau/(k d_ref) = x c
             for i in range(4):
-                a = x[3 + i] * c
-                taut = (a - S[3 + i]) < a
-                for j in range(m):
-                    J[3 + i, j] = -J[3 + i, j] if taut else 0.0
+                av = x[3 + i] * c
+                taut = (av - S[3 + i]) < av
+                for b in range(m):
+                    J[3 + i, b] = -J[3 + i, b] if taut else 0.0
                 J[3 + i, 3 + i] += c
         rhs = np.empty(m)
-        for i in range(m):
-            rhs[i] = -F[i]
+        for a in range(m):
+            rhs[a] = -F[act[a]]
         dx = np.linalg.solve(J, rhs)
         # backtracking on the max-norm of the residual
         alpha = 1.0
         accepted = False
+        fn = fnorm
         while alpha > 1.0 / 256.0:
-            for i in range(7):
+            for i in range(10):
                 xt[i] = x[i]
-            for i in range(m):
-                xt[i] = x[i] + alpha * dx[i]
-            _residual(xt, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t,
-                      length, d_ref, Ft, St, P, RR, False)
+            for a in range(m):
+                xt[act[a]] = x[act[a]] + alpha * dx[a]
+            _residual(xt, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, Ft, St, P, RR, False)
             nshoot += 1
             fn = 0.0
-            for i in range(m):
-                fn = max(fn, abs(Ft[i]))
+            for a in range(m):
+                fn = max(fn, abs(Ft[act[a]]))
             if fn < (1.0 - 1e-4 * alpha) * fnorm or fn <= tol:
                 accepted = True
                 break
             alpha *= 0.5
-        for i in range(m):
+        for i in range(10):
             x[i] = xt[i]
-        for i in range(7):
             F[i] = Ft[i]
             S[i] = St[i]
         fnorm = fn
@@ -336,11 +394,9 @@ def _newton(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length,
 
 
 @njit(cache=True)
-def _store(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
-           P, RR, smooth):
-    F = np.empty(7)
-    _residual(x, mode, q, tau_in, r, cinv, h, loads, n_fix, s_m, s_t, k_t, length, d_ref,
-              F, smooth, P, RR, True)
+def _store(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, P, RR, smooth):
+    F = np.empty(10)
+    _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, P, RR, True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -381,6 +437,7 @@ class Shape:
     tension: np.ndarray
     q_eff: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))   # effective displacement, m
     tendon_stretch: np.ndarray = field(default_factory=lambda: np.full(4, np.nan))  # q - path shortening, m
+    load_force: np.ndarray = field(default_factory=lambda: np.zeros(3))  # wire force on the robot, N, robot_base
     iterations: int = 0
     residual: float = 0.0
 
@@ -424,25 +481,28 @@ class Shape:
 # model
 
 
-def _load_table(s_nodes: np.ndarray, length: float, w_rod: np.ndarray,
-                point_s: np.ndarray, point_f: np.ndarray) -> np.ndarray:
-    """(n, 4, 3): per segment, the integral of N(s) over it and over its first half, N just after
-    its start and N at its midpoint, where N(s) = w_rod (L - s) + sum_j f_j [s < s_j] is the force
-    of everything distal of s (robot_base)."""
-
-    def integral(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        rod = w_rod[None, :] * (length * (b - a) - 0.5 * (b ** 2 - a ** 2))[:, None]
-        span = np.clip(point_s[None, :] - a[:, None], 0.0, None) - \
-            np.clip(point_s[None, :] - b[:, None], 0.0, None)           # |[a, b) ∩ [0, s_j)|
-        return rod + span @ point_f
-
-    def value_after(s: np.ndarray) -> np.ndarray:
-        return w_rod[None, :] * (length - s)[:, None] + (point_s[None, :] > s[:, None]) @ point_f
-
+def _point_coefficients(s_nodes: np.ndarray, point_s: np.ndarray) -> np.ndarray:
+    """(n, 4, P): how much of a unit point force at each point_s enters, per segment, the
+    integral of N(s) over it and over its first half, N just after its start and N at its
+    midpoint (N(s) = force of everything distal of s, so a point force counts where s < s_j)."""
     a, b = s_nodes[:-1], s_nodes[1:]
     m = 0.5 * (a + b)
-    return np.ascontiguousarray(np.stack([integral(a, b), integral(a, m), value_after(a),
-                                          value_after(m)], axis=1))
+
+    def span(lo, hi):                        # |[lo, hi) ∩ [0, s_j)|
+        return np.clip(point_s[None, :] - lo[:, None], 0.0, None) - \
+            np.clip(point_s[None, :] - hi[:, None], 0.0, None)
+
+    after = lambda s: (point_s[None, :] > s[:, None]).astype(float)  # noqa: E731
+    return np.stack([span(a, b), span(a, m), after(a), after(m)], axis=1)
+
+
+def _rod_table(s_nodes: np.ndarray, length: float, w_rod: np.ndarray) -> np.ndarray:
+    """(n, 4, 3): the same four quantities for the rod's own weight, N(s) = w_rod (L - s)."""
+    a, b = s_nodes[:-1], s_nodes[1:]
+    m = 0.5 * (a + b)
+    integ = lambda lo, hi: length * (hi - lo) - 0.5 * (hi ** 2 - lo ** 2)  # noqa: E731
+    coef = np.stack([integ(a, b), integ(a, m), length - a, length - m], axis=1)
+    return coef[:, :, None] * w_rod[None, None, :]
 
 
 class StaticsModel:
@@ -473,32 +533,39 @@ class StaticsModel:
         self.n_segments = n_segments = int(n_segments)
         self.tol = float(tol)
         self.max_iter = int(max_iter)
-        self._n_fix = 2 if exact_tendon_direction else 0
+        self.shear_extension = bool(shear_extension)
         rb = self.robot
         L = rb.length
         self.s = np.linspace(0.0, L, n_segments + 1)
-        self._h = L / n_segments
+        h = L / n_segments
         base_R_world = T[:3, :3].T
         g_base = base_R_world @ np.array([0.0, 0.0, -self.gravity])
-        point_s = [*rb.disk_s]
-        point_f = [rb.disk_mass * g_base for _ in rb.disk_s]
-        if not self.load.is_free:
-            point_s.append(self.load.attach_arc(L))
-            point_f.append(base_R_world @ self.load.force_world(self.gravity))
-        self._loads = _load_table(self.s, L, rb.mass_per_length * g_base,
-                                  np.asarray(point_s, float), np.asarray(point_f, float).reshape(-1, 3))
+        disks = _point_coefficients(self.s, np.asarray(rb.disk_s, float))
+        self._loads = np.ascontiguousarray(
+            _rod_table(self.s, L, rb.mass_per_length * g_base)
+            + (disks @ np.repeat((rb.disk_mass * g_base)[None, :], len(rb.disk_s), axis=0)))
+        # the wire: fixed force, or towards the stationary pulley (then an unknown of the solve)
+        a = self.load.attach_arc(L)
+        self._fcoef = np.ascontiguousarray(_point_coefficients(self.s, np.array([a]))[:, :, 0])
+        self._f_fixed = base_R_world @ self.load.force_world(self.gravity)
+        mg = self.load.mass_kg * self.gravity
+        self.follow_pulley = bool(self.load.follow_pulley and mg > 0)
+        rest = T @ np.array([0.0, 0.0, a, 1.0])
+        self.pulley_base = base_R_world @ (self.load.pulley_world(rest[:3]) - T[:3, 3])
+        att_k = min(int(a / h), n_segments - 1)
+        self._ipar = np.array([0, int(self.follow_pulley), 2 if exact_tendon_direction else 0,
+                               att_k], dtype=np.int64)
+        s_m = rb.bending_stiffness / L                         # moment for 1 rad over the length
+        self._par = np.array([h, s_m, s_m / rb.tendon_offset, rb.tendon_stiffness, L,
+                              rb.tendon_offset, mg if mg > 0 else 1.0, (a - self.s[att_k]) / h,
+                              *self.pulley_base])
         self._r = np.ascontiguousarray(rb.tendon_offsets)
-        self.shear_extension = bool(shear_extension)
         se = (1.0 / rb.shear_stiffness, 1.0 / rb.shear_stiffness, 1.0 / rb.axial_stiffness) \
             if shear_extension else (0.0, 0.0, 0.0)
         self._cinv = np.array([1.0 / rb.bending_stiffness, 1.0 / rb.bending_stiffness,
                                1.0 / rb.torsional_stiffness, *se])
-        self._s_m = rb.bending_stiffness / L                   # moment for 1 rad over the length
-        self._s_t = self._s_m / rb.tendon_offset               # tension for 1 rad
-        self._k_t = rb.tendon_stiffness
-        self._d_ref = rb.tendon_offset
-        self._x = {0: np.zeros(7), 1: np.zeros(7)}             # warm starts per input mode
         self._lock = threading.Lock()
+        self._x = {0: self._x0(), 1: self._x0()}               # warm starts per input mode
         self.last_info = np.zeros(3)
 
     # -------------------------------------------------------------------------------- public
@@ -517,9 +584,15 @@ class StaticsModel:
     def reset(self) -> None:
         """Forget the warm start (the next solve starts from the straight rod)."""
         with self._lock:
-            self._x = {0: np.zeros(7), 1: np.zeros(7)}
+            self._x = {0: self._x0(), 1: self._x0()}
 
     # ------------------------------------------------------------------------------- helpers
+    def _x0(self) -> np.ndarray:
+        x = np.zeros(10)
+        if self.follow_pulley:                 # wire direction of the unbent robot
+            x[7:10] = self._f_fixed / self._par[_P_SF]
+        return x
+
     @staticmethod
     def _vec4(v, name: str) -> np.ndarray:
         a = np.asarray(v, dtype=float).reshape(-1)
@@ -529,13 +602,10 @@ class StaticsModel:
 
     def _run(self, x: np.ndarray, mode: int, q: np.ndarray, tau: np.ndarray) -> np.ndarray:
         info = np.zeros(3)
-        _newton(x, mode, q, tau, self._r, self._cinv, self._h, self._loads,
-                self._n_fix, self._s_m, self._s_t, self._k_t, self.robot.length, self._d_ref,
-                self.tol, self.max_iter, self._dummy_p, self._dummy_r, info)
+        self._ipar[_I_MODE] = mode
+        _newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
+                self._ipar, self._par, self.tol, self.max_iter, _DUMMY_P, _DUMMY_R, info)
         return info
-
-    _dummy_p = np.zeros((1, 3))
-    _dummy_r = np.zeros((1, 3, 3))
 
     def _solve(self, mode: int, q: np.ndarray, tau: np.ndarray) -> Shape:
         with self._lock:
@@ -550,9 +620,9 @@ class StaticsModel:
     def _fallback(self, mode: int, q: np.ndarray, tau: np.ndarray, info: np.ndarray):
         """Cold start, then continuation from the unloaded straight rod in growing input steps."""
         log.debug("statics: warm start failed (|F| = %.3g), trying continuation", info[1])
-        x = np.zeros(7)
+        x = self._x0()
         for n_steps in (1, 4, 16, 64):
-            x = np.zeros(7)
+            x = self._x0()
             ok = True
             for j in range(1, n_steps + 1):
                 f = j / n_steps
@@ -569,18 +639,24 @@ class StaticsModel:
         n = self.n_segments
         P = np.empty((n + 1, 3))
         RR = np.empty((n + 1, 3, 3))
-        smooth = np.empty(7)
-        _store(x, mode, q, tau, self._r, self._cinv, self._h, self._loads,
-               self._n_fix, self._s_m, self._s_t, self._k_t, self.robot.length, self._d_ref,
-               P, RR, smooth)
+        smooth = np.empty(10)
+        self._ipar[_I_MODE] = mode
+        _store(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
+               self._ipar, self._par, P, RR, smooth)
+        d_ref, k_t = self._par[_P_DREF], self._par[_P_KT]
         if mode == 1:
-            tension = np.maximum(x[3:7] * self._s_t, 0.0)
-            stretch = smooth[3:7] * self._d_ref
+            tension = np.maximum(x[3:7] * self._par[_P_ST], 0.0)
+            stretch = smooth[3:7] * d_ref
             q_eff = q.copy()
         else:
             tension = tau.copy()
-            stretch = smooth[3:7] * self._d_ref          # with q = 0: minus the path shortening
-            q_eff = -stretch + tension / self._k_t       # displacement that would give these tensions
-            stretch = tension / self._k_t
+            q_eff = -smooth[3:7] * d_ref + tension / k_t   # displacement that gives these tensions
+            stretch = tension / k_t
+        force = x[7:10] * self._par[_P_SF] if self.follow_pulley else self._f_fixed.copy()
         return Shape(s=self.s.copy(), p=P, R=RR, tension=tension, q_eff=q_eff,
-                     tendon_stretch=stretch, iterations=int(info[0]), residual=float(info[1]))
+                     tendon_stretch=stretch, load_force=force, iterations=int(info[0]),
+                     residual=float(info[1]))
+
+
+_DUMMY_P = np.zeros((1, 3))
+_DUMMY_R = np.zeros((1, 3, 3))

@@ -102,7 +102,8 @@ def test_displacement_and_tension_inputs_agree_under_load():
     a = model.solve_displacements(q)
     b = model.solve_tensions(a.tension)
     np.testing.assert_allclose(b.p, a.p, atol=1e-9)
-    np.testing.assert_allclose(b.q_eff[a.tension > 0], q[a.tension > 0], atol=1e-9)
+    taut = a.tension > 1e-6
+    np.testing.assert_allclose(b.q_eff[taut], q[taut], atol=1e-9)
 
 
 def test_warm_start_gives_the_same_answer_as_cold():
@@ -166,3 +167,34 @@ def test_extensible_rod_arc_is_shortened_by_the_tendon_compression():
                                atol=1e-9)
     rigid = StaticsModel(rb, "free", gravity=0.0, n_segments=N).solve_tensions([tau, 0, 0, 0])
     assert np.linalg.norm(shape.tip - rigid.tip) > 1e-6     # the option does something
+
+
+def test_stationary_pulley_wire_points_at_the_pulley():
+    """follow_pulley: the solved wire force points from the attachment to the fixed pulley, and
+    the fixed-direction solver given that force finds the same shape."""
+    import dataclasses
+
+    from sim.loads import load_preset
+
+    rb = RobotConfig()
+    load = dataclasses.replace(load_preset("fe1"), follow_pulley=True, pulley_distance=0.08)
+    model = StaticsModel(rb, load, n_segments=N)
+    q = checks.bend_to_q(rb, math.radians(45.0), math.radians(60.0))
+    shape = model.solve_displacements(q)
+    w = model.pulley_base - shape.tip
+    np.testing.assert_allclose(shape.load_force, load.mass_kg * 9.81 * w / np.linalg.norm(w), atol=1e-9)
+    turned = math.degrees(math.acos(shape.load_force @ [1.0, 0.0, 0.0] / np.linalg.norm(shape.load_force)))
+    assert turned > 10.0                                   # the wire really turned with the tip
+    fixed = Load("fixed", load.mass_kg, tuple(shape.load_force / np.linalg.norm(shape.load_force)))
+    again = StaticsModel(rb, fixed, n_segments=N).solve_displacements(q)
+    np.testing.assert_allclose(again.p, shape.p, atol=1e-9)
+
+
+def test_stationary_pulley_agrees_with_energy_minimisation():
+    """The hanging mass's potential m g |pulley - p_att| in the energy reference."""
+    import dataclasses
+
+    from sim.loads import load_preset
+
+    load = dataclasses.replace(load_preset("fe2"), follow_pulley=True, pulley_distance=0.06)
+    assert checks.energy_error_mm(n_segments=N, ref_segments=20, cases=((load, 45.0, 100.0),)) < 0.02
