@@ -29,6 +29,8 @@ class DepthConfig:
     outlier_sigma: float = 4.0       # robust rejection of depth residuals (MAD-based)
     max_tilt_deg: float = 3.0        # refuse when depth plane and PnP plane disagree this much
     correlation_px: float = 5.0      # depth noise correlation length, for the 1-view error bar
+    max_step_m: float = 0.006        # a depth step above this within step_radius_px is an edge
+    step_radius_px: int = 3
     min_scale_span_m: float = 0.08   # views spanning this range of z also fit the scale
 
 
@@ -63,14 +65,34 @@ def board_mask(spec: BoardSpec, intr: IntrinsicsCal, camera_T_board: np.ndarray,
     return mask.astype(bool)
 
 
+def smooth_depth_mask(depth_raw: np.ndarray, depth_scale_m: float, max_step_m: float,
+                      radius_px: int) -> np.ndarray:
+    """Pixels whose neighbourhood holds no depth step: away from occluders' silhouettes, where
+    the sensor fattens foreground edges and mixes depths."""
+    z = np.where(depth_raw > 0, depth_raw.astype(np.float32) * depth_scale_m, np.nan)
+    k = np.ones((2 * radius_px + 1,) * 2, np.uint8)
+    zmax = cv2.dilate(np.nan_to_num(z, nan=0.0), k)
+    zmin = cv2.erode(np.nan_to_num(z, nan=1e6), k)
+    holes = cv2.dilate((depth_raw == 0).astype(np.uint8), k).astype(bool)
+    return ((zmax - zmin) < max_step_m) & ~holes
+
+
 def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, intr: IntrinsicsCal,
-               camera_T_board: np.ndarray, config: DepthConfig = DepthConfig()) -> DepthView:
+               camera_T_board: np.ndarray, config: DepthConfig = DepthConfig(),
+               image_points: np.ndarray | None = None) -> DepthView:
+    """One view's bias. image_points: the detected corners; the region used is then limited to
+    their convex hull, which leaves out the parts of the board that something hides."""
     if depth_raw.shape != (intr.height, intr.width):
         raise CalibrationError(
             f"depth image is {depth_raw.shape[1]}x{depth_raw.shape[0]}, colour intrinsics are "
             f"{intr.width}x{intr.height}: depth must be aligned to colour")
     mask = board_mask(spec, intr, camera_T_board, config.inset_squares * spec.square_m)
-    mask &= depth_raw > 0
+    if image_points is not None and len(image_points) >= 3:
+        hull = cv2.convexHull(np.round(np.asarray(image_points) * 16).astype(np.int32))
+        region = np.zeros_like(mask, dtype=np.uint8)
+        cv2.fillConvexPoly(region, hull, 1, shift=4)
+        mask &= region.astype(bool)
+    mask &= smooth_depth_mask(depth_raw, depth_scale_m, config.max_step_m, config.step_radius_px)
     v, u = np.nonzero(mask)
     if len(u) < config.min_pixels:
         raise CalibrationError(
@@ -99,17 +121,28 @@ def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, int
                      float(np.mean(z_pred)), z_pred[keep], z_meas[keep])
 
 
-def calibrate_depth(views: Sequence[tuple[np.ndarray, np.ndarray]], depth_scale_m: float,
+def calibrate_depth(views: Sequence[tuple], depth_scale_m: float,
                     spec: BoardSpec, intr: IntrinsicsCal, config: DepthConfig = DepthConfig(),
-                    pose_depth_std_m: float = 0.0) -> tuple[DepthCal, dict]:
-    """views: (raw aligned depth, camera_T_board from PnP) pairs. Returns the section and figures.
+                    pose_depth_std_m: float = 0.0,
+                    scale_views: Sequence[tuple] = ()) -> tuple[DepthCal, dict]:
+    """views: (raw aligned depth, camera_T_board from PnP[, detected image points]) tuples.
+    Returns the section and the figures.
+
+    scale_views: further views (e.g. a board held at several distances) used only for the scale
+    check; the bias comes from `views` (the board at the working distance, facing the camera).
 
     pose_depth_std_m: the PnP pose's own depth uncertainty (PoseEstimate.point_depth_std plus the
     intrinsics' focal-length error times distance); it bounds how well any bias can be known.
     """
     if not views:
         raise CalibrationError("depth: no views")
-    res = [depth_view(d, depth_scale_m, spec, intr, T, config) for d, T in views]
+
+    def run(vs):
+        return [depth_view(v[0], depth_scale_m, spec, intr, v[1], config, v[2] if len(v) > 2 else None)
+                for v in vs]
+
+    res = run(views)
+    extra = run(scale_views) if scale_views else []
     tilts = [r.tilt_deg for r in res]
     if max(tilts) > config.max_tilt_deg:
         raise CalibrationError(
@@ -122,13 +155,14 @@ def calibrate_depth(views: Sequence[tuple[np.ndarray, np.ndarray]], depth_scale_
     else:   # noise is spatially correlated: count independent patches, not pixels
         n_eff = sum(r.n_pixels for r in res) / config.correlation_px ** 2
         err = float(np.sqrt(np.mean([r.resid_rms_m ** 2 for r in res])) / np.sqrt(max(n_eff, 1.0)))
-    z = np.array([r.mean_z_m for r in res])
     err = float(np.hypot(err, pose_depth_std_m))
+    z = np.array([r.mean_z_m for r in res + extra])
     figures = {"depth_bias_m": bias, "depth_bias_err_m": err, "depth_plane_tilt_deg": max(tilts),
-               "depth_views": len(res), "depth_scale_ratio": None}
+               "depth_views": len(res), "depth_scale_views": len(res) + len(extra),
+               "depth_scale_ratio": None}
     if z.max() - z.min() >= config.min_scale_span_m:
-        zp = np.concatenate([r.z_pred for r in res])
-        zm = np.concatenate([r.z_meas for r in res])
+        zp = np.concatenate([r.z_pred for r in res + extra])
+        zm = np.concatenate([r.z_meas for r in res + extra])
         slope, intercept = np.polyfit(zp, zm, 1)
         figures["depth_scale_ratio"] = float(slope)
         if abs(slope - 1.0) > 0.02:

@@ -26,12 +26,13 @@ log = logging.getLogger(__name__)
 class MarkerConfig:
     inner_fraction: float = 0.6       # marker pixels: within this fraction of the projected radius
     outer_factor: float = 2.0         # background: beyond this many radii from every marker
-    quantile: float = 0.02            # robust range: ignore this fraction of marker pixels per side
-    hue_margin_deg: float = 4.0
-    sat_margin: float = 0.10
-    val_margin: float = 0.15
-    min_tpr: float = 0.8              # refuse a model that finds fewer marker pixels than this
-    max_fpr: float = 0.002            # ... or flags more background pixels than this
+    hue_halfwidths_deg: tuple[float, ...] = (5, 8, 11, 15, 20, 26, 34, 45)   # searched
+    hue_margin_deg: float = 3.0       # slack added to the best box
+    sat_margin: float = 0.05
+    val_margin: float = 0.05
+    min_tpr: float = 0.6              # refuse a model that finds fewer of the inner-disc pixels
+                                      # (which include occluding disks and tendons) than this
+    max_fpr: float = 0.001            # ... or flags more background pixels than this
 
 
 def straight_marker_points(marker_s: Sequence[float]) -> np.ndarray:
@@ -93,15 +94,12 @@ def fit_marker_colours(frames: Sequence[np.ndarray], intr: IntrinsicsCal, camera
     N = np.concatenate(neg_px)
     if len(P) < 20:
         raise CalibrationError(f"markers: only {len(P)} marker pixels; markers outside the image?")
-    # hue: circular mean of saturated marker pixels, then the robust spread around it
-    sat_enough = P[:, 1] > np.quantile(P[:, 1], 0.25)
+    # hue centre: circular mean of the more saturated half of the marker pixels (the inner discs
+    # also hold whatever occludes a bead: disks, tendons; those are grey)
+    sat_enough = P[:, 1] >= np.median(P[:, 1])
     ang = np.radians(P[sat_enough, 0])
     centre = float(np.degrees(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean())) % 360.0)
-    dh = np.abs((P[:, 0] - centre + 180.0) % 360.0 - 180.0)
-    q = config.quantile
-    half = float(min(180.0, np.quantile(dh, 1 - q) + config.hue_margin_deg))
-    s_lo = float(max(0.0, np.quantile(P[:, 1], q) - config.sat_margin))
-    v_lo = float(max(0.0, np.quantile(P[:, 2], q) - config.val_margin))
+    half, s_lo, v_lo = _search_box(P, N, centre, config)
     model = MarkerColourModel(hue_center_deg=centre, hue_halfwidth_deg=half, sat_min=s_lo,
                               sat_max=1.0, val_min=v_lo, val_max=1.0, n_markers=len(uv),
                               marker_diameter_m=2 * marker_radius_m, n_frames=len(frames))
@@ -113,6 +111,34 @@ def fit_marker_colours(frames: Sequence[np.ndarray], intr: IntrinsicsCal, camera
             f"{sep['fpr']:.3%} of background pixels (need >= {config.min_tpr:.0%} and <= "
             f"{config.max_fpr:.2%}); the markers' colour is not distinct from the scene")
     return model
+
+
+def _search_box(P: np.ndarray, N: np.ndarray, centre: float,
+                config: MarkerConfig) -> tuple[float, float, float]:
+    """The HSV box (hue half-width, min saturation, min value) that best separates marker from
+    background pixels: maximises (true marker pixels - false background pixels) / marker pixels,
+    so one stray background pixel costs as much as a missed marker pixel. Counting through
+    cumulative 2D histograms makes the full grid cheap."""
+    def dh(x):
+        return np.abs((x[:, 0] - centre + 180.0) % 360.0 - 180.0)
+
+    dp, dn = dh(P), dh(N)
+    edges = np.linspace(0.0, 1.0, 41)
+    best = (-np.inf, 180.0, 0.0, 0.0)
+    for half in config.hue_halfwidths_deg:
+        hp, _, _ = np.histogram2d(P[dp <= half, 1], P[dp <= half, 2], bins=(edges, edges))
+        hn, _, _ = np.histogram2d(N[dn <= half, 1], N[dn <= half, 2], bins=(edges, edges))
+        # counts with s >= edge_i and v >= edge_j
+        cp = hp[::-1, ::-1].cumsum(0).cumsum(1)[::-1, ::-1]
+        cn = hn[::-1, ::-1].cumsum(0).cumsum(1)[::-1, ::-1]
+        score = (cp - cn) / len(P)
+        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
+        if score[i, j] > best[0]:
+            best = (float(score[i, j]), float(half), float(edges[i]), float(edges[j]))
+    _, half, s_lo, v_lo = best
+    # a little slack towards the marker side for poses and lighting the frames did not show
+    return (min(180.0, half + config.hue_margin_deg), max(0.0, s_lo - config.sat_margin),
+            max(0.0, v_lo - config.val_margin))
 
 
 def separation(model: MarkerColourModel, hsv_frames, uv: np.ndarray, r_px: np.ndarray) -> dict:

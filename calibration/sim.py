@@ -24,8 +24,9 @@ from calibration.extrinsics import (
     ExtrinsicsConfig, board_pose, extrinsics_from_board, pose_difference,
 )
 from calibration.intrinsics import IntrinsicsConfig, View, calibrate_views
+from calibration.markers import MarkerConfig, fit_marker_colours
 from calibration.model import (
-    Calibration, CalibrationError, EncoderCal, IntrinsicsCal, invert_transform, new_calibration,
+    Calibration, CalibrationError, IntrinsicsCal, invert_transform, new_calibration,
     save_calibration,
 )
 from calibration.synth import random_views
@@ -62,15 +63,17 @@ def camera_side_deg(camera: Any, world_T_base: np.ndarray) -> float:
 @dataclass(frozen=True)
 class SimCalibrationConfig:
     board: BoardSpec = DEFAULT_BOARD
-    n_intrinsic_views: int = 14
+    n_intrinsic_views: int = 16
     n_mount_frames: int = 3
+    n_marker_frames: int = 3
     base_T_board: np.ndarray | None = None        # None: mount_pose(board)
-    view_distance_m: tuple[float, float] = (0.28, 0.5)
+    view_distance_m: tuple[float, float] = (0.18, 0.32)
     seed: int = 0
     rig_id: str = "sim"
     intrinsics: IntrinsicsConfig = field(default_factory=IntrinsicsConfig)
     extrinsics: ExtrinsicsConfig = field(default_factory=ExtrinsicsConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
+    markers: MarkerConfig = field(default_factory=MarkerConfig)
     progress: bool = True
 
 
@@ -104,6 +107,7 @@ class BoardRenderer:
         self.camera = camera
         self.spec = spec
         self.renderer = Renderer(camera, static_prims=static_prims, seed=seed)
+        self.table_z_m = float(self.renderer.options.table_z_m)
         self.texture, self.size_m, self.offset_m = board_texture(spec)
         self.rng = np.random.default_rng([seed, 11])
         self.scene_prims = scene_prims
@@ -123,6 +127,64 @@ class BoardRenderer:
         return self.renderer.sensor(frame, self.rng)
 
 
+class WorldBoardRenderer:
+    """The same views through a whole simulated world (sim.world.SimWorld): robot, mount, table
+    and backdrop are in the picture, the robot held straight (motors at zero, no load)."""
+
+    def __init__(self, world_config: Any, spec: BoardSpec, host_clock=None) -> None:
+        import dataclasses
+
+        from sim.world import SimWorld
+
+        self.spec = spec
+        free = dataclasses.replace(world_config, load="free", boards=())
+        self.world = SimWorld(free, host_clock)
+        self.table_z_m = float(free.render.table_z_m)
+        self.texture, self.size_m, self.offset_m = board_texture(spec)
+        self._t = 0
+
+    def render(self, world_T_board: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        from sim.render import Board
+
+        boards = []
+        if world_T_board is not None:
+            shift = np.eye(4)
+            shift[:2, 3] = -self.offset_m
+            boards.append(Board(self.texture, self.size_m, world_T_board @ shift))
+        self.world.set_boards(boards)
+        self._t += 33_333_333                 # a new instant: fresh sensor noise per frame
+        obs = self.world.snapshot(np.zeros(4), t_ns=self._t)
+        return obs.color, obs.depth
+
+
+def _held_views(spec: BoardSpec, config: SimCalibrationConfig, rng: np.random.Generator,
+                camera: Any, world_T_base: np.ndarray, rend: Any) -> list[np.ndarray]:
+    """Board poses (camera_T_board) a person could hold: the sheet above the table and wholly
+    between the camera and the robot, so nothing of the rig cuts through it."""
+    wTc = np.asarray(camera.world_T_camera, float)
+    cam_in_base = (invert_transform(world_T_base) @ wTc)[:3, 3]
+    robot_dist = float(np.linalg.norm(cam_in_base[:2]))     # camera to the backbone axis
+    table_z = float(rend.table_z_m) if hasattr(rend, "table_z_m") else -np.inf
+    w, h = spec.size_m
+    m = spec.square_m
+    sheet = np.array([[-m, -m, 0], [w + m, -m, 0], [-m, h + m, 0], [w + m, h + m, 0], [w / 2, h / 2, 0]])
+    out: list[np.ndarray] = []
+    tries = 0
+    while len(out) < config.n_intrinsic_views:
+        tries += 1
+        if tries > 200 * config.n_intrinsic_views:
+            raise CalibrationError("simulated rig: no room to hold the board in front of the camera")
+        cTb = random_views(spec, 1, rng, distance_m=config.view_distance_m)[0]
+        corners_c = sheet @ cTb[:3, :3].T + cTb[:3, 3]
+        corners_w = corners_c @ wTc[:3, :3].T + wTc[:3, 3]
+        corners_b = (corners_w - world_T_base[:3, 3]) @ world_T_base[:3, :3]
+        d_axis = np.linalg.norm(corners_b[:, :2] - cam_in_base[:2], axis=1)
+        if corners_w[:, 2].min() < table_z + 0.01 or d_axis.max() > robot_dist - 0.03:
+            continue
+        out.append(cTb)
+    return out
+
+
 def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = None,
                             config: SimCalibrationConfig = SimCalibrationConfig(),
                             host_clock=None, renderer: BoardRenderer | None = None) -> Calibration:
@@ -134,7 +196,12 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
     camera, world_T_base, robot = _parts(world_config)
     spec = config.board
     rng = np.random.default_rng(config.seed)
-    rend = renderer or BoardRenderer(camera, spec, seed=config.seed)
+    if renderer is not None:
+        rend = renderer
+    elif robot is not None:
+        rend = WorldBoardRenderer(world_config, spec, host_clock)
+    else:
+        rend = BoardRenderer(camera, spec, seed=config.seed)
     detector = spec.detector()
     wTc = np.asarray(camera.world_T_camera, float)
     size = (int(camera.width), int(camera.height))
@@ -142,7 +209,7 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
     # 1. intrinsics: the board waved in front of the camera
     views: list[View] = []
     depth_views: list[tuple[np.ndarray, int]] = []
-    poses = random_views(spec, config.n_intrinsic_views, rng, distance_m=config.view_distance_m)
+    poses = _held_views(spec, config, rng, camera, world_T_base, rend)
     for i, cTb in enumerate(tqdm(poses, desc="board views", unit="view", disable=not config.progress)):
         rgb, depth = rend.render(wTc @ cTb)
         det = detector.detect(rgb)
@@ -169,26 +236,32 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
 
     # 3. depth: bias against the mounted board's plane (and the waved views' for the scale)
     depth_scale = float(camera.depth_unit_m)      # what the device reports as its depth unit
-    pairs = [(d, pose.camera_T_board) for d in mount_depths]
+    pairs = [(d, pose.camera_T_board, det.image_points) for d, det in zip(mount_depths, mount_dets)]
+    scale_pairs = []
     for depth, vi in depth_views:
         try:
             p = board_pose(views[vi].detection, intr, config.extrinsics)
         except CalibrationError:
             continue
         if p.ambiguity_ratio >= config.extrinsics.min_ambiguity_ratio:
-            pairs.append((depth, p.camera_T_board))
+            scale_pairs.append((depth, p.camera_T_board, views[vi].detection.image_points))
     centre = np.array([spec.size_m[0] / 2, spec.size_m[1] / 2, 0.0])
     z_centre = float((pose.camera_T_board[:3, :3] @ centre + pose.camera_T_board[:3, 3])[2])
     f_rel = (intr.std_fx_fy_cx_cy[0] / intr.fx) if intr.std_fx_fy_cx_cy else 0.0
     pose_std = float(np.hypot(pose.point_depth_std(centre), z_centre * f_rel))
-    depth_cal, depth_fig = calibrate_depth(pairs, depth_scale, spec, intr, config.depth, pose_std)
+    depth_cal, depth_fig = calibrate_depth(pairs, depth_scale, spec, intr, config.depth, pose_std,
+                                           scale_views=scale_pairs)
 
     errors = {"reproj_rms_px": intr.rms_px, "intrinsics_std_fx_px": intr.std_fx_fy_cx_cy[0],
               "extrinsic_residual_px": extr.residual_px, "board_ambiguity_ratio": extr.ambiguity_ratio,
               **depth_fig}
     sections: dict[str, Any] = {"intrinsics": intr, "extrinsics": extr, "depth": depth_cal}
     if robot is not None:
-        sections["encoders"] = EncoderCal(method="nominal")
+        # 4. marker colours: a few frames of the straight robot, no board
+        frames = [rend.render(None)[0] for _ in range(config.n_marker_frames)]
+        sections["markers"] = fit_marker_colours(
+            frames, intr, extr.camera_T_base(), robot.marker_s, robot.marker_radius, config.markers)
+        errors.update({f"marker_{k}": v for k, v in sections["markers"].separation.items()})
     cal = new_calibration(config.rig_id, host_clock=host_clock, errors=errors,
                           notes={"procedure": "calibration.sim.calibrate_simulated_rig",
                                  "board": spec.__dict__, "seed": config.seed,

@@ -10,8 +10,8 @@ from calibration.intrinsics import (
     IntrinsicsConfig, View, calibrate_views, detect_views, intrinsics_from_folder, intrinsics_from_frames,
 )
 from calibration.model import CalibrationError
-from calibration.synth import PhotoStyle, random_views, render_board
-from conftest import SIZE, TRUE_DIST, TRUE_K
+from calibration.synth import random_views, render_board
+from calib_truth import SIZE, TRUE_DIST, TRUE_K
 
 
 def _check(cal, tol_rel=0.005):
@@ -29,22 +29,6 @@ def _check(cal, tol_rel=0.005):
     back, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), cal.K(), cal.dist())
     err = np.linalg.norm(back.reshape(-1, 2) - pix.reshape(-1, 2), axis=1)
     assert np.sqrt(np.mean(err ** 2)) < 1.0 and err.max() < 2.0, (err.max(), cal)
-
-
-@pytest.fixture(scope="module")
-def chessboard_folder(tmp_path_factory, rays):
-    """Photographs as a phone or webcam gives them: JPEG, perspective, blur, noise, uneven light."""
-    spec = BoardSpec("chessboard", 9, 6, 0.024)
-    rng = np.random.default_rng(7)
-    folder = tmp_path_factory.mktemp("chessboard_photos")
-    for i, T in enumerate(random_views(spec, 14, rng, distance_m=(0.38, 0.6), max_tilt_deg=35,
-                                         spread=(0.2, 0.12))):
-        style = PhotoStyle(blur_sigma_px=rng.uniform(0.5, 1.1), noise_sigma=rng.uniform(1.0, 3.0),
-                           gradient=rng.uniform(0.1, 0.4))
-        img, _ = render_board(spec, TRUE_K, TRUE_DIST, SIZE, T, style, rng, rays=rays)
-        cv2.imwrite(str(folder / f"left{i:02d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 92])
-    (folder / "notes.txt").write_text("not an image")
-    return folder
 
 
 def test_chessboard_folder_like_opencv_tutorial(chessboard_folder):

@@ -1,0 +1,347 @@
+"""`tdcr calibrate ...`: compute calibration sections and keep them in one calibration file.
+
+Every step reads the calibration file named by --cal (creating it with --rig-id if missing),
+replaces its own section, and writes the file back atomically, so a rig's calibration is built
+up step by step (intrinsics first: the other steps need them) and re-checked any day.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import logging
+import sys
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from calibration.model import (
+    Calibration, CalibrationError, load_calibration, new_calibration, save_calibration,
+)
+
+log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------------------- helpers
+
+def _board_args(p: argparse.ArgumentParser, kind: str = "charuco") -> None:
+    g = p.add_argument_group("board")
+    g.add_argument("--board", choices=("chessboard", "charuco"), default=kind,
+                   help=f"target kind (default {kind})")
+    g.add_argument("--cols", type=int, default=None,
+                   help="chessboard: inner corners across (default 9); charuco: squares across (default 7)")
+    g.add_argument("--rows", type=int, default=None,
+                   help="chessboard: inner corners down (default 6); charuco: squares down (default 5)")
+    g.add_argument("--square", type=float, default=None, help="square size, m (default 0.025 / 0.03)")
+    g.add_argument("--marker", type=float, default=0.022, help="ChArUco marker size, m (default 0.022)")
+    g.add_argument("--dict", default="5X5_100", help="ChArUco ArUco dictionary (default 5X5_100)")
+
+
+def _board(a: argparse.Namespace):
+    from calibration.boards import BoardSpec
+
+    chess = a.board == "chessboard"
+    return BoardSpec(kind=a.board, cols=a.cols or (9 if chess else 7), rows=a.rows or (6 if chess else 5),
+                     square_m=a.square or (0.025 if chess else 0.03), marker_m=a.marker,
+                     dictionary=a.dict)
+
+
+def _cal_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--cal", required=True, type=Path,
+                   help="calibration file to update (created when missing)")
+    p.add_argument("--rig-id", default=None, help="rig id for a new calibration file")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def _open_cal(a: argparse.Namespace) -> Calibration:
+    if a.cal.exists():
+        cal = load_calibration(a.cal)
+        if a.rig_id and a.rig_id != cal.rig_id:
+            raise CalibrationError(f"{a.cal}: belongs to rig {cal.rig_id!r}, not {a.rig_id!r}")
+        return cal
+    if not a.rig_id:
+        raise CalibrationError(f"{a.cal}: does not exist; pass --rig-id to start a new calibration")
+    return new_calibration(a.rig_id)
+
+
+def _store(a: argparse.Namespace, cal: Calibration, figures: dict, **sections) -> int:
+    from tdcr.clock import HostClock
+
+    errors = {**cal.errors, **figures}
+    out = replace(cal, errors=errors, created_ns=HostClock().now_ns(), **sections)
+    save_calibration(out, a.cal)
+    for name, sec in sections.items():
+        log.info("%s: %s", name, sec)
+    print(json.dumps({"calibration": str(a.cal), "id": out.id, **{k: figures[k] for k in figures}},
+                     indent=2, default=float))
+    return 0
+
+
+def _read_pairs(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
+    """Colour images with optional aligned depth beside them: NAME.png + NAME.depth.png (16-bit)."""
+    import cv2
+
+    from calibration.intrinsics import IMAGE_SUFFIXES
+
+    if not folder.is_dir():
+        raise CalibrationError(f"{folder}: not a folder")
+    out = []
+    for p in sorted(folder.iterdir()):
+        if p.suffix.lower() not in IMAGE_SUFFIXES or p.stem.endswith(".depth"):
+            continue
+        bgr = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if bgr is None:
+            raise CalibrationError(f"{p}: cannot read image")
+        dpath = p.with_name(p.stem + ".depth.png")
+        depth = None
+        if dpath.exists():
+            depth = cv2.imread(str(dpath), cv2.IMREAD_UNCHANGED)
+            if depth is None or depth.dtype != np.uint16 or depth.ndim != 2:
+                raise CalibrationError(f"{dpath}: depth must be a single-channel 16-bit PNG")
+        out.append((p.name, cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth))
+    if not out:
+        raise CalibrationError(f"{folder}: no images")
+    return out
+
+
+def _matrix_file(path: Path, what: str) -> np.ndarray:
+    try:
+        doc = json.loads(path.read_text())
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read {what}: {exc.strerror}") from None
+    except json.JSONDecodeError as exc:
+        raise CalibrationError(f"{path}: not valid JSON at byte offset {exc.pos}") from None
+    m = np.asarray(doc.get(what) if isinstance(doc, dict) else doc, dtype=float)
+    if m.shape != (4, 4):
+        raise CalibrationError(f"{path}: {what} must be a 4x4 matrix (metres), got shape {m.shape}")
+    return m
+
+
+def _csv(path: Path, columns: list[str]) -> np.ndarray:
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+    except OSError as exc:
+        raise CalibrationError(f"{path}: cannot read: {exc.strerror}") from None
+    if not rows:
+        raise CalibrationError(f"{path}: no rows")
+    missing = [c for c in columns if c not in rows[0]]
+    if missing:
+        raise CalibrationError(f"{path}: missing column(s) {missing} (have {list(rows[0])})")
+    out = np.empty((len(rows), len(columns)))
+    for i, r in enumerate(rows):
+        for j, c in enumerate(columns):
+            try:
+                out[i, j] = float(r[c])
+            except (TypeError, ValueError):
+                raise CalibrationError(f"{path}: line {i + 2}, column {c!r}: not a number: {r[c]!r}") from None
+    return out
+
+
+# ------------------------------------------------------------------------------------- steps
+
+def cmd_intrinsics(a: argparse.Namespace) -> int:
+    from calibration.intrinsics import IntrinsicsConfig, intrinsics_from_folder
+
+    cal = _open_cal(a)
+    cfg = IntrinsicsConfig(max_rms_px=a.max_rms, min_views=a.min_views, fix_k3=a.fix_k3)
+    intr = intrinsics_from_folder(a.images, _board(a), cfg, progress=not a.no_progress)
+    figs = {"reproj_rms_px": intr.rms_px, "intrinsics_views": intr.n_views,
+            "intrinsics_rejected_views": list(intr.rejected_views)}
+    return _store(a, cal, figs, intrinsics=intr)
+
+
+def cmd_extrinsics(a: argparse.Namespace) -> int:
+    from calibration.extrinsics import ExtrinsicsConfig, extrinsics_from_board
+
+    cal = _open_cal(a)
+    intr = cal.require("intrinsics")
+    spec = _board(a)
+    det = spec.detector()
+    dets = [d for d in (det.detect(img) for _, img, _ in _read_pairs(a.images)) if d is not None]
+    if not dets:
+        raise CalibrationError(f"{a.images}: the board was not found in any image")
+    ext = extrinsics_from_board(dets, intr, _matrix_file(a.board_pose, "base_T_board"),
+                                ExtrinsicsConfig(max_rms_px=a.max_rms))
+    return _store(a, cal, {"extrinsic_residual_px": ext.residual_px,
+                           "board_ambiguity_ratio": ext.ambiguity_ratio}, extrinsics=ext)
+
+
+def cmd_depth(a: argparse.Namespace) -> int:
+    from calibration.depth import calibrate_depth
+    from calibration.extrinsics import board_pose
+
+    cal = _open_cal(a)
+    intr = cal.require("intrinsics")
+    spec = _board(a)
+    det = spec.detector()
+    views = []
+    for name, img, depth in _read_pairs(a.images):
+        if depth is None:
+            continue
+        d = det.detect(img)
+        if d is None:
+            log.info("%s: board not found", name)
+            continue
+        views.append((depth, board_pose(d, intr).camera_T_board, d.image_points))
+    if not views:
+        raise CalibrationError(f"{a.images}: no colour image with a NAME.depth.png beside it shows the board")
+    dcal, figs = calibrate_depth(views, a.depth_unit, spec, intr)
+    return _store(a, cal, figs, depth=dcal)
+
+
+def cmd_encoders(a: argparse.Namespace) -> int:
+    from calibration.encoders import fit_encoders, from_mechanism
+
+    cal = _open_cal(a)
+    if a.mechanism:
+        cpt, gear, radius = a.mechanism
+        sign = tuple(int(s) for s in a.sign.split(","))
+        enc = from_mechanism(cpt, gear, radius, sign)
+        return _store(a, cal, {}, encoders=enc)
+    if not a.samples:
+        raise CalibrationError("encoders: give --samples CSV or --mechanism CPT GEAR RADIUS")
+    data = _csv(a.samples, [f"counts{i}" for i in range(1, 5)] + [f"q{i}" for i in range(1, 5)])
+    straight = _csv(a.straight, [f"counts{i}" for i in range(1, 5)]) if a.straight else None
+    enc, figs = fit_encoders(data[:, :4], data[:, 4:], straight)
+    return _store(a, cal, figs, encoders=enc)
+
+
+def cmd_clock(a: argparse.Namespace) -> int:
+    from calibration.clock import fit_clock
+
+    cal = _open_cal(a)
+    rows = _csv(a.exchanges, ["host_send_ns", "host_recv_ns", "mcu_time_us"]).astype(np.int64)
+    clk, figs = fit_clock([tuple(r) for r in rows])
+    return _store(a, cal, figs, clock=clk)
+
+
+def cmd_markers(a: argparse.Namespace) -> int:
+    from calibration.markers import fit_marker_colours
+
+    cal = _open_cal(a)
+    intr, ext = cal.require("intrinsics"), cal.require("extrinsics")
+    try:
+        robot = json.loads(a.robot.read_text())
+        marker_s, radius = robot["marker_s"], float(robot["marker_radius"])
+    except OSError as exc:
+        raise CalibrationError(f"{a.robot}: cannot read: {exc.strerror}") from None
+    except (ValueError, KeyError, TypeError) as exc:
+        raise CalibrationError(f"{a.robot}: robot description needs 'marker_s' and 'marker_radius' ({exc})") from None
+    frames = [img for _, img, _ in _read_pairs(a.images)]
+    mk = fit_marker_colours(frames, intr, ext.camera_T_base(), marker_s, radius)
+    return _store(a, cal, {f"marker_{k}": v for k, v in mk.separation.items()}, markers=mk)
+
+
+def cmd_sim(a: argparse.Namespace) -> int:
+    from calibration.sim import SimCalibrationConfig, calibrate_simulated_rig, calibration_errors
+
+    world_cfg = simulated_world_config(a.seed, a.perturb)
+    cfg = SimCalibrationConfig(seed=a.seed, rig_id=a.rig_id or "sim", progress=not a.no_progress)
+    cal = calibrate_simulated_rig(world_cfg, a.out, cfg)
+    errs = calibration_errors(cal, world_cfg)
+    print(json.dumps({"calibration": str(a.out), "id": cal.id, "vs_truth": errs}, indent=2))
+    return 0
+
+
+def simulated_world_config(seed: int = 0, perturb: bool = False) -> Any:
+    """The simulated rig's world config, its camera perturbed around the nominal (by seed), so
+    the calibration has something to find."""
+    from sim.camera import SimCamera
+    from sim.world import WorldConfig
+
+    cam = SimCamera()
+    if perturb:
+        cam = cam.perturbed(np.random.default_rng([seed, 5]))
+    return WorldConfig(camera=cam, seed=seed)
+
+
+def cmd_show(a: argparse.Namespace) -> int:
+    cal = load_calibration(a.file)
+    sys.stdout.write(cal.to_json().decode())
+    return 0
+
+
+# ------------------------------------------------------------------------------------- main
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="tdcr calibrate", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="step", required=True, metavar="STEP")
+
+    p = sub.add_parser("intrinsics", help="colour intrinsics from a folder of board images")
+    p.add_argument("--images", required=True, type=Path, help="folder of board images")
+    _board_args(p, "chessboard")
+    p.add_argument("--max-rms", type=float, default=1.0, help="refuse above this RMS error, px")
+    p.add_argument("--min-views", type=int, default=6)
+    p.add_argument("--fix-k3", action="store_true", help="do not fit k3 (narrow lenses, few views)")
+    _cal_args(p)
+    p.set_defaults(func=cmd_intrinsics)
+
+    p = sub.add_parser("extrinsics", help="base_T_camera from a board at a known pose on the base")
+    p.add_argument("--images", required=True, type=Path, help="folder of frames of the mounted board")
+    p.add_argument("--board-pose", required=True, type=Path,
+                   help="JSON file with base_T_board (4x4, m): the fixture's pose on the base")
+    _board_args(p)
+    p.add_argument("--max-rms", type=float, default=1.0)
+    _cal_args(p)
+    p.set_defaults(func=cmd_extrinsics)
+
+    p = sub.add_parser("depth", help="depth bias (and scale) against the board plane")
+    p.add_argument("--images", required=True, type=Path,
+                   help="folder of NAME.png colour + NAME.depth.png aligned 16-bit depth")
+    p.add_argument("--depth-unit", type=float, default=1e-4, help="metres per depth unit (default 1e-4)")
+    _board_args(p)
+    _cal_args(p)
+    p.set_defaults(func=cmd_depth)
+
+    p = sub.add_parser("encoders", help="encoder zero, sign and counts per metre")
+    p.add_argument("--samples", type=Path, help="CSV: counts1..counts4, q1..q4 (measured, m)")
+    p.add_argument("--straight", type=Path, help="CSV: counts1..counts4 read with the robot straight")
+    p.add_argument("--mechanism", type=float, nargs=3, metavar=("COUNTS_PER_TURN", "GEAR", "SPOOL_RADIUS_M"))
+    p.add_argument("--sign", default="1,1,1,1", help="with --mechanism: sign per tendon")
+    _cal_args(p)
+    p.set_defaults(func=cmd_encoders)
+
+    p = sub.add_parser("clock", help="MCU-to-host clock model from a ping/pong log")
+    p.add_argument("--exchanges", required=True, type=Path,
+                   help="CSV: host_send_ns, host_recv_ns, mcu_time_us")
+    _cal_args(p)
+    p.set_defaults(func=cmd_clock)
+
+    p = sub.add_parser("markers", help="marker colour model from frames of the straight robot")
+    p.add_argument("--images", required=True, type=Path, help="folder of frames, robot straight")
+    p.add_argument("--robot", required=True, type=Path, help="robot description JSON (marker_s, marker_radius)")
+    _cal_args(p)
+    p.set_defaults(func=cmd_markers)
+
+    p = sub.add_parser("sim", help="calibrate the simulated rig end to end (against its hidden truth)")
+    p.add_argument("--out", required=True, type=Path, help="calibration file to write")
+    p.add_argument("--seed", type=int, default=0, help="world seed (as `tdcr capture --seed`)")
+    p.add_argument("--perturb", action="store_true",
+                   help="perturb the simulated camera (intrinsics, pose, depth bias) by the seed; "
+                        "off by default so the result matches the world `tdcr capture` records")
+    p.add_argument("--rig-id", default="sim")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("show", help="validate and print a calibration file")
+    p.add_argument("file", type=Path)
+    p.set_defaults(func=cmd_show)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CalibrationError as exc:
+        print(f"tdcr calibrate {args.step}: {exc}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,69 @@
+"""`tdcr calibrate`: a rig's file built step by step from folders of images, and clear failures."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from calibration.cli import main
+from calibration.extrinsics import pose_difference
+from calibration.model import load_calibration
+from calibration.synth import look_at_pose, render_board
+
+
+def test_intrinsics_then_extrinsics_and_depth(chessboard_folder, tmp_path, rays, charuco, capsys):
+    cal_path = tmp_path / "rig.json"
+    rc = main(["intrinsics", "--images", str(chessboard_folder), "--board", "chessboard",
+               "--cols", "9", "--rows", "6", "--square", "0.024", "--cal", str(cal_path),
+               "--rig-id", "bench-1", "--no-progress"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["reproj_rms_px"] < 0.3
+    cal = load_calibration(cal_path)
+    assert cal.rig_id == "bench-1" and abs(cal.intrinsics.fx / TRUE_K[0, 0] - 1) < 0.005
+
+    # the board on a fixture at a known pose in the base frame; the camera sees it frontally
+    base_T_board = np.eye(4)
+    base_T_board[:3, :3] = [[1, 0, 0], [0, 0, 1], [0, -1, 0]]
+    base_T_board[:3, 3] = [-0.105, 0.02, 0.13]
+    cam_T_board = look_at_pose(charuco, 0.34, 12.0, -8.0, 2.0)
+    base_T_cam = base_T_board @ np.linalg.inv(cam_T_board)
+    frames = tmp_path / "mounted"
+    frames.mkdir()
+    rng = np.random.default_rng(5)
+    bias = 0.0021
+    for i in range(3):
+        grey, z = render_board(charuco, TRUE_K, TRUE_DIST, SIZE, cam_T_board, rng=rng, rays=rays)
+        cv2.imwrite(str(frames / f"f{i}.png"), grey)
+        meas = z + bias + rng.normal(0, 0.0004, z.shape)
+        raw = np.where(np.isfinite(meas), np.round(meas / 1e-4), 0).astype(np.uint16)
+        cv2.imwrite(str(frames / f"f{i}.depth.png"), raw)
+    pose_file = tmp_path / "fixture.json"
+    pose_file.write_text(json.dumps({"base_T_board": base_T_board.tolist()}))
+    assert main(["extrinsics", "--images", str(frames), "--board-pose", str(pose_file),
+                 "--cal", str(cal_path)]) == 0
+    assert main(["depth", "--images", str(frames), "--depth-unit", "1e-4", "--cal", str(cal_path)]) == 0
+    cal2 = load_calibration(cal_path)
+    assert cal2.intrinsics == cal.intrinsics and cal2.id != cal.id
+    dt, dr = pose_difference(cal2.extrinsics.matrix(), base_T_cam)
+    assert dt < 1e-3 and dr < 0.2
+    assert abs(cal2.depth.depth_bias_m - bias) < 5e-4
+    assert main(["show", str(cal_path)]) == 0
+
+
+def test_cli_errors_exit_nonzero_with_the_reason(tmp_path, capsys):
+    bad = tmp_path / "old.json"
+    bad.write_text(json.dumps({"schema_version": 0, "rig_id": "x", "created_ns": 0}))
+    assert main(["show", str(bad)]) == 1
+    assert "schema_version" in capsys.readouterr().err
+    assert main(["extrinsics", "--images", str(tmp_path), "--board-pose", "p.json",
+                 "--cal", str(tmp_path / "new.json")]) == 1
+    assert "--rig-id" in capsys.readouterr().err
+    csvf = tmp_path / "enc.csv"
+    csvf.write_text("counts1,counts2,counts3,counts4,q1,q2,q3,q4\n1,2,3,x,0,0,0,0\n")
+    assert main(["encoders", "--samples", str(csvf), "--cal", str(tmp_path / "n.json"), "--rig-id", "r"]) == 1
+    assert "line 2, column 'counts4'" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["--help"])
