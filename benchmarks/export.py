@@ -211,6 +211,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--history", type=int, default=10)
     ap.add_argument("--batch-size", type=int, default=64)
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers")
+    ap.add_argument("--jobs", type=int, default=1, help="export processes (1: the per-core figure)")
     ap.add_argument("--keep", type=Path, help="keep the work directory here")
     args = ap.parse_args(argv)
 
@@ -232,7 +233,7 @@ def main(argv: list[str] | None = None) -> int:
         gen_s = time.perf_counter() - t_gen
         out = work / "dataset"
         opts = ExportOptions(history=args.history, image_size=(args.image_size, args.image_size),
-                             overwrite=True, progress=False)
+                             overwrite=True, progress=False, jobs=args.jobs)
         t0 = time.perf_counter()
         summary = export_dataset(paths, out, opts)
         export_s = time.perf_counter() - t0
@@ -249,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             "inputs": "synthetic sessions (benchmarks/export.py write_synthetic_session, 640x480 jpeg, "
                       "500 Hz encoders, 30 fps)",
             "sessions": args.sessions,
-            "samples": n, "image_size": args.image_size, "history": args.history,
+            "samples": n, "image_size": args.image_size, "history": args.history, "jobs": args.jobs,
             "samples_per_s": round(n / export_s, 1),
             "bytes_per_sample": int(summary["bytes"] / max(n, 1)),
             "load_samples_per_s": round(seen / load_s, 1),

@@ -94,6 +94,7 @@ class ExportOptions:
     skip_unlabelled: bool = False
     overwrite: bool = False
     progress: bool = True
+    jobs: int = 0                             # processes (one session each); 0: one per core
 
     def validate(self) -> None:
         if self.history < 1:
@@ -125,7 +126,7 @@ class ExportOptions:
     def record(self) -> dict:
         """The options as written into the manifest (not the run-time switches)."""
         d = asdict(self)
-        for k in ("overwrite", "progress"):
+        for k in ("overwrite", "progress", "jobs"):
             d.pop(k)
         return json.loads(json.dumps(d))
 
@@ -256,30 +257,79 @@ def decode_image(proto, where: str) -> np.ndarray:
     return img[..., ::-1] if enc == "bgr8" else img
 
 
-def _write_images(s: SessionData, rows: dict[int, tuple[np.ndarray, int]], crop, size, bar) -> None:
-    """Decode, crop and resize the images of `rows` (frame time -> (memmap, row))."""
-    rec = Recording(s.raw)
-    done = 0
+@dataclass(frozen=True)
+class _ImageJob:
+    """Everything one process needs to fill the image rows of one session (picklable)."""
+
+    raw: str
+    rows: dict[int, tuple[str, int]]      # frame time -> (split, row)
+    crop: tuple[int, int, int, int]
+    size: tuple[int, int]
+    camera_wh: tuple[int, int] | None
+    root: str                             # the temp dataset directory
+
+
+def _write_images(job: _ImageJob, progress=None) -> int:
+    """Decode, crop and resize the images of one session into the split image arrays."""
+    maps = {name: np.load(F.array_path(job.root, name, "images"), mmap_mode="r+")
+            for name in sorted({sp for sp, _ in job.rows.values()})}
+    rows = dict(job.rows)
+    rec = Recording(Path(job.raw))
     try:
         for m in iter_messages(rec, (M.TOPIC_COLOR,)):
             t = stamp_ns(m.proto, m.log_time)
-            target = rows.get(t)
+            target = rows.pop(t, None)
             if target is None:
                 continue
-            img = decode_image(m.proto, f"{s.raw}: /camera/color at {t} ns")
-            if s.camera is not None and img.shape[:2] != (s.camera.height, s.camera.width):
-                raise ExportError(f"{s.raw}: /camera/color at {t} ns is {img.shape[1]}x{img.shape[0]}, the "
-                                  f"calibration is {s.camera.width}x{s.camera.height}")
-            arr, row = target
-            arr[row] = crop_resize(img, crop, size)
-            done += 1
-            bar.update(1)
-            rows.pop(t)
+            img = decode_image(m.proto, f"{job.raw}: /camera/color at {t} ns")
+            if job.camera_wh is not None and (img.shape[1], img.shape[0]) != job.camera_wh:
+                raise ExportError(f"{job.raw}: /camera/color at {t} ns is {img.shape[1]}x{img.shape[0]}, "
+                                  f"the calibration is {job.camera_wh[0]}x{job.camera_wh[1]}")
+            name, row = target
+            maps[name][row] = crop_resize(img, job.crop, job.size)
+            if progress is not None:
+                progress(1)
     except RecordingError as exc:
         raise ExportError(str(exc)) from exc
+    for mm in maps.values():
+        mm.flush()
     if rows:
-        raise ExportError(f"{s.raw}: {len(rows)} selected frames lost their image on re-reading "
+        raise ExportError(f"{job.raw}: {len(rows)} selected frames lost their image on re-reading "
                           f"(first at {min(rows)} ns); was the file modified during the export?")
+    return len(job.rows)
+
+
+def _jobs(opts: "ExportOptions", n_tasks: int) -> int:
+    return max(1, min(opts.jobs or (os.cpu_count() or 1), n_tasks))
+
+
+def _run_parallel(fn, tasks: list, jobs: int, desc: str, unit: str, total: int, progress: bool,
+                  weight=lambda task, result: 1) -> list:
+    """fn over tasks in `jobs` spawned processes (inline when 1), results in task order."""
+    with tqdm(total=total, desc=desc, unit=unit, disable=not progress) as bar:
+        if jobs == 1:
+            out = []
+            for task in tasks:
+                out.append(fn(task))
+                bar.update(weight(task, out[-1]))
+            return out
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as ex:
+            futures = [ex.submit(fn, task) for task in tasks]
+            try:
+                for fut, task in zip(futures, tasks):
+                    bar.update(weight(task, fut.result()))
+            except BaseException:
+                for fut in futures:
+                    fut.cancel()
+                raise
+            return [f.result() for f in futures]
+
+
+def _read_task(paths: tuple[Path, Path]) -> SessionData:
+    return read_session(*paths)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -369,17 +419,19 @@ def export_dataset(sessions: Iterable[str | Path], out: str | Path,
     if not inputs:
         raise ExportError("no session recordings given")
 
-    data: list[SessionData] = []
     unlabelled: list[str] = []
-    for raw, lab in tqdm(inputs, desc="reading sessions", unit="session", disable=not opts.progress):
+    todo = []
+    for raw, lab in inputs:
         if not lab.is_file() and opts.skip_unlabelled and raw.is_file():
             log.warning("%s: no labels sidecar %s; skipped", raw, lab)
             unlabelled.append(str(raw))
-            continue
-        try:
-            data.append(read_session(raw, lab))
-        except SessionError as exc:
-            raise ExportError(str(exc)) from exc
+        else:
+            todo.append((raw, lab))
+    try:
+        data: list[SessionData] = _run_parallel(_read_task, todo, _jobs(opts, len(todo)), "reading sessions",
+                                                "session", len(todo), opts.progress)
+    except SessionError as exc:
+        raise ExportError(str(exc)) from exc
     if not data:
         raise ExportError(f"none of the {len(inputs)} sessions has a labels sidecar")
     data.sort(key=lambda s: (int(s.frame_t[0]), s.raw_sha256))
@@ -452,7 +504,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
     arrays_meta: dict[str, dict] = {}
     counts: dict[str, dict] = {}
     image_mm: dict[str, np.ndarray] = {}
-    rows_of: list[dict[int, tuple[np.ndarray, int]]] = [dict() for _ in data]
+    rows_of: list[dict[int, tuple[str, int]]] = [dict() for _ in data]
     for si, name in enumerate(split.names):
         sel = np.flatnonzero(split.assign == si)         # already in (session, time) order
         (tmp / name).mkdir()
@@ -485,25 +537,32 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
         img_path = F.array_path(tmp, name, "images")
         if n:
             mm = np.lib.format.open_memmap(img_path, mode="w+", dtype=np.uint8, shape=(n, H, W, 3))
+            mm.flush()
             image_mm[name] = mm
             for row, (sess, t) in enumerate(zip(arrays["session"].tolist(), arrays["frame_time_ns"].tolist())):
-                rows_of[sess][int(t)] = (mm, row)
+                rows_of[sess][int(t)] = (name, row)
         else:
             _save(img_path, np.zeros((0, H, W, 3), np.uint8))
         counts[name] = {"total": n, "by_load": {l: int((arrays["load"] == li).sum()) for li, l in enumerate(loads)},
                         "by_session": [int((arrays["session"] == i).sum()) for i in range(len(data))]}
 
-    total = int(sum(len(p.frames) for p in picked)) - split.purged
-    with tqdm(total=total, desc="images", unit="frame", disable=not opts.progress) as bar:
-        for p, s in zip(picked, data):
-            _write_images(s, rows_of[p.session], p.crop, (W, H), bar)
-    for mm in image_mm.values():
-        mm.flush()
+    image_mm.clear()                                  # files exist at full size; workers map them
+    jobs = [_ImageJob(str(s.raw), rows_of[p.session], p.crop, (W, H),
+                      (s.camera.width, s.camera.height) if s.camera is not None else None, str(tmp))
+            for p, s in zip(picked, data)]
+    total = sum(len(j.rows) for j in jobs)
+    n_jobs = _jobs(opts, len(jobs))
+    if n_jobs == 1:
+        with tqdm(total=total, desc="images", unit="frame", disable=not opts.progress) as bar:
+            for job in jobs:
+                _write_images(job, bar.update)
+    else:
+        _run_parallel(_write_images, jobs, n_jobs, "images", "frame", total, opts.progress,
+                      weight=lambda job, n: n)
     for name in split.names:
         path = F.array_path(tmp, name, "images")
         with open(path, "rb+") as fh:
             os.fsync(fh.fileno())
-    image_mm.clear()
 
     train = [n for n in split.names if n.startswith("train")]
     mapped = {n: F.map_arrays(tmp, n) for n in split.names}
@@ -664,6 +723,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--allow-mixed-rigs", action="store_true")
     g.add_argument("--skip-unlabelled", action="store_true", help="skip sessions without labels instead of failing")
     g.add_argument("--overwrite", action="store_true", help="replace an existing dataset at --out")
+    g.add_argument("--jobs", type=int, default=0, help="parallel processes, one session each (0: one per core)")
     g.add_argument("--no-progress", action="store_true")
     g.add_argument("--json", action="store_true", help="print the summary as JSON")
     return ap
@@ -689,6 +749,7 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
                     max_encoder_gap_s=args.max_encoder_gap),
         allow_mixed_calibrations=args.allow_mixed_calibrations, allow_mixed_rigs=args.allow_mixed_rigs,
         skip_unlabelled=args.skip_unlabelled, overwrite=args.overwrite, progress=not args.no_progress,
+        jobs=args.jobs,
     )
 
 

@@ -19,7 +19,7 @@ def root(tmp_path_factory):
              write_synthetic_session(d / "b.mcap", size=(64, 48), cycles=3, cycle_s=0.8, seed=2, load="fe2",
                                      t0_ns=T0_NS + 10**12)]
     out = d / "ds"
-    export_dataset(paths, out, ExportOptions(history=6, image_size=(24, 20), progress=False))
+    export_dataset(paths, out, ExportOptions(history=6, image_size=(24, 20), progress=False, jobs=1))
     return out
 
 

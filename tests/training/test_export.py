@@ -35,6 +35,7 @@ def sessions(tmp_path_factory) -> list[Path]:
 def _opts(**kw) -> E.ExportOptions:
     kw.setdefault("image_size", (32, 32))
     kw.setdefault("progress", False)
+    kw.setdefault("jobs", 1)
     return E.ExportOptions(**kw)
 
 
@@ -174,9 +175,10 @@ def test_markers_option_selects_targets(sessions, dataset, tmp_path):
 
 
 def test_export_is_deterministic_and_independent_of_argument_order(sessions, dataset, tmp_path):
+    """Reversed arguments, and two worker processes instead of one, give the same bytes."""
     root, _ = dataset
     out = tmp_path / "again"
-    E.export_dataset(list(reversed(sessions)), out, _opts())
+    E.export_dataset(list(reversed(sessions)), out, _opts(jobs=2))
     for name in F.read_manifest(root)["splits"]:
         for k in F.ARRAYS:
             assert F.array_path(root, name, k).read_bytes() == F.array_path(out, name, k).read_bytes(), (name, k)

@@ -37,6 +37,7 @@ def rec(tmp_path_factory) -> dict[str, Path]:
 def _opts(**kw) -> E.ExportOptions:
     kw.setdefault("image_size", (16, 16))
     kw.setdefault("progress", False)
+    kw.setdefault("jobs", 1)
     return E.ExportOptions(**kw)
 
 
@@ -90,6 +91,9 @@ def test_not_a_recording_and_missing_file(rec, tmp_path):
     shutil.copy(rec["a"].with_name("a.labels.mcap"), tmp_path / "junk.labels.mcap")
     with pytest.raises(E.ExportError, match=r"junk\.mcap: not an MCAP file"):
         E.export_dataset([bad], tmp_path / "x", _opts())
+    with pytest.raises(E.ExportError, match=r"junk\.mcap: not an MCAP file"):     # from a worker process
+        E.export_dataset([rec["a"], bad], tmp_path / "x", _opts(jobs=2))
+    assert not (tmp_path / "x").exists()
     with pytest.raises(E.ExportError, match="no such recording"):
         E.export_dataset([tmp_path / "nope.mcap"], tmp_path / "x", _opts())
 
