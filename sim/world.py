@@ -55,7 +55,9 @@ class WorldConfig:
     seed: int = 0
     n_segments: int | None = None        # statics discretisation (None: the physics default)
     dense_points: int = 41               # points of the dense true backbone in the truth
-    visible_fraction: float = 0.9        # a marker is visible when this much of it is unoccluded
+    # a marker counts as visible when at least this fraction of its image is unoccluded (on the
+    # default rig disks and tendons always hide some of it; Truth.marker_visible_fraction is exact)
+    visible_fraction: float = 0.5
 
     def validate(self) -> "WorldConfig":
         if not isinstance(self.robot, RobotConfig):

@@ -222,3 +222,26 @@ def test_bad_camera_and_robot_are_named():
         WorldConfig(robot=RobotConfig(length=-0.1)).validate()
     with pytest.raises(ConfigError, match="marker_s"):
         WorldConfig(robot=RobotConfig(marker_s=(0.0, 0.2))).validate()
+
+
+def test_preview_cli_writes_png_and_names_bad_load(tmp_path, capsys):
+    import cv2
+
+    from sim.cli import main
+
+    out = tmp_path / "p.png"
+    assert main(["preview", "--load", "fe1", "--out", str(out)]) == 0
+    img = cv2.imread(str(out))
+    assert img is not None and img.shape[0] == 480 and img.shape[1] > 1200   # colour | depth
+    assert main(["preview", "--load", "fe7", "--out", str(tmp_path / "x.png")]) == 2
+    assert "fe7" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_bench_dispatcher_lists_unknown(capsys):
+    from benchmarks.cli import available, main
+
+    assert "sim" in available() and "cli" not in available()
+    assert main(["no-such-bench"]) == 2
+    err = capsys.readouterr().err
+    assert "no-such-bench" in err and "sim" in err
