@@ -160,3 +160,59 @@ def lut_mask(rgb, lut, stride, shift, bits):
             b = rgb[i * stride, j * stride, 2] >> shift
             out[i, j] = lut[(np.int64(r) << (2 * bits)) | (np.int64(g) << bits) | np.int64(b)]
     return out
+
+
+def warm_up() -> None:
+    """Load (or compile) the kernels now, so the first frame's timing is not a compile."""
+    rays = np.zeros((8, 3))
+    a = np.linspace(0, 2 * np.pi, 8, endpoint=False)
+    rays[:, 0], rays[:, 1], rays[:, 2] = 0.01 * np.cos(a), 0.01 * np.sin(a), 1.0
+    rays /= np.sqrt((rays ** 2).sum(axis=1))[:, None]
+    fit_cone(rays, 600.0, 0.9, 1.6, -1.0, 0.5)
+    lut_mask(np.zeros((4, 4, 3), np.uint8), np.zeros(1 << 21, np.uint8), 2, 1, 7)
+    centre_ranges(rays, np.full(8, 3000.0), 1e-4, 0.0, np.array([0.0, 0.0, 1.0]), 0.003, 0.99, 4, 2.5)
+
+
+@njit(cache=True)
+def centre_ranges(rays, raw, scale, bias, d, radius, cos_core, min_px, trim):
+    """Per-pixel closed-form sphere-centre ranges along d, robustly combined.
+
+    rays: (N, 3) unit rays of the blob's pixels; raw: (N,) raw depth (0 invalid).
+    Returns (ok, range, n_used, n_valid, spread)."""
+    n = rays.shape[0]
+    t = np.empty(n)
+    core = np.empty(n, dtype=np.bool_)
+    m = 0
+    n_valid = 0
+    for i in range(n):
+        if raw[i] == 0:
+            continue
+        n_valid += 1
+        z = raw[i] * scale - bias
+        px, py, pz = rays[i, 0] * z / rays[i, 2], rays[i, 1] * z / rays[i, 2], z
+        b = px * d[0] + py * d[1] + pz * d[2]
+        perp2 = max(px * px + py * py + pz * pz - b * b, 0.0)
+        t[m] = b + np.sqrt(max(radius * radius - perp2, 0.0))
+        core[m] = rays[i, 0] * d[0] + rays[i, 1] * d[1] + rays[i, 2] * d[2] >= cos_core
+        m += 1
+    if m < min_px:
+        return False, np.nan, m, n_valid, np.nan
+    tt = t[:m]
+    if core[:m].sum() >= min_px:
+        tt = tt[core[:m]]
+    med = np.median(tt)
+    mad = 1.4826 * np.median(np.abs(tt - med))
+    sig = max(mad, 1e-5)
+    s = 0.0
+    s2 = 0.0
+    k = 0
+    for v in tt:
+        if abs(v - med) <= trim * sig:
+            s += v
+            s2 += v * v
+            k += 1
+    if k == 0:
+        return False, med, 0, n_valid, sig
+    mean = s / k
+    var = max(s2 / k - mean * mean, 0.0)
+    return k >= min_px, mean, k, n_valid, np.sqrt(var) if k > 1 else sig

@@ -44,36 +44,20 @@ def to_metres(raw: np.ndarray, scale_m: float, bias_m: float) -> np.ndarray:
 def sphere_centre(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,
                   xs: np.ndarray, ys: np.ndarray, d: np.ndarray, tan_alpha: float,
                   radius_m: float, p: DepthParams) -> DepthFit:
+    from labeling._fit import centre_ranges
+
     n_total = int(xs.size)
     if n_total == 0:
         return DepthFit(False, float("nan"), 0, 0, 0, float("nan"), float("nan"))
     u = cam.rays_unit[ys, xs].astype(np.float64)
-    cosang = u @ d
-    core = cosang >= np.cos(np.arctan(tan_alpha) * p.core_fraction)
-    raw = depth_raw[ys, xs]
-    valid = raw > 0
-    n_valid = int(valid.sum())
-    sel = core & valid
-    if sel.sum() < p.min_pixels:
-        sel = valid            # small or heavily occluded blob: all valid interior pixels
-    if sel.sum() < p.min_pixels:
-        return DepthFit(False, float("nan"), int(sel.sum()), n_valid, n_total, float("nan"), float("nan"))
-    z = raw[sel].astype(np.float64) * scale_m - bias_m
-    uu = u[sel]
-    P = uu * (z / uu[:, 2])[:, None]
-    b = P @ d
-    perp2 = np.maximum((P * P).sum(axis=1) - b * b, 0.0)
-    t = b + np.sqrt(np.maximum(radius_m * radius_m - perp2, 0.0))
-    med = float(np.median(t))
-    mad = 1.4826 * float(np.median(np.abs(t - med)))
-    sig = max(mad, 1e-5)
-    keep = np.abs(t - med) <= p.trim_sigma * sig
-    tk = t[keep]
-    est = float(tk.mean()) if tk.size else med
-    spread = float(tk.std()) if tk.size > 1 else sig
-    ok = tk.size >= p.min_pixels and spread <= p.max_spread_m
-    return DepthFit(ok, est, int(tk.size), n_valid, n_total, spread,
-                    spread / np.sqrt(max(tk.size, 1)))
+    raw = depth_raw[ys, xs].astype(np.float64)
+    cos_core = float(np.cos(np.arctan(tan_alpha) * p.core_fraction))
+    ok, rng, n_used, n_valid, spread = centre_ranges(u, raw, float(scale_m), float(bias_m),
+                                                     np.asarray(d, np.float64), float(radius_m),
+                                                     cos_core, p.min_pixels, p.trim_sigma)
+    ok = bool(ok) and spread <= p.max_spread_m
+    return DepthFit(ok, float(rng), int(n_used), int(n_valid), n_total, float(spread),
+                    float(spread) / np.sqrt(max(n_used, 1)))
 
 
 def naive_point(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,

@@ -121,7 +121,8 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             area = int(sub.sum())
             if area < p.min_area_px:
                 continue
-            cnts, _ = cv2.findContours(np.pad(sub, 1), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+            cnts, _ = cv2.findContours(cv2.copyMakeBorder(sub, 1, 1, 1, 1, cv2.BORDER_CONSTANT, value=0),
+                                       cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
             cnts = [c for c in cnts if len(c) >= 3]
             if not cnts:
                 continue
@@ -131,18 +132,21 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             # depth pixels: the raw colour mask (not what closing bridged), one pixel in from the edge
             core = raw[by:by + bh, bx:bx + bw] & sub
-            inner = cv2.erode(np.pad(core, 1), erode_k)[1:-1, 1:-1]
+            inner = cv2.erode(core, erode_k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
             if inner.sum() < 12:          # a small cap: erosion would leave too few pixels
                 inner = core
             iy, ix = np.nonzero(inner)
             ix = ix + bx + x0
             iy = iy + by + y0
-            ay, ax = np.nonzero(sub)
-            mean_uv = np.array([ax.mean() + bx + x0, ay.mean() + by + y0])
-            exp_tan = expected_tan_fn(ix, iy) if expected_tan_fn is not None and ix.size else None
-            if exp_tan is not None:
-                exp_tan = max(exp_tan - p.edge_offset_px / cam.f, 1e-4)
-            fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
+            mo = cv2.moments(sub, binaryImage=True)
+            mean_uv = np.array([mo["m10"] / mo["m00"] + bx + x0, mo["m01"] / mo["m00"] + by + y0])
+            fit = fit_sphere_silhouette(rays, cam.f, p, None)
+            exp_tan = None
+            if expected_tan_fn is not None and ix.size and (fit is None or fit[2] < p.min_coverage_free):
+                exp_tan = expected_tan_fn(ix, iy)     # only asked for when the outline is short
+                if exp_tan is not None:
+                    exp_tan = max(exp_tan - p.edge_offset_px / cam.f, 1e-4)
+                    fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
             if fit is None:
                 continue
             d, tan_a, cov, rms, fixed = fit

@@ -106,6 +106,7 @@ class SessionResult:
     error: str | None = None
     seconds: float = 0.0
     label_seconds: float = 0.0        # decode + label only (no file reading or writing)
+    cpu_seconds: float = 0.0          # process CPU time of the whole session (fair on a busy host)
     accuracy: Accuracy | None = None
 
     @property
@@ -194,6 +195,7 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
                   progress: Callable[[int], None] | None = None, clock=None) -> SessionResult:
     """Label one recording; writes the sidecar atomically. Raises LabelError on bad input."""
     t_start = time.perf_counter()
+    cpu_start = time.process_time()
     params = params or LabelParams()
     path = Path(path)
     res = SessionResult(str(path))
@@ -266,6 +268,7 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
         w.abort()
         raise
     res.seconds = time.perf_counter() - t_start
+    res.cpu_seconds = time.process_time() - cpu_start
     res.label_seconds = label_s
     return res
 

@@ -1,0 +1,239 @@
+"""`tdcr bench label --json`: the labeller's accuracy against the simulated rig's truth, and speed.
+
+Source of frames, best first (`--source auto`):
+  rig       fake-rig sessions recorded through the capture daemon (capture.daemon.record), one per
+            load condition, reused from --dir when already there, then labelled end to end
+            (MCAP read, JPEG decode, labelling, sidecar write) by labeling.pipeline.label_session;
+  world     frames straight from sim.world.SimWorld.snapshot (JPEG round trip included), labelled
+            in this process;
+  synthetic labeling.synthetic's ray-cast scene, when the simulator is not importable.
+The JSON says which one ran ("source"). Calibration: the simulated camera's true intrinsics,
+extrinsics and depth scale/bias, plus an HSV-box marker colour model fitted to the pixels the
+renderer labels as marker pixels (so the labeller's own error is measured, not calibration's).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+LOADS = ("free", "fe1", "fe2", "fe3")
+
+
+def _hsv_box_from_pixels(rgb_pixels: np.ndarray):
+    from calibration.model import MarkerColourModel
+
+    hsv = cv2.cvtColor(rgb_pixels.reshape(-1, 1, 3).astype(np.float32) / 255.0,
+                       cv2.COLOR_RGB2HSV).reshape(-1, 3)
+    ang = np.radians(hsv[:, 0])
+    c = float(np.degrees(np.arctan2(np.sin(ang).mean(), np.cos(ang).mean())) % 360.0)
+    dh = np.abs((hsv[:, 0] - c + 180.0) % 360.0 - 180.0)
+    return MarkerColourModel(
+        hue_center_deg=c, hue_halfwidth_deg=float(min(180.0, np.quantile(dh, 0.99) + 5.0)),
+        sat_min=float(max(0.0, np.quantile(hsv[:, 1], 0.01) - 0.15)),
+        val_min=float(max(0.0, np.quantile(hsv[:, 2], 0.01) - 0.15)), method="hsv_box",
+        n_frames=1)
+
+
+def _jpeg(rgb: np.ndarray, quality: int = 90) -> np.ndarray:
+    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf
+
+
+def sim_calibration(world):
+    """Truth calibration of a SimWorld plus a colour model fitted on truth-labelled marker pixels."""
+    from calibration.model import Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal
+    from sim.render import LABEL_MARKER0
+
+    tc = world.truth_calibration()
+    K = len(world.config.robot.marker_s)
+    r = float(world.config.robot.tendon_offset)
+    pix = []
+    for k in range(4):   # a few bent poses, colours as the labeller sees them (JPEG)
+        q = r * np.radians(30) * np.cos(k * 1.1 - np.radians([0.0, 90.0, 180.0, 270.0]))
+        ob = world.snapshot(q, t_ns=k + 1)
+        rgb = cv2.cvtColor(cv2.imdecode(_jpeg(ob.color), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        lab = ob.frame.labels()
+        m = ((lab >= LABEL_MARKER0) & (lab < LABEL_MARKER0 + K)).astype(np.uint8)
+        m = cv2.erode(m, np.ones((3, 3), np.uint8)).astype(bool)
+        pix.append(rgb[m])
+    markers = _hsv_box_from_pixels(np.concatenate(pix))
+    return Calibration(
+        rig_id="sim", created_ns=0,
+        intrinsics=IntrinsicsCal(**tc["intrinsics"], source="sim_truth"),
+        depth=DepthCal(depth_scale_m=float(tc["depth_scale_m"]), depth_bias_m=float(tc["depth_bias_m"]),
+                       method="sim_truth"),
+        extrinsics=ExtrinsicsCal.from_matrix(np.asarray(tc["base_T_camera"], float), method="sim_truth"),
+        markers=markers, notes={"by": "benchmarks.label", "markers": "fitted on truth-labelled pixels"})
+
+
+def _q_path(world, n: int) -> list[np.ndarray]:
+    r = float(world.config.robot.tendon_offset)
+    out = []
+    for i in range(n):
+        bend = np.radians(50) * np.sin(2 * np.pi * i / max(n, 1))
+        direction = 2 * np.pi * i / max(n, 1) * 0.75
+        out.append(r * bend * np.cos(direction - np.radians([0.0, 90.0, 180.0, 270.0])))
+    return out
+
+
+def run_world(loads, frames: int) -> dict:
+    from labeling.calib import RobotGeometry, label_calibration
+    from labeling.camera import transform
+    from labeling.frame import FrameLabeller
+    from labeling.pipeline import Accuracy
+    from sim.world import SimWorld, WorldConfig
+
+    total = Accuracy()
+    per_load, label_s, n = {}, 0.0, 0
+    for load in loads:
+        world = SimWorld(WorldConfig(load=load))
+        cal = sim_calibration(world)
+        lc = label_calibration(cal, "bench")
+        geo = RobotGeometry.from_dict(world.config.robot.to_dict(), "robot")
+        lab = FrameLabeller(lc, geo)
+        acc = Accuracy()
+        for i, q in enumerate(_q_path(world, frames)):
+            t = (i + 1) * 33_333_333
+            ob = world.snapshot(q, t_ns=t)
+            buf = _jpeg(ob.color)
+            t0 = time.perf_counter()
+            img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+            fl = lab.label(t, img, "bgr", ob.depth, i)
+            label_s += time.perf_counter() - t0
+            n += 1
+            acc.add(fl, ob.truth.backbone_at_markers_base, transform(lc.base_T_camera, fl.naive_camera))
+        per_load[load] = acc.summary()
+        total.merge(acc)
+    return {"accuracy": total.summary(), "per_load": per_load,
+            "frames_per_s": n / label_s if label_s else None, "frames": n,
+            "timing": "JPEG decode + labelling, one process"}
+
+
+def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str, Path]:
+    from calibration.model import save_calibration
+    from capture.daemon import SessionConfig, record
+    from sim.world import SimWorld, WorldConfig
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    paths = {}
+    for load in loads:
+        name = f"bench-label-{load}"
+        path = out_dir / f"{name}.mcap"
+        if not (reuse and path.exists()):
+            if path.exists():
+                path.unlink()
+            cal_path = out_dir / f"{name}.calibration.json"
+            save_calibration(sim_calibration(SimWorld(WorldConfig(load=load))), cal_path)
+            cfg = SessionConfig(rig="fake", program=program, load=load, out_dir=str(out_dir),
+                                fast=True, calibration=str(cal_path), session_name=name, status=False)
+            summ = record(cfg)
+            path = Path(summ.path)
+        paths[load] = path
+    return paths
+
+
+def run_rig(loads, out_dir: Path, program: str, reuse: bool) -> dict:
+    from labeling.pipeline import Accuracy, label_session
+
+    paths = record_sessions(loads, out_dir, program, reuse)
+    total, per_load = Accuracy(), {}
+    frames, wall, label_s, cpu = 0, 0.0, 0.0, 0.0
+    for load, p in paths.items():
+        res = label_session(p)
+        frames += res.frames
+        wall += res.seconds
+        cpu += res.cpu_seconds
+        label_s += res.label_seconds
+        if res.accuracy is not None:
+            per_load[load] = res.accuracy.summary()
+            total.merge(res.accuracy)
+    return {"accuracy": total.summary(), "per_load": per_load,
+            "frames_per_s": frames / wall if wall else None,
+            "label_only_frames_per_s": frames / label_s if label_s else None,
+            "frames_per_cpu_s": frames / cpu if cpu else None, "frames": frames,
+            "timing": "whole label_session per frame: MCAP read, JPEG decode, labelling, sidecar write; one process",
+            "sessions": {k: str(v) for k, v in paths.items()}}
+
+
+def run_synthetic(frames: int) -> dict:
+    from labeling.calib import LabelCalibration, RobotGeometry, _Swapped
+    from labeling.colour import build_lut
+    from labeling.frame import FrameLabeller
+    from labeling.camera import transform
+    from labeling.pipeline import Accuracy
+    from labeling.synthetic import HsvBox, Scene
+
+    sc, box = Scene(), HsvBox()
+    cal = LabelCalibration(sc.camera, sc.depth_unit_m, 0.0, sc.base_T_camera, box, build_lut(box),
+                           build_lut(_Swapped(box)))
+    lab = FrameLabeller(cal, RobotGeometry(sc.robot.marker_s, sc.robot.marker_radius, sc.robot.length))
+    rng = np.random.default_rng(0)
+    acc, label_s = Accuracy(), 0.0
+    for i in range(frames):
+        f = sc.render(0.9 * np.sin(0.2 * i), 0.5 + 0.05 * i, rng)
+        buf = _jpeg(f.color)
+        t0 = time.perf_counter()
+        fl = lab.label(i * 33_333_333, cv2.imdecode(buf, cv2.IMREAD_COLOR), "bgr", f.depth, i)
+        label_s += time.perf_counter() - t0
+        acc.add(fl, f.markers_base, transform(sc.base_T_camera, fl.naive_camera))
+    return {"accuracy": acc.summary(), "frames_per_s": frames / label_s, "frames": frames,
+            "timing": "JPEG decode + labelling, one process"}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="tdcr bench label", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
+    ap.add_argument("--source", choices=("auto", "rig", "world", "synthetic"), default="auto")
+    ap.add_argument("--loads", default=",".join(LOADS), help="load conditions (comma separated)")
+    ap.add_argument("--frames", type=int, default=60, help="frames per load (world/synthetic)")
+    ap.add_argument("--program", default="programs/smoke.yaml", help="motion program (rig)")
+    ap.add_argument("--dir", default="recordings/bench", help="where rig sessions are kept")
+    ap.add_argument("--fresh", action="store_true", help="re-record rig sessions")
+    args = ap.parse_args(argv)
+    cv2.setNumThreads(1)
+    from labeling._fit import warm_up
+    warm_up()
+    loads = [s for s in args.loads.split(",") if s]
+    order = [args.source] if args.source != "auto" else ["rig", "world", "synthetic"]
+    notes, out = [], None
+    for src in order:
+        try:
+            if src == "rig":
+                out = run_rig(loads, Path(args.dir), args.program, not args.fresh)
+            elif src == "world":
+                out = run_world(loads, args.frames)
+            else:
+                out = run_synthetic(args.frames)
+            out["source"] = src
+            break
+        except Exception as exc:  # report and fall back to the next source
+            if args.source != "auto":
+                raise
+            log.warning("bench label: source %s failed: %s", src, exc)
+            notes.append(f"{src} failed: {type(exc).__name__}: {exc}")
+    if out is None:
+        print(json.dumps({"error": "; ".join(notes)}))
+        return 1
+    acc = out.pop("accuracy")
+    import os
+    result = {"name": "label", "load_average_1min": os.getloadavg()[0], "cpus": os.cpu_count(), "source": out.pop("source"), **acc,
+              "frames_per_s": out.pop("frames_per_s"), **out,
+              "goals": {"marker_error_rms_mm": 0.3, "identity_swaps": 0, "frames_per_s": 200},
+              "calibration": "sim truth intrinsics/extrinsics/depth; marker colours fitted on "
+                             "truth-labelled pixels", "notes": notes}
+    print(json.dumps(result, indent=None if args.json else 2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
