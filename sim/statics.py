@@ -1,26 +1,27 @@
-"""Quasi-static Cosserat-rod (Kirchhoff) statics of a single-section TDCR with straight routing.
+"""Quasi-static Cosserat-rod statics of a single-section TDCR with straight routing.
 
-Model (derivation and defaults in docs/sim-physics.md). The rod is inextensible and unshearable
-(NiTi rod, slenderness ~ 100); p' = R e3, R' = R [u]x. Cutting the robot at arc length s, the free
-body distal of the cut is the rod, the disks AND the tendon pieces; its external loads (gravity on
-rod and disks, the wire force) give a total force N(s) and moment M(s) about p(s) that obey
+Model (derivation and defaults in docs/sim-physics.md). By default the rod is inextensible and
+unshearable (Kirchhoff; NiTi rod, slenderness ~ 100): p' = R e3, R' = R [u]x; `shear_extension`
+adds v = e3 + C_se n. Cutting the robot at arc length s, the free body distal of the cut is the
+rod, the disks AND the tendon pieces; its external loads (gravity on rod and disks, the wire
+force) give a total force N(s) and moment M(s) about p(s) that obey
 
-    N(s) = sum of external forces distal of s   (known in closed form: all loads have fixed
-                                                  world directions)
+    N(s) = sum of external forces distal of s   (closed form for fixed-direction loads)
     M'(s) = -p'(s) x N(s),   M(L) = 0,
 
 and the rod carries what the tendons do not (Rucker & Webster 2011, straight routing):
 
-    R K u = M - sum_i tau_i (R r_i) x t_i,   t_i = R (e3 + u x r_i) / |e3 + u x r_i|,
+    R K u = M - sum_i tau_i (R r_i) x t_i,   t_i = R (v + u x r_i) / |v + u x r_i|,
 
-K = diag(EI, EI, GJ). Tendon i's path length is l_i = int |e3 + u x r_i| ds; its stretch is
+K = diag(EI, EI, GJ). Tendon i's path length is l_i = int |v + u x r_i| ds; its stretch is
 e_i = q_i - (L - l_i) and its tension tau_i = k_t max(0, e_i) (tendons cannot push).
 
-Numerics: the unknowns are the base moment M(0) (3) and, for displacement input, the four
-tensions. One shooting pass integrates N segments with an explicit-midpoint Lie-group step
-(rotation by the exponential map, so a constant-curvature arc is integrated exactly), compiled
-with numba. A semismooth Newton method (forward-difference Jacobian of the smooth parts, the
-complementarity branch taken analytically) closes M(L) = 0 and min(tau/k, tau/k - e) = 0.
+Numerics: the unknowns are the base moment M(0) (3), for displacement input the four tensions,
+and for a wire over a stationary pulley (`Load.follow_pulley`) the wire force (3). One shooting
+pass integrates N segments with an explicit-midpoint Lie-group step (rotation by the exponential
+map, so a constant-curvature arc is integrated exactly), compiled with numba. A semismooth Newton
+method (forward-difference Jacobian of the smooth parts, the complementarity branch taken
+analytically) closes M(L) = 0, min(tau/k, tau/k - e) = 0 and F/(m g) = unit(pulley - p_att).
 Warm-started from the previous solution it takes 1-3 iterations.
 """
 
