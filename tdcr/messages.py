@@ -71,6 +71,8 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("tension", "double", True),         # tendon tensions [4], N
         ("marker_visible", "bool", True),    # [K] unoccluded in the colour image
         ("load", "string", False),
+        ("base_T_camera", "double", True),   # [16] true camera_color -> robot_base, row-major 4x4
+        ("marker_visible_fraction", "float", True),  # [K] unoccluded share of each marker's image
     ],
     # /labels/markers_3d: labeller output per frame
     "Markers3D": [

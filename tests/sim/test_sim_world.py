@@ -72,6 +72,8 @@ def test_truth_is_consistent(world):
     assert len(msg.markers_base) == 3 * K and len(msg.marker_visible) == K
     assert len(msg.backbone_base) == 3 * len(tr.backbone_s)
     assert msg.load == "fe1" and msg.timestamp == 123
+    np.testing.assert_allclose(np.array(msg.base_T_camera).reshape(4, 4), tr.base_T_camera)
+    assert len(msg.marker_visible_fraction) == K
 
 
 def test_world_markers_unoccluded_centroids_within_half_pixel():
