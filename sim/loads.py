@@ -60,6 +60,18 @@ class Load:
             raise ConfigError("load.follow_pulley", f"must be true or false, got {self.follow_pulley!r}", source)
         return self
 
+    @classmethod
+    def point_force(cls, force_world, attach_s: float | None = None, gravity: float = STANDARD_GRAVITY,
+                    name: str = "force") -> "Load":
+        """A given force vector (N, world) at attach_s, e.g. to compare with published models
+        that take a tip force: stored as the equivalent mass and direction."""
+        f = np.asarray(force_world, dtype=float)
+        if f.shape != (3,) or not np.all(np.isfinite(f)):
+            raise ConfigError("load.force_world", f"must be a finite 3-vector (N), got {force_world!r}")
+        mag = float(np.linalg.norm(f))
+        direction = tuple(float(x) for x in f / mag) if mag > 0 else (1.0, 0.0, 0.0)
+        return cls(name, mag / gravity, direction, attach_s).validate()
+
     def force_world(self, gravity: float = STANDARD_GRAVITY) -> np.ndarray:
         """The wire force on the robot, N, world frame."""
         return self.mass_kg * gravity * np.asarray(self.direction_world, dtype=float)

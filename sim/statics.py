@@ -569,6 +569,15 @@ class StaticsModel:
         self._x = {0: self._x0(), 1: self._x0()}               # warm starts per input mode
         self.last_info = np.zeros(3)
 
+    def __getstate__(self) -> dict:              # picklable (for worker processes): no lock
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
     # -------------------------------------------------------------------------------- public
     def solve_displacements(self, q_eff) -> Shape:
         """Effective tendon displacements (4,) m, pull positive -> Shape."""

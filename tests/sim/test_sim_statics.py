@@ -198,3 +198,22 @@ def test_stationary_pulley_agrees_with_energy_minimisation():
 
     load = dataclasses.replace(load_preset("fe2"), follow_pulley=True, pulley_distance=0.06)
     assert checks.energy_error_mm(n_segments=N, ref_segments=20, cases=((load, 45.0, 100.0),)) < 0.02
+
+
+def test_point_force_load_and_pickling():
+    import pickle
+
+    rb = RobotConfig(disk_mass=0.0, backbone_density=0.0)
+    F = np.array([0.0, 2e-3, 0.0])
+    load = Load.point_force(F, attach_s=0.05)
+    np.testing.assert_allclose(load.force_world(), F)
+    model = StaticsModel(rb, load, n_segments=N)
+    tip = model.solve_tensions(np.zeros(4)).tip
+    # force at mid-length a: tip deflection F a^2 (3 L - a) / (6 EI)
+    a, L, EI = 0.05, rb.length, rb.bending_stiffness
+    assert tip[1] == pytest.approx(2e-3 * a * a * (3 * L - a) / (6 * EI), rel=0.01)
+    clone = pickle.loads(pickle.dumps(model))
+    np.testing.assert_allclose(clone.solve_tensions(np.zeros(4)).tip, tip, atol=1e-12)
+    with pytest.raises(ConfigError) as ei:
+        Load.point_force([1.0, 0.0])
+    assert ei.value.field == "load.force_world"
