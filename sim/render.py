@@ -248,8 +248,11 @@ class Renderer:
         corners = np.empty((n, 8, 3))
         for i in range(8):
             corners[:, i] = np.where([(i >> 0) & 1, (i >> 1) & 1, (i >> 2) & 1], hi, lo)
+        cyl = np.flatnonzero(prims_cam[:, 0] == raycast.CYLINDER)
+        if len(cyl):
+            corners = self._cylinder_hulls(prims_cam, cyl, corners)
         z = corners[..., 2]
-        uv = self.camera.project(corners.reshape(-1, 3)).reshape(n, 8, 2)
+        uv = self.camera.project(corners.reshape(-1, 3)).reshape(n, -1, 2)
         near = (z <= 1e-3).any(axis=1)
         bb = np.empty((n, 4), np.int64)
         with np.errstate(invalid="ignore"):
@@ -279,6 +282,26 @@ class Renderer:
         flags = prims[:, raycast.C_FLAGS].astype(np.int64)
         prims[:, raycast.C_FLAGS] = np.where(thin, flags | raycast.F_THIN, flags)
         return prims
+
+    @staticmethod
+    def _cylinder_hulls(prims: np.ndarray, idx: np.ndarray, corners: np.ndarray) -> np.ndarray:
+        """Tighter hulls for flat cylinders (tilted disks): both rims as circumscribed 12-gons."""
+        m = 12
+        a = prims[idx, raycast.C_A:raycast.C_A + 3]
+        b = prims[idx, raycast.C_B:raycast.C_B + 3]
+        r = prims[idx, raycast.C_R] / np.cos(np.pi / m)
+        ax = b - a
+        ax /= np.maximum(np.linalg.norm(ax, axis=1, keepdims=True), 1e-12)
+        ref = np.where(np.abs(ax[:, :1]) < 0.9, [[1.0, 0, 0]], [[0, 1.0, 0]])
+        e1 = np.cross(ax, ref)
+        e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+        e2 = np.cross(ax, e1)
+        th = np.arange(m) * (2 * np.pi / m)
+        ring = (np.cos(th)[None, :, None] * e1[:, None] + np.sin(th)[None, :, None] * e2[:, None]) * r[:, None, None]
+        hull = np.concatenate([a[:, None] + ring, b[:, None] + ring], axis=1)      # (c, 2m, 3)
+        out = np.repeat(corners, (2 * m + 7) // 8, axis=1)[:, :2 * m]            # room for 2m points
+        out[idx] = hull
+        return out
 
     # --- boards -----------------------------------------------------------------------------------
     def _mip(self, board: Board, texels_per_px: float) -> tuple[np.ndarray, float]:
