@@ -245,6 +245,7 @@ class RealSenseCamera:
         self._clock_model = CameraClockModel(self.cfg.clock_window)
         self._last_fn: int | None = None
         self._last_host_ns: int | None = None
+        self._last_cam_ns: int | None = None
         self._ts_prev: dict[str, int] = {}
         self._after_reconnect = False
         self._fps_times: deque[int] = deque(maxlen=64)
@@ -378,9 +379,6 @@ class RealSenseCamera:
                          _intrinsics(dprof), scale, tuple(float(r) for r in ext.rotation))
         self._stream = self._info = stream
         self._removed.clear()
-        self._clock_model.reset()
-        self._last_fn = None
-        self._ts_prev = {}
         log.info("camera %s streaming colour %dx%d depth %dx%d at %d fps, depth unit %.6g m", serial,
                  cfg.width, cfg.height, cfg.depth_width, cfg.depth_height, cfg.fps, scale)
         return True
@@ -456,12 +454,27 @@ class RealSenseCamera:
         fn = int(color.get_frame_number())
         cam_mid, delay_ns, meta = frame_camera_time(color, self._ts_prev)
         # arrival minus the in-camera mid-exposure -> readout delay: what is left is transfer
-        self._clock_model.add(cam_mid, arrival_ns - delay_ns)
-        host_mid = self._clock_model.to_host(cam_mid) - int(self.cfg.latency_s * 1e9)
-        dropped = 0
+        y = arrival_ns - delay_ns
+        continuous = True
         if self._after_reconnect:
+            # the same clock going on (a stall, a reopen), or a device that restarted (replug)?
             self._after_reconnect = False
             meta["reconnected"] = True
+            m = self._clock_model
+            continuous = (m.n > 0 and self._last_fn is not None and fn > self._last_fn
+                          and self._last_cam_ns is not None and cam_mid > self._last_cam_ns
+                          and abs(y - m.to_host(cam_mid)) < 500_000_000)
+            if not continuous:
+                m.reset()
+                self._ts_prev = {}
+                cam_mid, delay_ns, meta2 = frame_camera_time(color, self._ts_prev)
+                meta.update(meta2)
+                y = arrival_ns - delay_ns
+        self._clock_model.add(cam_mid, y)
+        host_mid = self._clock_model.to_host(cam_mid) - int(self.cfg.latency_s * 1e9)
+        dropped = 0
+        if not continuous:
+            meta["device_restarted"] = True
             if self._last_host_ns is not None:
                 dropped = max(0, int(round((host_mid - self._last_host_ns) / self._period_ns)) - 1)
                 self._stats["reconnect_drops"] += dropped
@@ -471,6 +484,7 @@ class RealSenseCamera:
                 self._stats["device_drops"] += dropped
             elif fn <= self._last_fn:
                 log.warning("camera frame counter went back from %d to %d", self._last_fn, fn)
+        self._last_cam_ns = cam_mid
         self._last_fn, self._last_host_ns = fn, host_mid
         meta["arrival_ns"] = int(arrival_ns)
         meta["sync_residual_ns"] = int(arrival_ns - delay_ns - self._clock_model.to_host(cam_mid))

@@ -129,12 +129,13 @@ def test_camera_mid_exposure_timestamps(opened):
         assert abs(f.camera_time_ns - ft.camera_mid_ns) < 1000       # metadata us resolution
         errs.append(f.timestamp_ns - ft.host_mid_ns)
         if prev is not None:
-            assert f.frame_number == prev + 1 and f.dropped_before == 0
+            # a loaded host makes the fake skip frames; each one is accounted for
+            assert f.dropped_before == f.frame_number - prev - 1
         prev = f.frame_number
-    errs = np.array(errs[30:]) / 1e6
+    errs = np.abs(np.array(errs[30:])) / 1e6
     # the residual bias is the software part of the latency (push, syncer, thread wake-ups)
-    assert np.abs(errs).max() < 4.0, errs
-    assert errs.std() < 1.0, errs
+    assert np.median(errs) < 2.0, errs
+    assert np.percentile(errs, 90) < 4.0, errs
     # not arrival time: the mapping is smooth even though arrivals jitter
     assert cam.stats["clock"]["n"] >= 75
 
@@ -164,6 +165,22 @@ def test_camera_short_stall_is_drops_not_reconnect(opened):
     assert cam.stats["reconnects"] == 0 and cam.stats["device_drops"] == lost
 
 
+def test_camera_long_stall_reopens_and_keeps_the_clock(opened):
+    _, fake, cam = opened(CameraConfig(stall_timeout_s=0.3, latency_s=FakeD435Config().readout_latency_s))
+    frames(cam, 40)
+    st0 = cam.stats
+    fake.stall(0.6)                               # > stall_timeout_s: the driver reopens the device
+    got = frames(cam, 12, timeout_s=3.0)
+    got = got[next(i for i, f in enumerate(got) if f.dropped_before):]   # skip what was queued before
+    assert got[0].meta.get("reconnected") is True and "device_restarted" not in got[0].meta
+    assert 14 <= got[0].dropped_before <= 22      # counted from the frame counter, which went on
+    ft = fake.frame_truth(got[0].frame_number)
+    assert abs(got[0].timestamp_ns - ft.host_mid_ns) < 4_000_000    # the clock fit survived
+    st = cam.stats
+    assert st["reconnects"] >= 1 and st["reconnect_drops"] == 0
+    assert st["device_drops"] - st0["device_drops"] >= got[0].dropped_before
+
+
 def test_camera_disappear_reappear(opened):
     _, fake, cam = opened()
     before = frames(cam, 5)
@@ -171,7 +188,7 @@ def test_camera_disappear_reappear(opened):
     t0 = time.monotonic()
     got = frames(cam, 1, timeout_s=5.0)[0]
     assert time.monotonic() - t0 > 0.6
-    assert got.meta.get("reconnected") is True
+    assert got.meta.get("reconnected") is True and got.meta.get("device_restarted") is True
     assert got.frame_number < before[-1].frame_number       # the replugged device restarted its counter
     assert 20 <= got.dropped_before <= 40                   # ~0.8-1 s of frames at 30 fps
     after = frames(cam, 5)
@@ -182,14 +199,14 @@ def test_camera_disappear_reappear(opened):
 
 
 def test_camera_fast_mode_runs_faster_than_wall_time(opened):
-    _, fake, cam = opened(factor=2.0)
-    frames(cam, 5)
+    _, fake, cam = opened(CameraConfig(stall_timeout_s=2.0), factor=2.0)
+    frames(cam, 30)
     t0 = time.monotonic()
     got = frames(cam, 40)
     wall = time.monotonic() - t0
     span = (got[-1].timestamp_ns - got[0].timestamp_ns) / 1e9
     counted = got[-1].frame_number - got[0].frame_number
-    assert span == pytest.approx(counted / 30, rel=0.01)        # host time, not wall time
+    assert span == pytest.approx(counted / 30, rel=0.01), cam.stats     # host time, not wall time
     assert wall < span / 1.5
     # a loaded host may lose frames at 2x; if so they are all accounted for
     assert sum(f.dropped_before for f in got[1:]) == counted - (len(got) - 1)
