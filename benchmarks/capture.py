@@ -1,7 +1,7 @@
 """`tdcr bench capture --json`: a real-time fake-rig session through the whole capture pipeline.
 
 The simulated rig (SimWorld, FakeD435 under RealSenseCamera, FakeController under SerialController)
-records `programs/cycles.yaml` for --duration seconds at each --fps. Reported per run:
+records `programs/cycles.yaml` for --duration seconds per run (--runs WORLD:FPS). Per run:
 
   fps, frames, dropped_frames, frame_gaps   what reached the file, what was lost (and reported)
   encoder_rate_hz                           encoder reports per recorded second
@@ -66,14 +66,40 @@ def sync_errors(path: str, rig) -> dict:
             "sync_frames_flagged": flagged}
 
 
-def run_one(fps: int, duration: float, out: Path, color_format: str) -> dict:
+class PrerenderedWorld:
+    """A SimWorld whose images are rendered before the session and replayed, so the benchmark
+    measures the capture pipeline, not the renderer: motors, truth q_motor and camera are live
+    (the fake controller drives the real MotorBank); the colour/depth cycle through 12 bends."""
+
+    def __init__(self, world, n: int = 12) -> None:
+        self.world, self.motors, self.camera, self.config = world, world.motors, world.camera, world.config
+        self.robot, self.world_T_base = world.robot, world.world_T_base
+        r = float(world.robot.tendon_offset)
+        self.frames = []
+        for k in range(n):
+            q = r * np.radians(50) * np.sin(k / n * 2 * np.pi) * np.cos(np.radians([0, 90, 180, 270]) - k)
+            obs = world.snapshot(q)
+            self.frames.append((obs.color, obs.depth))
+
+    def observe(self, t_ns: int):
+        color, depth = self.frames[(t_ns // 33_333_333) % len(self.frames)]
+        q = self.motors.position_at(t_ns)
+        return color, depth, {"q_motor": q, "load": "free", "timestamp": t_ns}
+
+
+def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind: str) -> dict:
     clock = HostClock()
     cfg = SessionConfig(rig="fake", program="programs/cycles.yaml", out_dir=str(out), fps=fps,
                         duration_s=duration, status=False, min_free_mb=100.0, color_format=color_format,
-                        session_name=f"bench_{fps}fps")
-    rig = make_fake_rig(cfg, clock)
+                        session_name=f"bench_{world_kind}_{fps}fps")
+    world = None
+    if world_kind == "replay":
+        from sim.loads import as_load
+        from sim.world import SimWorld, WorldConfig
+        world = PrerenderedWorld(SimWorld(WorldConfig(load=as_load("free")), clock))
+    rig = make_fake_rig(cfg, clock, world=world)
     s = record(cfg, rig)
-    res = {"fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
+    res = {"world": world_kind, "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
            "frame_gaps": s.frame_gaps, "encoder_rate_hz": round(s.encoder_rate_hz, 1),
            "daemon_cpu_percent": round(100 * s.daemon_cpu_s / s.wall_s, 1),
            "process_cpu_percent": round(100 * s.process_cpu_s / s.wall_s, 1),
@@ -89,7 +115,9 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tdcr bench capture", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per session")
-    ap.add_argument("--fps", type=int, nargs="+", default=[30, 60], help="camera rates to run")
+    ap.add_argument("--runs", nargs="+", default=["replay:30", "replay:60", "sim:30"],
+                    help="WORLD:FPS per session; WORLD 'replay' (pre-rendered images: the pipeline "
+                         "alone) or 'sim' (rendering live, as `tdcr capture --rig fake`)")
     ap.add_argument("--color-format", choices=("jpeg", "raw"), default="jpeg")
     ap.add_argument("--keep", default=None, help="keep the recordings in this folder")
     args = ap.parse_args(argv)
@@ -97,12 +125,16 @@ def main(argv: list[str] | None = None) -> int:
     runs = []
     with tempfile.TemporaryDirectory(prefix="tdcr-bench-capture-") as tmp:
         out = Path(args.keep) if args.keep else Path(tmp)
-        for fps in args.fps:
-            runs.append(run_one(fps, args.duration, out, args.color_format))
-    head = dict(runs[0])
+        for spec in args.runs:
+            kind, _, fps = spec.partition(":")
+            if kind not in ("replay", "sim") or not fps.isdigit():
+                ap.error(f"--runs: expected WORLD:FPS with WORLD replay or sim, got {spec!r}")
+            runs.append(run_one(int(fps), args.duration, out, args.color_format, kind))
+    head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sync_flags")}
     head["runs"] = runs
-    head["note"] = ("real-time simulated rig on this machine; first run's figures at the top level; "
-                    "daemon_cpu_percent excludes the simulated world's threads")
+    head["note"] = ("real-time simulated rig on this machine; the first run's figures at the top "
+                    "level; daemon_cpu_percent excludes the simulated world's threads; 'replay' "
+                    "isolates the pipeline from the renderer's cost")
     print(json.dumps(head, sort_keys=True))
     return 0
 

@@ -310,6 +310,7 @@ class _Session:
         last_q: np.ndarray | None = None
         last_sent = 0
         max_speed = float(self.program.limits.max_speed_m_s) or None
+        failing = False
         try:
             k = 0
             while not self.ending.is_set():
@@ -324,13 +325,22 @@ class _Session:
                 q = self.traj.q_at(rel)
                 now = self.clock.now_ns()
                 if last_q is None or np.max(np.abs(q - last_q)) > 1e-8 or now - last_sent > 5e8:
-                    seq = ctrl.move_to(q, max_speed=max_speed)
+                    error = ""
+                    try:
+                        seq = ctrl.move_to(q, max_speed=max_speed)
+                    except Exception as exc:        # controller gone: keep the timeline, say so
+                        seq, error = 0, str(exc)
                     now = max(self.clock.now_ns(), last_sent + 1)
+                    if error and not failing:
+                        self.event("error", "command_not_sent", error)
+                    elif failing and not error:
+                        self.event("warning", "commands_resumed", f"targets reach the controller again (seq {seq})")
+                    failing = bool(error)
                     self.light_q.put((M.TOPIC_TENDON_COMMAND, M.TendonCommand(
                         timestamp=now, seq=int(seq or 0), kind="position", target=[float(v) for v in q],
-                        max_speed=max_speed or 0.0), now))
+                        max_speed=max_speed or 0.0, error=error), now))
                     self.stats.add("commands")
-                    last_q, last_sent = q, now
+                    last_q, last_sent = (None if error else q), now
                 k += 1
         except BaseException as exc:
             self._fail("program thread", exc)
@@ -608,9 +618,9 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     wall0 = time.monotonic()
     cpu0 = thread_cpu_seconds()
     main_cpu0, proc_cpu0 = time.thread_time(), time.process_time()
-    rig.open()
     threads: list[threading.Thread] = []
     try:
+        rig.open()
         rig.controller.subscribe(sess.on_sample)
         if hasattr(rig.controller, "subscribe_events"):
             rig.controller.subscribe_events(sess.on_controller_event)
