@@ -53,7 +53,8 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
                             drop_frames: tuple[int, ...] = (), bad_label_frames: dict[int, int] | None = None,
                             labels: bool = True, color_format: str = "jpeg",
                             theta_max: float = math.radians(60), sync_flags: dict[int, int] | None = None,
-                            encoder_gap_s: tuple[float, float] | None = None) -> Path:
+                            encoder_gap_s: tuple[float, float] | None = None,
+                            labels_provenance: bool = True) -> Path:
     """Write a synthetic labelled session (raw MCAP + `.labels.mcap` sidecar); returns the raw path.
 
     The program: `lead_s` at rest (cycle 0), then `cycles` cycles of `cycle_s` each, cycle c bending
@@ -61,7 +62,7 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     are never written (the next frame carries FRAME_DROP_BEFORE); `bad_label_frames` maps frame
     numbers to the LABEL_FLAGS written on their last marker (and marks it invalid); `sync_flags`
     maps frame numbers to extra SYNC_FLAGS; no encoder report is written between the two times
-    (s from the start) of `encoder_gap_s`.
+    (s from the start) of `encoder_gap_s`. `labels_provenance`: the sidecar names its source file.
     """
     from capture.cameras.base import Intrinsics
     from capture.writer import (RecordingWriter, WriterConfig, calibration_message, color_message,
@@ -175,7 +176,10 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
         bad = bad_label_frames or {}
         with open(side, "wb") as fh:
             lw = Writer(fh)
-            lw.add_metadata("labeller", {"version": "synthetic-1", "source_sha256": _sha(path)})
+            if labels_provenance:     # as the labeller writes it (labeling.writer)
+                lw.add_metadata("labels", {"labeller": "synthetic", "version": "1", "source": path.name,
+                                           "source_bytes": str(path.stat().st_size), "source_complete": "True",
+                                           "source_sha256": _sha(path), "calibration_id": cal_doc["id"]})
             for t, k, markers in label_rows:
                 nk = len(MARKER_S)
                 valid, flags = [True] * nk, [0] * nk

@@ -37,8 +37,9 @@ from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_split
 
 log = logging.getLogger(__name__)
 
-DEFAULT_LABEL_EXCLUDE = ("MISSING", "OCCLUDED", "DEPTH_INVALID", "JUMP", "IDENTITY_UNCERTAIN",
-                         "OUT_OF_WORKSPACE")
+# OCCLUDED (partly hidden, e.g. by a spacer disk; the point is still measured, at a lower
+# confidence) is kept: on the simulated rig nearly every frame has one such marker
+DEFAULT_LABEL_EXCLUDE = ("MISSING", "DEPTH_INVALID", "JUMP", "IDENTITY_UNCERTAIN", "OUT_OF_WORKSPACE")
 # GAP (a frame interpolated across a late encoder report) is kept: the state is still bracketed
 DEFAULT_SYNC_EXCLUDE = ("EXTRAPOLATED", "NO_ENCODER", "CLOCK_UNFIT")
 # exclusion reasons, in the order they are tested (a frame is counted under its first reason)
@@ -588,7 +589,8 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
             "index": p.session, "path": str(s.raw), "name": s.raw.name, "sha256": s.raw_sha256,
             "bytes": s.raw.stat().st_size, "labels_path": str(s.labels), "labels_sha256": s.labels_sha256,
             "rig_id": s.rig_id, "calibration_id": s.calibration_id, "load": loads_of[p.session],
-            "labeller_version": s.labeller_version, "program": s.meta.get("program", ""),
+            "labeller_version": s.labeller_version, "labels_calibration_id": s.labels_calibration_id,
+            "program": s.meta.get("program", ""),
             "program_sha256": s.meta.get("program_sha256", ""), "truncated": s.truncated,
             "frames": int(len(s.frame_t)), "labelled_frames": int(len(s.lab_t)), "candidates": int(len(p.frames)),
             "excluded": p.excluded, "crop": list(p.crop), "image_size_source":

@@ -127,8 +127,39 @@ class SessionData:
             rec = self.labels_meta[name]
             for key in ("labeller_version", "labeler_version", "version", "software_version"):
                 if rec.get(key):
-                    return str(rec[key])
+                    who = rec.get("labeller", "")
+                    return f"{who} {rec[key]}".strip()
         return "unknown"
+
+    @property
+    def labels_calibration_id(self) -> str:
+        """The calibration the labeller used (may differ from the recording's when overridden)."""
+        for name in sorted(self.labels_meta):
+            if self.labels_meta[name].get("calibration_id"):
+                return self.labels_meta[name]["calibration_id"]
+        return ""
+
+    def check_labels_source(self) -> None:
+        """Refuse a sidecar that says it was made from a different file than this recording."""
+        size = self.raw.stat().st_size
+        for name in sorted(self.labels_meta):
+            rec = self.labels_meta[name]
+            for key in ("source_sha256",):
+                if rec.get(key) and rec[key] != self.raw_sha256:
+                    raise SessionError(f"{self.labels}: metadata {name!r} field {key!r} is {rec[key][:12]}..., "
+                                       f"but {self.raw} has sha256 {self.raw_sha256[:12]}... (labels of "
+                                       f"another recording?)")
+            if rec.get("source_bytes") and rec.get("source_complete", "True") == "True":
+                try:
+                    want = int(rec["source_bytes"])
+                except ValueError:
+                    continue
+                if want != size:
+                    raise SessionError(f"{self.labels}: metadata {name!r} field 'source_bytes' is {want}, "
+                                       f"but {self.raw} has {size} bytes (labels of another recording?)")
+        if self.labels_calibration_id and self.labels_calibration_id != self.calibration_id:
+            log.warning("%s: labelled with calibration %s, the recording carries %s", self.labels,
+                        self.labels_calibration_id[:12], self.calibration_id[:12])
 
     def robot(self) -> dict:
         data = self.attachments.get("robot.json")
@@ -317,6 +348,7 @@ def read_session(raw: Path, labels: Path) -> SessionData:
         lab_flags=np.array([x[5] for x in labs], np.uint32).reshape(-1, k),
         qc_t=np.array([q[0] for q in qcs], np.int64), qc_flags=np.array([q[1] for q in qcs], np.uint32),
     )
+    data.check_labels_source()
     if np.any(np.diff(data.frame_t) <= 0):
         raise SessionError(f"{raw}: /rig/frame_sync timestamps are not strictly increasing")
     if data.truncated:

@@ -192,7 +192,7 @@ def test_manifest_traces_sources_and_statistics(sessions, dataset):
     assert [s["name"] for s in m["sources"]] == ["a.mcap", "b.mcap"]
     assert m["sources"][0]["sha256"] == F.sha256_file(sessions[0])
     assert m["sources"][0]["labels_sha256"] == F.sha256_file(sessions[0].with_name("a.labels.mcap"))
-    assert m["labeller_versions"] == ["synthetic-1"] and len(m["calibration_ids"]) == 1
+    assert m["labeller_versions"] == ["synthetic 1"] and len(m["calibration_ids"]) == 1
     assert m["sources"][0]["block_kind"] == "cycle"
     train = _split(root, "train")
     hist = train["tendon_history"].reshape(-1, 4).astype(np.float64)

@@ -81,6 +81,11 @@ def test_labels_of_another_recording(rec, tmp_path):
     d.mkdir()
     shutil.copy(rec["a"], d / "a.mcap")
     shutil.copy(rec["b"].with_name("b.labels.mcap"), d / "a.labels.mcap")
+    with pytest.raises(E.ExportError, match=r"a\.labels\.mcap: metadata 'labels' field 'source_sha256'.*another"):
+        E.export_dataset([d / "a.mcap"], tmp_path / "x", _opts())
+    # a sidecar that does not say where it came from is caught by its frame times
+    other = _session(tmp_path, "c", seed=6, t0_ns=T0_NS + 7 * 10**12, labels_provenance=False)
+    shutil.copy(other.with_name("c.labels.mcap"), d / "a.labels.mcap")
     with pytest.raises(E.ExportError, match=r"a\.labels\.mcap: no label matches a frame time"):
         E.export_dataset([d / "a.mcap"], tmp_path / "x", _opts())
 
