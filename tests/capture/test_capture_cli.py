@@ -30,3 +30,35 @@ def test_bad_inputs_exit_nonzero_with_a_message(tmp_path, capsys):
     assert "--fast" in capsys.readouterr().err
     assert main(["--duration", "-1"]) == 2
     assert not list(Path(tmp_path).glob("*.mcap*"))
+
+
+def test_sigterm_ends_a_simulated_session_cleanly(tmp_path):
+    """`tdcr capture --rig fake` end to end (SimWorld rendering live), stopped by SIGTERM."""
+    import signal
+    import time
+
+    from tdcr.recording import read_info
+    proc = subprocess.Popen([sys.executable, "-m", "tdcr.cli", "capture", "--rig", "fake", "--load", "fe2",
+                             "--program", "programs/cycles.yaml", "--out", str(tmp_path), "--no-status",
+                             "--min-free-mb", "10", "--operator", "ci"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            cwd=Path(__file__).parents[2])
+    try:
+        deadline = time.time() + 60
+        while not list(tmp_path.glob("*.mcap.part")) and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.1)
+        time.sleep(2.0)
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    path = Path(out.strip().splitlines()[-1])
+    assert path.suffix == ".mcap" and path.exists() and not list(tmp_path.glob("*.part"))
+    info = read_info(path)
+    assert not info.truncated
+    assert info.metadata["session_end"]["stop_reason"] == "signal SIGTERM"
+    assert info.session["load"] == "fe2" and info.session["calibration_source"] == "simulator truth"
+    assert info.counts["/camera/color"] > 10 and info.counts["/sim/truth"] == info.counts["/camera/color"]
+    assert {"calibration.json", "cycles.yaml", "robot.json"} <= set(info.attachments)
