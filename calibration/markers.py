@@ -27,9 +27,7 @@ class MarkerConfig:
     inner_fraction: float = 0.6       # marker pixels: within this fraction of the projected radius
     outer_factor: float = 2.0         # background: beyond this many radii from every marker
     hue_halfwidths_deg: tuple[float, ...] = (5, 8, 11, 15, 20, 26, 34, 45)   # searched
-    hue_margin_deg: float = 3.0       # slack added to the best box
-    sat_margin: float = 0.05
-    val_margin: float = 0.05
+    plateau: float = 0.03             # boxes scoring within this of the best are equally good
     min_tpr: float = 0.6              # refuse a model that finds fewer of the inner-disc pixels
                                       # (which include occluding disks and tendons) than this
     max_fpr: float = 0.001            # ... or flags more background pixels than this
@@ -116,29 +114,30 @@ def fit_marker_colours(frames: Sequence[np.ndarray], intr: IntrinsicsCal, camera
 def _search_box(P: np.ndarray, N: np.ndarray, centre: float,
                 config: MarkerConfig) -> tuple[float, float, float]:
     """The HSV box (hue half-width, min saturation, min value) that best separates marker from
-    background pixels: maximises (true marker pixels - false background pixels) / marker pixels,
-    so one stray background pixel costs as much as a missed marker pixel. Counting through
-    cumulative 2D histograms makes the full grid cheap."""
+    background pixels. Score: (true marker pixels - false background pixels) / marker pixels, so
+    a stray background pixel costs as much as a missed marker pixel; counted through cumulative
+    2D histograms, so the whole grid is cheap. The score is flat over a range of boxes (nothing
+    lives between the markers' colour and the scene's), so of the boxes within `plateau` of the
+    best the one in the middle of that range is taken: furthest from both failure edges."""
     def dh(x):
         return np.abs((x[:, 0] - centre + 180.0) % 360.0 - 180.0)
 
     dp, dn = dh(P), dh(N)
     edges = np.linspace(0.0, 1.0, 41)
-    best = (-np.inf, 180.0, 0.0, 0.0)
-    for half in config.hue_halfwidths_deg:
+    halves = np.asarray(config.hue_halfwidths_deg, float)
+    scores = []
+    for half in halves:
         hp, _, _ = np.histogram2d(P[dp <= half, 1], P[dp <= half, 2], bins=(edges, edges))
         hn, _, _ = np.histogram2d(N[dn <= half, 1], N[dn <= half, 2], bins=(edges, edges))
-        # counts with s >= edge_i and v >= edge_j
-        cp = hp[::-1, ::-1].cumsum(0).cumsum(1)[::-1, ::-1]
+        cp = hp[::-1, ::-1].cumsum(0).cumsum(1)[::-1, ::-1]     # counts with s >= e_i, v >= e_j
         cn = hn[::-1, ::-1].cumsum(0).cumsum(1)[::-1, ::-1]
-        score = (cp - cn) / len(P)
-        i, j = np.unravel_index(int(np.argmax(score)), score.shape)
-        if score[i, j] > best[0]:
-            best = (float(score[i, j]), float(half), float(edges[i]), float(edges[j]))
-    _, half, s_lo, v_lo = best
-    # a little slack towards the marker side for poses and lighting the frames did not show
-    return (min(180.0, half + config.hue_margin_deg), max(0.0, s_lo - config.sat_margin),
-            max(0.0, v_lo - config.val_margin))
+        scores.append((cp - cn) / len(P))
+    S = np.stack(scores)                                      # [hue, sat, val]
+    ok = S >= S.max() - config.plateau
+    k = int(np.median(np.flatnonzero(ok.any(axis=(1, 2)))))
+    i = int(np.median(np.flatnonzero(ok[k].any(axis=1))))
+    j = int(np.median(np.flatnonzero(ok[k, i])) if ok[k, i].any() else np.argmax(S[k, i]))
+    return float(halves[k]), float(edges[i]), float(edges[j])
 
 
 def separation(model: MarkerColourModel, hsv_frames, uv: np.ndarray, r_px: np.ndarray) -> dict:
@@ -157,7 +156,7 @@ def separation(model: MarkerColourModel, hsv_frames, uv: np.ndarray, r_px: np.nd
             total += 1
             if n > 1:
                 d = np.hypot(cents[1:, 0] - u, cents[1:, 1] - v)
-                if d.min() < 0.5 * r:
+                if d.min() < r:          # a blob centred on the bead (partly hidden ones shift)
                     found += 1
     tpr = tp / max(tp + fn, 1)
     fpr = fp / max(fp + tn, 1)

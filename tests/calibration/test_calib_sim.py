@@ -4,6 +4,7 @@ intrinsics within 0.5 %, extrinsic translation within 1 mm and rotation within 0
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 
@@ -39,6 +40,30 @@ def test_simulated_rig_calibration_meets_tolerances(perturbed_rig, tmp_path):
     # the file says how good it is, and its error bar is not wildly optimistic
     assert cal.depth.depth_bias_err_m * 1e3 > err["depth_bias_error_mm"] / 4
     assert cal.extrinsics.method == "board_pnp" and cal.intrinsics.source == "charuco"
+
+
+def test_whole_world_with_robot_and_marker_colours(perturbed_rig):
+    """Through sim.world (robot, mount, table in view): geometry as above, and a marker colour
+    model that holds on a bent pose it never saw, judged by the renderer's own label image."""
+    world_mod = pytest.importorskip("sim.world")
+    render = pytest.importorskip("sim.render")
+    wc = world_mod.WorldConfig(camera=perturbed_rig, seed=3)
+    cal = calibrate_simulated_rig(wc, None, SimCalibrationConfig(seed=3, progress=False))
+    err = calibration_errors(cal, wc)
+    assert err["intrinsics_error_rel"] < 0.005 and err["extrinsic_trans_mm"] < 1.0, err
+    assert err["extrinsic_rot_deg"] < 0.2 and err["depth_bias_error_mm"] < 0.5, err
+    mk = cal.require("markers")
+    assert mk.separation["markers_found"] == 1.0 and mk.separation["fpr"] < 1e-4
+    world = world_mod.SimWorld(wc)
+    r = world.robot.tendon_offset
+    obs = world.snapshot(np.array([r * 0.5, 0.0, 0.0, 0.0]), t_ns=123)   # bent ~30 degrees
+    labels = obs.frame.labels()
+    marker = labels >= render.LABEL_MARKER0
+    mask = mk.mask(obs.color)
+    assert (mask & marker).sum() / marker.sum() > 0.7
+    # pixels whose centre misses a bead but whose colour is partly the bead's are not false
+    near = cv2.dilate(marker.astype(np.uint8), np.ones((3, 3), np.uint8)).astype(bool)
+    assert (mask & ~near).sum() < 0.05 * marker.sum(), ((mask & ~near).sum(), marker.sum())
 
 
 def test_depth_unit_1mm_and_zero_distortion(perturbed_rig):
