@@ -26,6 +26,7 @@ camera's depth unit, aligned to colour) and truth, as attributes, keys or a tupl
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import threading
@@ -408,6 +409,8 @@ class FakeD435:
 
     def _render(self, mid_host: int, k: int, mid_cam: float, unit: float) -> tuple[np.ndarray, np.ndarray]:
         color, depth, truth = _unpack(self.world.observe(int(mid_host)))
+        if dataclasses.is_dataclass(truth) and hasattr(truth, "frame_number"):
+            truth = dataclasses.replace(truth, frame_number=int(k))   # the world cannot know it
         color = np.ascontiguousarray(color, dtype=np.uint8)
         depth = np.asarray(depth)
         h, w = self.intrinsics.height, self.intrinsics.width
