@@ -1,7 +1,8 @@
 """`tdcr bench devices --json`: the device drivers against their fakes, as one JSON object.
 
 Motor controller (the real SerialController against the pty firmware emulator, motors moving):
-  encoder_rate_hz            reports per second of host time (mapped sample times)
+  encoder_rate_hz            reports delivered per second of host time (between the first and
+                             last delivered report, at the instants the firmware sampled them)
   encoder_loss               lost reports / reports sampled by the firmware in the window
   encoder_q_error_counts_max |q - true motor displacement| at the sampled instants, in counts
   encoder_latency_ms_p50/p95 parse time - mapped sample time (what the reader thread adds)
@@ -76,7 +77,7 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
     q_err = np.array([np.abs(s.q - bank.position_at(int(t))) * cpm for s, t in zip(samples, true_host)])
     latency = np.array([s.arrival_ns - s.host_ns for s in samples]) / 1e6
     return {
-        "encoder_rate_hz": float((len(samples) - 1) / ((host[-1] - host[0]) * 1e-9)),
+        "encoder_rate_hz": float((len(samples) - 1) / ((true_host[-1] - true_host[0]) * 1e-9)),
         "encoder_rate_config_hz": report_hz,
         "encoder_reports": len(samples),
         "encoder_loss": float(1.0 - len(samples) / sampled),

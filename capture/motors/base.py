@@ -57,6 +57,7 @@ class ControllerConfig:
     handshake_timeout_s: float = 1.0    # host-clock seconds per handshake step
     ring_size: int = 8192               # recent EncoderSamples kept (and drain queue bound)
     read_timeout_s: float = 0.02        # real seconds the reader blocks per read
+    silence_timeout_s: float = 1.0      # no encoder report this long while streaming: reconnect (0 = off)
 
 
 class MotorController(Protocol):

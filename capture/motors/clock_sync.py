@@ -41,6 +41,7 @@ class ClockSync:
         self._lock = threading.Lock()
         self._rows: deque[tuple[int, int, int, int]] = deque(maxlen=self.cfg.window)
         self._model = ClockModel(n_samples=0)
+        self.restarts = 0               # times the MCU clock went backwards (a controller reset)
 
     def reset(self) -> None:
         with self._lock:
@@ -59,6 +60,7 @@ class ClockSync:
                 log.warning("controller clock went backwards (%d -> %d us): clock fit restarted",
                             self._rows[-1][2], mcu_time_us)
                 self._rows.clear()
+                self.restarts += 1
             self._rows.append((int(host_send_ns), int(host_recv_ns), int(mcu_time_us), int(burst)))
             self._model = self._fit()
             return self._model

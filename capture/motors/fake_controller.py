@@ -80,6 +80,7 @@ class FakeController:
         self._running = False
         self._wake_r, self._wake_w = os.pipe()
         self._boot_ns = 0
+        self._mcu_offset_us = int(self.cfg.mcu_offset_us)
         self._last_mcu_us = 0
         # firmware state
         self._parser = P.StreamParser()
@@ -203,6 +204,25 @@ class FakeController:
         with self._lock:
             self._stall_until = self.clock.now_ns() + int(duration_s * 1e9)
 
+    def reboot(self) -> None:
+        """MCU reset with the port staying (a UART link, a watchdog reset): its clock and counters
+        restart from zero, streaming stops until the next HELLO, the motors stop. The encoder
+        counts survive (absolute encoders, or positions kept in retained RAM)."""
+        with self._lock:
+            self._boot_ns = self.clock.now_ns()
+            self._mcu_offset_us = 1_000
+            self._last_mcu_us = 0
+            self._sample = self._tx_seq = 0
+            self._ready, self._rate = False, 0.0
+            self._estop = self._fault = self._watchdog = False
+            self._traj.clear()
+            self._traj_prev = None
+            self._out.clear()
+            self._parser.reset()
+            self.motors.halt()
+            self.stats["reboots"] = self.stats.get("reboots", 0) + 1
+            self._send(P.Event(0, P.EVENT_CODE["BOOT"], 0xFF, 0))
+
     def press_estop(self) -> None:
         """The hardware e-stop input: motors off, ESTOP latched, an event to the host."""
         with self._lock:
@@ -221,7 +241,7 @@ class FakeController:
         """host_ns = a * mcu_ns + b of the emulated MCU clock (jitter aside)."""
         k = 1.0 + self.cfg.mcu_drift_ppm * 1e-6
         a = 1.0 / k
-        b = self._boot_ns - self.cfg.mcu_offset_us * 1000.0 / k
+        b = self._boot_ns - self._mcu_offset_us * 1000.0 / k
         return ClockModel(a=a, b=b, residual_ns=self.cfg.mcu_jitter_us * 1000.0, n_samples=0)
 
     def sent_reports(self) -> list[tuple[int, int, tuple[int, ...], int]]:
@@ -233,7 +253,7 @@ class FakeController:
         dt = (host_ns - self._boot_ns) * (1.0 + self.cfg.mcu_drift_ppm * 1e-6)
         if jitter and self.cfg.mcu_jitter_us > 0:
             dt += self._rng.normal(0.0, self.cfg.mcu_jitter_us * 1000.0)
-        return self.cfg.mcu_offset_us + int(dt // 1000)
+        return self._mcu_offset_us + int(dt // 1000)
 
     def counts_of(self, q_m: np.ndarray) -> np.ndarray:
         """Encoder counts of motor displacement q (noise-free)."""

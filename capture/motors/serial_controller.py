@@ -75,7 +75,10 @@ class SerialController:
         self._tokens = itertools.count(1)
         self._pending_pings: dict[int, int] = {}
         self._next_ping_ns = 0
-        self._last_sample: int | None = None
+        self._last_raw: int | None = None      # firmware report counter, unwrapped
+        self._last_seq: int | None = None      # last EncoderSample.seq handed out
+        self._seq_base = 0
+        self._rebase = False
         self._last_rx_seq: int | None = None
         self._last_crc_report = (0, 0)
         self.info: P.Info | None = None
@@ -83,6 +86,7 @@ class SerialController:
         self._running = False
         self._connected = False
         self._lost_at = 0
+        self._last_rx_ns = 0
         self._streaming = False
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
@@ -299,7 +303,7 @@ class SerialController:
             if abs(predicted - self.clock.now_ns()) > 50_000_000:
                 self.sync.reset()
                 self._emit("clock_reset", "mcu clock does not match the fit (controller rebooted?)")
-                self._last_sample = None
+                self._rebase = True
         self._connected = True
         self._streaming = False
         for _ in range(self.cfg.initial_pings):
@@ -315,7 +319,7 @@ class SerialController:
             self._close_port()
             raise ControllerError(f"motor controller at {self.cfg.port!r} refused report rate "
                                   f"{self.cfg.report_hz} Hz: {ack.code_name}")
-        self._next_ping_ns = self.clock.now_ns()
+        self._next_ping_ns = self._last_rx_ns = self.clock.now_ns()
         self._streaming = True
         log.info("motor controller %s: protocol %d.%d firmware %06x id %r, %g Hz, clock %s",
                  self.cfg.port, info.major, info.minor, info.firmware, info.device_id.rstrip(b"\0"),
@@ -353,12 +357,17 @@ class SerialController:
     # --- reader thread ---------------------------------------------------------------------
     def _run(self) -> None:
         period_ns = int(1e9 / self.cfg.ping_hz) if self.cfg.ping_hz > 0 else 0
+        silence_ns = int(self.cfg.silence_timeout_s * 1e9)
         while self._running:
             if not self._connected:
                 self._reconnect_loop()
                 continue
             try:
                 self._read_once()
+                if silence_ns and self.clock.now_ns() - self._last_rx_ns > silence_ns:
+                    # the port is there but no reports come (controller reset or hung): handshake again
+                    self._lost(f"no encoder report for {self.cfg.silence_timeout_s:g} s")
+                    continue
                 if period_ns and self.clock.now_ns() >= self._next_ping_ns:
                     self._next_ping_ns += period_ns
                     self._next_ping_ns = max(self._next_ping_ns, self.clock.now_ns())
@@ -413,7 +422,11 @@ class SerialController:
             sent = self._pending_pings.pop(msg.token, None)
             if sent is not None:
                 self._stats["pongs"] += 1
+                restarts = self.sync.restarts
                 self.sync.add(sent, t, msg.mcu_time_us, burst=not self._streaming)
+                if self.sync.restarts != restarts:
+                    self._rebase = True
+                    self._emit("clock_reset", "controller clock went backwards (controller reset?)", t=t)
         elif isinstance(msg, P.Ack):
             with self._ack_cv:
                 self._acks[msg.acked_seq] = msg
@@ -434,16 +447,29 @@ class SerialController:
             self.info = msg
 
     def _on_report(self, msg: P.EncoderReport, t: int) -> None:
-        sample = P.unwrap(self._last_sample, msg.sample, 32)
-        if self._last_sample is not None:
-            if sample <= self._last_sample:
-                return                       # duplicate or stale: never hand it out twice
-            missing = sample - self._last_sample - 1
-            if missing > 0:
+        # EncoderSample.seq = the firmware's counter, unwrapped, and shifted after a controller
+        # restart so that it keeps increasing within this driver's life
+        raw = P.unwrap(self._last_raw, msg.sample, 32)
+        if self._last_raw is not None and not self._rebase:
+            if raw <= self._last_raw:
+                if self._last_raw - raw < 4 * self.cfg.ring_size:
+                    return                   # duplicate or stale: never hand it out twice
+                self._rebase = True          # went far back: the counter restarted
+            elif raw > self._last_raw + 1:
+                missing = raw - self._last_raw - 1
                 self._stats["gaps"] += 1
                 self._stats["lost_reports"] += missing
-                self._emit("report_gap", self._last_sample + 1, missing, t=t)
-        self._last_sample = sample
+                self._emit("report_gap", self._last_seq + 1, missing, t=t)
+        if self._rebase:
+            raw = msg.sample
+            if self._last_seq is not None:
+                log.warning("controller report counter restarted at %d", msg.sample)
+                self._emit("report_counter_reset", self._last_seq, msg.sample, t=t)
+                self._seq_base = self._last_seq + 1 - raw
+            self._rebase = False
+        self._last_raw = raw
+        self._last_rx_ns = t
+        sample = self._last_seq = raw + self._seq_base
         counts = np.array(msg.counts, dtype=np.int64)
         q = self._sign * (counts - self._zero) / self._cpm
         current = None

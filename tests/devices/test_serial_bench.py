@@ -10,7 +10,7 @@ from benchmarks import devices
 def test_encoder_figures_short_run():
     figs = devices.encoder_figures(duration_s=0.6, warmup_s=0.3)
     assert figs["encoder_loss"] == 0.0 and figs["encoder_lost_reports_driver"] == 0
-    assert abs(figs["encoder_rate_hz"] - 500.0) < 10.0
+    assert abs(figs["encoder_rate_hz"] - 500.0) < 1.0
     assert figs["encoder_q_error_counts_max"] < 4.0
 
 

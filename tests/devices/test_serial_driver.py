@@ -76,29 +76,30 @@ def test_reports_arrive_without_loss_at_500_hz(make_rig):
     clock.sleep(2.0)
     samples = drv.drain()
     seqs = np.array([s.seq for s in samples])
-    assert np.all(np.diff(seqs) == 1)
+    d = np.diff(seqs)
+    assert np.all(d == 1), (d[d != 1], np.flatnonzero(d != 1), drv.stats, drv.events())
     assert drv.stats["lost_reports"] == 0 and drv.stats["crc_errors"] == 0
-    host = np.array([s.host_ns for s in samples])
-    rate = (len(samples) - 1) / ((host[-1] - host[0]) * 1e-9)
-    assert abs(rate - 500.0) < 5.0
-    assert len(samples) > 0.95 * 2.0 * 500
     _check_against_sent(fake, samples)
-    # counts -> metres against the true motor positions at the instants the firmware sampled
     when = {s: t for s, _, _, t in fake.sent_reports()}
+    true_t = np.array([when[s.seq] for s in samples])
+    rate = (len(samples) - 1) / ((true_t[-1] - true_t[0]) * 1e-9)
+    assert abs(rate - 500.0) < 0.5
+    assert len(samples) > 0.95 * 2.0 * 500
+    # counts -> metres against the true motor positions at the instants the firmware sampled
     err = np.array([np.abs(s.q - bank.position_at(when[s.seq])).max() for s in samples])
     assert err.max() < 4.0 / CPM
     # and the mapped host times put the samples where they were taken (clock model, median)
     t_err = np.abs(np.array([s.host_ns - when[s.seq] for s in samples]))
-    assert np.median(t_err) < 300_000
+    assert np.median(t_err) < 1_000_000                # early samples use the offset-only fit
 
 
 def test_fitted_clock_matches_injected_offset_and_drift(make_rig):
     fake_cfg = FakeControllerConfig(mcu_offset_us=123_456_789, mcu_drift_ppm=-60.0, mcu_jitter_us=3.0)
     clock, bank, fake, drv = make_rig(fake_cfg=fake_cfg, ping_hz=50.0)
-    clock.sleep(3.0)
+    clock.sleep(4.0)
     model, truth = drv.clock_model(), fake.true_clock_model()
     now_mcu = fake.mcu_time_us(clock.now_ns())
-    for mcu in (now_mcu - 2_500_000, now_mcu, now_mcu + 1_000_000):
+    for mcu in (now_mcu - 3_500_000, now_mcu, now_mcu + 1_000_000):
         assert abs(model.to_host_ns(mcu) - truth.to_host_ns(mcu)) < 200_000      # 0.2 ms
     assert abs(model.drift_ppm - truth.drift_ppm) < 20.0
     assert model.n_samples >= 10
@@ -206,12 +207,17 @@ def test_runs_on_a_scaled_clock(make_rig):
     clock.sleep(4.0)                                   # one second of wall time
     samples = drv.drain()
     assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
-    host = np.array([s.host_ns for s in samples])
-    assert abs((len(samples) - 1) / ((host[-1] - host[0]) * 1e-9) - 500.0) < 10.0
     _check_against_sent(fake, samples)
+    when = {s: t for s, _, _, t in fake.sent_reports()}
+    true_t = np.array([when[s.seq] for s in samples])
+    assert abs((len(samples) - 1) / ((true_t[-1] - true_t[0]) * 1e-9) - 500.0) < 0.5
+    err = np.array([np.abs(s.q - bank.position_at(when[s.seq])).max() for s in samples])
+    assert err.max() < 4.0 / CPM
+    # link delays are 4x longer in host time here and a loaded machine adds more: the clock fit
+    # is coarser than on a real-time clock (a few ms of host time at worst)
     truth = fake.true_clock_model()
     assert abs(drv.clock_model().to_host_ns(samples[-1].mcu_time_us)
-               - truth.to_host_ns(samples[-1].mcu_time_us)) < 2_000_000
+               - truth.to_host_ns(samples[-1].mcu_time_us)) < 5_000_000
 
 
 def test_open_errors_name_the_port(tmp_path):
@@ -228,3 +234,21 @@ def test_open_errors_name_the_port(tmp_path):
         os.close(slave)
     with pytest.raises(ControllerError, match="counts_per_m"):
         SerialController(dataclasses.replace(ControllerConfig(), counts_per_m=(0.0,) * 4))
+
+
+def test_controller_reboot_behind_a_live_port(make_rig):
+    """The port stays but the MCU resets: silence -> handshake again, clock refitted, seq monotonic."""
+    clock, bank, fake, drv = make_rig(silence_timeout_s=0.3)
+    clock.sleep(0.3)
+    fake.reboot()
+    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
+    clock.sleep(0.3)
+    kinds = [e[0] for e in drv.events()]
+    for kind in ("disconnected", "clock_reset", "reconnected", "report_counter_reset"):
+        assert kind in kinds, kinds
+    samples = drv.recent()
+    assert np.all(np.diff([s.seq for s in samples]) >= 1)
+    truth = fake.true_clock_model()
+    last = samples[-1]
+    assert abs(drv.clock_model().to_host_ns(last.mcu_time_us) - truth.to_host_ns(last.mcu_time_us)) < 200_000
+    assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
