@@ -673,7 +673,6 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         c = sess.stats.snapshot()
         sess.event("info", "session_end", f"stop: {sess.stop_reason}; {c.frames_written} frames, "
                                           f"{c.dropped_frames} dropped")
-        sess._drain_light(w)
         end_ns = clock.now_ns()
         recorded_s = (min(end_ns, sess.t_end) - sess.t_start) / 1e9
         # CPU: pipeline threads measured themselves; driver threads (alive until rig.close)
@@ -690,12 +689,25 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         if tid is not None and tid not in seen:
             thread_cpu["serial"] = cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0)
         proc_cpu = time.process_time() - proc_cpu0
-        w.add_metadata("session_end", {
-            "stop_reason": sess.stop_reason, "end_ns": str(end_ns), "frames": str(c.frames_written),
-            "dropped_frames": str(c.dropped_frames), "encoder_samples": str(c.encoder_samples),
-            "events": str(c.events), "sync_flags": c.sync_flags,
-        })
-        final = w.close()
+        try:
+            sess._drain_light(w)
+            w.add_metadata("session_end", {
+                "stop_reason": sess.stop_reason, "end_ns": str(end_ns), "frames": str(c.frames_written),
+                "dropped_frames": str(c.dropped_frames), "encoder_samples": str(c.encoder_samples),
+                "events": str(c.events), "sync_flags": c.sync_flags,
+            })
+        except Exception as exc:    # the writer is failing (disk): still try to finish the file
+            log.error("could not write the session's last records: %s", exc)
+            if sess.error is None:
+                sess.error = exc
+                sess.stop_reason = sess.stop_reason or f"error writing: {exc}"
+        try:
+            final = w.close()
+        except Exception as exc:
+            log.error("could not finish %s (%s); run `tdcr recover %s`", w.part_path, exc, w.part_path)
+            final = w.part_path
+            if sess.error is None:
+                sess.error = exc
     except BaseException:
         sess.request_stop("error")
         for th in threads:

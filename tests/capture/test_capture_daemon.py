@@ -186,3 +186,25 @@ def test_refuses_to_start_without_space_or_with_a_bad_program(tmp_path, monkeypa
     monkeypatch.setattr(daemon, "disk_free_bytes", lambda p: 5 * 10**6)
     with pytest.raises(daemon.CaptureError, match="MB free"):
         record(_cfg(tmp_path, min_free_mb=100.0), rig)
+
+
+def test_write_error_ends_the_session_with_a_clear_error(tmp_path, monkeypatch):
+    import errno
+
+    from capture import writer as W
+    real_write = W.RecordingWriter.write
+    calls = {"n": 0}
+
+    def failing_write(self, topic, msg, t_ns):
+        calls["n"] += 1
+        if calls["n"] > 400:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(self, topic, msg, t_ns)
+    monkeypatch.setattr(W.RecordingWriter, "write", failing_write)
+    with pytest.raises(daemon.CaptureError, match="No space left on device") as ei:
+        record(_cfg(tmp_path, duration_s=30.0), stub_rig(ScaledClock(4.0)))
+    assert "writer thread" in str(ei.value)
+    files = list(tmp_path.glob("*.mcap"))
+    assert len(files) == 1                       # finished with what was written before the error
+    info = read_info(files[0])
+    assert not info.truncated and info.counts[M.TOPIC_TENDON_STATE] > 0
