@@ -97,6 +97,36 @@ def _coverage(x, y, keep, cx, cy):
 
 
 @njit(cache=True)
+def _ransac_fixed(x, y, r, tol):
+    """Centre of a circle of known radius r through the visible arc of a partly hidden outline:
+    every pair of points gives two candidate centres; the best has most points on the circle
+    and none outside it (occluder edges lie inside the true circle, never outside)."""
+    n = x.size
+    best, bx, by = -1e18, 0.0, 0.0
+    step = max(1, n // 24)
+    for i in range(0, n, step):
+        for j in range(i + 1, n, step):
+            dx, dy = x[j] - x[i], y[j] - y[i]
+            d2 = dx * dx + dy * dy
+            if d2 < 1e-20 or d2 > 4 * r * r:
+                continue
+            h = np.sqrt(max(r * r - d2 / 4, 0.0) / d2)
+            mx, my = 0.5 * (x[i] + x[j]), 0.5 * (y[i] + y[j])
+            for sgn in (-1.0, 1.0):
+                cx, cy = mx - sgn * h * dy, my + sgn * h * dx
+                score = 0.0
+                for k in range(n):
+                    res = np.sqrt((x[k] - cx) ** 2 + (y[k] - cy) ** 2) - r
+                    if abs(res) <= tol:
+                        score += 1.0
+                    elif res > tol:
+                        score -= 3.0
+                if score > best:
+                    best, bx, by = score, cx, cy
+    return bx, by, best
+
+
+@njit(cache=True)
 def fit_cone(rays, f, inner_tol, outer_tol, expected_tan, min_cov_free):
     """Robust fit of a circular cone (a sphere's silhouette) to unit contour rays.
 
@@ -114,17 +144,24 @@ def fit_cone(rays, f, inner_tol, outer_tol, expected_tan, min_cov_free):
     for it in range(4):
         e1, e2 = _basis(d)
         x, y = _gnomonic(rays, d, e1, e2)
-        if keep.sum() < 6:
+        if keep.sum() < (4 if fixed else 6):
             return False, d, 0.0, 0.0, 0.0, False
         cx, cy = 0.0, 0.0
         if it == 0:
             cx, cy, r = _kasa(x, y, keep)
         use_fixed = False
         if expected_tan > 0:
-            if _coverage(x, y, keep, cx, cy) < min_cov_free:
+            if it == 0 or _coverage(x, y, keep, cx, cy) < min_cov_free:
                 use_fixed = True
                 fixed = True
                 r = expected_tan
+                if it == 0:
+                    cx, cy, _ = _ransac_fixed(x, y, r, inner_tol / f)
+                    for i in range(n):
+                        res = (np.sqrt((x[i] - cx) ** 2 + (y[i] - cy) ** 2) - r) * f
+                        keep[i] = res > -inner_tol and res < outer_tol
+                    if keep.sum() < 4:
+                        return False, d, 0.0, 0.0, 0.0, False
         cx, cy, r = _refine(x, y, keep, cx, cy, r, use_fixed, 4 if it == 0 else 2)
         for i in range(n):
             res = (np.sqrt((x[i] - cx) ** 2 + (y[i] - cy) ** 2) - r) * f
@@ -141,7 +178,7 @@ def fit_cone(rays, f, inner_tol, outer_tol, expected_tan, min_cov_free):
         if keep[i]:
             ss += res * res
             m += 1
-    if m < 6:
+    if m < (4 if fixed else 6):
         return False, d, 0.0, 0.0, 0.0, False
     cov = _coverage(x, y, keep, 0.0, 0.0)
     return True, d, r, cov, np.sqrt(ss / m), fixed

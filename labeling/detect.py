@@ -26,13 +26,14 @@ from labeling.colour import apply_lut
 class DetectParams:
     stride: int = 2                 # coarse search subsampling
     min_coarse_px: int = 2          # coarse blob area (in strided pixels) worth a look
-    min_area_px: int = 12           # full-resolution blob area to be a marker candidate
+    min_area_px: int = 8            # full-resolution blob area to be a marker candidate
     pad_px: int = 6                 # ROI margin around a coarse blob
     close_px: int = 2               # closing radius: bridges the loading wire across a marker
     group_px: int = 3               # fragments closer than 2x this are one marker (disk cut)
     inner_tol_px: float = 0.9       # contour points this far inside the circle are occluder edges
     outer_tol_px: float = 1.6
-    min_coverage_free: float = 0.55  # below this, fit the centre with the expected radius
+    min_coverage_free: float = 0.75  # below this, fit the centre with the expected radius
+    radius_tolerance: float = 0.12  # ... or when the free radius is off the expected by more
     edge_offset_px: float = 0.5     # boundary pixel centres lie about half a pixel inside the edge
     max_radius_ratio: float = 1.8   # blob radius vs expected: larger is not one marker
 
@@ -142,11 +143,15 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             mean_uv = np.array([mo["m10"] / mo["m00"] + bx + x0, mo["m01"] / mo["m00"] + by + y0])
             fit = fit_sphere_silhouette(rays, cam.f, p, None)
             exp_tan = None
-            if expected_tan_fn is not None and ix.size and (fit is None or fit[2] < p.min_coverage_free):
-                exp_tan = expected_tan_fn(ix, iy)     # only asked for when the outline is short
+            if expected_tan_fn is not None and ix.size:
+                exp_tan = expected_tan_fn(ix, iy)
                 if exp_tan is not None:
                     exp_tan = max(exp_tan - p.edge_offset_px / cam.f, 1e-4)
-                    fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
+                    # a short outline, or one whose circle is not the marker's size: the straight
+                    # edges of an occluder are in the fit; use the known size instead
+                    if fit is None or fit[2] < p.min_coverage_free or \
+                            abs(fit[1] / exp_tan - 1) > p.radius_tolerance:
+                        fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
             if fit is None:
                 continue
             d, tan_a, cov, rms, fixed = fit

@@ -121,13 +121,15 @@ class FrameLabeller:
             rad[k] = b.tan_alpha * cam.f
             cov[k], rms[k] = b.coverage, b.fit_rms_px
             naive[k] = naive_point(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.mean_uv)
-            if b.coverage < self.p.qc.occluded_coverage or b.fixed_radius:
+            if b.coverage < self.p.qc.occluded_coverage:
                 flags[k] |= qc.OCCLUDED
             if uncertain[k]:
                 flags[k] |= qc.IDENTITY_UNCERTAIN
             if not fit.ok:
                 flags[k] |= qc.DEPTH_INVALID
                 continue
+            if b.coverage < self.p.qc.min_valid_coverage:
+                continue                     # OCCLUDED and too little outline to trust
             valid[k] = True
             P_c[k], P_b[k] = cam_pts[j], base_pts[j]
             dsig[k] = fit.sigma_m

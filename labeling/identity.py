@@ -28,7 +28,7 @@ class IdentityParams:
     chord_nominal_ratio: float = 0.97  # geometry-only expectation |p_k| ~ ratio * s_k
     sigma_chord_m: float = 0.004
     margin: float = 4.0             # cost margin below which an alternative assignment is "close"
-    track_timeout_s: float = 0.25   # predictions older than this are not used
+    track_timeout_s: float = 0.15   # predictions older than this are not used
 
 
 @dataclass
@@ -82,8 +82,10 @@ class IdentityTracker:
                     pk = self.base_uv
                 else:
                     continue
-            known[k] = True
             dd = np.linalg.norm(uv - pk, axis=1)
+            if not np.any(dd <= self.p.gate_px):
+                continue        # nothing near the prediction: let geometry re-acquire it
+            known[k] = True
             c[:, k] = np.where(dd > self.p.gate_px, _BIG, (dd / self.p.sigma_px) ** 2)
         return c, known
 
