@@ -1,0 +1,54 @@
+import json
+
+import numpy as np
+import pytest
+
+from calibration.model import Calibration, EncoderCal, ExtrinsicsCal, save_calibration
+from capture.daemon import SessionConfig
+from capture.rig import RigError, load_rig_yaml, make_rig
+
+
+def _cal(tmp_path):
+    T = np.eye(4)
+    T[:3, 3] = [0.0, -0.3, 0.05]
+    cal = Calibration(rig_id="lab", created_ns=1, extrinsics=ExtrinsicsCal.from_matrix(T),
+                      encoders=EncoderCal(counts_per_m=(100_000.0,) * 4, zero_counts=(5, 6, 7, 8)))
+    return save_calibration(cal, tmp_path / "calib" / "lab.json"), cal
+
+
+def test_rig_yaml_builds_devices_without_opening_them(tmp_path):
+    path, cal = _cal(tmp_path)
+    rig_yaml = tmp_path / "rig.yaml"
+    rig_yaml.write_text("rig_id: lab\ncamera: {serial: '123456789012', fps: 60}\n"
+                        "controller: {port: /dev/ttyNOPE0}\ncalibration: calib/lab.json\n"
+                        "robot: {tendon_offset: 0.005, length: 0.12}\n")
+    rig = load_rig_yaml(rig_yaml, SessionConfig(rig=str(rig_yaml), load="fe1"))
+    assert rig.kind == "real" and rig.rig_id == "lab" and rig.tendon_radius_m == 0.005
+    assert rig.robot["length"] == 0.12
+    assert rig.camera.cfg.serial == "123456789012" and rig.camera.cfg.fps == 60
+    assert rig.controller.cfg.port == "/dev/ttyNOPE0"
+    assert rig.controller.cfg.counts_per_m == (100_000.0,) * 4 and rig.controller.cfg.zero_counts == (5, 6, 7, 8)
+    assert rig.calibration_id == cal.id and json.loads(rig.calibration_json)["rig_id"] == "lab"
+    assert np.allclose(rig.base_T_camera[:3, 3], [0.0, -0.3, 0.05])
+    assert json.loads(rig.load_detail)["mass_kg"] > 0
+
+
+@pytest.mark.parametrize("text, needle", [
+    ("camera: {}\n", "'rig_id' must be a non-empty string"),
+    ("rig_id: x\nmotor: {}\n", "unknown field(s) ['motor']"),
+    ("rig_id: x\ncontroller: {baud: 1}\n", "controller: unknown field(s) ['baud']"),
+    ("rig_id: x\nrobot: {tendon_offset: -1}\n", "robot"),
+    ("rig_id: x\ncalibration: missing.json\n", "missing.json"),
+    ("rig_id: [\n", "not valid YAML"),
+])
+def test_bad_rig_yaml_names_the_file_and_field(tmp_path, text, needle):
+    p = tmp_path / "rig.yaml"
+    p.write_text(text)
+    with pytest.raises(ValueError) as ei:
+        load_rig_yaml(p, SessionConfig(rig=str(p)))
+    assert needle in str(ei.value) and ("rig.yaml" in str(ei.value) or "missing.json" in str(ei.value))
+
+
+def test_fast_is_for_the_simulated_rig_only(tmp_path):
+    with pytest.raises(RigError, match="--fast"):
+        make_rig(SessionConfig(rig=str(tmp_path / "rig.yaml"), fast=True))
