@@ -56,7 +56,7 @@ def rotvec_to_matrix(rv) -> np.ndarray:
     return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class SimCamera:
     width: int = 640
     height: int = 480

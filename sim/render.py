@@ -60,7 +60,7 @@ class RenderOptions:
             raise RenderError(f"render.vignetting must be in [0, 1), got {self.vignetting}")
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class Board:
     """A planar textured target. Board frame: origin at the texture's top-left corner, x along
     texture columns, y along rows, z into the board (its printed face looks along -z)."""
@@ -81,7 +81,7 @@ class Board:
         self.world_T_board = np.asarray(self.world_T_board, float).reshape(4, 4)
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class Frame:
     """One noiseless render: colour (sRGB), true depth and what the solver knows about it."""
 

@@ -41,7 +41,7 @@ from tdcr.clock import Clock, HostClock
 log = logging.getLogger(__name__)
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class WorldConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     load: str | Load = "free"
@@ -79,7 +79,7 @@ class WorldConfig:
         return self
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class Truth:
     """Everything true about one frame. Field names match tdcr.messages.SimTruth (arrays here)."""
 
@@ -118,7 +118,7 @@ class Truth:
         return msg
 
 
-@dataclass
+@dataclass(eq=False)          # numpy fields: compare by identity
 class Observation:
     t_ns: int
     color: np.ndarray        # (H, W, 3) uint8 RGB
