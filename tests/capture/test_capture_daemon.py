@@ -138,15 +138,15 @@ def test_device_gaps_are_events_and_the_session_goes_on(tmp_path):
     rig = stub_rig(clock)
     t0 = rig.t0
     rig.camera.unplug_windows = [(t0 + 1_000_000_000, t0 + 1_800_000_000)]
-    rig.controller.pause_windows = [(t0 + 2_200_000_000, t0 + 2_900_000_000)]
-    s = record(_cfg(tmp_path, duration_s=3.5, gap_after_s=0.3), rig)
+    rig.controller.pause_windows = [(t0 + 2_200_000_000, t0 + 3_100_000_000)]
+    s = record(_cfg(tmp_path, duration_s=4.0, gap_after_s=0.3), rig)
     rec, msgs = scan(s.path)
     names = [m.proto.name for m in msgs if m.topic == M.TOPIC_EVENTS]
     for n in ("camera_gap", "camera_back", "serial_gap", "serial_back"):
         assert n in names, names
     assert s.stop_reason == "duration reached"
     syncs = [m.proto for m in msgs if m.topic == M.TOPIC_FRAME_SYNC]
-    in_pause = [x for x in syncs if t0 + 2_204_000_000 <= x.timestamp < t0 + 2_896_000_000]
+    in_pause = [x for x in syncs if t0 + 2_204_000_000 <= x.timestamp < t0 + 3_096_000_000]
     assert in_pause and all(x.flags & (M.SYNC_FLAGS["GAP"] | M.SYNC_FLAGS["EXTRAPOLATED"]) for x in in_pause)
 
 
