@@ -384,6 +384,10 @@ class FakeD435:
             return
         unit = float(inc.depth.get_option(rs.option.depth_units))
         color, depth = self._render(mid_host, k, mid_cam, unit)
+        if self.clock.now_ns() - push_host > period_cam / inc.rate:
+            # rendered too late to be on time: a camera loses such a frame, it never sends it late
+            self.stats["skipped_late"] += 1
+            return
         if not self._sleep_until(push_host):
             if self._stop.is_set():
                 return

@@ -93,12 +93,14 @@ class CameraClockModel:
         self.x0 = self.y0 = 0
         self.a, self.b = 1.0, 0.0     # on x - x0 -> y - y0
         self.n = 0
+        self.good = False             # a hull slope has been accepted since the last reset
 
     def reset(self) -> None:
         self._x.clear()
         self._y.clear()
         self.n = 0
         self.a, self.b = 1.0, 0.0
+        self.good = False
 
     def add(self, camera_ns: int, arrival_ns: int) -> None:
         if not self._x:
@@ -118,8 +120,12 @@ class CameraClockModel:
         if len(x) >= 8 and xf.max() - xf.min() >= self.MIN_SPAN_NS:
             a, b = lower_envelope(xf, yf)
             if abs(a - 1.0) <= self.MAX_DRIFT:
-                self.a, self.b = a, b
+                self.a, self.b, self.good = a, b, True
                 return
+            # a bent floor (a transient of late frames): keep the last good slope, lower the line
+            a = self.a if self.good else 1.0
+            self.a, self.b = a, float(np.min(yf - a * xf))
+            return
         self.a, self.b = 1.0, float(np.min(yf - xf))
 
     def to_host(self, camera_ns: int) -> int:

@@ -76,3 +76,17 @@ def test_unwrap_first_value_is_raw():
     assert unwrap(None, 17) == 17
     assert unwrap(WRAP_US - 10, 5) == WRAP_US + 5
     assert unwrap(WRAP_US + 5, WRAP_US - 10) == WRAP_US - 10
+
+
+def test_clock_model_survives_a_start_up_transient_of_late_frames():
+    """A renderer warming up delivers the first second late; the floor after it sets the line."""
+    cam, true_host, arrival = synthetic(n=300, jitter_ns=300_000)
+    late = np.clip(150_000_000 - np.arange(300) * 5_000_000, 0, None)     # 150 ms -> 0 over 1 s
+    m = CameraClockModel(window=900)
+    errs = []
+    for c, a, t, extra in zip(cam, arrival, true_host, late):
+        m.add(int(c), int(a + extra))
+        errs.append(m.to_host(int(c)) - 4_000_000 - t)
+    errs = np.abs(np.array(errs))
+    assert errs[-100:].max() < 500_000
+    assert m.good and m.drift_ppm() == pytest.approx(-40.0, abs=10.0)
