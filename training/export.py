@@ -30,7 +30,7 @@ from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
 
 from . import dataset_format as F
-from .export_crop import CropError, crop_resize, workspace_crop
+from .export_crop import CropError, Workspace, crop_resize, workspace_crop
 from .export_session import (History, SessionData, SessionError, encoder_history, encoder_period_ns,
                              frame_history, read_session, resolve_inputs, stamp_ns)
 from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_splits
@@ -86,7 +86,8 @@ class ExportOptions:
     image_size: tuple[int, int] = (256, 256)  # output (width, height), px
     crop: tuple[int, int, int, int] | None = None   # (x0, y0, w, h) source px; None: from calibration
     crop_margin: float = 0.05                 # fraction of the projected workspace added each side
-    workspace_radius_m: float | None = None   # None: robot.json length + disk radius
+    workspace_radius_m: float | None = None   # None: robot.json length (+ disk radius clearance)
+    max_bend_deg: float = 180.0               # bending bound of the workspace crop
     markers: tuple[int, ...] | None = None    # 1-based marker numbers (base = 1); None: all
     split: SplitPolicy = field(default_factory=SplitPolicy)
     qc: QCPolicy = field(default_factory=QCPolicy)
@@ -113,6 +114,8 @@ class ExportOptions:
             raise ExportError(f"crop must be (x0, y0, w, h) with w, h >= 1, got {self.crop}")
         if not self.qc.max_encoder_gap_s > 0:
             raise ExportError(f"max_encoder_gap_s must be > 0, got {self.qc.max_encoder_gap_s}")
+        if not 0 < self.max_bend_deg <= 180:
+            raise ExportError(f"max_bend_deg must be in (0, 180], got {self.max_bend_deg}")
         if not 0 <= self.crop_margin < 1:
             raise ExportError(f"crop_margin must be in [0, 1), got {self.crop_margin}")
         if self.markers is not None and (not self.markers or min(self.markers) < 1
@@ -227,8 +230,9 @@ def _session_crop(s: SessionData, opts: ExportOptions) -> tuple[int, int, int, i
         raise ExportError(f"{s.raw}: no camera model (/camera/calibration and /tf, or calibration.json "
                           f"intrinsics and extrinsics) for the workspace crop; give --crop X,Y,W,H")
     try:
-        radius = opts.workspace_radius_m if opts.workspace_radius_m else s.workspace_radius()
-        return workspace_crop(s.camera, radius, opts.image_size, opts.crop_margin)
+        ws = (Workspace(opts.workspace_radius_m, 0.0, opts.max_bend_deg) if opts.workspace_radius_m
+              else s.workspace(opts.max_bend_deg))
+        return workspace_crop(s.camera, ws, opts.image_size, opts.crop_margin)
     except (SessionError, CropError) as exc:
         raise ExportError(f"{s.raw}: {exc}") from exc
 
@@ -698,6 +702,8 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--crop-margin", type=float, default=0.05, help="margin around the projected workspace")
     g.add_argument("--workspace-radius", type=float, help="workspace radius about the base, m "
                    "(default: robot.json length + disk radius)")
+    g.add_argument("--max-bend", type=float, default=180.0, help="largest bending angle (deg) the crop "
+                   "must hold; 180 holds every shape above the base plane")
     g.add_argument("--markers", help="1-based target markers, e.g. 3,4,5 (default: all)")
     g = ap.add_argument_group("split")
     g.add_argument("--split", default="blocked", choices=POLICIES, help="split policy")
@@ -740,7 +746,7 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
     return ExportOptions(
         history=args.history, spacing=args.spacing, image_size=size,  # type: ignore[arg-type]
         crop=_ints(args.crop, "--crop", 4) if args.crop else None,   # type: ignore[arg-type]
-        crop_margin=args.crop_margin, workspace_radius_m=args.workspace_radius,
+        crop_margin=args.crop_margin, workspace_radius_m=args.workspace_radius, max_bend_deg=args.max_bend,
         markers=_ints(args.markers, "--markers") if args.markers else None,
         split=SplitPolicy(kind=args.split, test_fraction=args.test_fraction, seed=args.seed,
                           block_by=args.block_by, block_s=args.block_s, test_load=args.test_load),

@@ -1,15 +1,19 @@
 """The fixed image crop of a dataset: the robot's reachable workspace seen through the calibration.
 
 The crop must not depend on where the robot happens to be in a frame (that would leak the label
-into the image geometry) nor on the labels; it is computed once per calibration: every backbone
-point lies within `length` of the base centre and (bending at most 180 degrees) above the base
-plane, so the upper half-ball of radius length + disk radius bounds the robot. That half-ball is
-projected through the extrinsics and intrinsics (with distortion), its pixel bounding box widened
-by a margin and to the output aspect ratio. Parts of the box outside the image are padded black.
+into the image geometry) nor on the labels; it is computed once per calibration. A backbone point
+at arc length s lies within s <= length of the base centre, and on a constant-curvature arc bent
+by at most theta its chord leans at most theta / 2 from the z axis: the robot stays inside the
+spherical sector of radius `length` and half-angle max_bend / 2 (the upper half-ball for the
+default 180 degrees, which also holds any loaded shape that does not dip below the base plane),
+grown by the disk/marker radius. That region is projected through the extrinsics and intrinsics
+(with distortion), its pixel bounding box widened by a margin and to the output aspect ratio and
+slid inside the image where it fits. Parts of the box outside the image are padded black.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import cv2
@@ -29,16 +33,37 @@ class CameraModel:
     camera_T_base: np.ndarray     # 4x4: robot_base points -> camera_color
 
 
-def workspace_points(radius_m: float, n: int = 24) -> np.ndarray:
-    """Points on the dome of the upper half-ball of `radius_m` about the base centre [M, 3].
+@dataclass(frozen=True)
+class Workspace:
+    length_m: float                # backbone length (or any radius about the base centre)
+    clearance_m: float = 0.0       # how far the robot's surface reaches beyond the backbone
+    max_bend_deg: float = 180.0    # largest bending angle of the backbone
 
-    The dome (its rim included) holds the extreme points of the half-ball, and a perspective
-    projection keeps extreme points extreme, so its pixel bounding box is the half-ball's.
+
+def workspace_points(ws: Workspace, n: int = 24) -> np.ndarray:
+    """Points whose pixel bounding box is that of the workspace region [M, 3], robot_base.
+
+    The sector is convex, so its extreme points lie on its cap and its cone; a perspective
+    projection keeps extreme points extreme. The clearance is added as the corners of a cube of
+    half-side clearance around every point (a cube holds the ball of that radius).
     """
-    el = np.linspace(0.0, np.pi / 2, n)
+    if not ws.length_m > 0:
+        raise CropError(f"workspace radius must be > 0 m, got {ws.length_m}")
+    if not 0 < ws.max_bend_deg <= 180:
+        raise CropError(f"max bend must be in (0, 180] degrees, got {ws.max_bend_deg}")
+    half = math.radians(ws.max_bend_deg) / 2.0
     az = np.linspace(0.0, 2 * np.pi, 4 * n, endpoint=False)
-    E, A = np.meshgrid(el, az, indexing="ij")
-    return radius_m * np.stack([np.cos(E) * np.cos(A), np.cos(E) * np.sin(A), np.sin(E)], -1).reshape(-1, 3)
+    pol = np.linspace(0.0, half, n)
+    P, A = np.meshgrid(pol, az, indexing="ij")
+    cap = ws.length_m * np.stack([np.sin(P) * np.cos(A), np.sin(P) * np.sin(A), np.cos(P)], -1).reshape(-1, 3)
+    r = np.linspace(0.0, ws.length_m, n)[:, None]
+    edge = np.stack([r * math.sin(half) * np.cos(az), r * math.sin(half) * np.sin(az),
+                     np.broadcast_to(r * math.cos(half), (n, len(az)))], -1).reshape(-1, 3)
+    pts = np.concatenate([cap, edge], 0)
+    if ws.clearance_m > 0:
+        corners = ws.clearance_m * np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+        pts = (pts[:, None, :] + corners[None]).reshape(-1, 3)
+    return pts
 
 
 def project(cam: CameraModel, points_base: np.ndarray) -> np.ndarray:
@@ -54,15 +79,23 @@ def project(cam: CameraModel, points_base: np.ndarray) -> np.ndarray:
     return uv.reshape(-1, 2)
 
 
-def workspace_crop(cam: CameraModel, radius_m: float, out_size: tuple[int, int],
+def _slide(lo: float, hi: float, size: int, limit: int) -> int:
+    """Box start: centred on [lo, hi], slid inside [0, limit) where it still holds [lo, hi]."""
+    start = int(round((lo + hi) / 2.0 - size / 2.0))
+    first, last = int(math.ceil(hi)) - size, int(math.floor(lo))    # starts that keep [lo, hi]
+    inside_lo, inside_hi = 0, limit - size                           # starts that keep the box inside
+    a, b = max(first, inside_lo), min(last, inside_hi)
+    if a <= b:
+        return min(max(start, a), b)
+    return start
+
+
+def workspace_crop(cam: CameraModel, ws: Workspace, out_size: tuple[int, int],
                    margin: float = 0.05) -> tuple[int, int, int, int]:
     """(x0, y0, w, h) in source pixels: the projected workspace, widened to out_size's aspect."""
-    if not radius_m > 0:
-        raise CropError(f"workspace radius must be > 0 m, got {radius_m}")
-    uv = project(cam, workspace_points(radius_m))
+    uv = project(cam, workspace_points(ws))
     lo, hi = uv.min(0), uv.max(0)
     size = (hi - lo) * (1.0 + 2.0 * margin)
-    centre = (lo + hi) / 2.0
     aspect = out_size[0] / out_size[1]           # w / h of the output
     w, h = float(size[0]), float(size[1])
     if w / h < aspect:
@@ -70,11 +103,11 @@ def workspace_crop(cam: CameraModel, radius_m: float, out_size: tuple[int, int],
     else:
         h = w / aspect
     w_i, h_i = max(1, int(round(w))), max(1, int(round(h)))
-    x0 = int(round(centre[0] - w_i / 2.0))
-    y0 = int(round(centre[1] - h_i / 2.0))
     if w_i > 4 * cam.width or h_i > 4 * cam.height:
         raise CropError(f"projected workspace is {w_i}x{h_i} px for a {cam.width}x{cam.height} image; "
-                        f"the calibration or the workspace radius ({radius_m} m) looks wrong, or give --crop")
+                        f"the calibration or the workspace ({ws}) looks wrong, or give --crop")
+    x0 = _slide(lo[0], hi[0], w_i, cam.width)
+    y0 = _slide(lo[1], hi[1], h_i, cam.height)
     if x0 + w_i <= 0 or y0 + h_i <= 0 or x0 >= cam.width or y0 >= cam.height:
         raise CropError(f"projected workspace box {(x0, y0, w_i, h_i)} lies outside the "
                         f"{cam.width}x{cam.height} image; check the calibration or give --crop")

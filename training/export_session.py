@@ -19,7 +19,7 @@ from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
 
 from .dataset_format import sha256_file
-from .export_crop import CameraModel
+from .export_crop import CameraModel, Workspace
 
 log = logging.getLogger(__name__)
 
@@ -176,14 +176,14 @@ class SessionData:
             raise SessionError(f"{self.raw}: attachment robot.json is not a JSON object")
         return doc
 
-    def workspace_radius(self) -> float:
+    def workspace(self, max_bend_deg: float = 180.0) -> Workspace:
         doc = self.robot()
         length = doc.get("length")
         if not isinstance(length, (int, float)) or not length > 0:
             raise SessionError(f"{self.raw}: attachment robot.json field 'length' must be a positive "
                                f"number of metres, got {length!r}")
         extra = max(float(doc.get("disk_radius", 0.0) or 0.0), float(doc.get("marker_radius", 0.0) or 0.0))
-        return float(length) + extra
+        return Workspace(float(length), extra, max_bend_deg)
 
     @property
     def n_markers(self) -> int:
