@@ -21,6 +21,7 @@ from pathlib import Path
 from mcap import records as R
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
+from tqdm import tqdm
 
 from capture.writer import PART_SUFFIX
 
@@ -60,11 +61,14 @@ def default_output(src: Path) -> Path:
 class _Counting:
     """File wrapper that knows how far the reader got (the offset after the last good record)."""
 
-    def __init__(self, fh) -> None:
+    def __init__(self, fh, progress=None) -> None:
         self.fh = fh
+        self.progress = progress
 
     def read(self, n: int = -1) -> bytes:
         data = self.fh.read(n)
+        if self.progress is not None:
+            self.progress.update(len(data))
         if n is not None and n > 0 and len(data) < n:
             raise EOFError(f"file ends at byte {self.fh.tell()} inside a record")
         return data
@@ -73,7 +77,8 @@ class _Counting:
         return self.fh.tell()
 
 
-def recover(src: str | Path, dst: str | Path | None = None, force: bool = False) -> RecoverResult:
+def recover(src: str | Path, dst: str | Path | None = None, force: bool = False,
+            progress: bool = False) -> RecoverResult:
     src = Path(src)
     out = Path(dst) if dst is not None else default_output(src)
     if out.resolve() == src.resolve():
@@ -89,7 +94,8 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False)
         if fh.read(8)[:5] != b"\x89MCAP":
             raise RecoverError(f"{src}: not an MCAP file (bad magic at byte 0)")
         fh.seek(0)
-        counted = _Counting(fh)
+        bar = tqdm(total=size, unit="B", unit_scale=True, desc="recover", disable=not progress)
+        counted = _Counting(fh, bar)
         reader = StreamReader(counted, emit_chunks=True, validate_crcs=False)  # type: ignore[arg-type]
         out.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
@@ -103,6 +109,8 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False)
             if os.path.exists(tmp):
                 os.unlink(tmp)
             raise
+        finally:
+            bar.close()
     res.path = str(out)
     return res
 
@@ -211,7 +219,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="replace an existing output file")
     args = ap.parse_args(argv)
     try:
-        res = recover(args.recording, args.output, force=args.force)
+        res = recover(args.recording, args.output, force=args.force, progress=sys.stderr.isatty())
     except RecoverError as exc:
         print(f"tdcr recover: {exc}", file=sys.stderr)
         return 1
