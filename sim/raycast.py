@@ -236,18 +236,15 @@ def _to_u8(x):
 
 
 @nb.njit(cache=True)
-def _ray(xn, yn, u, v, fu, fv):
-    """Ray through the sub-pixel point (u + fu, v + fv), from the per-pixel grid by first order."""
+def _ray_jacobian(xn, yn, u, v):
+    """d(xn, yn)/d(u, v) at a pixel centre: sub-pixel rays to first order (distortion included)."""
     h, w = xn.shape
     u1 = u + 1 if u + 1 < w else u - 1
     v1 = v + 1 if v + 1 < h else v - 1
     su = 1.0 if u1 > u else -1.0
     sv = 1.0 if v1 > v else -1.0
-    dxu = (xn[v, u1] - xn[v, u]) * su
-    dyu = (yn[v, u1] - yn[v, u]) * su
-    dxv = (xn[v1, u] - xn[v, u]) * sv
-    dyv = (yn[v1, u] - yn[v, u]) * sv
-    return xn[v, u] + fu * dxu + fv * dxv, yn[v, u] + fu * dyu + fv * dyv
+    return ((xn[v, u1] - xn[v, u]) * su, (yn[v, u1] - yn[v, u]) * su,
+            (xn[v1, u] - xn[v, u]) * sv, (yn[v1, u] - yn[v, u]) * sv)
 
 
 @nb.njit(cache=True)
@@ -364,11 +361,15 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             ar = 0.0
             ag = 0.0
             ab = 0.0
+            dxu, dyu, dxv, dyv = _ray_jacobian(xn, yn, u, v)
+            x00 = xn[v, u]
+            y00 = yn[v, u]
             for i in range(ss):
                 fv = (i + 0.5) / ss - 0.5
                 for j in range(ss):
                     fu = (j + 0.5) / ss - 0.5
-                    dx, dy = _ray(xn, yn, u, v, fu, fv)
+                    dx = x00 + fu * dxu + fv * dxv
+                    dy = y00 + fu * dyu + fv * dyv
                     best = zb
                     bk = -1
                     bnx = bny = bnz = 0.0
