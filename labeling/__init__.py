@@ -4,4 +4,4 @@ Entry points: `labeling.pipeline.label_sessions(paths, jobs)` (what `tdcr label`
 call) and `labeling.pipeline.label_session(path)`. See docs/labeling.md.
 """
 
-__version__ = "0.1.0"
+from labeling._version import __version__  # noqa: F401

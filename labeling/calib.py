@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from labeling.camera import CameraModel
-from labeling.colour import build_lut
+from labeling.colour import build_lut, swap_order
 from labeling.errors import LabelError
 
 CALIBRATION_ATTACHMENT = "calibration.json"
@@ -58,10 +58,11 @@ def label_calibration(cal: Any, source: str) -> LabelCalibration:
     except CalibrationError as exc:
         raise LabelError(f"{source}: {exc}") from None
     cam = CameraModel(int(intr.width), int(intr.height), intr.K(), intr.dist())
+    lut = build_lut(markers)
     return LabelCalibration(
         camera=cam, depth_scale_m=float(depth.depth_scale_m), depth_bias_m=float(depth.depth_bias_m),
         base_T_camera=np.asarray(ext.matrix(), dtype=float), colour_model=markers,
-        lut_rgb=build_lut(markers), lut_bgr=build_lut(_Swapped(markers)), calibration_id=cal.id)
+        lut_rgb=lut, lut_bgr=swap_order(lut), calibration_id=cal.id)
 
 
 def calibration_from_bytes(data: bytes, source: str) -> LabelCalibration:

@@ -24,6 +24,12 @@ def build_lut(model) -> np.ndarray:
     return mask.astype(np.uint8)
 
 
+def swap_order(lut: np.ndarray) -> np.ndarray:
+    """The same table indexed by (b, g, r) instead of (r, g, b)."""
+    n = 1 << BITS
+    return np.ascontiguousarray(lut.reshape(n, n, n).transpose(2, 1, 0)).reshape(-1)
+
+
 def lut_index(rgb: np.ndarray) -> np.ndarray:
     c = rgb.astype(np.int32) >> _SHIFT
     return (c[..., 0] << (2 * BITS)) | (c[..., 1] << BITS) | c[..., 2]

@@ -18,7 +18,7 @@ from typing import Any, Callable, Sequence
 
 import numpy as np
 
-from labeling import __version__
+from labeling._version import __version__
 from labeling.calib import (CALIBRATION_ATTACHMENT, ROBOT_ATTACHMENT, LabelCalibration,
                             RobotGeometry, calibration_from_bytes)
 from labeling.camera import transform

@@ -103,7 +103,8 @@ def _check_magic(path: Path) -> int:
 
 def _records(fh, rec: Recording) -> Iterator[tuple[int, Any]]:
     """(start offset, record) of top-level records; stops at the first unreadable one."""
-    reader = StreamReader(fh, emit_chunks=True, validate_crcs=True)
+    # chunk CRCs are checked when each chunk is decompressed (breakup_chunk)
+    reader = StreamReader(fh, emit_chunks=True, validate_crcs=False)
     it = reader.records
     while True:
         start = fh.tell()

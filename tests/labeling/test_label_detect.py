@@ -122,3 +122,10 @@ def test_zero_depth_patch_is_invalid(scene, lut):
                         b.direction, b.tan_alpha, scene.robot.marker_radius, DepthParams())
     assert not fit.ok and fit.n_valid == 0
     assert np.all(np.isnan(naive_point(scene.camera, frame.depth, scene.depth_unit_m, 0.0, b.mean_uv)))
+
+
+def test_bgr_table_is_the_rgb_table_permuted(lut):
+    from labeling.calib import _Swapped
+    from labeling.colour import swap_order
+
+    np.testing.assert_array_equal(swap_order(lut), build_lut(_Swapped(HsvBox())))

@@ -1,0 +1,3 @@
+"""The labeller version recorded in every sidecar."""
+
+__version__ = "0.1.0"
