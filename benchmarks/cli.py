@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
 import pkgutil
+import signal
 import subprocess
 import sys
 import time
@@ -34,20 +36,27 @@ def _usage() -> str:
 def _run_one_isolated(name: str, timeout_s: float) -> dict:
     code = f"import sys, benchmarks.{name} as m; sys.exit(m.main(sys.argv[1:]))"
     t0 = time.perf_counter()
+    # own process group: a timed-out benchmark is stopped together with what it started
+    proc = subprocess.Popen([sys.executable, "-c", code, "--json"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True)
     try:
-        proc = subprocess.run([sys.executable, "-c", code, "--json"], capture_output=True, text=True,
-                              timeout=timeout_s)
+        stdout, stderr = proc.communicate(timeout=timeout_s)
     except subprocess.TimeoutExpired:
+        try:
+            os.killpg(proc.pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+        proc.communicate()
         return {"error": f"timed out after {timeout_s:g} s"}
     wall = time.perf_counter() - t0
     if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
+        tail = (stderr or stdout).strip().splitlines()[-3:]
         return {"error": f"exit status {proc.returncode}: {' | '.join(tail)}"}
-    lines = [ln for ln in proc.stdout.strip().splitlines() if ln.strip()]
+    lines = [ln for ln in stdout.strip().splitlines() if ln.strip()]
     try:
         out = json.loads(lines[-1])
     except (IndexError, json.JSONDecodeError):
-        return {"error": f"did not print a JSON object (stdout: {proc.stdout[-200:]!r})"}
+        return {"error": f"did not print a JSON object (stdout: {stdout[-200:]!r})"}
     if isinstance(out, dict):
         out.setdefault("bench_wall_s", round(wall, 1))
     return out
