@@ -217,29 +217,41 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     ap.add_argument("--jobs", type=int, default=1, help="export processes (1: the per-core figure)")
     ap.add_argument("--keep", type=Path, help="keep the work directory here")
+    ap.add_argument("--recordings", nargs="+", type=Path,
+                    help="export these labelled recordings instead of synthetic sessions")
     args = ap.parse_args(argv)
 
     from training.data import ShapeDataset, make_loader
-    from training.export import ExportOptions, export_dataset
+    from training.export import ExportError, ExportOptions, export_dataset
 
     work = Path(tempfile.mkdtemp(prefix="bench-export-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
     try:
         loads = ["free", "fe1", "fe2", "fe3"]
-        paths = []
         t_gen = time.perf_counter()
-        for i in range(args.sessions):
-            p = work / f"session{i}.mcap"
-            if not p.exists():
-                write_synthetic_session(p, cycles=args.cycles, cycle_s=args.cycle_s, load=loads[i % 4],
-                                        seed=i, t0_ns=T0_NS + i * 10**12)
-            paths.append(p)
+        if args.recordings:
+            paths = list(args.recordings)
+            inputs = "given recordings: " + ", ".join(p.name for p in paths)
+        else:
+            paths = []
+            for i in range(args.sessions):
+                p = work / f"session{i}.mcap"
+                if not p.exists():
+                    write_synthetic_session(p, cycles=args.cycles, cycle_s=args.cycle_s, load=loads[i % 4],
+                                            seed=i, t0_ns=T0_NS + i * 10**12)
+                paths.append(p)
+            inputs = ("synthetic sessions (benchmarks/export.py write_synthetic_session, 640x480 jpeg, "
+                      "500 Hz encoders, 30 fps)")
         gen_s = time.perf_counter() - t_gen
         out = work / "dataset"
         opts = ExportOptions(history=args.history, image_size=(args.image_size, args.image_size),
                              overwrite=True, progress=False, jobs=args.jobs)
         t0 = time.perf_counter()
-        summary = export_dataset(paths, out, opts)
+        try:
+            summary = export_dataset(paths, out, opts)
+        except ExportError as exc:
+            print(f"tdcr bench export: {exc}", file=sys.stderr)
+            return 1
         export_s = time.perf_counter() - t0
         n = summary["samples"]
 
@@ -251,9 +263,7 @@ def main(argv: list[str] | None = None) -> int:
             seen += int(batch["target"].shape[0])
         load_s = time.perf_counter() - t1
         result = {
-            "inputs": "synthetic sessions (benchmarks/export.py write_synthetic_session, 640x480 jpeg, "
-                      "500 Hz encoders, 30 fps)",
-            "sessions": args.sessions,
+            "inputs": inputs, "sessions": len(paths),
             "samples": n, "image_size": args.image_size, "history": args.history, "jobs": args.jobs,
             "samples_per_s": round(n / export_s, 1),
             "bytes_per_sample": int(summary["bytes"] / max(n, 1)),
