@@ -1,9 +1,9 @@
 """Camera figures measured through the real driver against the fake D435.
 
 `camera_figures()` is what `tdcr bench devices` reports for the camera: delivered frame rate,
-drops, and how well the mid-exposure host times match the fake's truth. It runs the simulated
-world when `sim.world` is there (world="sim"), else a cheap synthetic pattern (world="pattern")
-so the driver, not the renderer, is what is measured. `python -m capture.cameras.bench --json`.
+drops, and how well the mid-exposure host times match the fake's truth. By default the fake
+shows a cheap synthetic pattern (world="pattern") so that the driver and the device path, not
+the renderer, are measured; world="sim" renders the SimWorld instead ("auto": sim if present). `python -m capture.cameras.bench --json`.
 """
 
 from __future__ import annotations
@@ -54,7 +54,7 @@ def _make_world(kind: str, clock: Any) -> tuple[Any, str]:
     return PatternWorld(), "pattern"
 
 
-def camera_figures(duration_s: float = 5.0, fps: int = 30, world: str = "auto", factor: float = 1.0,
+def camera_figures(duration_s: float = 5.0, fps: int = 30, world: str = "pattern", factor: float = 1.0,
                    drift_ppm: float = 40.0, drops: int = 0, warmup_s: float = 1.0) -> dict:
     """Stream for `duration_s` of host time; figures as a flat dict (SI units, ms where named)."""
     clock = HostClock() if factor == 1.0 else ScaledClock(factor)
@@ -124,7 +124,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m capture.cameras.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=5.0, help="host seconds to stream (default 5)")
     ap.add_argument("--fps", type=int, default=30, choices=(6, 15, 30, 60))
-    ap.add_argument("--world", choices=("auto", "sim", "pattern"), default="auto")
+    ap.add_argument("--world", choices=("auto", "sim", "pattern"), default="pattern",
+                    help="pattern: cheap images, measures the driver (default); sim: the SimWorld renderer")
     ap.add_argument("--factor", type=float, default=1.0, help="ScaledClock factor (fast mode)")
     ap.add_argument("--drift-ppm", type=float, default=40.0)
     ap.add_argument("--drops", type=int, default=0, help="frames to drop half-way (checks counting)")

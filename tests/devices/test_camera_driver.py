@@ -234,3 +234,24 @@ def test_camera_errors_name_the_problem():
     with pytest.raises(CameraError, match=r"profile 640x480@25.*offers.*640x480@30"):
         cam.open()
     fake.stop()
+
+
+def test_camera_60fps_and_serial_selection(opened):
+    _, fake, cam = opened(CameraConfig(fps=60, serial="000000435001", depth_width=848))
+    got = frames(cam, 30)
+    counted = got[-1].frame_number - got[0].frame_number
+    span = (got[-1].timestamp_ns - got[0].timestamp_ns) / 1e9
+    assert span == pytest.approx(counted / 60, rel=0.01)
+    assert cam.stats["fps"] == pytest.approx(60, rel=0.05) or cam.stats["drops"] > 0
+
+
+def test_camera_wrong_serial_and_no_device():
+    clock, fake, _ = rig()
+    with pytest.raises(CameraError, match="no RealSense device 123456789012"):
+        RealSenseCamera(CameraConfig(serial="123456789012", reconnect_timeout_s=0.2), clock, device=fake).open()
+    fake.stop()
+    # no device argument: librealsense's own context (no camera on a CI machine)
+    import pyrealsense2 as rs
+    if len(rs.context().query_devices()) == 0:
+        with pytest.raises(CameraError, match=r"no RealSense device \(any\)"):
+            RealSenseCamera(CameraConfig(reconnect_timeout_s=0.2), clock).open()
