@@ -9,6 +9,8 @@ Motor controller (the real SerialController against the pty firmware emulator, m
   clock_offset_error_us      |fitted - true| host time of the MCU clock, max over the window
   clock_drift_error_ppm      fitted drift - injected drift
   clock_residual_us          RMS residual of the fit
+  driver_cpu_percent         CPU of the driver's reader thread, % of one core per wall second
+  fake_controller_cpu_percent  the same for the emulator thread
 Camera (capture.cameras.bench.camera_figures, the real RealSenseCamera against the fake D435):
   camera_fps, camera_drops and the camera_* details it reports.
 """
@@ -22,6 +24,7 @@ import sys
 import time
 
 import numpy as np
+import psutil
 
 from capture.motors.base import ControllerConfig
 from capture.motors.fake_controller import FakeController, FakeControllerConfig
@@ -30,6 +33,17 @@ from sim.motors import MotorBank, MotorConfig
 from tdcr.clock import HostClock, ScaledClock
 
 log = logging.getLogger(__name__)
+
+
+def _thread_cpu_s(thread) -> float | None:
+    """CPU seconds (user + system) of one Python thread, through its native id."""
+    tid = getattr(thread, "native_id", None)
+    if tid is None:
+        return None
+    for t in psutil.Process().threads():
+        if t.id == tid:
+            return t.user_time + t.system_time
+    return None
 
 
 def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: float = 1.0,
@@ -50,6 +64,7 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
             clock.sleep(0.1)
         drv.drain()
         stats0 = drv.stats
+        cpu0 = (_thread_cpu_s(drv._thread), _thread_cpu_s(fake._thread), time.perf_counter())
         t_end = clock.now_ns() + int(duration_s * 1e9)
         samples = []
         while clock.now_ns() < t_end:
@@ -59,6 +74,7 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
             samples += drv.drain()
         clock.sleep(0.05)
         samples += drv.drain()
+        cpu1 = (_thread_cpu_s(drv._thread), _thread_cpu_s(fake._thread), time.perf_counter())
         stats = drv.stats
         model, truth = drv.clock_model(), fake.true_clock_model()
         sent = {s: (t, counts) for s, _, counts, t in fake.sent_reports()}
@@ -76,6 +92,10 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
     cpm = np.asarray(fake_cfg.counts_per_m)
     q_err = np.array([np.abs(s.q - bank.position_at(int(t))) * cpm for s, t in zip(samples, true_host)])
     latency = np.array([s.arrival_ns - s.host_ns for s in samples]) / 1e6
+    wall = cpu1[2] - cpu0[2]
+
+    def pct(i: int) -> float | None:
+        return None if cpu0[i] is None or cpu1[i] is None else 100.0 * (cpu1[i] - cpu0[i]) / wall
     return {
         "encoder_rate_hz": float((len(samples) - 1) / ((true_host[-1] - true_host[0]) * 1e-9)),
         "encoder_rate_config_hz": report_hz,
@@ -92,6 +112,8 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
         "clock_drift_injected_ppm": drift_ppm,
         "clock_residual_us": float(model.residual_ns / 1e3),
         "clock_samples": int(model.n_samples),
+        "driver_cpu_percent": pct(0),
+        "fake_controller_cpu_percent": pct(1),
         "encoder_clock_factor": factor,
         "encoder_duration_s": duration_s,
         "encoder_wall_s": time.perf_counter() - wall0,

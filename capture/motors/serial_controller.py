@@ -14,6 +14,8 @@ Events (`events()` / `subscribe_events`) are tuples `(kind, t_ns, *detail)`:
   ("nack", t_ns, seq, kind, code_name)    a command the controller refused
   ("controller_event", t_ns, code_name, motor, value)  asynchronous event from the firmware
   ("clock_reset", t_ns, reason)           the MCU clock restarted; the fit starts over
+  ("report_counter_reset", t_ns, last_seq, new_firmware_sample)  the controller restarted its
+                                          report counter; EncoderSample.seq keeps increasing
 """
 
 from __future__ import annotations
@@ -99,7 +101,11 @@ class SerialController:
         try:
             self._connect()
         except (serial.SerialException, OSError) as exc:
+            self._close_port()
             raise ControllerError(f"cannot open motor controller at {self.cfg.port!r}: {exc}") from exc
+        except ControllerError:
+            self._close_port()
+            raise
         self._running = True
         self._thread = threading.Thread(target=self._run, name="motor-reader", daemon=True)
         self._thread.start()
