@@ -1,9 +1,9 @@
 """Optional temporal smoothing of labelled points that never hides a real jump.
 
 Each marker's track is cut into runs at every flagged or invalid frame and at time gaps; inside a
-run a centred local-linear fit over a short window replaces each point, and a point that
-disagrees with its smoothed value by more than `keep_raw_m` keeps its raw value (a fast real
-motion is data, not noise). Off by default: the raw labels are what the accuracy figures report.
+run a centred local-linear fit over a short window replaces each point, unless some point of the
+window is farther than `keep_raw_m` from the fitted line: then the window holds a real change of
+motion (a step, a fast reversal) and the raw value is kept, since that is data, not noise. Off by default: the raw labels are what the accuracy figures report.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 
 
 def smooth_points(t_ns: np.ndarray, points: np.ndarray, ok: np.ndarray, half_window: int,
-                  max_gap_s: float = 0.1, keep_raw_m: float = 0.002) -> np.ndarray:
+                  max_gap_s: float = 0.1, keep_raw_m: float = 0.001) -> np.ndarray:
     """t_ns [N], points [N, 3] of one marker, ok [N] (valid and unflagged) -> smoothed [N, 3]."""
     out = points.copy()
     if half_window <= 0 or len(t_ns) < 3:
@@ -36,7 +36,7 @@ def smooth_points(t_ns: np.ndarray, points: np.ndarray, ok: np.ndarray, half_win
         tt = t[sel] - t[i]
         A = np.stack([np.ones_like(tt), tt], axis=1)
         coef, *_ = np.linalg.lstsq(A, points[sel], rcond=None)
-        est = coef[0]
-        if np.linalg.norm(est - points[i]) <= keep_raw_m:
-            out[i] = est
+        resid = np.linalg.norm(points[sel] - A @ coef, axis=1)
+        if resid.max() <= keep_raw_m:      # the window moves smoothly: smooth; else keep raw
+            out[i] = coef[0]
     return out
