@@ -55,7 +55,8 @@ class FakeControllerConfig:
     max_speed_cps: int = 4000              # counts/s (20 mm/s)
     max_accel_cps2: int = 100_000
     watchdog_s: float = 1.0                # host silence that stops motion (0 disables)
-    tx_buffer_bytes: int = 16384           # frames beyond this are dropped (TX_OVERFLOW)
+    tx_buffer_bytes: int = 262_144         # frames beyond this are dropped (TX_OVERFLOW); large so a
+                                           # starved emulator thread (loaded host, fast mode) loses nothing
     firmware: int = (0 << 16) | (3 << 8) | 1
     device_id: bytes = b"FAKETDCR"
     seed: int = 0
