@@ -131,3 +131,20 @@ def test_cli_exits_nonzero_with_the_message(rec, tmp_path, capsys):
     with pytest.raises(SystemExit) as exc:
         E.main(["--help"])
     assert exc.value.code == 0
+
+
+def test_truncated_recording_exports_what_it_holds(rec, tmp_path):
+    """A recording cut short by a crash: the complete chunks are exported, the manifest says so."""
+    data = rec["a"].read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    shutil.copy(rec["a"].with_name("a.labels.mcap"), tmp_path / "cut.labels.mcap")
+    full = E.export_dataset([rec["a"]], tmp_path / "full", _opts(split=E.SplitPolicy(kind="random")))
+    with pytest.raises(E.ExportError, match="source_bytes|source_sha256"):   # the sidecar names the full file
+        E.export_dataset([cut], tmp_path / "x", _opts(split=E.SplitPolicy(kind="random")))
+    other = _session(tmp_path, "n", seed=1, labels_provenance=False)        # same content as "a"
+    data = other.read_bytes()
+    other.write_bytes(data[: int(len(data) * 0.6)])
+    part = E.export_dataset([other], tmp_path / "part", _opts(split=E.SplitPolicy(kind="random")))
+    assert 0 < part["samples"] < full["samples"]
+    assert F.read_manifest(tmp_path / "part")["sources"][0]["truncated"] is True
