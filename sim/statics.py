@@ -306,11 +306,51 @@ def _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, 
 
 
 @njit(cache=True)
-def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info):
+def _solve_linear(A, b):
+    """x = A^-1 b by Gaussian elimination with partial pivoting (m <= 10; A, b overwritten).
+    Hand-written: numba's LAPACK binding costs seconds of compile time for nothing here."""
+    m = b.shape[0]
+    for k in range(m):
+        piv = k
+        big = abs(A[k, k])
+        for i in range(k + 1, m):
+            if abs(A[i, k]) > big:
+                big = abs(A[i, k])
+                piv = i
+        if big == 0.0:
+            A[k, k] = 1e-300
+        elif piv != k:
+            for j in range(m):
+                t = A[k, j]
+                A[k, j] = A[piv, j]
+                A[piv, j] = t
+            t = b[k]
+            b[k] = b[piv]
+            b[piv] = t
+        for i in range(k + 1, m):
+            f = A[i, k] / A[k, k]
+            if f != 0.0:
+                for j in range(k, m):
+                    A[i, j] -= f * A[k, j]
+                b[i] -= f * b[k]
+    x = np.empty(m)
+    for k in range(m - 1, -1, -1):
+        acc = b[k]
+        for j in range(k + 1, m):
+            acc -= A[k, j] * x[j]
+        x[k] = acc / A[k, k]
+    return x
+
+
+@njit(cache=True)
+def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
+            smooth_out, store):
     """Semismooth Newton with backtracking over the active unknowns; x (10,) updated in place.
 
     Unknowns (scaled): M(0) always; tensions for displacement input; the wire force for a
-    stationary pulley. info[0] = iterations, info[1] = max |F| at exit, info[2] = passes."""
+    stationary pulley. info[0] = iterations, info[1] = max |F| at exit, info[2] = passes.
+    If store, a last pass writes the nodes to P, RR and the smooth residual parts to smooth_out
+    (one entry point keeps numba's compile time down)."""
     mode = ipar[_I_MODE]
     act = np.empty(10, dtype=np.int64)
     m = 0
@@ -363,7 +403,7 @@ def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter
         rhs = np.empty(m)
         for a in range(m):
             rhs[a] = -F[act[a]]
-        dx = np.linalg.solve(J, rhs)
+        dx = _solve_linear(J, rhs)
         # backtracking on the max-norm of the residual
         alpha = 1.0
         accepted = False
@@ -389,15 +429,12 @@ def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter
         fnorm = fn
         if not accepted and alpha * np.max(np.abs(dx)) < 1e-14:
             break
+    if store:
+        _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, Ft, smooth_out, P, RR, True)
+        nshoot += 1
     info[0] = it
     info[1] = fnorm
     info[2] = nshoot
-
-
-@njit(cache=True)
-def _store(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, P, RR, smooth):
-    F = np.empty(10)
-    _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, P, RR, True)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -567,6 +604,9 @@ class StaticsModel:
                                1.0 / rb.torsional_stiffness, *se])
         self._lock = threading.Lock()
         self._x = {0: self._x0(), 1: self._x0()}               # warm starts per input mode
+        self._out_p = np.empty((n_segments + 1, 3))             # written by the last solve
+        self._out_r = np.empty((n_segments + 1, 3, 3))
+        self._out_smooth = np.empty(10)
         self.last_info = np.zeros(3)
 
     def __getstate__(self) -> dict:              # picklable (for worker processes): no lock
@@ -611,10 +651,12 @@ class StaticsModel:
         return np.ascontiguousarray(a)
 
     def _run(self, x: np.ndarray, mode: int, q: np.ndarray, tau: np.ndarray) -> np.ndarray:
+        """One Newton solve from x (in place); stores nodes into self._out_* on the way out."""
         info = np.zeros(3)
         self._ipar[_I_MODE] = mode
         _newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
-                self._ipar, self._par, self.tol, self.max_iter, _DUMMY_P, _DUMMY_R, info)
+                self._ipar, self._par, self.tol, self.max_iter, self._out_p, self._out_r, info,
+                self._out_smooth, True)
         return info
 
     def _solve(self, mode: int, q: np.ndarray, tau: np.ndarray) -> Shape:
@@ -646,13 +688,7 @@ class StaticsModel:
                          f" input={q if mode else tau} (residual {info[1]:.3g})")
 
     def _shape(self, x: np.ndarray, mode: int, q: np.ndarray, tau: np.ndarray, info) -> Shape:
-        n = self.n_segments
-        P = np.empty((n + 1, 3))
-        RR = np.empty((n + 1, 3, 3))
-        smooth = np.empty(10)
-        self._ipar[_I_MODE] = mode
-        _store(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
-               self._ipar, self._par, P, RR, smooth)
+        P, RR, smooth = self._out_p.copy(), self._out_r.copy(), self._out_smooth
         d_ref, k_t = self._par[_P_DREF], self._par[_P_KT]
         if mode == 1:
             tension = np.maximum(x[3:7] * self._par[_P_ST], 0.0)
@@ -667,6 +703,3 @@ class StaticsModel:
                      tendon_stretch=stretch, load_force=force, iterations=int(info[0]),
                      residual=float(info[1]))
 
-
-_DUMMY_P = np.zeros((1, 3))
-_DUMMY_R = np.zeros((1, 3, 3))
