@@ -708,6 +708,8 @@ def build_parser() -> argparse.ArgumentParser:
     g = ap.add_argument_group("split")
     g.add_argument("--split", default="blocked", choices=POLICIES, help="split policy")
     g.add_argument("--test-fraction", type=float, default=0.2)
+    g.add_argument("--val-fraction", type=float, default=0.0,
+                   help="also carve a validation split (blocks, same rules) of this fraction")
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--block-by", default="auto", choices=("auto", "cycle", "time"),
                    help="blocks of the blocked split: motion cycles (if recorded) or time blocks")
@@ -748,7 +750,8 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
         crop=_ints(args.crop, "--crop", 4) if args.crop else None,   # type: ignore[arg-type]
         crop_margin=args.crop_margin, workspace_radius_m=args.workspace_radius, max_bend_deg=args.max_bend,
         markers=_ints(args.markers, "--markers") if args.markers else None,
-        split=SplitPolicy(kind=args.split, test_fraction=args.test_fraction, seed=args.seed,
+        split=SplitPolicy(kind=args.split, test_fraction=args.test_fraction, val_fraction=args.val_fraction,
+                          seed=args.seed,
                           block_by=args.block_by, block_s=args.block_s, test_load=args.test_load),
         qc=QCPolicy(exclude_label_flags=_names(args.exclude_flags),
                     exclude_sync_flags=_names(args.exclude_sync_flags), require_valid=not args.keep_invalid,

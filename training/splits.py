@@ -27,6 +27,7 @@ class SplitError(ValueError):
 class SplitPolicy:
     kind: str = "blocked"            # one of POLICIES
     test_fraction: float = 0.2       # the paper's 8:2
+    val_fraction: float = 0.0        # a validation split carved from the rest the same way (0: none)
     seed: int = 0
     block_by: str = "auto"           # "auto" (cycles if recorded, else time), "cycle", "time"
     block_s: float = 5.0             # time-block length when blocking by time
@@ -37,6 +38,8 @@ class SplitPolicy:
             raise SplitError(f"split policy {self.kind!r} unknown (choose from {', '.join(POLICIES)})")
         if not 0.0 < self.test_fraction < 1.0 and self.kind in ("blocked", "random", "per-load"):
             raise SplitError(f"test_fraction must be in (0, 1), got {self.test_fraction}")
+        if not 0.0 <= self.val_fraction < 1.0 - (self.test_fraction if self.kind != "leave-one-load-out" else 0):
+            raise SplitError(f"val_fraction must be in [0, 1 - test_fraction), got {self.val_fraction}")
         if self.block_by not in ("auto", "cycle", "time"):
             raise SplitError(f"block_by must be auto, cycle or time, got {self.block_by!r}")
         if not self.block_s > 0:
@@ -128,20 +131,31 @@ def _pick_test_blocks(block_ids: np.ndarray, sizes: np.ndarray, frac: float,
 
 
 def _purge(table: SampleTable, assign: np.ndarray, names: list[str]) -> int:
-    """Drop training samples whose window [t0, t] intersects a test sample's window (per session).
+    """Drop samples whose window [t0, t] intersects a window of a more precious split (per session).
 
-    Test samples are all kept (the test set is the scarce one); a training sample is dropped when
-    it shares any instant with a test window, so afterwards no tendon sample or frame is seen by
-    both sides. Returns the number dropped.
+    Test windows are all kept, then validation windows; a training (or validation) sample is
+    dropped when it shares any instant with a test (or validation) window, so afterwards no
+    tendon sample or frame is seen by two splits. Returns the number dropped.
     """
-    protected = np.array([n.startswith("test") for n in names])
+    kind = np.array([n.split("_", 1)[0] for n in names])
+    purged = 0
+    for keep, victims in (("test", ("train", "val")), ("val", ("train",))):
+        purged += _purge_pass(table, assign, kind == keep, np.isin(kind, victims))
+    return purged
+
+
+def _purge_pass(table: SampleTable, assign: np.ndarray, protected: np.ndarray, victim: np.ndarray) -> int:
+    if not protected.any() or not victim.any():
+        return 0
     purged = 0
     for s in np.unique(table.session):
         sel = (table.session == s) & (assign >= 0)
         is_test = np.zeros(len(assign), bool)
+        is_vic = np.zeros(len(assign), bool)
         is_test[sel] = protected[assign[sel]]
+        is_vic[sel] = victim[assign[sel]]
         te = np.flatnonzero(sel & is_test)
-        tr = np.flatnonzero(sel & ~is_test)
+        tr = np.flatnonzero(sel & is_vic)
         if not len(te) or not len(tr):
             continue
         # merge the test windows into disjoint intervals, then test each training window
@@ -163,13 +177,14 @@ def _purge(table: SampleTable, assign: np.ndarray, names: list[str]) -> int:
     return purged
 
 
-def _require_both(table: SampleTable, assign: np.ndarray, names: list[str], loads: list[str]) -> None:
+def _require_both(table: SampleTable, assign: np.ndarray, names: list[str], loads: list[str],
+                  want: set[str]) -> None:
     for load in loads:
         present = {names[a] for a in np.unique(assign[(table.load.astype(str) == load) & (assign >= 0)])}
         kinds = {n.split("_", 1)[0] for n in present}
-        if kinds != {"train", "test"}:
+        if not want <= kinds:
             raise SplitError(f"load {load!r}: after dropping the samples whose history windows reach "
-                             f"across the block borders, no {'train' if 'train' not in kinds else 'test'} "
+                             f"across the block borders, no {'/'.join(sorted(want - kinds))} "
                              f"sample is left; the blocks are too short for the history window "
                              f"(record longer motion cycles, use a longer --block-s or a shorter history)")
 
@@ -201,46 +216,72 @@ def assign_splits(table: SampleTable, policy: SplitPolicy) -> SplitResult:
     loads = sorted({str(x) for x in table.load})
     assign = np.full(n, -1, dtype=np.int64)
 
+    val = policy.val_fraction > 0
+    parts = ("train", "val", "test") if val else ("train", "test")
+
     if policy.kind == "random":
-        names = ["train", "test"]
+        names = list(parts)
         perm = rng.permutation(n)
         n_test = int(round(policy.test_fraction * n))
+        n_val = int(round(policy.val_fraction * n))
         if n >= 2:
             n_test = min(max(n_test, 1), n - 1)
         assign[:] = 0
-        assign[perm[:n_test]] = 1
+        assign[perm[:n_test]] = names.index("test")
+        if val:
+            assign[perm[n_test:n_test + n_val]] = names.index("val")
         block = np.arange(n, dtype=np.int64)
         res = SplitResult(names, assign, block, {int(s): "sample" for s in np.unique(table.session)})
-        res.overlapping = count_overlaps(table, assign, {1})
+        res.overlapping = count_overlaps(table, assign, {names.index("test")})
         return res
 
+    block, kinds = _blocks(table, policy)
+    info: dict = {}
     if policy.kind == "leave-one-load-out":
         if policy.test_load not in loads:
             raise SplitError(f"held-out load {policy.test_load!r} is not among the sessions' loads {loads}")
         if len(loads) < 2:
             raise SplitError(f"leave-one-load-out needs sessions of at least two loads, have {loads}")
-        names = ["train", "test"]
-        assign[:] = np.where(table.load.astype(str) == policy.test_load, 1, 0)
-        block, kinds = _blocks(table, policy)
-        res = SplitResult(names, assign, block, kinds, info={"test_load": policy.test_load})
-        res.purged = _purge(table, assign, names)  # no-op unless one session mixes loads
-        return res
-
-    block, kinds = _blocks(table, policy)
-    if policy.kind == "blocked":           # stratified by load: each load gives its test share
-        names = ["train", "test"]
+        names = list(parts)
+        assign[:] = np.where(table.load.astype(str) == policy.test_load, names.index("test"), 0)
+        info["test_load"] = policy.test_load
+        strata = [(load, None) for load in loads if load != policy.test_load] if val else []
+    elif policy.kind == "blocked":          # stratified by load: each load gives its test share
+        names = list(parts)
+        strata = [(load, policy.test_fraction) for load in loads]
     else:                                   # per-load: a train/test pair per load condition
-        names = [f"{part}_{load}" for load in loads for part in ("train", "test")]
+        names = [f"{part}_{load}" for load in loads for part in parts]
+        strata = [(load, policy.test_fraction) for load in loads]
     test_blocks_all: list[int] = []
-    for load in loads:
+    val_blocks_all: list[int] = []
+    for load, test_frac in strata:
         sel = table.load.astype(str) == load
+        prefix = f"_{load}" if policy.kind == "per-load" else ""
+        train_i = names.index("train" + prefix)
         ids, sizes = np.unique(block[sel], return_counts=True)
-        test_blocks = _pick_test_blocks(ids, sizes, policy.test_fraction, rng, f"load {load!r}")
+        test_blocks: set[int] = set()
+        if test_frac is not None:
+            test_blocks = _pick_test_blocks(ids, sizes, test_frac, rng, f"load {load!r}")
+        rest = ~np.isin(ids, sorted(test_blocks))
+        val_blocks: set[int] = set()
+        if val:
+            total = sizes.sum()
+            frac = policy.val_fraction * total / max(int(sizes[rest].sum()), 1)
+            val_blocks = _pick_test_blocks(ids[rest], sizes[rest], frac, rng, f"load {load!r} (validation)")
         test_blocks_all += sorted(test_blocks)
-        train_i = 0 if policy.kind == "blocked" else names.index(f"train_{load}")
-        is_test = np.isin(block[sel], sorted(test_blocks))
-        assign[sel] = np.where(is_test, train_i + 1, train_i)
-    res = SplitResult(names, assign, block, kinds, info={"test_blocks": test_blocks_all})
+        val_blocks_all += sorted(val_blocks)
+        b = block[sel]
+        a = np.full(len(b), train_i)
+        if val:
+            a[np.isin(b, sorted(val_blocks))] = names.index("val" + prefix)
+        if test_blocks:
+            a[np.isin(b, sorted(test_blocks))] = names.index("test" + prefix)
+        assign[sel] = a
+    info["test_blocks"] = test_blocks_all
+    if val:
+        info["val_blocks"] = val_blocks_all
+    res = SplitResult(names, assign, block, kinds, info=info)
     res.purged = _purge(table, assign, names)
-    _require_both(table, assign, names, loads)
+    if policy.kind != "leave-one-load-out":
+        _require_both(table, assign, names, loads, set(parts))
     return res

@@ -317,3 +317,12 @@ def test_sync_flags_and_encoder_gaps_exclude_their_windows(tmp_path):
     s_keep = E.export_dataset([p], tmp_path / "k", _opts(history=T, spacing="encoder",
                                                         qc=E.QCPolicy(max_encoder_gap_s=0.05)))
     assert s_keep["excluded"]["history_gap"] == 0
+
+
+def test_validation_split_in_the_dataset(sessions, tmp_path):
+    out = tmp_path / "val"
+    E.export_dataset(sessions, out, _opts(split=SplitPolicy(val_fraction=0.2)))
+    m = F.read_manifest(out)
+    assert m["splits"] == ["train", "val", "test"] and m["normalisation"]["computed_on"] == ["train"]
+    assert all(m["counts"][n]["total"] > 0 for n in m["splits"])
+    assert F.check_dataset(out) == []

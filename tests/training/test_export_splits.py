@@ -129,3 +129,25 @@ def test_a_big_first_block_does_not_swallow_the_test_share():
     for seed in range(8):
         res = assign_splits(tab, SplitPolicy(seed=seed))
         assert set(tab.cycle[res.assign == 1]) == {2}
+
+
+def test_validation_split_is_blocked_and_leak_free_too():
+    tab = table(sessions=2, frames=400, cycles=10)
+    res = assign_splits(tab, SplitPolicy(val_fraction=0.1, seed=2))
+    assert res.names == ["train", "val", "test"]
+    assert windows_disjoint(tab, res.assign)
+    for i, frac in ((1, 0.1), (2, 0.2)):
+        got = np.mean(res.assign[res.assign >= 0] == i)
+        assert abs(got - frac) < 0.06
+    # whole blocks: no block shared by two splits
+    for b in np.unique(res.block):
+        assert len(set(res.assign[(res.block == b) & (res.assign >= 0)])) <= 1
+    rnd = assign_splits(tab, SplitPolicy(kind="random", val_fraction=0.1))
+    assert np.sum(rnd.assign == 1) == round(0.1 * len(tab)) and np.sum(rnd.assign == 2) == round(0.2 * len(tab))
+    per = assign_splits(tab, SplitPolicy(kind="per-load", val_fraction=0.1))
+    assert per.names == ["train_fe1", "val_fe1", "test_fe1", "train_free", "val_free", "test_free"]
+    lolo = assign_splits(tab, SplitPolicy(kind="leave-one-load-out", test_load="fe1", val_fraction=0.2))
+    assert set(tab.load[lolo.assign == 1]) == {"free"} and set(tab.load[lolo.assign == 2]) == {"fe1"}
+    assert windows_disjoint(tab, lolo.assign)
+    with pytest.raises(SplitError, match="val_fraction"):
+        SplitPolicy(val_fraction=0.9).validate()
