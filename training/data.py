@@ -171,6 +171,16 @@ class ShapeDataset(Dataset):
                 out[k].append(np.asarray(maps[p][FIELDS[k]][rows]))
         return {k: self._convert(k, np.concatenate(v)[inverse], True) for k, v in out.items()}
 
+    def trace(self, index: int) -> dict:
+        """Where sample `index` came from: split and row, source recording, frame time and number."""
+        part, row = self._locate(int(index))
+        split = self.splits[part]
+        arrays = open_split(self.root, split, self.manifest, ("session", "frame_time_ns", "frame_number"))
+        src = self.manifest["sources"][int(arrays["session"][row])]
+        return {"split": split, "row": row, "recording": src["path"], "sha256": src["sha256"],
+                "labels": src["labels_path"], "frame_time_ns": int(arrays["frame_time_ns"][row]),
+                "frame_number": int(arrays["frame_number"][row]), "load": src["load"]}
+
     def denormalize_target(self, t: torch.Tensor) -> torch.Tensor:
         """Normalised targets (or predictions) back to metres."""
         return t * torch.from_numpy(self.target_std).to(t) + torch.from_numpy(self.target_mean).to(t)

@@ -115,6 +115,20 @@ def map_arrays(root: str | Path, split: str, names: Iterable[str] | None = None)
     return out
 
 
+def check_sources(manifest: dict, base: str | Path = ".") -> tuple[list[str], list[str]]:
+    """(problems, notes): source recordings and sidecars that changed, and those not found."""
+    problems, notes = [], []
+    for src in manifest["sources"]:
+        for key, sha_key in (("path", "sha256"), ("labels_path", "labels_sha256")):
+            p = Path(src[key])
+            p = p if p.is_absolute() else Path(base) / p
+            if not p.is_file():
+                notes.append(f"{p}: not found (source {src['index']}), not verified")
+            elif sha256_file(p) != src[sha_key]:
+                problems.append(f"{p}: sha256 differs from the dataset's manifest (the source changed)")
+    return problems, notes
+
+
 def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
     """Everything wrong with a dataset directory, compared with its manifest ([] = valid)."""
     root = Path(root)

@@ -692,6 +692,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--out", type=Path, help="dataset directory to create, e.g. datasets/<name>")
     ap.add_argument("--check", type=Path, metavar="DATASET", help="validate DATASET against its manifest and exit")
     ap.add_argument("--no-hashes", action="store_true", help="with --check: skip re-hashing the arrays")
+    ap.add_argument("--sources", action="store_true",
+                    help="with --check: also re-hash the source recordings and sidecars that are found")
     g = ap.add_argument_group("samples")
     g.add_argument("--history", type=int, default=10, help="tendon samples per window (T)")
     g.add_argument("--spacing", default="frame", help="window row spacing: frame (the synchronised frame "
@@ -769,6 +771,11 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     if args.check is not None:
         problems = F.check_dataset(args.check, verify_hashes=not args.no_hashes)
+        if args.sources and not problems:
+            more, notes = F.check_sources(F.read_manifest(args.check))
+            problems += more
+            for n in notes:
+                print(f"tdcr export --check: {n}", file=sys.stderr)
         if problems:
             for p in problems:
                 print(f"tdcr export --check: {p}", file=sys.stderr)

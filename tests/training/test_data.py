@@ -88,3 +88,12 @@ def test_bad_split_or_marker(root):
         ShapeDataset(root, "val")
     with pytest.raises(F.DatasetError, match=r"markers \[7\]"):
         ShapeDataset(root, "train", markers=[7])
+
+
+def test_trace_names_the_source_frame(root):
+    ds = ShapeDataset(root, ["train", "test"])
+    i = len(ds) - 1
+    tr = ds.trace(i)
+    assert tr["split"] == "test" and tr["recording"].endswith(("a.mcap", "b.mcap"))
+    assert tr["frame_time_ns"] == int(ds[i]["frame_time_ns"])
+    assert tr["sha256"] == F.sha256_file(tr["recording"])

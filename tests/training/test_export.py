@@ -275,6 +275,14 @@ def test_overwrite_replaces_and_check_finds_corruption(sessions, tmp_path):
     assert len(F.read_manifest(out)["sources"]) == 2
     assert [p.name for p in tmp_path.iterdir()] == ["ds"]
     assert E.main(["--check", str(out)]) == 0
+    assert E.main(["--check", str(out), "--sources"]) == 0
+    labels = sessions[0].with_name("a.labels.mcap")
+    saved = labels.read_bytes()
+    try:
+        labels.write_bytes(saved + b"\0")
+        assert E.main(["--check", str(out), "--sources"]) == 1
+    finally:
+        labels.write_bytes(saved)
     path = F.array_path(out, "train", "targets")
     data = bytearray(path.read_bytes())
     data[-3] ^= 0xFF
