@@ -97,3 +97,12 @@ def test_trace_names_the_source_frame(root):
     assert tr["split"] == "test" and tr["recording"].endswith(("a.mcap", "b.mcap"))
     assert tr["frame_time_ns"] == int(ds[i]["frame_time_ns"])
     assert tr["sha256"] == F.sha256_file(tr["recording"])
+
+
+def test_plain_dataloader_collates_samples(root):
+    from torch.utils.data import DataLoader
+
+    ds = ShapeDataset(root, "test")
+    batch = next(iter(DataLoader(ds, batch_size=4, shuffle=False)))
+    assert batch["image"].shape == (4, 3, 20, 24) and batch["history"].shape == (4, 6, 4)
+    assert torch.equal(batch["target"][2], ds[2]["target"])
