@@ -337,9 +337,10 @@ class Renderer:
         th, tw = board.texture.shape[:2]
         n_o = float(nz @ o)
         # texel footprint of one pixel at the board centre chooses the pyramid level
-        zc = max(float((o + ex * sx / 2 + ey * sy / 2)[2]), 1e-3)
-        tpp = (zc / self.camera.fx) / max(sx / tw, 1e-12) / max(abs(float(nz @ (o + ex * sx / 2 + ey * sy / 2))) / np.linalg.norm(o + ex * sx / 2 + ey * sy / 2), 0.2)
-        tex, s = self._mip(board, tpp)
+        mid = o + ex * sx / 2 + ey * sy / 2
+        pixel_m = max(float(mid[2]), 1e-3) / self.camera.fx            # one pixel's size at the board
+        slant = max(abs(float(nz @ mid)) / float(np.linalg.norm(mid)), 0.2)
+        tex, _ = self._mip(board, pixel_m / slant / max(sx / tw, 1e-12))
         tex_h, tex_w = tex.shape[:2]
         gx = (self.xn[v0, min(u0 + 1, self.w - 1)] - self.xn[v0, u0]) if u1 > u0 else 1 / self.camera.fx
         gy = (self.yn[min(v0 + 1, self.h - 1), u0] - self.yn[v0, u0]) if v1 > v0 else 1 / self.camera.fy

@@ -26,7 +26,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from sim import raycast
 from sim.camera import SimCamera, invert, transform
 from sim.hysteresis import HysteresisConfig, TendonHysteresis
 from sim.loads import Load, as_load
@@ -270,4 +269,4 @@ def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:
     return dataclasses.replace(config, load=load)
 
 
-__all__ = ["WorldConfig", "SimWorld", "Observation", "Truth", "raycast"]
+__all__ = ["WorldConfig", "SimWorld", "Observation", "Truth", "with_load"]
