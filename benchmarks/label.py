@@ -130,8 +130,8 @@ def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str
         name = f"bench-label-{load}"
         path = out_dir / f"{name}.mcap"
         if not (reuse and path.exists()):
-            if path.exists():
-                path.unlink()
+            for stale in (path, path.with_name(path.name + ".part")):
+                stale.unlink(missing_ok=True)   # our own earlier (or interrupted) bench session
             cal_path = out_dir / f"{name}.calibration.json"
             save_calibration(sim_calibration(SimWorld(WorldConfig(load=load))), cal_path)
             cfg = SessionConfig(rig="fake", program=program, load=load, out_dir=str(out_dir),

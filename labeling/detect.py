@@ -36,6 +36,8 @@ class DetectParams:
     radius_tolerance: float = 0.12  # ... or when the free radius is off the expected by more
     edge_offset_px: float = 0.5     # boundary pixel centres lie about half a pixel inside the edge
     max_radius_ratio: float = 1.8   # blob radius vs expected: larger is not one marker
+    occluder_probe_px: float = 2.0  # look this far outside a contour point for what borders it
+    occluder_margin_m: float = 0.001  # nearer than the rim by this much: an occluder
 
 
 @dataclass
@@ -51,6 +53,7 @@ class Blob:
     xs: np.ndarray              # full-resolution pixel coordinates of the blob's eroded interior
     ys: np.ndarray
     bbox: tuple[int, int, int, int]  # x0, y0, x1, y1
+    expected_tan: float | None = None  # silhouette size expected from depth (None: not needed)
 
 
 def _kernel(r: int) -> np.ndarray:
@@ -99,12 +102,35 @@ def fit_sphere_silhouette(rays: np.ndarray, f: float, p: DetectParams,
     return d, float(tan_a), float(cov), float(rms), bool(fixed)
 
 
+def _occluder_edges(cxp, cyp, depth, ix, iy, radius_m: float, p: DetectParams) -> np.ndarray:
+    """Contour points whose outside neighbour is nearer than the sphere's rim: an occluder's
+    edge, not the marker's silhouette (behind a true silhouette lies background, or a hole)."""
+    raw, scale, bias = depth
+    zin = raw[iy, ix]
+    zin = zin[zin > 0]
+    if zin.size < 3:
+        return np.zeros(cxp.size, dtype=bool)
+    z_rim = float(np.median(zin)) * scale - bias + 0.8 * radius_m   # about the centre's depth
+    mx, my = cxp.mean(), cyp.mean()
+    dx, dy = cxp - mx, cyp - my
+    n = np.maximum(np.hypot(dx, dy), 1e-9)
+    H, W = raw.shape
+    ox = np.clip(np.rint(cxp + p.occluder_probe_px * dx / n).astype(np.int64), 0, W - 1)
+    oy = np.clip(np.rint(cyp + p.occluder_probe_px * dy / n).astype(np.int64), 0, H - 1)
+    zo = raw[oy, ox]
+    return (zo > 0) & (zo.astype(np.float64) * scale - bias < z_rim - p.occluder_margin_m)
+
+
 def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
-           expected_tan_fn=None) -> list[Blob]:
+           expected_tan_fn=None, radius_ratio: float | None = None, depth=None,
+           radius_m: float = 0.0) -> list[Blob]:
     """All marker-coloured blobs of a frame with their fitted centre rays.
 
     expected_tan_fn(xs, ys) -> tan(alpha) or None gives the expected silhouette size from depth,
-    used when too little of the outline is visible to fit the radius too.
+    used when too little of the outline is visible to fit the radius too. radius_ratio: fitted
+    over expected radius as seen on fully visible markers (the colour threshold decides where
+    the outline lies); default: `edge_offset_px` inside the expected edge. depth: (raw depth,
+    scale, bias) to tell occluder edges from silhouette (radius_m: the marker radius).
     """
     blobs: list[Blob] = []
     kern = _kernel(p.close_px) if p.close_px > 0 else None
@@ -130,7 +156,6 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             c = np.concatenate(cnts).reshape(-1, 2)
             cxp = c[:, 0] - 1 + bx + x0
             cyp = c[:, 1] - 1 + by + y0
-            rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             # depth pixels: the raw colour mask (not what closing bridged), one pixel in from the edge
             core = raw[by:by + bh, bx:bx + bw] & sub
             inner = cv2.erode(core, erode_k, borderType=cv2.BORDER_CONSTANT, borderValue=0)
@@ -141,12 +166,18 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             iy = iy + by + y0
             mo = cv2.moments(sub, binaryImage=True)
             mean_uv = np.array([mo["m10"] / mo["m00"] + bx + x0, mo["m01"] / mo["m00"] + by + y0])
+            if depth is not None and radius_m > 0:
+                occl = _occluder_edges(cxp, cyp, depth, ix, iy, radius_m, p)
+                if (~occl).sum() >= 6:
+                    cxp, cyp = cxp[~occl], cyp[~occl]
+            rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             fit = fit_sphere_silhouette(rays, cam.f, p, None)
-            exp_tan = None
+            exp_tan = exp_raw = None
             if expected_tan_fn is not None and ix.size:
-                exp_tan = expected_tan_fn(ix, iy)
-                if exp_tan is not None:
-                    exp_tan = max(exp_tan - p.edge_offset_px / cam.f, 1e-4)
+                exp_raw = expected_tan_fn(ix, iy)
+                if exp_raw is not None:
+                    exp_tan = exp_raw * radius_ratio if radius_ratio else \
+                        max(exp_raw - p.edge_offset_px / cam.f, 1e-4)
                     # a short outline, or one whose circle is not the marker's size: the straight
                     # edges of an occluder are in the fit; use the known size instead
                     if fit is None or fit[2] < p.min_coverage_free or \
@@ -159,5 +190,6 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
                 continue
             uv = cam.project(d[None, :])[0]
             blobs.append(Blob(d, tan_a, uv, mean_uv, area, cov, rms, fixed, ix, iy,
-                              (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh))))
+                              (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh)),
+                              exp_raw if exp_tan is not None else None))
     return blobs

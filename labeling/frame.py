@@ -63,6 +63,7 @@ class FrameLabeller:
             gate = cam.f * (self.s[0] + 2 * robot.marker_radius) / p0[2] + 8.0
         self.tracker = IdentityTracker(self.s, self.p.identity, base_uv, gate)
         self.jumps = qc.JumpDetector(self.K, self.p.qc)
+        self.radius_ratio: float | None = None   # fitted / expected size on unoccluded markers
 
     def _expected_tan(self, depth_raw: np.ndarray):
         cal, R = self.cal, self.robot.marker_radius
@@ -86,7 +87,14 @@ class FrameLabeller:
             from labeling.errors import LabelError
             raise LabelError(f"frame t={t_ns}: image {image.shape[:2]} / depth {depth_raw.shape} "
                              f"do not match the calibration's {cam.width}x{cam.height}")
-        blobs = detect(image, cal.lut(order), cam, self.p.detect, self._expected_tan(depth_raw))
+        blobs = detect(image, cal.lut(order), cam, self.p.detect, self._expected_tan(depth_raw),
+                       self.radius_ratio, (depth_raw, cal.depth_scale_m, cal.depth_bias_m), R)
+        ratios = [b.tan_alpha / b.expected_tan for b in blobs
+                  if b.expected_tan and not b.fixed_radius and b.coverage >= self.p.detect.min_coverage_free]
+        ratios = [r for r in ratios if 0.8 < r < 1.1]
+        if ratios:
+            r = float(np.median(ratios))
+            self.radius_ratio = r if self.radius_ratio is None else 0.8 * self.radius_ratio + 0.2 * r
         J = len(blobs)
         cam_pts = np.full((J, 3), np.nan)
         fits = []

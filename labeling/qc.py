@@ -22,8 +22,8 @@ OUT_OF_WORKSPACE = LABEL_FLAGS["OUT_OF_WORKSPACE"]
 
 @dataclass(frozen=True)
 class QCParams:
-    occluded_coverage: float = 0.6    # outline support below this: OCCLUDED
-    min_valid_coverage: float = 0.3   # below this the centre is not located: not valid
+    occluded_coverage: float = 0.45   # true-silhouette share of the outline below this: OCCLUDED
+    min_valid_coverage: float = 0.2   # below this the centre is not located: not valid
     max_speed_m_s: float = 0.5        # faster marker motion between frames is a JUMP
     jump_floor_m: float = 0.003       # plus this much for noise
     jump_window_s: float = 0.2        # compare with the last valid point at most this old
