@@ -123,11 +123,29 @@ class BoardDetector:
         if ids is None or len(ids) < self.min_corners:
             return None
         ids = ids.ravel().astype(int)
-        pts = corners.reshape(-1, 2).astype(np.float64)
         obj = self._points[ids]
         if len(ids) >= 4 and _collinear(obj):
             return None
-        return Detection(pts, obj, ids)
+        pts = self._refine(gray, corners.reshape(-1, 2).astype(np.float32), obj)
+        return Detection(pts.astype(np.float64), obj, ids)
+
+    def _refine(self, gray: np.ndarray, pts: np.ndarray, obj: np.ndarray) -> np.ndarray:
+        """Sub-pixel refinement with a window as large as the white gap between a ChArUco
+        corner and the nearest marker allows (the detector's default window is a fixed size:
+        too small on a near board, reaching into the markers on a far one)."""
+        if len(pts) < 2:
+            return pts
+        d_img = np.linalg.norm(pts[:, None] - pts[None], axis=2)
+        d_obj = np.linalg.norm(obj[:, None, :2] - obj[None, :, :2], axis=2)
+        near = (d_obj > 0) & (d_obj < 1.5 * self.spec.square_m)
+        if not near.any():
+            return pts
+        px_per_m = float(np.median(d_img[near] / d_obj[near]))
+        gap_px = 0.5 * (self.spec.square_m - self.spec.marker_m) * px_per_m
+        half = int(np.clip(np.floor(0.6 * gap_px), 2, 6))
+        crit = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-4)
+        out = cv2.cornerSubPix(gray, pts.reshape(-1, 1, 2).copy(), (half, half), (-1, -1), crit)
+        return out.reshape(-1, 2)
 
     def _detect_chessboard(self, gray: np.ndarray) -> Detection | None:
         pattern = (self.spec.cols, self.spec.rows)

@@ -33,7 +33,7 @@ from calibration.synth import random_views
 
 log = logging.getLogger(__name__)
 
-DEFAULT_BOARD = BoardSpec("charuco", 7, 5, 0.03, 0.022, "5X5_100")
+DEFAULT_BOARD = BoardSpec("charuco", 11, 8, 0.02, 0.015, "5X5_100")   # 220 x 160 mm
 
 
 def mount_pose(spec: BoardSpec = DEFAULT_BOARD, facing_deg: float = 90.0, behind_m: float = 0.02,
@@ -87,7 +87,7 @@ def _parts(world_config: Any) -> tuple[Any, np.ndarray, Any]:
     return camera, wTb, getattr(world_config, "robot", None)
 
 
-def board_texture(spec: BoardSpec, px_per_square: int = 100, margin_squares: float = 1.0):
+def board_texture(spec: BoardSpec, px_per_square: int = 64, margin_squares: float = 1.0):
     """(RGB texture with a white margin, its metric size, pattern-origin offset in the texture)."""
     tex = spec.texture(px_per_square)
     m = int(round(margin_squares * px_per_square))

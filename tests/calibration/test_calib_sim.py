@@ -48,7 +48,8 @@ def test_whole_world_with_robot_and_marker_colours(perturbed_rig):
     world_mod = pytest.importorskip("sim.world")
     render = pytest.importorskip("sim.render")
     wc = world_mod.WorldConfig(camera=perturbed_rig, seed=3)
-    cal = calibrate_simulated_rig(wc, None, SimCalibrationConfig(seed=3, progress=False))
+    cal = calibrate_simulated_rig(wc, None, SimCalibrationConfig(seed=3, n_intrinsic_views=10,
+                                                                 progress=False))
     err = calibration_errors(cal, wc)
     assert err["intrinsics_error_rel"] < 0.005 and err["extrinsic_trans_mm"] < 1.0, err
     assert err["extrinsic_rot_deg"] < 0.2 and err["depth_bias_error_mm"] < 0.5, err
@@ -68,7 +69,7 @@ def test_whole_world_with_robot_and_marker_colours(perturbed_rig):
 
 def test_depth_unit_1mm_and_zero_distortion(perturbed_rig):
     cam = dataclasses.replace(perturbed_rig, depth_unit_m=1e-3, dist=(0.0,) * 5)
-    cal = calibrate_simulated_rig(cam, None, SimCalibrationConfig(seed=2, n_intrinsic_views=10,
+    cal = calibrate_simulated_rig(cam, None, SimCalibrationConfig(seed=2, n_intrinsic_views=8,
                                                                   progress=False))
     err = calibration_errors(cal, cam)
     assert cal.depth.depth_scale_m == 1e-3
