@@ -137,17 +137,19 @@ def _finish(zf, edge, field, uni, fB, subpixel, dropout, shadow, left, bias, zmi
 def apply(z_true: np.ndarray, f_px: float, unit_m: float, bias_m: float, cfg: DepthNoiseConfig,
           rng: np.random.Generator) -> np.ndarray:
     """Perfect depth (H,W float, metres, inf/0 = nothing) -> D435-like uint16 depth units."""
-    big = np.float32(1e6)
     z = np.asarray(z_true, dtype=np.float32)
-    z = np.where(np.isfinite(z) & (z > 0), z, big)
+    with np.errstate(invalid="ignore"):
+        z = np.where(z > 0, z, np.float32(np.inf))         # NaN, 0, negative: nothing there
     on = cfg.enabled
     jump = np.float32(cfg.edge_jump_m)
     if on and cfg.fatten_px > 0:
         zmin = cv2.erode(z, np.ones((2 * cfg.fatten_px + 1,) * 2, np.uint8))
-        z = np.where(z - zmin > jump, zmin, z)
+        with np.errstate(invalid="ignore"):
+            z = np.where(z - zmin > jump, zmin, z)
     if on and cfg.edge_dropout > 0:
         k3 = np.ones((3, 3), np.uint8)
-        edge = (cv2.dilate(z, k3) - cv2.erode(z, k3)) > jump
+        with np.errstate(invalid="ignore"):
+            edge = (cv2.dilate(z, k3) - cv2.erode(z, k3)) > jump
         uni = rng.random(4096)
     else:
         edge = np.zeros(z.shape, bool)
