@@ -685,8 +685,7 @@ def _names(text: str) -> tuple[str, ...]:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="tdcr export", description="Turn labelled sessions into an ST-Net dataset (manifest + "
-        "memory-mappable arrays per split), or check an existing dataset.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        "memory-mappable arrays per split), or check an existing dataset. See docs/datasets.md.")
     ap.add_argument("sessions", nargs="*", help="session recordings (*.mcap; sidecars are found beside "
                     "them and skipped if globbed) or directories of them")
     ap.add_argument("--out", type=Path, help="dataset directory to create, e.g. datasets/<name>")
@@ -709,10 +708,10 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--markers", help="1-based target markers, e.g. 3,4,5 (default: all)")
     g = ap.add_argument_group("split")
     g.add_argument("--split", default="blocked", choices=POLICIES, help="split policy")
-    g.add_argument("--test-fraction", type=float, default=0.2)
+    g.add_argument("--test-fraction", type=float, default=0.2, help="share of each load's samples for test")
     g.add_argument("--val-fraction", type=float, default=0.0,
                    help="also carve a validation split (blocks, same rules) of this fraction")
-    g.add_argument("--seed", type=int, default=0)
+    g.add_argument("--seed", type=int, default=0, help="seed of the block (or sample) choice")
     g.add_argument("--block-by", default="auto", choices=("auto", "cycle", "time"),
                    help="blocks of the blocked split: motion cycles (if recorded) or time blocks")
     g.add_argument("--block-s", type=float, default=5.0, help="time-block length, s")
@@ -723,7 +722,7 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--exclude-sync-flags", default=",".join(DEFAULT_SYNC_EXCLUDE),
                    help="sync flags within the history window that exclude a frame ('none' for none)")
     g.add_argument("--keep-invalid", action="store_true", help="keep frames with invalid target markers")
-    g.add_argument("--min-confidence", type=float, default=0.0)
+    g.add_argument("--min-confidence", type=float, default=0.0, help="least labeller confidence of a target marker")
     g.add_argument("--use-frame-flags", action="store_true", help="also apply /labels/qc frame flags")
     g.add_argument("--keep-history-gaps", action="store_true",
                    help="keep windows that cross a dropped frame or an encoder gap")
@@ -738,6 +737,9 @@ def build_parser() -> argparse.ArgumentParser:
     g.add_argument("--jobs", type=int, default=0, help="parallel processes, one session each (0: one per core)")
     g.add_argument("--no-progress", action="store_true")
     g.add_argument("--json", action="store_true", help="print the summary as JSON")
+    for action in ap._actions:           # show defaults where there is one to show
+        if action.default not in (None, False, argparse.SUPPRESS) and "%(default)" not in (action.help or ""):
+            action.help = f"{action.help or ''} (default: %(default)s)".strip()
     return ap
 
 
