@@ -47,6 +47,7 @@ class EncoderHistory:
         self._nominal = int(nominal_period_ns)
         self.count = 0
         self.reordered = 0          # samples whose host time did not increase (clock refit steps)
+        self._dup_t: int | None = None
 
     def add(self, s: EncoderSample) -> bool:
         """Append; False (sample not used for interpolation, counted in `reordered`) when its
@@ -54,8 +55,16 @@ class EncoderHistory:
         with self._lock:
             t = int(s.host_ns)
             self.count += 1
+            if t == self._dup_t:                  # more of a group stamped alike
+                self.reordered += 1
+                return False
             if self._t and t <= self._t[-1]:
                 self.reordered += 1
+                if t == self._t[-1]:              # two reports, one instant: neither time is the
+                    self._dup_t = t               # sample's own (a burst stamped on release)
+                    self._t.pop()
+                    self._s.pop()
+                    self.reordered += 1
                 return False
             self._t.append(t)
             self._s.append(s)

@@ -44,10 +44,12 @@ def test_sigterm_ends_a_simulated_session_cleanly(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=Path(__file__).parents[2])
     try:
-        deadline = time.time() + 60
-        while not list(tmp_path.glob("*.mcap.part")) and time.time() < deadline and proc.poll() is None:
+        deadline = time.time() + 90
+        while time.time() < deadline and proc.poll() is None:   # until a few frames are on disk
+            parts = list(tmp_path.glob("*.mcap.part"))
+            if parts and parts[0].stat().st_size > 4_000_000:
+                break
             time.sleep(0.1)
-        time.sleep(2.0)
         proc.send_signal(signal.SIGTERM)
         out, err = proc.communicate(timeout=60)
     finally:

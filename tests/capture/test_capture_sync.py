@@ -60,9 +60,14 @@ def test_history_forces_increasing_time_and_trims():
     h = EncoderHistory()
     assert h.add(sample(0, T0 + 10, [0] * 4))
     assert not h.add(sample(1, T0 + 5, [0] * 4))              # a clock-model refit step back
-    assert not h.add(sample(1, T0 + 10, [1] * 4))             # stamped like the previous one
-    assert h.reordered == 2 and h.count == 3
-    for k in range(2, 100):
+    assert h.reordered == 1 and h.latest_ns() == T0 + 10
+    # a burst stamped alike: none of its stamps is trusted, the one kept before goes too
+    assert h.add(sample(2, T0 + 20, [0] * 4))
+    assert not h.add(sample(3, T0 + 20, [1] * 4))
+    assert not h.add(sample(4, T0 + 20, [2] * 4))
+    assert h.latest_ns() == T0 + 10 and h.reordered == 4 and h.count == 5
+    assert h.add(sample(5, T0 + 30, [0] * 4))
+    for k in range(6, 100):
         h.add(sample(k, T0 + k * 1000, [0] * 4))
     h.trim_before(T0 + 50_000)
     r = h.resolve(T0 + 60_500, T0 + 60_500, 10)
