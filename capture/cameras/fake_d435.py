@@ -191,7 +191,12 @@ class _Incarnation:
 
 
 class FakeD435:
-    """A simulated D435 on the injected clock. Pass it as `device` to RealSenseCamera."""
+    """A simulated D435 on the injected clock. Pass it as `device` to RealSenseCamera.
+
+    Its producer thread starts when the driver first looks for the device and ends by itself
+    after IDLE_EXIT_S of host time with no sensor streaming (or at stop())."""
+
+    IDLE_EXIT_S = 5.0
 
     def __init__(self, world: Any, clock: Clock, cfg: CameraConfig | None = None,
                  fake: FakeD435Config | None = None, *, keep_images: bool = False) -> None:
@@ -208,6 +213,7 @@ class FakeD435:
         self._wake = threading.Event()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
+        self._demand_ns = clock.now_ns()
         self._inc: _Incarnation | None = _Incarnation(self, clock.now_ns())
         self._replug_at_ns: int | None = None
         self._stall_until_ns = 0
@@ -234,6 +240,7 @@ class FakeD435:
     # ------------------------------------------------------------ lifecycle
     def start(self) -> None:
         with self._lock:
+            self._demand_ns = self.clock.now_ns()
             if self._thread is None:
                 self._stop.clear()
                 self._thread = threading.Thread(target=self._run, name="fake-d435", daemon=True)
@@ -324,13 +331,23 @@ class FakeD435:
                 with self._lock:
                     inc = self._inc
                 if inc is None:
+                    with self._lock:
+                        if self._replug_at_ns is None and \
+                                self.clock.now_ns() - self._demand_ns > self.IDLE_EXIT_S * 1e9:
+                            self._thread = None
+                            return
                     self._sleep_until(self.clock.now_ns() + 20_000_000)
                     continue
                 dprof, cprof = inc.active()
                 if dprof is None and cprof is None:
                     inc.next_k = None
+                    with self._lock:      # nobody streams or asked for the device: end the thread
+                        if self.clock.now_ns() - self._demand_ns > self.IDLE_EXIT_S * 1e9:
+                            self._thread = None
+                            return
                     self._sleep_until(self.clock.now_ns() + 50_000_000)
                     continue
+                self._demand_ns = self.clock.now_ns()
                 self._one_frame(inc, dprof, cprof)
         except BaseException as exc:  # surfaced to tests; the driver sees a stalled device
             self.error = exc
@@ -384,8 +401,8 @@ class FakeD435:
             return
         unit = float(inc.depth.get_option(rs.option.depth_units))
         color, depth = self._render(mid_host, k, mid_cam, unit)
-        if self.clock.now_ns() - push_host > period_cam / inc.rate:
-            # rendered too late to be on time: a camera loses such a frame, it never sends it late
+        if self.clock.now_ns() - push_host > max(2 * period_cam, 50e6):
+            # rendered far too late: a camera loses such a frame rather than send it this late
             self.stats["skipped_late"] += 1
             return
         if not self._sleep_until(push_host):

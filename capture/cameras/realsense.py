@@ -82,7 +82,7 @@ def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
 class CameraClockModel:
     """host = a * camera + b, fitted online to (camera time, arrival) pairs of recent frames."""
 
-    MAX_DRIFT = 1e-3        # a real crystal is within ~100 ppm; a steeper hull edge is noise
+    MAX_DRIFT = 3e-4        # a real crystal is within ~100 ppm; a steeper hull edge is noise
     MIN_SPAN_NS = 500_000_000
 
     def __init__(self, window: int = 900, refit_every: int = 10) -> None:

@@ -186,12 +186,14 @@ def test_camera_disappear_reappear(opened):
     before = frames(cam, 5)
     fake.disappear(0.8)
     t0 = time.monotonic()
-    got = frames(cam, 1, timeout_s=5.0)[0]
+    queued = frames(cam, 12, timeout_s=5.0)       # what was queued before the unplug, then after
+    i = next(i for i, f in enumerate(queued) if f.meta.get("reconnected"))
     assert time.monotonic() - t0 > 0.6
-    assert got.meta.get("reconnected") is True and got.meta.get("device_restarted") is True
-    assert got.frame_number < before[-1].frame_number       # the replugged device restarted its counter
+    got, last_before = queued[i], (before + queued[:i])[-1]
+    assert got.meta.get("device_restarted") is True
+    assert got.frame_number < last_before.frame_number      # the replugged device restarted its counter
     assert 20 <= got.dropped_before <= 40                   # ~0.8-1 s of frames at 30 fps
-    after = frames(cam, 5)
+    after = queued[i + 1:] + frames(cam, 2)
     assert all(f.dropped_before == 0 for f in after)
     assert all(b.timestamp_ns > a.timestamp_ns for a, b in zip([got] + after, after))
     st = cam.stats
@@ -214,13 +216,16 @@ def test_camera_fast_mode_runs_faster_than_wall_time(opened):
 
 def test_camera_queue_overflow_counts_and_carries(opened):
     _, fake, cam = opened(CameraConfig(queue_size=4))
-    frames(cam, 2)
+    got = frames(cam, 2)
     time.sleep(0.5)                               # ~15 frames arrive, 4 fit
-    got = frames(cam, 6)
+    fake.stall(30.0)                              # then nothing more
+    while (f := cam.read(0.5)) is not None:
+        got.append(f)
     st = cam.stats
-    assert st["queue_drops"] >= 8
-    assert sum(f.dropped_before for f in got) == st["queue_drops"]
-    assert got[0].frame_number - 1 - got[0].dropped_before >= 0
+    assert st["queue_drops"] >= 8 and st["queue_depth"] == 0
+    # every frame lost, in the queue or before it, is reported by the frame after it
+    assert sum(f.dropped_before for f in got) == st["drops"]
+    assert sum(f.dropped_before for f in got) == got[-1].frame_number - got[0].frame_number - (len(got) - 1)
 
 
 def test_camera_errors_name_the_problem():
@@ -237,8 +242,9 @@ def test_camera_errors_name_the_problem():
 
 
 def test_camera_60fps_and_serial_selection(opened):
-    _, fake, cam = opened(CameraConfig(fps=60, serial="000000435001", depth_width=848))
-    got = frames(cam, 30)
+    _, fake, cam = opened(CameraConfig(fps=60, serial="000000435001"))
+    frames(cam, 60, timeout_s=5.0)                # the clock fit converges over the first second
+    got = frames(cam, 30, timeout_s=5.0)
     counted = got[-1].frame_number - got[0].frame_number
     span = (got[-1].timestamp_ns - got[0].timestamp_ns) / 1e9
     assert span == pytest.approx(counted / 60, rel=0.01)
@@ -255,3 +261,21 @@ def test_camera_wrong_serial_and_no_device():
     if len(rs.context().query_devices()) == 0:
         with pytest.raises(CameraError, match=r"no RealSense device \(any\)"):
             RealSenseCamera(CameraConfig(reconnect_timeout_s=0.2), clock).open()
+
+
+def test_camera_fake_thread_ends_when_idle_and_comes_back():
+    clock, fake, cam = rig()
+    fake.IDLE_EXIT_S = 0.3
+    cam.open()
+    frames(cam, 3)
+    cam.close()
+    t0 = time.monotonic()
+    while fake._thread is not None and time.monotonic() - t0 < 3.0:
+        time.sleep(0.05)
+    assert fake._thread is None
+    cam = RealSenseCamera(CameraConfig(), clock, device=fake)
+    cam.open()
+    assert len(frames(cam, 3)) == 3
+    cam.close()
+    fake.stop()
+    assert fake.error is None
