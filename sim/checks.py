@@ -151,19 +151,22 @@ def trajectory(robot: RobotConfig, n: int, fps: float = 30.0, max_deg: float = 6
 
 
 def solve_hz(n: int = 300, n_segments: int = DEFAULT_SEGMENTS, load: Load | str = "fe1",
-             robot: RobotConfig | None = None) -> float:
+             robot: RobotConfig | None = None, cpu_time: bool = False) -> float:
     """Warm-started displacement solves per second (one thread) along `trajectory` through the
-    default hysteresis; the first solve (JIT load, cold start) is excluded."""
+    default hysteresis; the first solve (JIT load, cold start) is excluded. cpu_time: per second
+    of this process's CPU time, i.e. on one dedicated core (stable on a shared machine); else
+    per wall-clock second."""
+    clock = time.process_time if cpu_time else time.perf_counter
     rb = robot or RobotConfig()
     model = StaticsModel(rb, load, n_segments=n_segments)
     hys = TendonHysteresis()
     qs = trajectory(rb, n + 1)
     model.solve_displacements(hys.update(qs[0]))
     q_eff = [hys.update(q) for q in qs[1:]]
-    t0 = time.perf_counter()
+    t0 = clock()
     for q in q_eff:
         model.solve_displacements(q)
-    return n / (time.perf_counter() - t0)
+    return n / (clock() - t0)
 
 
 def cold_solve_ms(n_segments: int = DEFAULT_SEGMENTS, load: Load | str = "fe1",
@@ -363,6 +366,7 @@ def physics_figures(quick: bool = False) -> dict:
     fast = fast_path_error(ref_segments=256 if quick else 1024)
     return {
         "solve_hz": solve_hz(n=n),
+        "solve_hz_cpu": solve_hz(n=n, cpu_time=True),
         "cold_solve_ms": cold_solve_ms(),
         "n_segments": DEFAULT_SEGMENTS,
         "arc_error_rel": arc_error_rel(),

@@ -75,8 +75,14 @@ def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
     vx = cinv[3] * nx
     vy = cinv[4] * ny
     vz = 1.0 + cinv[5] * (nz - st)
-    # fixed point on the exact tendon directions t_i = (v + u x r_i) / |.| (contraction
-    # ~ tau d^2 / EI, a few percent)
+    # Newton on the exact tendon directions t_i = (v + u x r_i) / |.|:
+    #   g(u) = K u + sum tau_i r_i x t_i - m = 0,
+    #   dg/du = K + sum (tau_i / |d_i|) (|r_i|^2 I - r_i r_i^T - w_i w_i^T),  w_i = r_i x t_i
+    # (positive: tension stiffens the twist), so it converges for any tension; a fixed number of
+    # steps keeps the result a smooth function of the inputs (for the outer Jacobian).
+    kx = 1.0 / cinv[0]
+    ky = 1.0 / cinv[1]
+    kz = 1.0 / cinv[2]
     for _ in range(n_fix):
         ax = 0.0
         ay = 0.0
@@ -84,6 +90,12 @@ def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
         fx = 0.0
         fy = 0.0
         fz = 0.0
+        j00 = kx
+        j11 = ky
+        j22 = kz
+        j01 = 0.0
+        j02 = 0.0
+        j12 = 0.0
         for i in range(4):
             rx = r[i, 0]
             ry = r[i, 1]
@@ -91,16 +103,41 @@ def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
             dx = vx + uy * rz - uz * ry
             dy = vy + uz * rx - ux * rz
             dz = vz + ux * ry - uy * rx
-            inv = tau[i] / np.sqrt(dx * dx + dy * dy + dz * dz)
-            ax += (ry * dz - rz * dy) * inv
-            ay += (rz * dx - rx * dz) * inv
-            az += (rx * dy - ry * dx) * inv
-            fx += dx * inv
-            fy += dy * inv
-            fz += dz * inv
-        ux = cinv[0] * (mx - ax)
-        uy = cinv[1] * (my - ay)
-        uz = cinv[2] * (mz - az)
+            nd = np.sqrt(dx * dx + dy * dy + dz * dz)
+            tx = dx / nd
+            ty = dy / nd
+            tz = dz / nd
+            wx = ry * tz - rz * ty
+            wy = rz * tx - rx * tz
+            wz = rx * ty - ry * tx
+            ax += tau[i] * wx
+            ay += tau[i] * wy
+            az += tau[i] * wz
+            fx += tau[i] * tx
+            fy += tau[i] * ty
+            fz += tau[i] * tz
+            c = tau[i] / nd
+            r2 = rx * rx + ry * ry + rz * rz
+            j00 += c * (r2 - rx * rx - wx * wx)
+            j11 += c * (r2 - ry * ry - wy * wy)
+            j22 += c * (r2 - rz * rz - wz * wz)
+            j01 -= c * (rx * ry + wx * wy)
+            j02 -= c * (rx * rz + wx * wz)
+            j12 -= c * (ry * rz + wy * wz)
+        gx = kx * ux + ax - mx
+        gy = ky * uy + ay - my
+        gz = kz * uz + az - mz
+        # symmetric 3x3 solve by cofactors
+        c00 = j11 * j22 - j12 * j12
+        c01 = j02 * j12 - j01 * j22
+        c02 = j01 * j12 - j02 * j11
+        c11 = j00 * j22 - j02 * j02
+        c12 = j01 * j02 - j00 * j12
+        c22 = j00 * j11 - j01 * j01
+        det = j00 * c00 + j01 * c01 + j02 * c02
+        ux -= (c00 * gx + c01 * gy + c02 * gz) / det
+        uy -= (c01 * gx + c11 * gy + c12 * gz) / det
+        uz -= (c02 * gx + c12 * gy + c22 * gz) / det
         vx = cinv[3] * (nx - fx)
         vy = cinv[4] * (ny - fy)
         vz = 1.0 + cinv[5] * (nz - fz)

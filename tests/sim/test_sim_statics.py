@@ -217,3 +217,15 @@ def test_point_force_load_and_pickling():
     with pytest.raises(ConfigError) as ei:
         Load.point_force([1.0, 0.0])
     assert ei.value.field == "load.force_world"
+
+
+def test_high_tension_fight_agrees_with_energy_minimisation():
+    """All four tendons pulled against each other (70-80 N): the tendon-direction term is large
+    (tau d^2 ~ GJ), where a fixed-point iteration on it would diverge; still the same shape as
+    the energy minimiser."""
+    rb = RobotConfig()
+    q = np.array([0.006, 0.004, 0.002, 0.003])
+    shape = StaticsModel(rb, "fe1", n_segments=N).solve_displacements(q)
+    assert shape.tension.min() > 50.0
+    ref = checks.energy_reference(rb, "fe1", q, n_segments=20)
+    assert np.linalg.norm(shape.tip - ref[-1]) < 2e-5
