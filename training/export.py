@@ -25,7 +25,6 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from tdcr import __version__
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
 
@@ -36,6 +35,17 @@ from .export_session import (History, SessionData, SessionError, encoder_history
 from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_splits
 
 log = logging.getLogger(__name__)
+
+
+def _software_version() -> str:
+    """The installed toolkit's version (importlib.metadata: works however the package is mapped)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("tdcr-shape")
+    except PackageNotFoundError:
+        return "unknown"
+
 
 # OCCLUDED (partly hidden, e.g. by a spacer disk; the point is still measured, at a lower
 # confidence) is kept: on the simulated rig nearly every frame has one such marker
@@ -604,7 +614,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
         })
     manifest = {
         "format": F.FORMAT, "format_version": F.FORMAT_VERSION,
-        "software": {"tdcr": __version__, "numpy": np.__version__, "opencv": cv2.__version__},
+        "software": {"tdcr": _software_version(), "numpy": np.__version__, "opencv": cv2.__version__},
         "sources": sources,
         "calibration_ids": sorted({s.calibration_id for s in data}),
         "rig_ids": sorted({s.rig_id for s in data}),
