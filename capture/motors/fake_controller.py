@@ -82,7 +82,11 @@ class FakeController:
         self._wake_r, self._wake_w = os.pipe()
         self._boot_ns = 0
         self._mcu_offset_us = int(self.cfg.mcu_offset_us)
-        self._last_mcu_us = 0
+        # jittered timestamps kept monotonic per stream: reports are made for their tick times,
+        # which may lie before a PING stamped a moment ago, so one shared clamp would drag
+        # report times late
+        self._last_report_us = 0
+        self._last_rx_us = 0
         # firmware state
         self._parser = P.StreamParser()
         self._tx_seq = 0
@@ -109,6 +113,8 @@ class FakeController:
         self._corrupt = 0
         self._drop = 0
         self._stall_until = 0
+        self._stall_from = 0
+        self._stall_entered = False
         self._reconnect_at: int | None = None
         # what the firmware sampled, whether or not it reached the wire: (sample, mcu_us, counts, host_ns)
         self.sent: deque[tuple[int, int, tuple[int, ...], int]] = deque(maxlen=200_000)
@@ -203,7 +209,9 @@ class FakeController:
     def stall(self, duration_s: float) -> None:
         """The firmware freezes: nothing is read or sent; samples of the stall are lost."""
         with self._lock:
-            self._stall_until = self.clock.now_ns() + int(duration_s * 1e9)
+            self._stall_from = self.clock.now_ns()
+            self._stall_until = self._stall_from + int(duration_s * 1e9)
+            self._stall_entered = False
 
     def reboot(self) -> None:
         """MCU reset with the port staying (a UART link, a watchdog reset): its clock and counters
@@ -212,7 +220,7 @@ class FakeController:
         with self._lock:
             self._boot_ns = self.clock.now_ns()
             self._mcu_offset_us = 1_000
-            self._last_mcu_us = 0
+            self._last_report_us = self._last_rx_us = 0
             self._sample = self._tx_seq = 0
             self._ready, self._rate = False, 0.0
             self._estop = self._fault = self._watchdog = False
@@ -309,8 +317,12 @@ class FakeController:
                     if self._reconnect_at is not None and now >= self._reconnect_at:
                         self.reconnect()
                     stalled = now < self._stall_until
+                    if stalled and not self._stall_entered:
+                        self._tick(self._stall_from - 1)     # what came before the freeze goes out
+                        self._flush()
+                        self._stall_entered = True
                     if not stalled and self._stall_until:
-                        self._end_stall(now)
+                        self._end_stall()
                     if not stalled:
                         self._tick(now)
                         self._flush()
@@ -331,15 +343,17 @@ class FakeController:
             log.exception("fake controller thread crashed")
             raise
 
-    def _end_stall(self, now: int) -> None:
-        """Samples the frozen firmware never took are skipped, so the host sees the gap."""
+    def _end_stall(self) -> None:
+        """Samples of the frozen interval [stall start, stall end) were never taken: skip them
+        (the counter moves on, so the host sees the gap); later ones are caught up as usual."""
+        end = self._stall_until
         self._stall_until = 0
-        if self._rate > 0 and self._next_tick <= now:
+        if self._rate > 0 and self._next_tick < end:
             period = int(round(1e9 / self._rate))
-            skipped = (now - self._next_tick) // period + 1
+            skipped = -(-(end - self._next_tick) // period)
             self._next_tick += skipped * period
             self._sample = (self._sample + skipped) & 0xFFFFFFFF
-        self._next_ctrl = max(self._next_ctrl, now)
+        self._next_ctrl = max(self._next_ctrl, end)
 
     def _wait_ns(self, now: int) -> int:
         waits = [50_000_000]
@@ -417,8 +431,8 @@ class FakeController:
         raw = q * cpm + self._rng.normal(0.0, self.cfg.encoder_noise_counts, size=4)
         counts = np.asarray(self.cfg.zero_counts) + np.asarray(self.cfg.sign) * np.round(raw).astype(np.int64)
         currents = np.clip(np.round(self._rng.normal(150.0, self.cfg.current_noise_ma, 4)), -32767, 32767)
-        mcu = max(self._last_mcu_us, self.mcu_time_us(t_ns, jitter=True))
-        self._last_mcu_us = mcu
+        mcu = max(self._last_report_us, self.mcu_time_us(t_ns, jitter=True))
+        self._last_report_us = mcu
         status = self._status(counts)
         self._rx_error = self._tx_overflow = False
         msg = P.EncoderReport(self._next_seq(), sample, mcu, tuple(int(c) for c in counts),
@@ -495,8 +509,8 @@ class FakeController:
         self._send(P.Ack(0, msg.TYPE, msg.seq, P.ACK_CODE[code]))
 
     def _handle(self, msg: P.Message, now: int) -> None:
-        mcu_rx = max(self._last_mcu_us, self.mcu_time_us(now, jitter=True))
-        self._last_mcu_us = mcu_rx
+        mcu_rx = max(self._last_rx_us, self.mcu_time_us(now, jitter=True))
+        self._last_rx_us = mcu_rx
         if isinstance(msg, P.Ping):
             self._send(P.Pong(0, msg.token, mcu_rx))
             return

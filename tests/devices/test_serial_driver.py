@@ -72,8 +72,11 @@ def test_commands_move_the_simulated_motors(make_rig):
 def test_reports_arrive_without_loss_at_500_hz(make_rig):
     clock, bank, fake, drv = make_rig()
     drv.drain()
+    t0 = clock.now_ns()
     drv.move_to([0.004, 0.002, -0.003, 0.001])
     clock.sleep(2.0)
+    # delivery lags sampling on a loaded machine: wait for the samples of the whole window
+    assert _wait(clock, lambda: drv.latest().host_ns >= t0 + 2_000_000_000, 3.0)
     samples = drv.drain()
     seqs = np.array([s.seq for s in samples])
     d = np.diff(seqs)
@@ -155,7 +158,7 @@ def test_stall_gap_and_recovery(make_rig):
     fake.stall(0.2)
     clock.sleep(0.5)
     stats = drv.stats
-    assert stats["disconnects"] == 0 and 80 <= stats["lost_reports"] <= 130
+    assert stats["disconnects"] == 0 and 99 <= stats["lost_reports"] <= 101   # 0.2 s at 500 Hz
     assert drv.latest().host_ns > clock.now_ns() - 50_000_000
 
 
@@ -213,11 +216,12 @@ def test_runs_on_a_scaled_clock(make_rig):
     assert abs((len(samples) - 1) / ((true_t[-1] - true_t[0]) * 1e-9) - 500.0) < 0.5
     err = np.array([np.abs(s.q - bank.position_at(when[s.seq])).max() for s in samples])
     assert err.max() < 4.0 / CPM
-    # link delays are 4x longer in host time here and a loaded machine adds more: the clock fit
-    # is coarser than on a real-time clock (a few ms of host time at worst)
+    # link delays are 4x longer in host time here and a loaded machine adds more: the fit is
+    # coarser than on a real-time clock (typically < 0.5 ms), but never worse than its guarantee,
+    # half the longest round trip it accepts (50 ms) plus drift
     truth = fake.true_clock_model()
     assert abs(drv.clock_model().to_host_ns(samples[-1].mcu_time_us)
-               - truth.to_host_ns(samples[-1].mcu_time_us)) < 5_000_000
+               - truth.to_host_ns(samples[-1].mcu_time_us)) < 26_000_000
 
 
 def test_open_errors_name_the_port(tmp_path):
