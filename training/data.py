@@ -189,6 +189,51 @@ class ShapeDataset(Dataset):
         return h * torch.from_numpy(self.history_std).to(h) + torch.from_numpy(self.history_mean).to(h)
 
 
+def frame_preprocessor(root: str | Path, calibration_id: str | None = None, camera=None,
+                       robot: dict | None = None):
+    """rgb (HxWx3 uint8) -> the dataset's image (H'xW'x3 uint8): the same crop and resize.
+
+    For live estimation: frames of a calibration the dataset was made with get that session's
+    crop; for another calibration pass `camera` (training.export_crop.CameraModel) and the robot
+    description (robot.json), and the crop is computed with the dataset's options.
+    """
+    from .export_crop import Workspace, crop_resize, workspace_crop
+
+    manifest = read_manifest(root)
+    opts = manifest["options"]
+    size = (int(manifest["dims"]["W"]), int(manifest["dims"]["H"]))
+    if camera is not None:
+        if opts.get("crop"):
+            box = tuple(int(v) for v in opts["crop"])
+        else:
+            radius = opts.get("workspace_radius_m")
+            if radius:
+                ws = Workspace(float(radius), 0.0, float(opts.get("max_bend_deg", 180.0)))
+            else:
+                if not robot or not robot.get("length"):
+                    raise DatasetError("frame_preprocessor: a new camera needs the robot description "
+                                       "(robot.json with 'length')")
+                extra = max(float(robot.get("disk_radius", 0.0)), float(robot.get("marker_radius", 0.0)))
+                ws = Workspace(float(robot["length"]), extra, float(opts.get("max_bend_deg", 180.0)))
+            box = workspace_crop(camera, ws, size, float(opts.get("crop_margin", 0.05)))
+    else:
+        crops = {tuple(s["crop"]) for s in manifest["sources"]
+                 if calibration_id is None or s["calibration_id"] == calibration_id}
+        if not crops:
+            raise DatasetError(f"{root}: no source with calibration {calibration_id!r} "
+                               f"(have {sorted({s['calibration_id'] for s in manifest['sources']})}); "
+                               f"pass camera= to compute a crop")
+        if len(crops) > 1:
+            raise DatasetError(f"{root}: sources use {len(crops)} different crops; name the calibration_id")
+        box = crops.pop()
+
+    def preprocess(rgb: np.ndarray) -> np.ndarray:
+        return crop_resize(rgb, box, size)
+
+    preprocess.box = box  # type: ignore[attr-defined]
+    return preprocess
+
+
 def make_loader(dataset: ShapeDataset, batch_size: int = 64, shuffle: bool = True, num_workers: int = 0,
                 seed: int = 0, drop_last: bool = False, **kwargs) -> DataLoader:
     """A DataLoader that fetches each batch with one read per array (seeded shuffling)."""

@@ -8,7 +8,7 @@ import torch
 
 from benchmarks.export import T0_NS, write_synthetic_session
 from training import dataset_format as F
-from training.data import ShapeDataset, make_loader
+from training.data import ShapeDataset, frame_preprocessor, make_loader
 from training.export import ExportOptions, export_dataset
 
 
@@ -106,3 +106,40 @@ def test_plain_dataloader_collates_samples(root):
     batch = next(iter(DataLoader(ds, batch_size=4, shuffle=False)))
     assert batch["image"].shape == (4, 3, 20, 24) and batch["history"].shape == (4, 6, 4)
     assert torch.equal(batch["target"][2], ds[2]["target"])
+
+
+def test_frame_preprocessor_reproduces_the_dataset_images(root):
+    """A live frame put through the dataset's preprocessing equals the exported image."""
+    import json
+
+    from mcap.reader import make_reader
+    from mcap_protobuf.decoder import DecoderFactory
+
+    from training.export import decode_image
+    from training.export_crop import CameraModel
+
+    m = F.read_manifest(root)
+    src = m["sources"][0]
+    pre = frame_preprocessor(root, src["calibration_id"])
+    ds = ShapeDataset(root, "train")
+    arr = ds._arrays()[0]
+    k = int(np.flatnonzero(np.asarray(arr["session"]) == 0)[0])
+    t = int(arr["frame_time_ns"][k])
+    with open(src["path"], "rb") as fh:
+        reader = make_reader(fh, decoder_factories=[DecoderFactory()])
+        for _, _, msg, proto in reader.iter_decoded_messages(topics=["/camera/color"]):
+            if msg.log_time == t:
+                rgb = decode_image(proto, "test")
+                break
+        fh.seek(0)
+        cal = json.loads(next(a.data for a in make_reader(fh).iter_attachments() if a.name == "calibration.json"))
+    np.testing.assert_array_equal(pre(rgb), arr["images"][k])
+    # the same crop computed afresh from the calibration (as for a new rig session)
+    intr = cal["intrinsics"]
+    cam = CameraModel(intr["width"], intr["height"],
+                      np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1]]),
+                      np.asarray(intr["coeffs"]), np.linalg.inv(np.asarray(cal["extrinsics"]["base_T_camera"])))
+    robot = {"length": 0.1, "disk_radius": 0.007, "marker_radius": 0.003}
+    assert frame_preprocessor(root, camera=cam, robot=robot).box == tuple(src["crop"])
+    with pytest.raises(F.DatasetError, match="no source with calibration"):
+        frame_preprocessor(root, "nope")
