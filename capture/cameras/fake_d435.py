@@ -197,6 +197,7 @@ class FakeD435:
     after IDLE_EXIT_S of host time with no sensor streaming (or at stop())."""
 
     IDLE_EXIT_S = 5.0
+    MAX_RENDER_FAILURES = 30          # consecutive world.observe failures before the fake gives up
 
     def __init__(self, world: Any, clock: Clock, cfg: CameraConfig | None = None,
                  fake: FakeD435Config | None = None, *, keep_images: bool = False) -> None:
@@ -221,7 +222,9 @@ class FakeD435:
         self._truth: OrderedDict[int, FrameTruth] = OrderedDict()
         self.error: BaseException | None = None
         self.stats = {"rendered": 0, "sent": 0, "dropped_injected": 0, "dropped_random": 0,
-                      "skipped_late": 0, "stalled": 0, "unplugs": 0, "replugs": 0}
+                      "skipped_late": 0, "stalled": 0, "unplugs": 0, "replugs": 0, "render_errors": 0,
+                      "push_errors": 0}
+        self._render_failures = 0
 
     # ------------------------------------------------------------ what the driver calls
     @property
@@ -400,7 +403,18 @@ class FakeD435:
             self.stats["dropped_random"] += 1
             return
         unit = float(inc.depth.get_option(rs.option.depth_units))
-        color, depth = self._render(mid_host, k, mid_cam, unit)
+        try:
+            color, depth = self._render(mid_host, k, mid_cam, unit)
+            self._render_failures = 0
+        except CameraError:
+            raise                                  # a world that does not fit this camera: fatal
+        except Exception:                          # one bad instant of the world loses one frame
+            self.stats["render_errors"] += 1
+            self._render_failures += 1
+            if self._render_failures >= self.MAX_RENDER_FAILURES:
+                raise
+            log.exception("fake D435: world.observe failed for frame %d; frame lost", k)
+            return
         if self.clock.now_ns() - push_host > max(2 * period_cam, 50e6):
             # rendered far too late: a camera loses such a frame rather than send it this late
             self.stats["skipped_late"] += 1
@@ -428,6 +442,14 @@ class FakeD435:
             self._push(inc.color, cprof, color, 3, k, ts_ms, meta, None)
         self.stats["sent"] += 1
 
+    def _push(self, sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
+              meta: dict, unit: float | None) -> None:
+        try:
+            _push_frame(sensor, profile, pixels, bpp, k, ts_ms, meta, unit)
+        except RuntimeError as exc:                # the driver stopped the sensor meanwhile
+            self.stats["push_errors"] += 1
+            log.debug("fake D435: frame %d not delivered: %s", k, exc)
+
     def _render(self, mid_host: int, k: int, mid_cam: float, unit: float) -> tuple[np.ndarray, np.ndarray]:
         color, depth, truth = _unpack(self.world.observe(int(mid_host)))
         if dataclasses.is_dataclass(truth) and hasattr(truth, "frame_number"):
@@ -453,19 +475,19 @@ class FakeD435:
                 self._truth.popitem(last=False)
         return color, depth
 
-    @staticmethod
-    def _push(sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
-              meta: dict, unit: float | None) -> None:
-        frame = rs.software_video_frame()
-        frame.pixels = np.ascontiguousarray(pixels)
-        frame.bpp = bpp
-        frame.stride = pixels.shape[1] * bpp
-        frame.timestamp = ts_ms
-        frame.domain = rs.timestamp_domain.hardware_clock
-        frame.frame_number = k
-        frame.profile = profile
-        if unit is not None:
-            frame.depth_units = unit
-        for key, value in meta.items():
-            sensor.set_metadata(key, int(value))
-        sensor.on_video_frame(frame)
+
+def _push_frame(sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
+                meta: dict, unit: float | None) -> None:
+    frame = rs.software_video_frame()
+    frame.pixels = np.ascontiguousarray(pixels)
+    frame.bpp = bpp
+    frame.stride = pixels.shape[1] * bpp
+    frame.timestamp = ts_ms
+    frame.domain = rs.timestamp_domain.hardware_clock
+    frame.frame_number = k
+    frame.profile = profile
+    if unit is not None:
+        frame.depth_units = unit
+    for key, value in meta.items():
+        sensor.set_metadata(key, int(value))
+    sensor.on_video_frame(frame)

@@ -279,3 +279,35 @@ def test_camera_fake_thread_ends_when_idle_and_comes_back():
     cam.close()
     fake.stop()
     assert fake.error is None
+
+
+class _FlakyWorld(StandInWorld):
+    fail = 0
+
+    def observe(self, t_ns):
+        if self.fail > 0:
+            self.fail -= 1
+            raise ValueError("no truth at this instant")
+        return super().observe(t_ns)
+
+
+def test_camera_world_failure_loses_frames_not_the_camera():
+    clock = ScaledClock(1.0)
+    world = _FlakyWorld()
+    fake = FakeD435(world, clock, CameraConfig(), FakeD435Config())
+    cam = RealSenseCamera(CameraConfig(), clock, device=fake)
+    cam.open()
+    try:
+        frames(cam, 3)
+        world.fail = 3
+        got = frames(cam, 8)
+        assert fake.stats["render_errors"] == 3 and fake.error is None
+        assert sum(f.dropped_before for f in got) >= 3
+        world.fail = 10 ** 6                      # a world that never answers: the fake gives up
+        t0 = time.monotonic()
+        while fake.error is None and time.monotonic() - t0 < 5.0:
+            time.sleep(0.05)
+        assert isinstance(fake.error, ValueError)
+    finally:
+        cam.close()
+        fake.stop()
