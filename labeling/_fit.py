@@ -208,6 +208,7 @@ def warm_up() -> None:
     fit_cone(rays, 600.0, 0.9, 1.6, -1.0, 0.5)
     lut_mask(np.zeros((4, 4, 3), np.uint8), np.zeros(1 << 21, np.uint8), 2, 1, 7)
     centre_ranges(rays, np.full(8, 3000.0), 1e-4, 0.0, np.array([0.0, 0.0, 1.0]), 0.003, 0.99, 4, 2.5)
+    blob_depth(np.ones((4, 4), np.uint16), np.arange(4), np.arange(4))
 
 
 @njit(cache=True)
@@ -253,3 +254,18 @@ def centre_ranges(rays, raw, scale, bias, d, radius, cos_core, min_px, trim):
     mean = s / k
     var = max(s2 / k - mean * mean, 0.0)
     return k >= min_px, mean, k, n_valid, np.sqrt(var) if k > 1 else sig
+
+
+@njit(cache=True)
+def blob_depth(raw, ys, xs):
+    """Median raw depth over the blob's valid pixels (0 if fewer than 3)."""
+    vals = np.empty(xs.size)
+    m = 0
+    for i in range(xs.size):
+        v = raw[ys[i], xs[i]]
+        if v > 0:
+            vals[m] = v
+            m += 1
+    if m < 3:
+        return 0.0
+    return np.median(vals[:m])

@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from labeling.camera import CameraModel
-from labeling._fit import fit_cone
+from labeling._fit import blob_depth, fit_cone
 from labeling.colour import apply_lut
 
 
@@ -102,15 +102,10 @@ def fit_sphere_silhouette(rays: np.ndarray, f: float, p: DetectParams,
     return d, float(tan_a), float(cov), float(rms), bool(fixed)
 
 
-def _occluder_edges(cxp, cyp, depth, ix, iy, radius_m: float, p: DetectParams) -> np.ndarray:
+def _occluder_edges(cxp, cyp, depth, z_rim: float, p: DetectParams) -> np.ndarray:
     """Contour points whose outside neighbour is nearer than the sphere's rim: an occluder's
     edge, not the marker's silhouette (behind a true silhouette lies background, or a hole)."""
     raw, scale, bias = depth
-    zin = raw[iy, ix]
-    zin = zin[zin > 0]
-    if zin.size < 3:
-        return np.zeros(cxp.size, dtype=bool)
-    z_rim = float(np.median(zin)) * scale - bias + 0.8 * radius_m   # about the centre's depth
     mx, my = cxp.mean(), cyp.mean()
     dx, dy = cxp - mx, cyp - my
     n = np.maximum(np.hypot(dx, dy), 1e-9)
@@ -166,23 +161,28 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             iy = iy + by + y0
             mo = cv2.moments(sub, binaryImage=True)
             mean_uv = np.array([mo["m10"] / mo["m00"] + bx + x0, mo["m01"] / mo["m00"] + by + y0])
-            if depth is not None and radius_m > 0:
-                occl = _occluder_edges(cxp, cyp, depth, ix, iy, radius_m, p)
+            exp_tan = exp_raw = None
+            zmed = blob_depth(depth[0], iy, ix) if depth is not None and radius_m > 0 else 0.0
+            if zmed > 0:
+                zm = zmed * depth[1] - depth[2]            # front surface, metres
+                occl = _occluder_edges(cxp, cyp, depth, zm + 0.8 * radius_m, p)
                 if (~occl).sum() >= 6:
                     cxp, cyp = cxp[~occl], cyp[~occl]
+                rz = float(cam.rays_unit[iy[iy.size // 2], ix[ix.size // 2], 2])
+                rng = zm / rz + radius_m
+                exp_raw = float(np.tan(np.arcsin(min(radius_m / max(rng, 1e-3), 0.5))))
             rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             fit = fit_sphere_silhouette(rays, cam.f, p, None)
-            exp_tan = exp_raw = None
-            if expected_tan_fn is not None and ix.size:
+            if exp_raw is None and expected_tan_fn is not None and ix.size:
                 exp_raw = expected_tan_fn(ix, iy)
-                if exp_raw is not None:
-                    exp_tan = exp_raw * radius_ratio if radius_ratio else \
-                        max(exp_raw - p.edge_offset_px / cam.f, 1e-4)
-                    # a short outline, or one whose circle is not the marker's size: the straight
-                    # edges of an occluder are in the fit; use the known size instead
-                    if fit is None or fit[2] < p.min_coverage_free or \
-                            abs(fit[1] / exp_tan - 1) > p.radius_tolerance:
-                        fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
+            if exp_raw is not None:
+                exp_tan = exp_raw * radius_ratio if radius_ratio else \
+                    max(exp_raw - p.edge_offset_px / cam.f, 1e-4)
+                # a short outline, or one whose circle is not the marker's size: the straight
+                # edges of an occluder are in the fit; use the known size instead
+                if fit is None or fit[2] < p.min_coverage_free or \
+                        abs(fit[1] / exp_tan - 1) > p.radius_tolerance:
+                    fit = fit_sphere_silhouette(rays, cam.f, p, exp_tan)
             if fit is None:
                 continue
             d, tan_a, cov, rms, fixed = fit

@@ -48,8 +48,10 @@ class FrameLabel:
 class FrameLabeller:
     """Stateful over one session (identity tracks, jump detector): feed frames in time order."""
 
-    def __init__(self, cal: LabelCalibration, robot: RobotGeometry, params: LabelParams | None = None):
+    def __init__(self, cal: LabelCalibration, robot: RobotGeometry, params: LabelParams | None = None,
+                 naive: bool = True):
         self.cal, self.robot = cal, robot
+        self.naive = naive            # also compute the naive baseline point (benchmarks)
         self.p = params or LabelParams()
         self.K = len(robot.marker_s)
         self.s = np.asarray(robot.marker_s, dtype=float)
@@ -87,8 +89,8 @@ class FrameLabeller:
             from labeling.errors import LabelError
             raise LabelError(f"frame t={t_ns}: image {image.shape[:2]} / depth {depth_raw.shape} "
                              f"do not match the calibration's {cam.width}x{cam.height}")
-        blobs = detect(image, cal.lut(order), cam, self.p.detect, self._expected_tan(depth_raw),
-                       self.radius_ratio, (depth_raw, cal.depth_scale_m, cal.depth_bias_m), R)
+        blobs = detect(image, cal.lut(order), cam, self.p.detect, None, self.radius_ratio,
+                       (depth_raw, cal.depth_scale_m, cal.depth_bias_m), R)
         ratios = [b.tan_alpha / b.expected_tan for b in blobs
                   if b.expected_tan and not b.fixed_radius and b.coverage >= self.p.detect.min_coverage_free]
         ratios = [r for r in ratios if 0.8 < r < 1.1]
@@ -128,7 +130,8 @@ class FrameLabeller:
             pix[k] = b.uv
             rad[k] = b.tan_alpha * cam.f
             cov[k], rms[k] = b.coverage, b.fit_rms_px
-            naive[k] = naive_point(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.mean_uv)
+            if self.naive:
+                naive[k] = naive_point(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.mean_uv)
             if b.coverage < self.p.qc.occluded_coverage:
                 flags[k] |= qc.OCCLUDED
             if uncertain[k]:

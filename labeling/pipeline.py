@@ -202,7 +202,8 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
     rec = open_recording(path)
     cal = _load_calibration(rec, calibration)
     geo = _load_robot(rec, robot)
-    labeller = FrameLabeller(cal, geo, params)
+    from tdcr.messages import TOPIC_SIM_TRUTH
+    labeller = FrameLabeller(cal, geo, params, naive=TOPIC_SIM_TRUTH in rec.topics or not rec.complete)
     K = len(geo.marker_s)
     labels: list[FrameLabel] = []
     truths: list[np.ndarray | None] = []
