@@ -92,7 +92,8 @@ class SerialController:
         self._streaming = False
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
-                       "ring_overflow": 0, "controller_events": 0, "callback_errors": 0}
+                       "ring_overflow": 0, "controller_events": 0, "callback_errors": 0,
+                       "unsynced_dropped": 0}
 
     # --- lifecycle -------------------------------------------------------------------------
     def open(self) -> None:
@@ -453,6 +454,12 @@ class SerialController:
             self.info = msg
 
     def _on_report(self, msg: P.EncoderReport, t: int) -> None:
+        model = self.sync.model
+        if model.n_samples == 0:
+            # no clock model yet (stale reports of an earlier session at connect, or no pong so
+            # far): a sample without a trustworthy host time is not handed out
+            self._stats["unsynced_dropped"] += 1
+            return
         # EncoderSample.seq = the firmware's counter, unwrapped, and shifted after a controller
         # restart so that it keeps increasing within this driver's life
         raw = P.unwrap(self._last_raw, msg.sample, 32)
@@ -481,8 +488,7 @@ class SerialController:
         current = None
         if all(c != P.CURRENT_NOT_MEASURED for c in msg.current_ma):
             current = np.array(msg.current_ma, dtype=float) * 1e-3
-        model = self.sync.model
-        host = model.to_host_ns(msg.mcu_time_us) if model.n_samples else t
+        host = model.to_host_ns(msg.mcu_time_us)
         s = EncoderSample(seq=sample, mcu_time_us=msg.mcu_time_us, host_ns=host, arrival_ns=t,
                           counts=counts, q=q, current=current, status=msg.status)
         with self._lock:
