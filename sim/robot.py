@@ -50,7 +50,8 @@ class RobotConfig:
     tendon_offset: float = 0.006          # radial distance of the tendon holes, m
     tendon_angles: tuple[float, ...] = (0.0, _QUARTER, 2 * _QUARTER, 3 * _QUARTER)  # rad about z
     tendon_stiffness: float = 20000.0     # axial stiffness of one tendon, motor to tip, N/m
-    marker_s: tuple[float, ...] = (0.0, 0.025, 0.050, 0.075, 0.100)  # marker arc lengths, m
+    # midway between spacer disks (10 mm pitch) so the disks and base plate do not hide the beads
+    marker_s: tuple[float, ...] = (0.005, 0.025, 0.045, 0.065, 0.085)  # marker arc lengths, m
     marker_radius: float = 0.003          # spherical bead markers centred on the backbone, m
 
     # ------------------------------------------------------------------ derived quantities

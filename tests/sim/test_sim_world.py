@@ -11,6 +11,7 @@ from sim.hysteresis import HysteresisConfig
 from sim.robot import ConfigError, RobotConfig
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
+from sim.render import LABEL_MARKER0
 from tdcr import messages as M
 
 
@@ -63,8 +64,10 @@ def test_truth_is_consistent(world):
         if tr.marker_visible_fraction[k] < 0.5:
             continue
         u, v = np.round(tr.marker_pixels[k]).astype(int)
+        # only pixels where the marker itself is the nearest surface (a tendon may cross it)
+        mine = obs.frame.labels()[v - 1:v + 2, u - 1:u + 2] == LABEL_MARKER0 + k
         z = obs.depth[v - 1:v + 2, u - 1:u + 2].astype(float) * world.camera.depth_unit_m
-        z = z[z > 0]
+        z = z[(z > 0) & mine]
         if z.size:
             assert np.median(z) == pytest.approx(tr.markers_camera[k, 2], abs=0.003)
     msg = tr.to_message()
