@@ -74,6 +74,9 @@ class SimCalibrationConfig:
     extrinsics: ExtrinsicsConfig = field(default_factory=ExtrinsicsConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     markers: MarkerConfig = field(default_factory=MarkerConfig)
+    controller: bool = True            # also encoders + clock through the fake controller (~12 s)
+    fake_controller: Any = None        # capture.motors.fake_controller.FakeControllerConfig (None:
+                                       # the default, the one `tdcr capture` simulates)
     progress: bool = True
 
 
@@ -262,6 +265,14 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
         sections["markers"] = fit_marker_colours(
             frames, intr, extr.camera_T_base(), robot.marker_s, robot.marker_radius, config.markers)
         errors.update({f"marker_{k}": v for k, v in sections["markers"].separation.items()})
+    if robot is not None and config.controller and isinstance(rend, WorldBoardRenderer):
+        # 5. encoders and MCU clock through the serial driver on the fake controller
+        from calibration.sim_controller import calibrate_simulated_controller
+
+        enc, clk, figs = calibrate_simulated_controller(rend.world, rend.world.clock,
+                                                        config.fake_controller)
+        sections["encoders"], sections["clock"] = enc, clk
+        errors.update({k: v for k, v in figs.items() if not k.startswith("_")})
     cal = new_calibration(config.rig_id, host_clock=host_clock, errors=errors,
                           notes={"procedure": "calibration.sim.calibrate_simulated_rig",
                                  "board": spec.__dict__, "seed": config.seed,

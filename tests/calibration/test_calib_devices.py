@@ -75,3 +75,33 @@ def test_kabsch_recovers_pose_and_rejects_bad_fits():
         kabsch(np.outer(np.linspace(0, 0.1, 5), [0, 0, 1]), np.outer(np.linspace(0, 0.1, 5), [0, 0, 1]))
     with pytest.raises(CalibrationError, match="residual"):
         extrinsics_from_markers(cam, base + rng.normal(0, 0.01, cam.shape))
+
+
+def test_simulated_controller_encoders_and_clock_through_the_driver():
+    """The fake controller's encoders have their own zero, scale and sign; the real serial
+    driver reads them over a pty while the simulated motors (the dial gauge) say where the
+    tendons really are."""
+    fake_mod = pytest.importorskip("capture.motors.fake_controller")
+    from sim.motors import MotorBank
+
+    from calibration.sim_controller import calibrate_simulated_controller
+    from tdcr.clock import HostClock
+
+    class World:
+        pass
+
+    clock = HostClock()
+    world = World()
+    world.motors = MotorBank(clock=clock)
+    truth = fake_mod.FakeControllerConfig(counts_per_m=(190e3, 205e3, 200e3, 180e3),
+                                          zero_counts=(120, -40, 0, 33), sign=(1, -1, 1, -1),
+                                          mcu_drift_ppm=-42.0)
+    enc, clk, figs = calibrate_simulated_controller(world, clock, truth)
+    assert enc.sign == truth.sign
+    np.testing.assert_allclose(enc.counts_per_m, truth.counts_per_m, rtol=5e-4)
+    np.testing.assert_allclose(enc.zero_counts, truth.zero_counts, atol=2)
+    a, b = figs["_true_clock"]
+    mcu_us = truth.mcu_offset_us + 10_000_000        # within the session
+    err_ns = clk.to_clock_model().to_host_ns(mcu_us) - (a * mcu_us * 1000 + b)
+    assert abs(err_ns) < 50_000, err_ns
+    assert abs(clk.drift_ppm - (1 / (1 + truth.mcu_drift_ppm * 1e-6) - 1) * 1e6) < 3

@@ -49,7 +49,7 @@ def test_whole_world_with_robot_and_marker_colours(perturbed_rig):
     render = pytest.importorskip("sim.render")
     wc = world_mod.WorldConfig(camera=perturbed_rig, seed=3)
     cal = calibrate_simulated_rig(wc, None, SimCalibrationConfig(seed=3, n_intrinsic_views=10,
-                                                                 progress=False))
+                                                                 controller=False, progress=False))
     err = calibration_errors(cal, wc)
     assert err["intrinsics_error_rel"] < 0.005 and err["extrinsic_trans_mm"] < 1.0, err
     assert err["extrinsic_rot_deg"] < 0.2 and err["depth_bias_error_mm"] < 0.5, err
