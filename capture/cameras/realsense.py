@@ -246,7 +246,6 @@ class RealSenseCamera:
         self._queue: deque[RGBDFrame] = deque()
         self._cond = threading.Condition()
         self._stop = threading.Event()
-        self._connected = threading.Event()
         self._thread: threading.Thread | None = None
         self._clock_model = CameraClockModel(self.cfg.clock_window)
         self._last_fn: int | None = None
