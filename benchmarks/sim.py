@@ -156,13 +156,13 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--frames and --solves must be >= 2")
     logging.basicConfig(level=logging.WARNING)
     frames, solves = (10, 50) if args.quick else (args.frames, args.solves)
-    out = {"solve_hz": round(checks.solve_hz(n=solves), 1)}
+    # every physics figure, incl. the fast solver's error against a fine reference solve
+    out = {k: (float(f"{v:.4g}") if isinstance(v, float) else v)
+           for k, v in checks.physics_figures(quick=args.quick).items()}
+    out["solve_hz"] = round(checks.solve_hz(n=solves), 1)
     out.update(render_figures(frames))
     out.update(world_figures(max(frames // 2, 2)))
     out.update(centroid_figures(max(frames // 4, 2)))
-    out.update(arc_error_rel=float(f"{checks.arc_error_rel():.3g}"),
-               cantilever_error_rel=float(f"{checks.cantilever_error_rel():.3g}"),
-               hysteresis_tip_mm=round(checks.hysteresis_tip_mm(), 3))
     out.update(depth_figures())
     out.update(load_avg_1min=round(os.getloadavg()[0], 2), cpus=os.cpu_count())
     print(json.dumps(out, sort_keys=True))
