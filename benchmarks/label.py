@@ -126,6 +126,7 @@ def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str
 
     out_dir.mkdir(parents=True, exist_ok=True)
     paths = {}
+    cal = None                      # one rig calibration for all load conditions, as in a lab
     for load in loads:
         name = f"bench-label-{load}"
         path = out_dir / f"{name}.mcap"
@@ -133,7 +134,8 @@ def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str
             for stale in (path, path.with_name(path.name + ".part")):
                 stale.unlink(missing_ok=True)   # our own earlier (or interrupted) bench session
             cal_path = out_dir / f"{name}.calibration.json"
-            save_calibration(sim_calibration(SimWorld(WorldConfig(load=load))), cal_path)
+            cal = cal or sim_calibration(SimWorld(WorldConfig()))
+            save_calibration(cal, cal_path)
             cfg = SessionConfig(rig="fake", program=program, load=load, out_dir=str(out_dir),
                                 fast=True, calibration=str(cal_path), session_name=name, status=False)
             summ = record(cfg)

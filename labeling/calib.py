@@ -46,6 +46,19 @@ class _Swapped:
         return self.model.mask(np.ascontiguousarray(np.asarray(bgr)[..., ::-1]))
 
 
+_LUTS: dict[str, np.ndarray] = {}
+
+
+def _lut_for(model: Any) -> np.ndarray:
+    """Colour tables are built once per colour model per process (sessions of one rig share it)."""
+    key = repr(model)
+    if key not in _LUTS:
+        if len(_LUTS) > 8:
+            _LUTS.clear()
+        _LUTS[key] = build_lut(model)
+    return _LUTS[key]
+
+
 def label_calibration(cal: Any, source: str) -> LabelCalibration:
     """From a calibration.model.Calibration (or anything with the same sections)."""
     from calibration.model import CalibrationError
@@ -58,7 +71,7 @@ def label_calibration(cal: Any, source: str) -> LabelCalibration:
     except CalibrationError as exc:
         raise LabelError(f"{source}: {exc}") from None
     cam = CameraModel(int(intr.width), int(intr.height), intr.K(), intr.dist())
-    lut = build_lut(markers)
+    lut = _lut_for(markers)
     return LabelCalibration(
         camera=cam, depth_scale_m=float(depth.depth_scale_m), depth_bias_m=float(depth.depth_bias_m),
         base_T_camera=np.asarray(ext.matrix(), dtype=float), colour_model=markers,
