@@ -217,12 +217,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--workers", type=int, default=0, help="DataLoader workers")
     ap.add_argument("--jobs", type=int, default=1, help="export processes (1: the per-core figure)")
     ap.add_argument("--keep", type=Path, help="keep the work directory here")
+    ap.add_argument("--split", default="blocked", help="split policy (random for short recordings)")
     ap.add_argument("--recordings", nargs="+", type=Path,
                     help="export these labelled recordings instead of synthetic sessions")
     args = ap.parse_args(argv)
 
     from training.data import ShapeDataset, make_loader
     from training.export import ExportError, ExportOptions, export_dataset
+    from training.splits import SplitPolicy
 
     work = Path(tempfile.mkdtemp(prefix="bench-export-")) if args.keep is None else args.keep
     work.mkdir(parents=True, exist_ok=True)
@@ -245,7 +247,7 @@ def main(argv: list[str] | None = None) -> int:
         gen_s = time.perf_counter() - t_gen
         out = work / "dataset"
         opts = ExportOptions(history=args.history, image_size=(args.image_size, args.image_size),
-                             overwrite=True, progress=False, jobs=args.jobs)
+                             overwrite=True, progress=False, jobs=args.jobs, split=SplitPolicy(kind=args.split))
         t0 = time.perf_counter()
         try:
             summary = export_dataset(paths, out, opts)
@@ -265,6 +267,7 @@ def main(argv: list[str] | None = None) -> int:
         result = {
             "inputs": inputs, "sessions": len(paths),
             "samples": n, "image_size": args.image_size, "history": args.history, "jobs": args.jobs,
+            "split": args.split,
             "samples_per_s": round(n / export_s, 1),
             "bytes_per_sample": int(summary["bytes"] / max(n, 1)),
             "load_samples_per_s": round(seen / load_s, 1),

@@ -1,8 +1,9 @@
 """`tdcr export`: labelled sessions -> an ST-Net dataset in `datasets/<name>/`.
 
-Two passes per session: the small topics (frame sync, encoder states, labels) decide which frames
-become samples and which split each goes to; then only those frames' images are decoded, cropped
-around the robot's workspace and written into memory-mapped arrays. Everything is written into a
+One pass over each recording reads the small topics (frame sync, encoder states, calibration)
+and copies the colour messages of labelled frames into a spill file; the tables decide which
+frames become samples and which split each goes to; then only those frames' images are decoded
+from the spill file, cropped around the robot's workspace and written into memory-mapped arrays. Everything is written into a
 hidden temporary directory beside the destination and renamed into place at the end, so an
 interrupted export leaves no dataset behind. Same inputs and options give byte-identical files.
 Layout: training/dataset_format.py and docs/datasets.md.
@@ -23,6 +24,8 @@ from typing import Iterable
 
 import cv2
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from tqdm import tqdm
 
 from tdcr import messages as M
@@ -30,8 +33,8 @@ from tdcr.recording import Recording, RecordingError, iter_messages
 
 from . import dataset_format as F
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
-from .export_session import (History, SessionData, SessionError, encoder_history, encoder_period_ns,
-                             frame_history, read_session, resolve_inputs, stamp_ns)
+from .export_session import (SPILL_COMPRESSED, History, SessionData, SessionError, encoder_history,
+                             encoder_period_ns, frame_history, read_session, resolve_inputs, stamp_ns)
 from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_splits
 
 log = logging.getLogger(__name__)
@@ -282,6 +285,22 @@ class _ImageJob:
     size: tuple[int, int]
     camera_wh: tuple[int, int] | None
     root: str                             # the temp dataset directory
+    spill: tuple[str, dict[int, tuple[int, int, int]]] | None = None   # colour messages copied in pass 1
+
+
+def _colour_messages(job: _ImageJob, wanted: dict[int, tuple[str, int]]):
+    """(frame time, colour message) of the wanted frames: from the spill file, else the recording."""
+    if job.spill is not None:
+        path, index = job.spill
+        with open(path, "rb") as fh:
+            for t, (offset, size, kind) in sorted(((t, index[t]) for t in wanted if t in index),
+                                                  key=lambda item: item[1][0]):
+                fh.seek(offset)
+                cls = CompressedImage if kind == SPILL_COMPRESSED else RawImage
+                yield t, cls.FromString(fh.read(size))
+        return
+    for m in iter_messages(Recording(Path(job.raw)), (M.TOPIC_COLOR,)):
+        yield stamp_ns(m.proto, m.log_time), m.proto
 
 
 def _write_images(job: _ImageJob, progress=None) -> int:
@@ -289,14 +308,12 @@ def _write_images(job: _ImageJob, progress=None) -> int:
     maps = {name: np.load(F.array_path(job.root, name, "images"), mmap_mode="r+")
             for name in sorted({sp for sp, _ in job.rows.values()})}
     rows = dict(job.rows)
-    rec = Recording(Path(job.raw))
     try:
-        for m in iter_messages(rec, (M.TOPIC_COLOR,)):
-            t = stamp_ns(m.proto, m.log_time)
+        for t, proto in _colour_messages(job, rows):
             target = rows.pop(t, None)
             if target is None:
                 continue
-            img = decode_image(m.proto, f"{job.raw}: /camera/color at {t} ns")
+            img = decode_image(proto, f"{job.raw}: /camera/color at {t} ns")
             if job.camera_wh is not None and (img.shape[1], img.shape[0]) != job.camera_wh:
                 raise ExportError(f"{job.raw}: /camera/color at {t} ns is {img.shape[1]}x{img.shape[0]}, "
                                   f"the calibration is {job.camera_wh[0]}x{job.camera_wh[1]}")
@@ -343,7 +360,7 @@ def _run_parallel(fn, tasks: list, jobs: int, desc: str, unit: str, total: int, 
             return [f.result() for f in futures]
 
 
-def _read_task(paths: tuple[Path, Path]) -> SessionData:
+def _read_task(paths: tuple[Path, Path, Path]) -> SessionData:
     return read_session(*paths)
 
 
@@ -421,19 +438,10 @@ def _clean_stale(out: Path) -> None:
             shutil.rmtree(p, ignore_errors=True)
 
 
-def export_dataset(sessions: Iterable[str | Path], out: str | Path,
-                   options: ExportOptions | None = None) -> dict:
-    """Export labelled sessions to `out`; returns the summary (counts, exclusions, timing)."""
-    t_start = time.perf_counter()
-    opts = options or ExportOptions()
-    opts.validate()
-    out = Path(out)
-    if out.exists() and not opts.overwrite:
-        raise ExportError(f"{out}: already exists (pass --overwrite to replace it)")
-    inputs = resolve_inputs(list(sessions))
-    if not inputs:
-        raise ExportError("no session recordings given")
-
+def _export_into(tmp: Path, inputs: list[tuple[Path, Path]], out: Path, opts: ExportOptions):
+    """Everything of an export inside the temp directory `tmp`, then the rename to `out`."""
+    spill_dir = tmp / ".spill"
+    spill_dir.mkdir()
     unlabelled: list[str] = []
     todo = []
     for raw, lab in inputs:
@@ -441,7 +449,7 @@ def export_dataset(sessions: Iterable[str | Path], out: str | Path,
             log.warning("%s: no labels sidecar %s; skipped", raw, lab)
             unlabelled.append(str(raw))
         else:
-            todo.append((raw, lab))
+            todo.append((raw, lab, spill_dir / f"{len(todo)}.bin"))
     try:
         data: list[SessionData] = _run_parallel(_read_task, todo, _jobs(opts, len(todo)), "reading sessions",
                                                 "session", len(todo), opts.progress)
@@ -488,13 +496,31 @@ def export_dataset(sessions: Iterable[str | Path], out: str | Path,
     except SplitError as exc:
         raise ExportError(str(exc)) from exc
 
+    manifest = _write(tmp, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled)
+    shutil.rmtree(spill_dir, ignore_errors=True)
+    _finalise(tmp, out, opts.overwrite)
+    return manifest, data, markers, unlabelled
+
+
+def export_dataset(sessions: Iterable[str | Path], out: str | Path,
+                   options: ExportOptions | None = None) -> dict:
+    """Export labelled sessions to `out`; returns the summary (counts, exclusions, timing)."""
+    t_start = time.perf_counter()
+    opts = options or ExportOptions()
+    opts.validate()
+    out = Path(out)
+    if out.exists() and not opts.overwrite:
+        raise ExportError(f"{out}: already exists (pass --overwrite to replace it)")
+    inputs = resolve_inputs(list(sessions))
+    if not inputs:
+        raise ExportError("no session recordings given")
+
     _clean_stale(out)
     tmp = out.parent / f".{out.name}.tmp-{os.getpid()}"
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     try:
-        manifest = _write(tmp, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled)
-        _finalise(tmp, out, opts.overwrite)
+        manifest, data, markers, unlabelled = _export_into(tmp, inputs, out, opts)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -563,7 +589,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
 
     image_mm.clear()                                  # files exist at full size; workers map them
     jobs = [_ImageJob(str(s.raw), rows_of[p.session], p.crop, (W, H),
-                      (s.camera.width, s.camera.height) if s.camera is not None else None, str(tmp))
+                      (s.camera.width, s.camera.height) if s.camera is not None else None, str(tmp), s.spill)
             for p, s in zip(picked, data)]
     total = sum(len(j.rows) for j in jobs)
     n_jobs = _jobs(opts, len(jobs))

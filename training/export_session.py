@@ -78,6 +78,7 @@ class SessionData:
     lab_flags: np.ndarray                   # uint32 [L, K]
     qc_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     qc_flags: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint32))
+    spill: tuple[str, dict[int, tuple[int, int, int]]] | None = None   # file, time -> (offset, size, kind)
 
     # -- provenance -----------------------------------------------------------------------
 
@@ -253,46 +254,7 @@ def resolve_inputs(paths: list[str | Path]) -> list[tuple[Path, Path]]:
     return out
 
 
-def read_session(raw: Path, labels: Path) -> SessionData:
-    """Read the small topics of a session and its labels; SessionError on anything unusable."""
-    if not raw.is_file():
-        raise SessionError(f"{raw}: no such recording")
-    if not labels.is_file():
-        raise SessionError(f"{raw}: no labels sidecar {labels} (run `tdcr label {raw}` first)")
-    rec = Recording(raw)
-    frames, enc, image_t = [], [], []
-    cal = tf = None
-    topics = (M.TOPIC_FRAME_SYNC, M.TOPIC_TENDON_STATE, M.TOPIC_COLOR, M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_TF)
-    try:
-        for m in iter_messages(rec, topics):
-            if m.topic == M.TOPIC_FRAME_SYNC:
-                p = m.proto
-                if len(p.q) != 4:
-                    raise SessionError(f"{raw}: /rig/frame_sync at log time {m.log_time} has q of length "
-                                       f"{len(p.q)}, expected 4")
-                frames.append((stamp_ns(p, m.log_time), int(p.frame_number), tuple(p.q), int(p.flags),
-                               int(getattr(p, "cycle", 0))))
-            elif m.topic == M.TOPIC_TENDON_STATE:
-                p = m.proto
-                if len(p.q) != 4:
-                    raise SessionError(f"{raw}: /tendons/state seq {p.seq} has q of length {len(p.q)}, expected 4")
-                enc.append((stamp_ns(p, m.log_time), tuple(p.q)))
-            elif m.topic == M.TOPIC_COLOR:
-                image_t.append(stamp_ns(m.proto, m.log_time))
-            elif m.topic == M.TOPIC_CAMERA_CALIBRATION and cal is None:
-                cal = m.proto
-            elif m.topic == M.TOPIC_TF and tf is None:
-                if {m.proto.parent_frame_id, m.proto.child_frame_id} == {M.FRAME_CAMERA, M.FRAME_BASE}:
-                    tf = m.proto
-    except RecordingError as exc:
-        raise SessionError(str(exc)) from exc
-    if not frames:
-        raise SessionError(f"{raw}: no /rig/frame_sync messages (is this a rig recording?)")
-    if not enc:
-        raise SessionError(f"{raw}: no /tendons/state messages")
-    if not image_t:
-        raise SessionError(f"{raw}: no /camera/color images")
-
+def _read_labels(labels: Path):
     lrec = Recording(labels)
     labs, qcs = [], []
     try:
@@ -313,6 +275,70 @@ def read_session(raw: Path, labels: Path) -> SessionData:
         raise SessionError(str(exc)) from exc
     if not labs:
         raise SessionError(f"{labels}: no /labels/markers_3d messages")
+    return lrec, labs, qcs
+
+
+SPILL_COMPRESSED, SPILL_RAW = 0, 1
+
+
+def read_session(raw: Path, labels: Path, spill: Path | None = None) -> SessionData:
+    """Read the small topics of a session and its labels; SessionError on anything unusable.
+
+    With `spill`, the colour messages of labelled frames are copied into that file as they pass
+    (serialised protobuf), so the image pass reads them back without decompressing the
+    recording a second time.
+    """
+    if not raw.is_file():
+        raise SessionError(f"{raw}: no such recording")
+    if not labels.is_file():
+        raise SessionError(f"{raw}: no labels sidecar {labels} (run `tdcr label {raw}` first)")
+    lrec, labs, qcs = _read_labels(labels)
+    labelled = {x[0] for x in labs}
+    rec = Recording(raw)
+    frames, enc, image_t = [], [], []
+    spill_index: dict[int, tuple[int, int, int]] = {}
+    cal = tf = None
+    topics = (M.TOPIC_FRAME_SYNC, M.TOPIC_TENDON_STATE, M.TOPIC_COLOR, M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_TF)
+    spill_fh = open(spill, "wb") if spill is not None else None
+    try:
+        for m in iter_messages(rec, topics):
+            if m.topic == M.TOPIC_FRAME_SYNC:
+                p = m.proto
+                if len(p.q) != 4:
+                    raise SessionError(f"{raw}: /rig/frame_sync at log time {m.log_time} has q of length "
+                                       f"{len(p.q)}, expected 4")
+                frames.append((stamp_ns(p, m.log_time), int(p.frame_number), tuple(p.q), int(p.flags),
+                               int(getattr(p, "cycle", 0))))
+            elif m.topic == M.TOPIC_TENDON_STATE:
+                p = m.proto
+                if len(p.q) != 4:
+                    raise SessionError(f"{raw}: /tendons/state seq {p.seq} has q of length {len(p.q)}, expected 4")
+                enc.append((stamp_ns(p, m.log_time), tuple(p.q)))
+            elif m.topic == M.TOPIC_COLOR:
+                t = stamp_ns(m.proto, m.log_time)
+                image_t.append(t)
+                if spill_fh is not None and t in labelled and t not in spill_index:
+                    data = m.proto.SerializeToString()
+                    kind = SPILL_COMPRESSED if hasattr(m.proto, "format") else SPILL_RAW
+                    spill_index[t] = (spill_fh.tell(), len(data), kind)
+                    spill_fh.write(data)
+            elif m.topic == M.TOPIC_CAMERA_CALIBRATION and cal is None:
+                cal = m.proto
+            elif m.topic == M.TOPIC_TF and tf is None:
+                if {m.proto.parent_frame_id, m.proto.child_frame_id} == {M.FRAME_CAMERA, M.FRAME_BASE}:
+                    tf = m.proto
+    except RecordingError as exc:
+        raise SessionError(str(exc)) from exc
+    finally:
+        if spill_fh is not None:
+            spill_fh.close()
+    if not frames:
+        raise SessionError(f"{raw}: no /rig/frame_sync messages (is this a rig recording?)")
+    if not enc:
+        raise SessionError(f"{raw}: no /tendons/state messages")
+    if not image_t:
+        raise SessionError(f"{raw}: no /camera/color images")
+
     ks = {len(x[3]) for x in labs}
     if len(ks) != 1:
         raise SessionError(f"{labels}: /labels/markers_3d marker counts differ between frames: {sorted(ks)}")
@@ -347,6 +373,7 @@ def read_session(raw: Path, labels: Path) -> SessionData:
         lab_conf=np.array([x[4] for x in labs], np.float32).reshape(-1, k),
         lab_flags=np.array([x[5] for x in labs], np.uint32).reshape(-1, k),
         qc_t=np.array([q[0] for q in qcs], np.int64), qc_flags=np.array([q[1] for q in qcs], np.uint32),
+        spill=(str(spill), spill_index) if spill is not None else None,
     )
     data.check_labels_source()
     if np.any(np.diff(data.frame_t) <= 0):

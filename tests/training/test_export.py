@@ -334,3 +334,17 @@ def test_validation_split_in_the_dataset(sessions, tmp_path):
     assert m["splits"] == ["train", "val", "test"] and m["normalisation"]["computed_on"] == ["train"]
     assert all(m["counts"][n]["total"] > 0 for n in m["splits"])
     assert F.check_dataset(out) == []
+
+
+def test_spilled_colour_messages_equal_the_recordings(sessions, tmp_path):
+    from training.export_session import read_session
+
+    raw = sessions[1]
+    s = read_session(raw, raw.with_name("b.labels.mcap"), tmp_path / "spill.bin")
+    wanted = {int(t): ("train", i) for i, t in enumerate(s.lab_t)}
+    job = E._ImageJob(str(raw), wanted, (0, 0, 8, 8), (8, 8), None, str(tmp_path), s.spill)
+    from_spill = dict(E._colour_messages(job, wanted))
+    from_file = {t: p for t, p in E._colour_messages(E._ImageJob(**{**job.__dict__, "spill": None}), wanted)
+                 if t in wanted}
+    assert len(from_spill) == len(wanted) == len(from_file)
+    assert all(from_spill[t].data == from_file[t].data for t in wanted)
