@@ -55,7 +55,7 @@ def test_sigterm_ends_a_simulated_session_cleanly(tmp_path):
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
+    assert proc.returncode == 0, (proc.returncode, err[-4000:])
     path = Path(out.strip().splitlines()[-1])
     assert path.suffix == ".mcap" and path.exists() and not list(tmp_path.glob("*.part"))
     info = read_info(path)
