@@ -293,8 +293,15 @@ class SerialController:
         timeout_ns = int(self.cfg.handshake_timeout_s * 1e9)
         for attempt in range(3):
             self.info = None
-            self._write(P.Hello(next(self._tx_seq) & 0xFFFF))
-            if self._pump_until(lambda: self.info is not None, timeout_ns):
+            hello = next(self._tx_seq) & 0xFFFF
+            msg = P.Hello(hello)
+            self._write(msg)
+            if self._pump_until(lambda: self.info is not None or hello in self._acks, timeout_ns):
+                refused = self._acks.get(hello) if self.info is None else None
+                if refused is not None:
+                    self._close_port()
+                    raise ControllerError(f"motor controller at {self.cfg.port!r} refused protocol "
+                                          f"{msg.major}.{msg.minor}: {refused.code_name}")
                 break
             log.warning("no Info from %s (attempt %d)", self.cfg.port, attempt + 1)
         else:

@@ -256,3 +256,22 @@ def test_controller_reboot_behind_a_live_port(make_rig):
     last = samples[-1]
     assert abs(drv.clock_model().to_host_ns(last.mcu_time_us) - truth.to_host_ns(last.mcu_time_us)) < 200_000
     assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
+
+
+def test_version_refusal_is_a_clear_error(monkeypatch):
+    """A controller of another major version answers Hello with ERR_VERSION: say so, at once."""
+    from capture.motors import protocol as P
+
+    clock = HostClock()
+    fake = FakeController(MotorBank(clock=clock), clock)
+    port = fake.start()
+    try:
+        # the emulator compares against P.PROTOCOL_MAJOR at run time; the driver's Hello carries
+        # the version it was built with (the dataclass default), so this is a firmware 2.x
+        monkeypatch.setattr(P, "PROTOCOL_MAJOR", 2)
+        t0 = clock.now_ns()
+        with pytest.raises(ControllerError, match="ERR_VERSION"):
+            SerialController(ControllerConfig(port=port), clock).open()
+        assert clock.now_ns() - t0 < 0.5e9
+    finally:
+        fake.stop()
