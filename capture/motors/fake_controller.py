@@ -60,6 +60,7 @@ class FakeControllerConfig:
     firmware: int = (0 << 16) | (3 << 8) | 1
     device_id: bytes = b"FAKETDCR"
     seed: int = 0
+    truth_log: int = 60_000                # reports kept in .sent for tests (2 min at 500 Hz)
 
 
 class FakeController:
@@ -117,10 +118,10 @@ class FakeController:
         self._stall_entered = False
         self._reconnect_at: int | None = None
         # what the firmware sampled, whether or not it reached the wire: (sample, mcu_us, counts, host_ns)
-        self.sent: deque[tuple[int, int, tuple[int, ...], int]] = deque(maxlen=200_000)
+        self.sent: deque[tuple[int, int, tuple[int, ...], int]] = deque(maxlen=self.cfg.truth_log)
         self.stats = {"reports": 0, "frames": 0, "dropped": 0, "corrupted": 0, "garbage_bytes": 0,
                       "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
-                      "lost_while_unplugged": 0}
+                      "lost_while_unplugged": 0, "reboots": 0}
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> str:
@@ -191,9 +192,9 @@ class FakeController:
 
     def inject_garbage(self, data: bytes | int) -> None:
         """Bytes put on the wire between two frames (an int: that many random bytes)."""
-        if isinstance(data, int):
-            data = self._rng.integers(0, 256, size=data, dtype=np.uint8).tobytes()
-        with self._lock:
+        with self._lock:                    # the generator is shared with the firmware thread
+            if isinstance(data, int):
+                data = self._rng.integers(0, 256, size=data, dtype=np.uint8).tobytes()
             self._garbage += data
 
     def corrupt_next(self, n: int = 1) -> None:
@@ -229,7 +230,7 @@ class FakeController:
             self._out.clear()
             self._parser.reset()
             self.motors.halt()
-            self.stats["reboots"] = self.stats.get("reboots", 0) + 1
+            self.stats["reboots"] += 1
             self._send(P.Event(0, P.EVENT_CODE["BOOT"], 0xFF, 0))
 
     def press_estop(self) -> None:
