@@ -346,6 +346,9 @@ def _run_inline(path: str, params, calibration, robot, bar) -> SessionResult:
         return label_session(path, None, params, calibration, robot, bar.update)
     except LabelError as exc:
         return SessionResult(path, error=str(exc))
+    except Exception as exc:  # one broken file must not sink the batch
+        log.debug("%s", traceback.format_exc())
+        return SessionResult(path, error=f"{type(exc).__name__}: {exc}")
 
 
 def format_summary(summary: LabelSummary) -> str:
