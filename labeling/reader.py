@@ -24,7 +24,7 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap import records as R
 from mcap.exceptions import McapError
-from mcap.stream_reader import StreamReader, breakup_chunk
+from mcap.stream_reader import StreamReader
 
 from labeling.errors import LabelError
 from tdcr import messages as M
@@ -86,6 +86,63 @@ class RawFrame:
             raise LabelError(f"/camera/color at t={self.timestamp}: {self.color_format} image "
                              "does not decode")
         return img, "bgr"
+
+
+_MSG_HEAD = struct.Struct("<HIQQ")      # channel id, sequence, log_time, publish_time
+_OP_LEN = struct.Struct("<BQ")
+
+
+class _Msg:
+    """A chunked message without a copy of its payload (protobuf parses the memoryview)."""
+
+    __slots__ = ("channel_id", "log_time", "data")
+
+    def __init__(self, channel_id: int, log_time: int, data: memoryview) -> None:
+        self.channel_id, self.log_time, self.data = channel_id, log_time, data
+
+
+def _chunk_bytes(chunk: R.Chunk) -> bytes:
+    import zlib
+
+    if chunk.compression == "zstd":
+        import zstandard
+        data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+    elif chunk.compression == "lz4":
+        import lz4.frame
+        data = lz4.frame.decompress(chunk.data)
+    elif chunk.compression == "":
+        data = bytes(chunk.data)
+    else:
+        raise LabelError(f"unsupported chunk compression {chunk.compression!r}")
+    if chunk.uncompressed_crc and zlib.crc32(data) != chunk.uncompressed_crc:
+        raise ValueError("chunk CRC mismatch")
+    return data
+
+
+def _chunk_records(data: bytes) -> list:
+    """Records of a decompressed chunk: messages parsed in place, the rare schema/channel by mcap."""
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+
+    out: list = []
+    mv = memoryview(data)
+    off, n = 0, len(data)
+    while off + 9 <= n:
+        op, length = _OP_LEN.unpack_from(data, off)
+        body = off + 9
+        end = body + length
+        if end > n:
+            raise ValueError(f"record at chunk offset {off} runs past the chunk")
+        if op == 0x05:
+            ch, _, log_time, _ = _MSG_HEAD.unpack_from(data, body)
+            out.append(_Msg(ch, log_time, mv[body + 22:end]))
+        elif op == 0x03:
+            out.append(R.Schema.read(ReadDataStream(BytesIO(data[body:end]))))
+        elif op == 0x04:
+            out.append(R.Channel.read(ReadDataStream(BytesIO(data[body:end]))))
+        off = end
+    return out
 
 
 def _check_magic(path: Path) -> int:
@@ -219,7 +276,7 @@ def iter_frames(rec: Recording, max_pending: int = 6) -> Iterator[RawFrame]:
                 if allowed and schema not in allowed:
                     raise LabelError(f"{path}: topic {r.topic} has schema {schema!r}, expected "
                                      f"{' or '.join(allowed)} (byte offset {offset})")
-            elif isinstance(r, R.Message):
+            elif isinstance(r, (_Msg, R.Message)):
                 ch = channels.get(r.channel_id)
                 if ch is None:
                     continue
@@ -266,7 +323,7 @@ def iter_frames(rec: Recording, max_pending: int = 6) -> Iterator[RawFrame]:
         for offset, r in _records(fh, rec):
             if isinstance(r, R.Chunk):
                 try:
-                    inner = breakup_chunk(r, validate_crc=True)
+                    inner = _chunk_records(_chunk_bytes(r))
                 except Exception as exc:
                     rec.truncated = True
                     rec.stopped_at = offset
