@@ -185,6 +185,11 @@ def test_limits_estop_and_refusals(make_rig):
     assert ("nack" in [e[0] for e in events])
     assert any(e[0] == "controller_event" and e[2] == "OVERCURRENT" and e[3] == 2 for e in events)
     assert drv.wait_ack(drv.set_report_rate(5000), 1.0).code_name == "ERR_RATE"
+    assert drv.wait_ack(drv.clear(), 1.0).ok
+    fake.press_estop()
+    clock.sleep(0.05)
+    assert any(e[0] == "controller_event" and e[2] == "ESTOP_INPUT" for e in drv.events())
+    assert drv.latest().status & 1
 
 
 def test_trajectory_lands_on_the_host_timeline(make_rig):
@@ -197,6 +202,14 @@ def test_trajectory_lands_on_the_host_timeline(make_rig):
         assert drv.wait_ack(seq, 1.0).ok
     clock.sleep_until_ns(start + 700_000_000)
     np.testing.assert_allclose(bank.position_at(clock.now_ns()), pts[-1], atol=1e-6)
+    # 25 waypoints go out as three frames (10 + 10 + 5), the later ones appended
+    start2 = clock.now_ns() + 100_000_000
+    times2 = np.arange(25) * 0.02
+    pts2 = np.outer(np.linspace(0.0, 1.0, 25), [-0.003, 0.002, 0.001, 0.0]) + pts[-1]
+    seqs = drv.move_trajectory(times2, pts2, start_ns=start2)
+    assert len(seqs) == 3 and all(drv.wait_ack(s, 1.0).ok for s in seqs)
+    clock.sleep_until_ns(start2 + 900_000_000)
+    np.testing.assert_allclose(bank.position_at(clock.now_ns()), pts2[-1], atol=1e-6)
     # motor 0 follows the 10 mm/s ramp of the first segment: halfway at start + 0.1 s (lag < 20 ms)
     t, q = bank.history_between(start, start + 400_000_000)
     t_half = t[np.argmax(q[:, 0] >= 0.001)]
