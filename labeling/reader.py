@@ -1,8 +1,10 @@
 """Reading a raw rig recording for labelling: its description, then its frames in time order.
 
-Two sequential passes with mcap's StreamReader (no reliance on the summary section, so a
+Two sequential passes over the records (no reliance on the summary section's offsets, so a
 recording cut short by a crash is still read): the first collects metadata, attachments and,
-when the file is complete, its channel list; the second decodes chunks one at a time and yields
+when the file is complete, the channel list of its summary, skipping chunk bodies by seeking;
+the second decompresses chunks one at a time (CRC checked), parses their messages in place, and
+yields
 colour+depth frames (with /sim/truth and /rig/frame_sync when present), paired on log_time, which
 the capture writer sets to the frame's mid-exposure time for every per-frame message. Where the
 file stops being readable, the reader stops, and `Recording.stopped_at` says at which byte.
@@ -23,8 +25,6 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from mcap import records as R
-from mcap.exceptions import McapError
-from mcap.stream_reader import StreamReader
 
 from labeling.errors import LabelError
 from tdcr import messages as M
@@ -158,25 +158,66 @@ def _check_magic(path: Path) -> int:
     return size
 
 
-def _records(fh, rec: Recording) -> Iterator[tuple[int, Any]]:
-    """(start offset, record) of top-level records; stops at the first unreadable one."""
-    # chunk CRCs are checked when each chunk is decompressed (breakup_chunk)
-    reader = StreamReader(fh, emit_chunks=True, validate_crcs=False)
-    it = reader.records
+_PARSED = {0x01: R.Header, 0x02: R.Footer, 0x03: R.Schema, 0x04: R.Channel, 0x09: R.Attachment,
+           0x0C: R.Metadata, 0x0F: R.DataEnd}
+_CHUNK_HEAD = struct.Struct("<QQQII")   # start, end, uncompressed size, crc, compression length
+
+
+def _records(fh, rec: Recording, skip_chunks: bool = False) -> Iterator[tuple[int, Any]]:
+    """(start offset, record) of the top-level records the labeller needs; index records are
+    skipped unread (and chunk bodies too with skip_chunks). Stops at the first record that
+    does not fit in the file or does not parse, noting where in `rec`."""
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+
+    size = rec.size
+    fh.seek(8)
+
+    def stop(at: int, why: str) -> None:
+        rec.truncated, rec.stopped_at, rec.stop_reason = True, at, why
+
     while True:
         start = fh.tell()
-        try:
-            record = next(it)
-        except StopIteration:
+        hdr = fh.read(9)
+        if len(hdr) < 9:
+            stop(start, "file ends without a footer" if not hdr else "file ends inside a record header")
             return
-        except (McapError, EOFError, struct.error, ValueError, OSError) as exc:
-            rec.truncated = True
-            rec.stopped_at = max(start, 8)
-            rec.stop_reason = (f"{type(exc).__name__}: {exc}".strip().rstrip(":")
-                               if str(exc) else "file ends inside a record")
+        op, length = _OP_LEN.unpack(hdr)
+        if length > size - start - 9:
+            stop(start, f"record (opcode {op}) of {length} bytes runs past the end of the file")
+            return
+        if op == 0x06:
+            if skip_chunks:
+                fh.seek(length, 1)
+                continue
+            body = fh.read(length)
+            try:
+                t0, t1, usize, crc, clen = _CHUNK_HEAD.unpack_from(body, 0)
+                comp = body[32:32 + clen].decode()
+                (dlen,) = struct.unpack_from("<Q", body, 32 + clen)
+                data = body[40 + clen:40 + clen + dlen]
+                if len(data) != dlen:
+                    raise ValueError("chunk data shorter than its header says")
+            except (struct.error, ValueError, UnicodeDecodeError) as exc:
+                stop(start, f"chunk does not parse: {exc}")
+                return
+            yield start, R.Chunk(compression=comp, data=data, message_start_time=t0,
+                                 message_end_time=t1, uncompressed_crc=crc, uncompressed_size=usize)
+            continue
+        cls = _PARSED.get(op)
+        if cls is None and op != 0x05:
+            fh.seek(length, 1)
+            continue
+        body = fh.read(length)
+        try:
+            stream = ReadDataStream(BytesIO(body))
+            record = R.Message.read(stream, length) if op == 0x05 else cls.read(stream)
+        except Exception as exc:  # a record cut or garbled: stop here
+            stop(start, f"record (opcode {op}) does not parse: {type(exc).__name__}: {exc}")
             return
         yield start, record
-        if isinstance(record, R.Footer):
+        if op == 0x02:
             rec.complete = True
             return
 
@@ -187,7 +228,7 @@ def open_recording(path: str | Path) -> Recording:
     rec = Recording(path, size=_check_magic(path))
     schemas: dict[int, str] = {}
     with open(path, "rb") as fh:
-        for _, r in _records(fh, rec):
+        for _, r in _records(fh, rec, skip_chunks=True):
             if isinstance(r, R.Metadata):
                 rec.metadata[r.name] = dict(r.metadata)
             elif isinstance(r, R.Attachment):
