@@ -108,3 +108,25 @@ def test_cli_parallel_two_sessions(tmp_path, capsys):
     assert (tmp_path / "a.labels.mcap").exists() and (tmp_path / "b.labels.mcap").exists()
     summ = label_sessions([a], jobs=1, progress=False)
     assert summ.ok and summ.sessions[0].frames == 3
+
+
+def test_calibration_override_and_wrong_schema(tmp_path):
+    from mcap_protobuf.writer import Writer
+
+    from label_fixture import calibration_for
+    from labeling.synthetic import Scene
+
+    p = write_recording(tmp_path / "nocal2.mcap", n=2, calibration=False)
+    cal = tmp_path / "cal.json"
+    cal.write_bytes(calibration_for(Scene()).to_json())
+    res = label_session(p, calibration=cal)
+    assert res.frames == 2 and res.accuracy.summary()["identity_swaps"] == 0
+    # /camera/depth carrying the wrong schema is named in the error
+    bad = tmp_path / "bad.mcap"
+    with open(bad, "wb") as fh:
+        w = Writer(fh)
+        w.write_message(M.TOPIC_COLOR, M.LabelQC(timestamp=1), log_time=1, publish_time=1)
+        w.write_message(M.TOPIC_DEPTH, M.LabelQC(timestamp=1), log_time=1, publish_time=1)
+        w.finish()
+    with pytest.raises(LabelError, match="/camera/color has schema 'tdcr.LabelQC'"):
+        label_session(bad, calibration=cal)
