@@ -67,20 +67,6 @@ class FrameLabeller:
         self.jumps = qc.JumpDetector(self.K, self.p.qc)
         self.radius_ratio: float | None = None   # fitted / expected size on unoccluded markers
 
-    def _expected_tan(self, depth_raw: np.ndarray):
-        cal, R = self.cal, self.robot.marker_radius
-        rays = cal.camera.rays_unit
-
-        def fn(xs: np.ndarray, ys: np.ndarray):
-            z = depth_raw[ys, xs]
-            ok = z > 0
-            if ok.sum() < 3:
-                return None
-            zm = float(np.median(z[ok])) * cal.depth_scale_m - cal.depth_bias_m
-            rng = zm / float(np.median(rays[ys[ok], xs[ok], 2])) + R
-            return float(np.tan(np.arcsin(min(R / max(rng, 1e-3), 0.5))))
-        return fn
-
     def label(self, t_ns: int, image: np.ndarray, order: str, depth_raw: np.ndarray,
               frame_number: int = 0) -> FrameLabel:
         cal, K, R = self.cal, self.K, self.robot.marker_radius
