@@ -21,11 +21,12 @@ TOLERANCES = {"intrinsics_error_rel": 0.005, "extrinsic_trans_mm": 1.0, "extrins
               "depth_bias_error_mm": 0.5}
 
 
-def run(trials: int, seed: int, with_world: bool = True) -> dict:
+def run(trials: int, seed: int, with_world: bool = True, through_driver: bool = True) -> dict:
     from calibration.sim import SimCalibrationConfig, calibrate_simulated_rig, calibration_errors
     from sim.camera import SimCamera
 
     rows, times, markers = [], [], []
+    enc_clock: dict = {}
     for k in range(trials):
         rng = np.random.default_rng([seed, k])
         base = SimCamera(dist=tuple(rng.normal(0, 1, 5) * [0.08, 0.15, 5e-4, 5e-4, 0.05]))
@@ -37,9 +38,15 @@ def run(trials: int, seed: int, with_world: bool = True) -> dict:
         else:
             rig = cam
         t0 = time.perf_counter()
-        cal = calibrate_simulated_rig(rig, None, SimCalibrationConfig(seed=seed + k, progress=False))
+        cfg = SimCalibrationConfig(seed=seed + k, progress=False, through_driver=through_driver,
+                                   controller=(k == 0))
+        cal = calibrate_simulated_rig(rig, None, cfg)
         times.append(time.perf_counter() - t0)
         rows.append(calibration_errors(cal, rig))
+        if cal.encoders is not None and cal.clock is not None:
+            enc_clock = {"encoder_residual_m": cal.errors.get("encoder_residual_m"),
+                         "clock_residual_ns": cal.clock.residual_ns,
+                         "clock_drift_ppm": cal.clock.drift_ppm}
         if cal.markers is not None:
             markers.append(cal.markers.separation)
     out: dict = {}
@@ -53,10 +60,12 @@ def run(trials: int, seed: int, with_world: bool = True) -> dict:
         out["marker_tpr_min"] = float(min(m["tpr"] for m in markers))
         out["marker_fpr_max"] = float(max(m["fpr"] for m in markers))
         out["markers_found_min"] = float(min(m["markers_found"] for m in markers))
+    out.update(enc_clock)
     out["within_tolerance"] = all(out[k] <= v for k, v in TOLERANCES.items())
     out["calibration_s_median"] = float(np.median(times))
     out["trials"] = trials
-    out["renderer"] = "sim.world" if with_world else "sim.render (board only)"
+    out["renderer"] = ("sim.world via fake D435 + RealSense driver" if with_world and through_driver
+                       else "sim.world" if with_world else "sim.render (board only)")
     return out
 
 
@@ -66,11 +75,13 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
     ap.add_argument("--trials", type=int, default=3, help="perturbed rigs to calibrate (default 3)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--direct", action="store_true",
+                    help="render the world directly instead of through the fake D435 and the driver")
     ap.add_argument("--board-only", action="store_true",
                     help="render only the board (no robot, mount or table): faster, no marker model")
     args = ap.parse_args(argv)
     logging.getLogger().setLevel(logging.WARNING)
-    print(json.dumps(run(args.trials, args.seed, not args.board_only)))
+    print(json.dumps(run(args.trials, args.seed, not args.board_only, not args.direct)))
     return 0
 
 

@@ -240,7 +240,8 @@ def cmd_sim(a: argparse.Namespace) -> int:
     from calibration.sim import SimCalibrationConfig, calibrate_simulated_rig, calibration_errors
 
     world_cfg = simulated_world_config(a.seed, a.perturb)
-    cfg = SimCalibrationConfig(seed=a.seed, rig_id=a.rig_id or "sim", progress=not a.no_progress)
+    cfg = SimCalibrationConfig(seed=a.seed, rig_id=a.rig_id or "sim", progress=not a.no_progress,
+                               through_driver=not a.direct)
     cal = calibrate_simulated_rig(world_cfg, a.out, cfg)
     errs = calibration_errors(cal, world_cfg)
     print(json.dumps({"calibration": str(a.out), "id": cal.id, "vs_truth": errs}, indent=2))
@@ -324,6 +325,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--perturb", action="store_true",
                    help="perturb the simulated camera (intrinsics, pose, depth bias) by the seed; "
                         "off by default so the result matches the world `tdcr capture` records")
+    p.add_argument("--direct", action="store_true",
+                   help="render the views directly (default: through the fake D435 and the RealSense driver)")
     p.add_argument("--rig-id", default="sim")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_sim)

@@ -74,6 +74,7 @@ class SimCalibrationConfig:
     extrinsics: ExtrinsicsConfig = field(default_factory=ExtrinsicsConfig)
     depth: DepthConfig = field(default_factory=DepthConfig)
     markers: MarkerConfig = field(default_factory=MarkerConfig)
+    through_driver: bool = False       # views through the fake D435 + RealSense driver (slower)
     controller: bool = True            # also encoders + clock through the fake controller (~12 s)
     fake_controller: Any = None        # capture.motors.fake_controller.FakeControllerConfig (None:
                                        # the default, the one `tdcr capture` simulates)
@@ -160,6 +161,49 @@ class WorldBoardRenderer:
         return obs.color, obs.depth
 
 
+class DriverBoardRenderer(WorldBoardRenderer):
+    """The same world seen through the fake D435 and the real RealSense driver (sensors, syncer,
+    align, clock mapping), as `tdcr capture` sees it: each view is the first frame exposed after
+    the board was put in place. The depth unit is the one the driver reports."""
+
+    def __init__(self, world_config: Any, spec: BoardSpec, host_clock=None) -> None:
+        from capture.cameras.base import CameraConfig
+        from capture.cameras.fake_d435 import FakeD435, FakeD435Config
+        from capture.cameras.realsense import RealSenseCamera
+
+        super().__init__(world_config, spec, host_clock)
+        clock = self.world.clock
+        # a static scene: the slowest D435 mode, and a renderer allowed to lag (a board view
+        # renders slower than 1/fps on a busy machine; the frames just come late)
+        cfg = CameraConfig(fps=6, stall_timeout_s=10.0)
+        self.world.snapshot(np.zeros(4))       # compile and warm the world before it streams
+        self.fake = FakeD435(self.world, clock, cfg, FakeD435Config(max_lag_frames=None))
+        self.camera = RealSenseCamera(cfg, clock, device=self.fake)
+        self.camera.open()
+        self.clock = clock
+
+    def depth_scale(self) -> float:
+        return float(self.camera.depth_scale())
+
+    def render(self, world_T_board: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        from calibration.live import collect_frames
+        from sim.render import Board
+
+        boards = []
+        if world_T_board is not None:
+            shift = np.eye(4)
+            shift[:2, 3] = -self.offset_m
+            boards.append(Board(self.texture, self.size_m, world_T_board @ shift))
+        self.world.set_boards(boards)
+        placed = self.clock.now_ns() + int(0.05e9)        # frames exposed after this show it
+        frame, _ = collect_frames(self.camera, 1, static=True, every=1, after_ns=placed,
+                                  timeout_s=60.0, progress=False)[0]
+        return frame.color, frame.depth
+
+    def close(self) -> None:
+        self.camera.close()
+
+
 def _held_views(spec: BoardSpec, config: SimCalibrationConfig, rng: np.random.Generator,
                 camera: Any, world_T_base: np.ndarray, rend: Any) -> list[np.ndarray]:
     """Board poses (camera_T_board) a person could hold: the sheet above the table and wholly
@@ -198,13 +242,50 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
     """
     camera, world_T_base, robot = _parts(world_config)
     spec = config.board
-    rng = np.random.default_rng(config.seed)
     if renderer is not None:
         rend = renderer
+    elif robot is not None and config.through_driver:
+        rend = DriverBoardRenderer(world_config, spec, host_clock)
     elif robot is not None:
         rend = WorldBoardRenderer(world_config, spec, host_clock)
     else:
         rend = BoardRenderer(camera, spec, seed=config.seed)
+    try:
+        cal = _calibrate(rend, camera, world_T_base, robot, config, host_clock)
+    finally:
+        if hasattr(rend, "close"):
+            rend.close()
+    if out_path is not None:
+        save_calibration(cal, out_path)
+    return cal
+
+
+def calibration_errors(cal: Calibration, world_config: Any) -> dict:
+    """Calibrated figures against the simulator's truth (the benchmark and tests use this)."""
+    camera, world_T_base, _ = _parts(world_config)
+    intr: IntrinsicsCal = cal.require("intrinsics")
+    out: dict[str, float] = {}
+    rel = [abs(intr.fx / camera.fx - 1), abs(intr.fy / camera.fy - 1),
+           abs(intr.cx - camera.cx) / camera.fx, abs(intr.cy - camera.cy) / camera.fy]
+    out["intrinsics_error_rel"] = float(max(rel))
+    out["focal_error_rel"] = float(max(rel[:2]))
+    out["principal_point_error_px"] = float(np.hypot(intr.cx - camera.cx, intr.cy - camera.cy))
+    true_bTc = invert_transform(world_T_base) @ np.asarray(camera.world_T_camera, float)
+    dt, dr = pose_difference(cal.require("extrinsics").matrix(), true_bTc)
+    out["extrinsic_trans_mm"] = dt * 1e3
+    out["extrinsic_rot_deg"] = dr
+    d = cal.require("depth")
+    out["depth_bias_error_mm"] = abs(d.depth_bias_m - float(camera.depth_bias_m)) * 1e3
+    out["depth_bias_err_est_mm"] = (d.depth_bias_err_m or float("nan")) * 1e3
+    out["reproj_rms_px"] = float(intr.rms_px)
+    out["camera_distance_m"] = float(np.linalg.norm(true_bTc[:3, 3]))
+    return out
+
+
+def _calibrate(rend: Any, camera: Any, world_T_base: np.ndarray, robot: Any,
+               config: SimCalibrationConfig, host_clock) -> Calibration:
+    spec = config.board
+    rng = np.random.default_rng(config.seed)
     detector = spec.detector()
     wTc = np.asarray(camera.world_T_camera, float)
     size = (int(camera.width), int(camera.height))
@@ -238,7 +319,8 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
     pose = board_pose(mount_dets, intr, config.extrinsics)
 
     # 3. depth: bias against the mounted board's plane (and the waved views' for the scale)
-    depth_scale = float(camera.depth_unit_m)      # what the device reports as its depth unit
+    # the depth unit the device reports (through the driver: what it set on the device)
+    depth_scale = float(rend.depth_scale() if hasattr(rend, "depth_scale") else camera.depth_unit_m)
     pairs = [(d, pose.camera_T_board, det.image_points) for d, det in zip(mount_depths, mount_dets)]
     scale_pairs = []
     for depth, vi in depth_views:
@@ -277,28 +359,4 @@ def calibrate_simulated_rig(world_config: Any, out_path: str | Path | None = Non
                           notes={"procedure": "calibration.sim.calibrate_simulated_rig",
                                  "board": spec.__dict__, "seed": config.seed,
                                  "base_T_board": base_T_board.tolist()}, **sections)
-    if out_path is not None:
-        save_calibration(cal, out_path)
     return cal
-
-
-def calibration_errors(cal: Calibration, world_config: Any) -> dict:
-    """Calibrated figures against the simulator's truth (the benchmark and tests use this)."""
-    camera, world_T_base, _ = _parts(world_config)
-    intr: IntrinsicsCal = cal.require("intrinsics")
-    out: dict[str, float] = {}
-    rel = [abs(intr.fx / camera.fx - 1), abs(intr.fy / camera.fy - 1),
-           abs(intr.cx - camera.cx) / camera.fx, abs(intr.cy - camera.cy) / camera.fy]
-    out["intrinsics_error_rel"] = float(max(rel))
-    out["focal_error_rel"] = float(max(rel[:2]))
-    out["principal_point_error_px"] = float(np.hypot(intr.cx - camera.cx, intr.cy - camera.cy))
-    true_bTc = invert_transform(world_T_base) @ np.asarray(camera.world_T_camera, float)
-    dt, dr = pose_difference(cal.require("extrinsics").matrix(), true_bTc)
-    out["extrinsic_trans_mm"] = dt * 1e3
-    out["extrinsic_rot_deg"] = dr
-    d = cal.require("depth")
-    out["depth_bias_error_mm"] = abs(d.depth_bias_m - float(camera.depth_bias_m)) * 1e3
-    out["depth_bias_err_est_mm"] = (d.depth_bias_err_m or float("nan")) * 1e3
-    out["reproj_rms_px"] = float(intr.rms_px)
-    out["camera_distance_m"] = float(np.linalg.norm(true_bTc[:3, 3]))
-    return out

@@ -42,17 +42,21 @@ def test_simulated_rig_calibration_meets_tolerances(perturbed_rig, tmp_path):
     assert cal.extrinsics.method == "board_pnp" and cal.intrinsics.source == "charuco"
 
 
-def test_whole_world_with_robot_and_marker_colours(perturbed_rig):
-    """Through sim.world (robot, mount, table in view): geometry as above, and a marker colour
-    model that holds on a bent pose it never saw, judged by the renderer's own label image."""
+def test_whole_world_through_the_camera_driver_and_marker_colours(perturbed_rig):
+    """Through sim.world (robot, mount, table in view) seen by the fake D435 and the real
+    RealSense driver: geometry as above, and a marker colour model that holds on a bent pose it
+    never saw, judged by the renderer's own label image."""
+    pytest.importorskip("capture.cameras.fake_d435")
     world_mod = pytest.importorskip("sim.world")
     render = pytest.importorskip("sim.render")
     wc = world_mod.WorldConfig(camera=perturbed_rig, seed=3)
     cal = calibrate_simulated_rig(wc, None, SimCalibrationConfig(seed=3, n_intrinsic_views=10,
+                                                                 through_driver=True,
                                                                  controller=False, progress=False))
     err = calibration_errors(cal, wc)
     assert err["intrinsics_error_rel"] < 0.005 and err["extrinsic_trans_mm"] < 1.0, err
     assert err["extrinsic_rot_deg"] < 0.2 and err["depth_bias_error_mm"] < 0.5, err
+    assert abs(cal.depth.depth_scale_m - 1e-4) < 1e-9       # the unit the driver set
     mk = cal.require("markers")
     assert mk.separation["markers_found"] == 1.0 and mk.separation["fpr"] < 1e-4
     world = world_mod.SimWorld(wc)
