@@ -64,12 +64,14 @@ def coarse_regions(rgb: np.ndarray, lut: np.ndarray, p: DetectParams) -> list[tu
     """Candidate ROIs (x0, y0, x1, y1), overlapping ones merged."""
     s = p.stride
     small = apply_lut(lut, rgb, s)
-    n, _, stats, _ = cv2.connectedComponentsWithStats(small, connectivity=8)
+    # outer contours of a mostly empty mask are far cheaper than labelling every pixel
+    cnts, _ = cv2.findContours(small, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
     H, W = rgb.shape[:2]
     boxes = []
-    for i in range(1, n):
-        x, y, w, h, a = stats[i]
-        if a < p.min_coarse_px:
+    for c in cnts:
+        x, y, w, h = cv2.boundingRect(c)
+        if (w * h < p.min_coarse_px
+                or np.count_nonzero(small[y:y + h, x:x + w]) < p.min_coarse_px):
             continue
         boxes.append([max(x * s - p.pad_px, 0), max(y * s - p.pad_px, 0),
                       min((x + w) * s + p.pad_px, W), min((y + h) * s + p.pad_px, H)])
