@@ -107,6 +107,30 @@ def _read_pairs(folder: Path) -> list[tuple[str, np.ndarray, np.ndarray | None]]
     return out
 
 
+def _source_args(p: argparse.ArgumentParser, what: str, frames: int) -> None:
+    g = p.add_mutually_exclusive_group(required=True)
+    g.add_argument("--images", type=Path, help=f"folder of {what}")
+    g.add_argument("--camera", choices=("realsense",), help="live frames from the camera instead")
+    p.add_argument("--serial", default=None, help="camera serial (default: the only one connected)")
+    p.add_argument("--frames", type=int, default=frames, help=f"live frames to use (default {frames})")
+
+
+def _frames(a: argparse.Namespace, spec=None, static: bool = True):
+    """(name, RGB image, depth or None, depth unit or None) from the folder or the live camera."""
+    if a.images is not None:
+        return [(n, img, d, None) for n, img, d in _read_pairs(a.images)]
+    from calibration.live import collect_frames, open_camera
+
+    cam = open_camera(a.camera, a.serial)
+    cam.open()
+    try:
+        got = collect_frames(cam, a.frames, spec, static=static, progress=not a.no_progress)
+        unit = float(cam.depth_scale())
+    finally:
+        cam.close()
+    return [(f"frame{f.frame_number}", f.color, f.depth, unit) for f, _ in got]
+
+
 def _matrix_file(path: Path, what: str) -> np.ndarray:
     try:
         doc = json.loads(path.read_text())
@@ -146,9 +170,29 @@ def _csv(path: Path, columns: list[str]) -> np.ndarray:
 def cmd_intrinsics(a: argparse.Namespace) -> int:
     from calibration.intrinsics import IntrinsicsConfig, intrinsics_from_folder
 
+    from calibration.intrinsics import calibrate_views, detect_views, factory_intrinsics
+
     cal = _open_cal(a)
+    if a.factory:
+        if a.camera is None:
+            raise CalibrationError("--factory reads the device: give --camera")
+        from calibration.live import open_camera
+
+        cam = open_camera(a.camera, a.serial)
+        cam.open()
+        try:
+            intr = factory_intrinsics(cam)
+        finally:
+            cam.close()
+        return _store(a, cal, {"intrinsics_source": "factory"}, intrinsics=intr)
     cfg = IntrinsicsConfig(max_rms_px=a.max_rms, min_views=a.min_views, fix_k3=a.fix_k3)
-    intr = intrinsics_from_folder(a.images, _board(a), cfg, progress=not a.no_progress)
+    spec = _board(a)
+    if a.images is not None:
+        intr = intrinsics_from_folder(a.images, spec, cfg, progress=not a.no_progress)
+    else:
+        frames = _frames(a, spec, static=False)
+        views, size, _ = detect_views(((n, img) for n, img, _, _ in frames), spec, False)
+        intr = calibrate_views(views, size, spec.kind, cfg)
     figs = {"reproj_rms_px": intr.rms_px, "intrinsics_views": intr.n_views,
             "intrinsics_rejected_views": list(intr.rejected_views)}
     return _store(a, cal, figs, intrinsics=intr)
@@ -161,9 +205,9 @@ def cmd_extrinsics(a: argparse.Namespace) -> int:
     intr = cal.require("intrinsics")
     spec = _board(a)
     det = spec.detector()
-    dets = [d for d in (det.detect(img) for _, img, _ in _read_pairs(a.images)) if d is not None]
+    dets = [d for d in (det.detect(img) for _, img, _, _ in _frames(a, spec)) if d is not None]
     if not dets:
-        raise CalibrationError(f"{a.images}: the board was not found in any image")
+        raise CalibrationError(f"{a.images or a.camera}: the board was not found in any image")
     ext = extrinsics_from_board(dets, intr, _matrix_file(a.board_pose, "base_T_board"),
                                 ExtrinsicsConfig(max_rms_px=a.max_rms))
     return _store(a, cal, {"extrinsic_residual_px": ext.residual_px,
@@ -179,7 +223,9 @@ def cmd_depth(a: argparse.Namespace) -> int:
     spec = _board(a)
     det = spec.detector()
     views = []
-    for name, img, depth in _read_pairs(a.images):
+    unit = a.depth_unit
+    for name, img, depth, dev_unit in _frames(a, spec):
+        unit = dev_unit or unit
         if depth is None:
             continue
         d = det.detect(img)
@@ -188,8 +234,9 @@ def cmd_depth(a: argparse.Namespace) -> int:
             continue
         views.append((depth, board_pose(d, intr).camera_T_board, d.image_points))
     if not views:
-        raise CalibrationError(f"{a.images}: no colour image with a NAME.depth.png beside it shows the board")
-    dcal, figs = calibrate_depth(views, a.depth_unit, spec, intr)
+        raise CalibrationError(f"{a.images or a.camera}: no colour image with depth (NAME.depth.png) "
+                               "shows the board")
+    dcal, figs = calibrate_depth(views, unit, spec, intr)
     return _store(a, cal, figs, depth=dcal)
 
 
@@ -231,7 +278,7 @@ def cmd_markers(a: argparse.Namespace) -> int:
         raise CalibrationError(f"{a.robot}: cannot read: {exc.strerror}") from None
     except (ValueError, KeyError, TypeError) as exc:
         raise CalibrationError(f"{a.robot}: robot description needs 'marker_s' and 'marker_radius' ({exc})") from None
-    frames = [img for _, img, _ in _read_pairs(a.images)]
+    frames = [img for _, img, _, _ in _frames(a)]
     mk = fit_marker_colours(frames, intr, ext.camera_T_base(), marker_s, radius)
     return _store(a, cal, {f"marker_{k}": v for k, v in mk.separation.items()}, markers=mk)
 
@@ -273,8 +320,9 @@ def build_parser() -> argparse.ArgumentParser:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="step", required=True, metavar="STEP")
 
-    p = sub.add_parser("intrinsics", help="colour intrinsics from a folder of board images")
-    p.add_argument("--images", required=True, type=Path, help="folder of board images")
+    p = sub.add_parser("intrinsics", help="colour intrinsics from board images, or the device's own")
+    _source_args(p, "board images", 20)
+    p.add_argument("--factory", action="store_true", help="with --camera: store the device's factory intrinsics")
     _board_args(p, "chessboard")
     p.add_argument("--max-rms", type=float, default=1.0, help="refuse above this RMS error, px")
     p.add_argument("--min-views", type=int, default=6)
@@ -283,7 +331,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_intrinsics)
 
     p = sub.add_parser("extrinsics", help="base_T_camera from a board at a known pose on the base")
-    p.add_argument("--images", required=True, type=Path, help="folder of frames of the mounted board")
+    _source_args(p, "frames of the mounted board", 5)
     p.add_argument("--board-pose", required=True, type=Path,
                    help="JSON file with base_T_board (4x4, m): the fixture's pose on the base")
     _board_args(p)
@@ -292,9 +340,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_extrinsics)
 
     p = sub.add_parser("depth", help="depth bias (and scale) against the board plane")
-    p.add_argument("--images", required=True, type=Path,
-                   help="folder of NAME.png colour + NAME.depth.png aligned 16-bit depth")
-    p.add_argument("--depth-unit", type=float, default=1e-4, help="metres per depth unit (default 1e-4)")
+    _source_args(p, "NAME.png colour + NAME.depth.png aligned 16-bit depth", 5)
+    p.add_argument("--depth-unit", type=float, default=1e-4,
+                   help="metres per depth unit of a folder's depth PNGs (default 1e-4; live: the device's)")
     _board_args(p)
     _cal_args(p)
     p.set_defaults(func=cmd_depth)
@@ -314,7 +362,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_clock)
 
     p = sub.add_parser("markers", help="marker colour model from frames of the straight robot")
-    p.add_argument("--images", required=True, type=Path, help="folder of frames, robot straight")
+    _source_args(p, "frames of the straight robot", 3)
     p.add_argument("--robot", required=True, type=Path, help="robot description JSON (marker_s, marker_radius)")
     _cal_args(p)
     p.set_defaults(func=cmd_markers)

@@ -35,17 +35,21 @@ def collect_frames(camera: Any, n: int, spec: BoardSpec | None = None, static: b
     """(RGBDFrame, detection) pairs from an opened camera. With a board spec only frames that show
     it are kept; after_ns: ignore frames exposed before this host time (scene just changed)."""
     clock = getattr(camera, "clock", None)
+    if clock is None:
+        from tdcr.clock import HostClock
+
+        clock = HostClock()
     detector = spec.detector() if spec is not None else None
     kept: list[tuple[Any, Detection | None]] = []
     last: Detection | None = None
     seen = 0
-    t_end = None if clock is None else clock.now_ns() + int(timeout_s * 1e9)
+    t_end = clock.now_ns() + int(timeout_s * 1e9)
     bar = tqdm(total=n, desc="frames", unit="view", disable=not progress)
     try:
         while len(kept) < n:
-            if t_end is not None and clock.now_ns() > t_end:
+            if clock.now_ns() > t_end:
                 raise CalibrationError(f"camera: only {len(kept)} of {n} usable frames in {timeout_s:g} s")
-            frame = camera.read(timeout_s=2.0)
+            frame = camera.read(timeout_s=min(2.0, timeout_s))
             if frame is None:
                 continue
             if after_ns is not None and frame.timestamp_ns < after_ns:
