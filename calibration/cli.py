@@ -214,6 +214,16 @@ def cmd_extrinsics(a: argparse.Namespace) -> int:
                            "board_ambiguity_ratio": ext.ambiguity_ratio}, extrinsics=ext)
 
 
+def cmd_extrinsics_markers(a: argparse.Namespace) -> int:
+    from calibration.extrinsics import extrinsics_from_markers
+
+    cal = _open_cal(a)
+    pts = _csv(a.points, ["cam_x", "cam_y", "cam_z", "base_x", "base_y", "base_z"])
+    ext = extrinsics_from_markers(pts[:, :3], pts[:, 3:], a.max_residual)
+    return _store(a, cal, {"extrinsic_residual_m": ext.residual_m, "extrinsic_points": len(pts)},
+                  extrinsics=ext)
+
+
 def cmd_depth(a: argparse.Namespace) -> int:
     from calibration.depth import calibrate_depth
     from calibration.extrinsics import board_pose
@@ -338,6 +348,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-rms", type=float, default=1.0)
     _cal_args(p)
     p.set_defaults(func=cmd_extrinsics)
+
+    p = sub.add_parser("extrinsics-markers",
+                       help="base_T_camera from markers at known positions (rigid fit, Kabsch)")
+    p.add_argument("--points", required=True, type=Path,
+                   help="CSV: cam_x, cam_y, cam_z (seen by the camera), base_x, base_y, base_z (known), m; "
+                        "not all on one line (the straight robot alone leaves its roll open)")
+    p.add_argument("--max-residual", type=float, default=0.003, help="refuse above this RMS, m")
+    _cal_args(p)
+    p.set_defaults(func=cmd_extrinsics_markers)
 
     p = sub.add_parser("depth", help="depth bias (and scale) against the board plane")
     _source_args(p, "NAME.png colour + NAME.depth.png aligned 16-bit depth", 5)

@@ -67,3 +67,21 @@ def test_cli_errors_exit_nonzero_with_the_reason(tmp_path, capsys):
     assert "line 2, column 'counts4'" in capsys.readouterr().err
     with pytest.raises(SystemExit):
         main(["--help"])
+
+
+def test_extrinsics_from_marker_points(tmp_path):
+    rng = np.random.default_rng(4)
+    T = np.eye(4)
+    T[:3, :3] = [[0, 0, 1], [-1, 0, 0], [0, -1, 0]]
+    T[:3, 3] = [-0.34, 0.0, 0.05]
+    cam = rng.uniform(-0.05, 0.05, (10, 3)) + [0, 0, 0.34]
+    base = cam @ T[:3, :3].T + T[:3, 3]
+    f = tmp_path / "points.csv"
+    f.write_text("cam_x,cam_y,cam_z,base_x,base_y,base_z\n"
+                 + "\n".join(",".join(f"{v:.6f}" for v in np.r_[c, b]) for c, b in zip(cam, base)))
+    cal_path = tmp_path / "cal.json"
+    assert main(["extrinsics-markers", "--points", str(f), "--cal", str(cal_path), "--rig-id", "r"]) == 0
+    ext = load_calibration(cal_path).extrinsics
+    assert ext.method == "markers_kabsch"
+    dt, dr = pose_difference(ext.matrix(), T)
+    assert dt < 1e-4 and dr < 0.01
