@@ -243,6 +243,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     _set_load(rig, cfg.load)
     rig.on_open.append(lambda: fake_ctrl.start())
     rig.on_close.append(fake_ctrl.stop)
+    rig.on_close.append(fake_cam.stop)    # its producer thread feeds librealsense: stop it before exit
     rig.truth = lambda frame: truth_message(fake_cam, frame, cfg.load)
     if cfg.calibration:
         apply_calibration(rig, _load_calibration(Path(cfg.calibration)), cfg.calibration)
