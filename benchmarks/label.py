@@ -99,7 +99,25 @@ def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str
     return paths
 
 
-def run_rig(loads, out_dir: Path, program: str, reuse: bool) -> dict:
+def measured_accuracy(paths: dict, out_dir: Path) -> dict:
+    """The same sessions labelled with a calibration measured on the simulated rig
+    (calibration.sim.calibrate_simulated_rig: boards, depth, marker colours): labeller and
+    calibration errors together."""
+    from calibration.sim import calibrate_simulated_rig
+    from labeling.pipeline import Accuracy, label_session
+    from sim.world import WorldConfig
+
+    cal_path = out_dir / "bench-label-measured.calibration.json"
+    calibrate_simulated_rig(WorldConfig(), out_path=cal_path)
+    total = Accuracy()
+    for p in paths.values():
+        res = label_session(p, out=out_dir / (p.stem + ".measured.labels.mcap"), calibration=cal_path)
+        if res.accuracy is not None:
+            total.merge(res.accuracy)
+    return total.summary()
+
+
+def run_rig(loads, out_dir: Path, program: str, reuse: bool, measured: bool = False) -> dict:
     from labeling.pipeline import Accuracy, label_session
 
     paths = record_sessions(loads, out_dir, program, reuse)
@@ -119,7 +137,8 @@ def run_rig(loads, out_dir: Path, program: str, reuse: bool) -> dict:
             "label_only_frames_per_s": frames / label_s if label_s else None,
             "frames_per_cpu_s": frames / cpu if cpu else None, "frames": frames,
             "timing": "whole label_session per frame: MCAP read, JPEG decode, labelling, sidecar write; one process",
-            "sessions": {k: str(v) for k, v in paths.items()}}
+            "sessions": {k: str(v) for k, v in paths.items()},
+            **({"with_measured_calibration": measured_accuracy(paths, out_dir)} if measured else {})}
 
 
 def run_synthetic(frames: int) -> dict:
@@ -156,6 +175,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--program", default="programs/smoke.yaml", help="motion program (rig)")
     ap.add_argument("--dir", default="recordings/bench", help="where rig sessions are kept")
     ap.add_argument("--fresh", action="store_true", help="re-record rig sessions")
+    ap.add_argument("--measured-calibration", action="store_true",
+                    help="rig: also label with a calibration measured on the simulated rig")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
     from labeling._fit import warm_up
@@ -166,7 +187,8 @@ def main(argv: list[str] | None = None) -> int:
     for src in order:
         try:
             if src == "rig":
-                out = run_rig(loads, Path(args.dir), args.program, not args.fresh)
+                out = run_rig(loads, Path(args.dir), args.program, not args.fresh,
+                              args.measured_calibration)
             elif src == "world":
                 out = run_world(loads, args.frames)
             else:
