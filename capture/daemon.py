@@ -250,6 +250,7 @@ class _Session:
         last_seen = self.clock.now_ns()
         in_gap = False
         first_in_window = True
+        last_in_t: int | None = None
         try:
             while not self.ending.is_set():
                 try:
@@ -276,8 +277,10 @@ class _Session:
                 if frame.timestamp_ns < self.t_start:
                     continue
                 if frame.timestamp_ns >= self.t_end:
+                    self._count_end_losses(frame, last_in_t)
                     self.request_stop("duration reached")
                     break
+                last_in_t = frame.timestamp_ns
                 self.stats.add("frames_in")
                 if frame.dropped_before and first_in_window:     # lost before the session began
                     frame.dropped_before = 0
@@ -301,6 +304,18 @@ class _Session:
         finally:
             self.camera_done.set()
             self.frame_q.put(_STOP)
+
+    def _count_end_losses(self, frame: RGBDFrame, last_in_t: int | None) -> None:
+        """The first frame after the window reports losses; count those exposed inside it."""
+        if not frame.dropped_before or last_in_t is None:
+            return
+        period = 1e9 / self.cfg.fps
+        inside = max(0, math.ceil((self.t_end - last_in_t) / period) - 1)
+        n = min(int(frame.dropped_before), inside)
+        if n:
+            self.stats.add("dropped_camera", n)
+            self.event("warning", "frame_drop", f"camera lost {n} frame(s) at the end of the session "
+                                                f"(reported by frame {frame.frame_number})")
 
     # ------------------------------------------------------------ program
     def program_loop(self) -> None:

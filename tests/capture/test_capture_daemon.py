@@ -208,3 +208,14 @@ def test_write_error_ends_the_session_with_a_clear_error(tmp_path, monkeypatch):
     assert len(files) == 1                       # finished with what was written before the error
     info = read_info(files[0])
     assert not info.truncated and info.counts[M.TOPIC_TENDON_STATE] > 0
+
+
+def test_losses_at_the_end_of_the_window_are_counted(tmp_path):
+    rig = stub_rig(ScaledClock(4.0))
+    s0 = 1.9                                     # drop the last ~0.1 s of a 2 s window
+    rig.camera.drop_frames = set(range(int(s0 * 30), int(s0 * 30) + 12))
+    s = record(_cfg(tmp_path, duration_s=2.0), rig)
+    assert s.dropped_camera >= 1
+    assert abs(s.frames + s.dropped_frames - s.duration_s * 30) <= 1.5
+    names = [m.proto.message for m in scan(s.path)[1] if m.topic == M.TOPIC_EVENTS]
+    assert any("at the end of the session" in n for n in names)
