@@ -282,9 +282,15 @@ class _Session:
                     break
                 last_in_t = frame.timestamp_ns
                 self.stats.add("frames_in")
-                if frame.dropped_before and first_in_window:     # lost before the session began
-                    frame.dropped_before = 0
-                first_in_window = False
+                if first_in_window:
+                    first_in_window = False
+                    period = 1e9 / self.cfg.fps              # of its reported losses, count those
+                    inside = int((frame.timestamp_ns - self.t_start) // period)   # inside the window
+                    frame.dropped_before = min(int(frame.dropped_before), inside)
+                    if inside > frame.dropped_before:
+                        self.event("info", "camera_first_frame",
+                                   f"first frame {(frame.timestamp_ns - self.t_start) / 1e9:.3f} s after "
+                                   f"the session start (frame {frame.frame_number})")
                 if frame.dropped_before:
                     self.stats.add("dropped_camera", int(frame.dropped_before))
                     self.event("warning", "frame_drop",
