@@ -32,6 +32,8 @@ class DepthConfig:
     max_step_m: float = 0.006        # a depth step above this within step_radius_px is an edge
     step_radius_px: int = 3
     min_scale_span_m: float = 0.08   # views spanning this range of z also fit the scale
+    max_scale_error: float = 0.05    # refuse a scale further than this from 1 (wrong unit)
+    max_bias_m: float = 0.02         # a D435 is off by millimetres; centimetres mean a wrong unit
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,20 @@ def smooth_depth_mask(depth_raw: np.ndarray, depth_scale_m: float, max_step_m: f
     return ((zmax - zmin) < max_step_m) & ~holes
 
 
+def _check_unit(depth_raw, depth_scale_m, mask, spec, camera_T_board) -> None:
+    """Before anything finer: does the depth read the board's distance at all?"""
+    v, u = np.nonzero(mask & (depth_raw > 0))
+    if len(u) < 50:
+        return
+    centre = np.array([spec.size_m[0] / 2, spec.size_m[1] / 2, 0.0])    # z along the board is
+    z_pred = float(camera_T_board[2, 3] + camera_T_board[2, :3] @ centre)  # about linear: median
+    ratio = float(np.median(depth_raw[v, u])) * depth_scale_m / max(abs(z_pred), 1e-6)
+    if not 0.8 < ratio < 1.25:
+        raise CalibrationError(
+            f"depth refused: the board reads {ratio:.2f}x its distance from the colour image; the "
+            f"depth unit {depth_scale_m:g} m is wrong, or the depth is not this camera's")
+
+
 def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, intr: IntrinsicsCal,
                camera_T_board: np.ndarray, config: DepthConfig = DepthConfig(),
                image_points: np.ndarray | None = None) -> DepthView:
@@ -92,6 +108,7 @@ def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, int
         region = np.zeros_like(mask, dtype=np.uint8)
         cv2.fillConvexPoly(region, hull, 1, shift=4)
         mask &= region.astype(bool)
+    _check_unit(depth_raw, depth_scale_m, mask, spec, camera_T_board)
     mask &= smooth_depth_mask(depth_raw, depth_scale_m, config.max_step_m, config.step_radius_px)
     v, u = np.nonzero(mask)
     if len(u) < config.min_pixels:
@@ -150,6 +167,11 @@ def calibrate_depth(views: Sequence[tuple], depth_scale_m: float,
             f"plane (limit {config.max_tilt_deg} deg): depth not aligned to colour, or wrong intrinsics")
     biases = np.array([r.bias_m for r in res])
     bias = float(biases.mean())
+    if abs(bias) > config.max_bias_m:
+        raise CalibrationError(
+            f"depth refused: the depth reads {bias * 1e3:+.1f} mm off the board's plane (limit "
+            f"{config.max_bias_m * 1e3:.0f} mm); the depth unit {depth_scale_m:g} m is wrong, or "
+            "the depth is not aligned to this colour camera")
     if len(res) >= 3:
         err = float(biases.std(ddof=1) / np.sqrt(len(res)))
     else:   # noise is spatially correlated: count independent patches, not pixels
@@ -165,8 +187,12 @@ def calibrate_depth(views: Sequence[tuple], depth_scale_m: float,
         zm = np.concatenate([r.z_meas for r in res + extra])
         slope, intercept = np.polyfit(zp, zm, 1)
         figures["depth_scale_ratio"] = float(slope)
-        if abs(slope - 1.0) > 0.02:
-            log.warning("depth scale off by %.1f %%: check the depth unit", (slope - 1) * 100)
+        if abs(slope - 1.0) > config.max_scale_error:
+            raise CalibrationError(
+                f"depth refused: depth grows {slope:.4f}x as fast as the board's distance (PnP); "
+                f"the depth unit {depth_scale_m:g} m is wrong, or the depth is not this camera's")
+        if abs(slope - 1.0) > 0.01:
+            log.warning("depth scale off by %.1f %%", (slope - 1) * 100)
     plane_rms = float(np.sqrt(np.mean([r.resid_rms_m ** 2 for r in res])))
     cal = DepthCal(depth_scale_m=depth_scale_m, depth_bias_m=bias, depth_bias_err_m=err,
                    plane_rms_m=plane_rms, n_views=len(res), method="board_plane")
