@@ -85,3 +85,41 @@ def test_extrinsics_from_marker_points(tmp_path):
     assert ext.method == "markers_kabsch"
     dt, dr = pose_difference(ext.matrix(), T)
     assert dt < 1e-4 and dr < 0.01
+
+
+def test_encoders_clock_and_markers_steps(tmp_path):
+    cal_path = str(tmp_path / "cal.json")
+    rng = np.random.default_rng(6)
+    q = rng.uniform(-0.008, 0.008, (12, 4))
+    counts = np.round(np.array([50, 0, -20, 7]) + np.array([1, 1, -1, 1]) * 150_000.0 * q)
+    rows = ["counts1,counts2,counts3,counts4,q1,q2,q3,q4"]
+    rows += [",".join(f"{v:g}" for v in np.r_[c, qq]) for c, qq in zip(counts, q)]
+    (tmp_path / "enc.csv").write_text("\n".join(rows))
+    assert main(["encoders", "--samples", str(tmp_path / "enc.csv"), "--cal", cal_path, "--rig-id", "r"]) == 0
+    send = 1_797_000_000_000_000_000 + np.arange(60) * 100_000_000
+    rtt = 200_000 + rng.integers(0, 400_000, 60)
+    mcu = (send + rtt // 2 - send[0]) // 1000 + 123_456
+    (tmp_path / "ping.csv").write_text("host_send_ns,host_recv_ns,mcu_time_us\n" + "\n".join(
+        f"{s},{s + r},{m}" for s, r, m in zip(send, rtt, mcu)))
+    assert main(["clock", "--exchanges", str(tmp_path / "ping.csv"), "--cal", cal_path]) == 0
+    cal = load_calibration(cal_path)
+    assert cal.encoders.sign == (1, 1, -1, 1) and cal.encoders.zero_counts == (50, 0, -20, 7)
+    assert abs(cal.clock.to_clock_model().to_host_ns(int(mcu[30])) - (send[30] + rtt[30] // 2)) < 300_000
+
+    # marker colours from frames of the straight simulated robot, seen with a known calibration
+    world_mod = pytest.importorskip("sim.world")
+    from calibration.model import ExtrinsicsCal, IntrinsicsCal, save_calibration
+
+    world = world_mod.SimWorld(world_mod.WorldConfig())
+    frames = tmp_path / "straight"
+    frames.mkdir()
+    for i in range(2):
+        obs = world.snapshot(np.zeros(4), t_ns=i + 1)
+        cv2.imwrite(str(frames / f"s{i}.png"), cv2.cvtColor(obs.color, cv2.COLOR_RGB2BGR))
+    save_calibration(cal.with_(intrinsics=IntrinsicsCal.from_intrinsics(world.camera.intrinsics()),
+                               extrinsics=ExtrinsicsCal.from_matrix(world.base_T_camera)), cal_path)
+    (tmp_path / "robot.json").write_text(json.dumps(world.robot.to_dict()))
+    assert main(["markers", "--images", str(frames), "--robot", str(tmp_path / "robot.json"),
+                 "--cal", cal_path]) == 0
+    mk = load_calibration(cal_path).markers
+    assert mk.n_frames == 2 and mk.separation["markers_found"] == 1.0 and mk.separation["fpr"] < 1e-4
