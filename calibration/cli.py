@@ -317,6 +317,41 @@ def simulated_world_config(seed: int = 0, perturb: bool = False) -> Any:
     return WorldConfig(camera=cam, seed=seed)
 
 
+def cmd_check(a: argparse.Namespace) -> int:
+    """Today's frames of the mounted board against the stored calibration; writes nothing."""
+    from calibration.depth import calibrate_depth
+    from calibration.extrinsics import ExtrinsicsConfig, board_pose, extrinsics_from_board, pose_difference
+
+    cal = load_calibration(a.cal)
+    intr, ext = cal.require("intrinsics"), cal.require("extrinsics")
+    spec = _board(a)
+    det = spec.detector()
+    frames = _frames(a, spec)
+    found = [(d, depth, unit) for d, (_, img, depth, unit) in
+             ((det.detect(f[1]), f) for f in frames) if d is not None]
+    if not found:
+        raise CalibrationError(f"{a.images or a.camera}: the board was not found in any image")
+    dets = [d for d, _, _ in found]
+    now = extrinsics_from_board(dets, intr, _matrix_file(a.board_pose, "base_T_board"), ExtrinsicsConfig())
+    dt, dr = pose_difference(now.matrix(), ext.matrix())
+    report = {"calibration": str(a.cal), "id": cal.id, "extrinsic_shift_mm": dt * 1e3,
+              "extrinsic_rotation_deg": dr, "board_reproj_rms_px": now.residual_px}
+    ok = dt * 1e3 <= a.max_mm and dr <= a.max_deg and now.residual_px <= a.max_rms
+    with_depth = [(depth, board_pose(d, intr).camera_T_board, d.image_points, unit)
+                  for d, depth, unit in found if depth is not None]
+    if with_depth and cal.depth is not None:
+        unit = with_depth[0][3] or a.depth_unit
+        dcal, _ = calibrate_depth([v[:3] for v in with_depth], unit, spec, intr)
+        report["depth_bias_change_mm"] = (dcal.depth_bias_m - cal.depth.depth_bias_m) * 1e3
+        ok &= abs(report["depth_bias_change_mm"]) <= a.max_bias_mm
+    report["ok"] = bool(ok)
+    print(json.dumps(report, indent=2))
+    if not ok:
+        print(f"tdcr calibrate check: {a.cal} no longer fits this rig (limits {a.max_mm} mm, "
+              f"{a.max_deg} deg, {a.max_bias_mm} mm depth); recalibrate", file=sys.stderr)
+    return 0 if ok else 1
+
+
 def cmd_show(a: argparse.Namespace) -> int:
     cal = load_calibration(a.file)
     sys.stdout.write(cal.to_json().decode())
@@ -397,6 +432,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig-id", default="sim")
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=cmd_sim)
+
+    p = sub.add_parser("check", help="the day's check: mounted-board frames against the stored "
+                                     "calibration (exit 1 when it no longer fits); writes nothing")
+    _source_args(p, "frames of the mounted board (depth PNGs optional)", 5)
+    p.add_argument("--board-pose", required=True, type=Path, help="JSON file with base_T_board (4x4, m)")
+    _board_args(p)
+    p.add_argument("--cal", required=True, type=Path, help="calibration file to check")
+    p.add_argument("--max-mm", type=float, default=1.0, help="camera shift limit, mm (default 1)")
+    p.add_argument("--max-deg", type=float, default=0.2, help="camera rotation limit, deg (default 0.2)")
+    p.add_argument("--max-rms", type=float, default=1.0, help="board reprojection limit, px (default 1)")
+    p.add_argument("--max-bias-mm", type=float, default=0.5, help="depth bias change limit, mm (default 0.5)")
+    p.add_argument("--depth-unit", type=float, default=1e-4,
+                   help="metres per unit of a folder's depth PNGs (default 1e-4)")
+    p.add_argument("--no-progress", action="store_true")
+    p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("show", help="validate and print a calibration file")
     p.add_argument("file", type=Path)

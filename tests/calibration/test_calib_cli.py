@@ -52,6 +52,17 @@ def test_intrinsics_then_extrinsics_and_depth(chessboard_folder, tmp_path, rays,
     assert abs(cal2.depth.depth_bias_m - bias) < 5e-4
     assert main(["show", str(cal_path)]) == 0
 
+    # the day's check: the same scene fits; a fixture that moved 3 mm does not
+    capsys.readouterr()
+    assert main(["check", "--images", str(frames), "--board-pose", str(pose_file), "--cal", str(cal_path)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["ok"] and report["extrinsic_shift_mm"] < 0.1 and abs(report["depth_bias_change_mm"]) < 0.1
+    moved = base_T_board.copy()
+    moved[0, 3] += 0.003
+    pose_file.write_text(json.dumps({"base_T_board": moved.tolist()}))
+    assert main(["check", "--images", str(frames), "--board-pose", str(pose_file), "--cal", str(cal_path)]) == 1
+    assert "no longer fits" in capsys.readouterr().err
+
 
 def test_cli_errors_exit_nonzero_with_the_reason(tmp_path, capsys):
     bad = tmp_path / "old.json"
