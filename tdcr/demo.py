@@ -1,8 +1,9 @@
 """`tdcr demo`: the main job end to end on the simulated rig.
 
-For now one step: preview frames of the simulated rig in each load condition (colour with the
-true markers | depth), written as PNGs and printed. Later steps (record, label, export, train,
-evaluate) append to `STEPS`.
+Steps, each through the same code a lab runs on its rig: preview frames per load condition;
+calibrate the simulated rig from rendered ChArUco views; record one fast fake-rig session per load
+with `programs/cycles.yaml` and that calibration; label the sessions and compare with the
+simulator's truth; save a Rerun view of one session; export an ST-Net dataset.
 """
 
 from __future__ import annotations
@@ -18,39 +19,114 @@ log = logging.getLogger(__name__)
 LOADS = ("free", "fe1", "fe2", "fe3")
 
 
-def step_previews(out: Path, args) -> list[Path]:
+def step_previews(ctx: dict, args) -> list[str]:
     """One preview per load condition, the robot bent 40 degrees."""
     from tqdm import tqdm
 
     from sim.preview import render_preview, save_png
 
-    paths = []
+    lines = []
     for load in tqdm(LOADS, desc="previews", unit="load", disable=args.quiet):
         img, obs, _ = render_preview(load, bend_deg=40.0, direction_deg=args.direction)
-        paths.append(save_png(out / f"preview_{load}.png", img))
-        save_png(out / f"color_{load}.png", obs.color)
-    return paths
+        lines.append(str(save_png(ctx["out"] / f"preview_{load}.png", img)))
+    return lines
 
 
-STEPS = [("previews of the simulated rig", step_previews)]
+def step_calibrate(ctx: dict, args) -> list[str]:
+    """Intrinsics, extrinsics, depth bias, marker colours from rendered board views."""
+    from calibration.sim import calibrate_simulated_rig, calibration_errors
+    from sim.world import WorldConfig
+
+    path = ctx["out"] / "calibration.json"
+    cal = calibrate_simulated_rig(WorldConfig(), out_path=path)
+    ctx["calibration"] = path
+    err = calibration_errors(cal, WorldConfig())
+    figures = ", ".join(f"{k} {v:.3g}" for k, v in err.items() if isinstance(v, (int, float)))
+    return [f"{path} (id {cal.id})", f"against the simulator's truth: {figures}"]
+
+
+def step_record(ctx: dict, args) -> list[str]:
+    """One fast fake-rig session per load condition."""
+    from capture.daemon import record_fake
+
+    ctx["sessions"] = []
+    lines = []
+    for load in LOADS:
+        summary = record_fake(load, out_dir=str(args.recordings), program=args.program, fast=True,
+                              calibration=str(ctx["calibration"]), status=not args.quiet,
+                              duration_s=args.duration)
+        ctx["sessions"].append(Path(summary.path))
+        lines.append(summary.line())
+    return lines
+
+
+def step_label(ctx: dict, args) -> list[str]:
+    """Labels beside each session, accuracy against the simulator's truth."""
+    from labeling.pipeline import format_summary, label_sessions
+
+    summary = label_sessions(ctx["sessions"], jobs=args.jobs, progress=not args.quiet)
+    if not summary.ok:
+        raise RuntimeError("labelling failed:\n" + format_summary(summary))
+    return format_summary(summary).splitlines()
+
+
+def step_view(ctx: dict, args) -> list[str]:
+    """A Rerun recording of one session (with its labels)."""
+    from viewer.cli import save_rrd
+
+    session = ctx["sessions"][1 if len(ctx["sessions"]) > 1 else 0]
+    rrd = ctx["out"] / (session.name.removesuffix(".mcap") + ".rrd")
+    save_rrd([session], rrd)
+    return [str(rrd), f"open it with:  .venv/bin/rerun {rrd}    (or: .venv/bin/tdcr view {session})"]
+
+
+def step_export(ctx: dict, args) -> list[str]:
+    """An ST-Net dataset (blocked split by motion cycle) from the labelled sessions."""
+    from training.export import ExportOptions, export_dataset, format_summary
+
+    out = Path(args.dataset)
+    summary = export_dataset(ctx["sessions"], out, ExportOptions(overwrite=True, progress=not args.quiet))
+    return [str(out)] + format_summary(summary).splitlines()
+
+
+STEPS = [
+    ("previews of the simulated rig", step_previews),
+    ("calibrate the simulated rig", step_calibrate),
+    ("record one session per load condition", step_record),
+    ("label the sessions", step_label),
+    ("save a Rerun view", step_view),
+    ("export an ST-Net dataset", step_export),
+]
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tdcr demo", description=__doc__.splitlines()[0],
                                  formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    ap.add_argument("--out", default="runs/demo", help="folder for everything the demo writes")
+    ap.add_argument("--out", default="runs/demo", help="folder for previews, calibration and the .rrd")
+    ap.add_argument("--recordings", default="recordings/demo", help="folder for the demo sessions")
+    ap.add_argument("--dataset", default="datasets/demo", help="folder of the exported dataset")
+    ap.add_argument("--program", default="programs/cycles.yaml", help="motion program of the sessions")
+    ap.add_argument("--duration", type=float, default=None, help="seconds per session (default: the program's)")
+    ap.add_argument("--jobs", type=int, default=2, help="labelling processes")
     ap.add_argument("--direction", type=float, default=30.0, help="bending direction of the previews, deg")
-    ap.add_argument("--quiet", action="store_true", help="no progress bars")
+    ap.add_argument("--quiet", action="store_true", help="no progress bars or status lines")
     args = ap.parse_args(argv)
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    ctx = {"out": Path(args.out)}
+    ctx["out"].mkdir(parents=True, exist_ok=True)
+    t_start = time.perf_counter()
     for i, (title, step) in enumerate(STEPS, 1):
         t0 = time.perf_counter()
-        print(f"[{i}/{len(STEPS)}] {title}")
-        for p in step(out, args):
-            print(f"    {p}")
-        log.info("%s took %.1f s", title, time.perf_counter() - t0)
-    print(f"demo done: outputs in {out}/")
+        print(f"[{i}/{len(STEPS)}] {title}", flush=True)
+        try:
+            lines = step(ctx, args)
+        except Exception as exc:  # one clear line, not a traceback, for a failed step
+            log.debug("step failed", exc_info=True)
+            print(f"tdcr demo: step {i} ({title}) failed: {exc}", file=sys.stderr)
+            return 1
+        for line in lines:
+            print(f"    {line}", flush=True)
+        print(f"    ({time.perf_counter() - t0:.1f} s)", flush=True)
+    print(f"demo done in {time.perf_counter() - t_start:.0f} s")
     return 0
 
 
