@@ -26,7 +26,7 @@ def step_previews(ctx: dict, args) -> list[str]:
     from sim.preview import render_preview, save_png
 
     lines = []
-    for load in tqdm(LOADS, desc="previews", unit="load", disable=args.quiet):
+    for load in tqdm(args.loads, desc="previews", unit="load", disable=args.quiet):
         img, obs, _ = render_preview(load, bend_deg=40.0, direction_deg=args.direction)
         lines.append(str(save_png(ctx["out"] / f"preview_{load}.png", img)))
     return lines
@@ -51,7 +51,7 @@ def step_record(ctx: dict, args) -> list[str]:
 
     ctx["sessions"] = []
     lines = []
-    for load in LOADS:
+    for load in args.loads:
         summary = record_fake(load, out_dir=str(args.recordings), program=args.program, fast=True,
                               calibration=str(ctx["calibration"]), status=not args.quiet,
                               duration_s=args.duration)
@@ -81,11 +81,13 @@ def step_view(ctx: dict, args) -> list[str]:
 
 
 def step_export(ctx: dict, args) -> list[str]:
-    """An ST-Net dataset (blocked split by motion cycle) from the labelled sessions."""
+    """An ST-Net dataset from the labelled sessions (default split: blocked by motion cycle)."""
     from training.export import ExportOptions, export_dataset, format_summary
+    from training.splits import SplitPolicy
 
     out = Path(args.dataset)
-    summary = export_dataset(ctx["sessions"], out, ExportOptions(overwrite=True, progress=not args.quiet))
+    options = ExportOptions(overwrite=True, progress=not args.quiet, split=SplitPolicy(kind=args.split))
+    summary = export_dataset(ctx["sessions"], out, options)
     return [str(out)] + format_summary(summary).splitlines()
 
 
@@ -107,6 +109,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--dataset", default="datasets/demo", help="folder of the exported dataset")
     ap.add_argument("--program", default="programs/cycles.yaml", help="motion program of the sessions")
     ap.add_argument("--duration", type=float, default=None, help="seconds per session (default: the program's)")
+    ap.add_argument("--loads", type=lambda s: tuple(s.split(",")), default=LOADS,
+                    help="load conditions, comma-separated")
+    ap.add_argument("--split", default="blocked", help="dataset split policy (blocked, random, per-load, ...)")
     ap.add_argument("--jobs", type=int, default=2, help="labelling processes")
     ap.add_argument("--direction", type=float, default=30.0, help="bending direction of the previews, deg")
     ap.add_argument("--quiet", action="store_true", help="no progress bars or status lines")

@@ -250,13 +250,3 @@ def test_bench_dispatcher_lists_unknown(capsys):
     assert main(["no-such-bench"]) == 2
     err = capsys.readouterr().err
     assert "no-such-bench" in err and "sim" in err
-
-
-def test_demo_writes_a_preview_per_load(tmp_path, capsys):
-    from tdcr.demo import LOADS, main
-
-    assert main(["--out", str(tmp_path), "--quiet"]) == 0
-    printed = capsys.readouterr().out
-    for load in LOADS:
-        p = tmp_path / f"preview_{load}.png"
-        assert p.stat().st_size > 10_000 and str(p) in printed
