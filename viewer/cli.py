@@ -34,19 +34,23 @@ def build_parser() -> argparse.ArgumentParser:
     out.add_argument("--web", action="store_true", help="serve the web viewer on localhost and print its address")
     out.add_argument("--screenshot", type=Path, metavar="SHOT.png",
                      help="render the default view to a PNG (needs xvfb-run; uses software rendering)")
+    p.add_argument("--start", type=float, default=0.0, metavar="S",
+                   help="show from S seconds after the first frame (default 0)")
+    p.add_argument("--end", type=float, default=None, metavar="S", help="show up to S seconds after the first frame")
     p.add_argument("--window-size", default="1400x900", help="screenshot size (default %(default)s)")
     p.add_argument("--web-port", type=int, default=9090, help="web viewer port (default %(default)s)")
     return p
 
 
-def save_rrd(sessions: list[Path], out: Path, labels: Path | None = None) -> list:
+def save_rrd(sessions: list[Path], out: Path, labels: Path | None = None, start_s: float = 0.0,
+             end_s: float | None = None) -> list:
     """Write the sessions to `out` atomically; returns per-session ViewStats."""
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp")
     rec = rr.RecordingStream("tdcr", make_default=True, make_thread_default=True)
     rec.save(str(tmp), default_blueprint=default_blueprint(_prefixes(sessions)))
     try:
-        stats = _log_all(sessions, labels)
+        stats = _log_all(sessions, labels, start_s, end_s)
     finally:
         rec.flush()
         rec.disconnect()
@@ -58,10 +62,10 @@ def _prefixes(sessions: list[Path]) -> list[str]:
     return [""] if len(sessions) == 1 else [f"{s.name.removesuffix('.mcap')}/" for s in sessions]
 
 
-def _log_all(sessions: list[Path], labels: Path | None) -> list:
+def _log_all(sessions: list[Path], labels: Path | None, start_s: float = 0.0, end_s: float | None = None) -> list:
     stats = []
     for session, prefix in zip(sessions, _prefixes(sessions)):
-        st = log_session(session, labels=labels, prefix=prefix)
+        st = log_session(session, labels=labels, prefix=prefix, start_s=start_s, end_s=end_s)
         for note in st.notices:
             log.warning("%s", note)
         log.info("%s: %d frames, %d labelled, %d tendon samples, %d events",
@@ -94,13 +98,13 @@ def main(argv: list[str] | None = None) -> int:
             return 2
     try:
         if args.save:
-            save_rrd(args.sessions, args.save, args.labels)
+            save_rrd(args.sessions, args.save, args.labels, args.start, args.end)
             print(args.save)
             return 0
         if args.screenshot:
             with tempfile.TemporaryDirectory() as tmp:
                 rrd = Path(tmp) / "view.rrd"
-                save_rrd(args.sessions, rrd, args.labels)
+                save_rrd(args.sessions, rrd, args.labels, args.start, args.end)
                 screenshot(rrd, args.screenshot, args.window_size)
             print(args.screenshot)
             return 0
@@ -112,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"web viewer: http://localhost:{args.web_port}/?url={uri}")
         else:
             rec.spawn(default_blueprint=blueprint)
-        _log_all(args.sessions, args.labels)
+        _log_all(args.sessions, args.labels, args.start, args.end)
         rec.flush()
         if args.web:
             print("serving; Ctrl-C to stop")

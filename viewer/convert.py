@@ -139,17 +139,17 @@ class _Converter:
             rr.log(self.p("camera/depth"), rr.DepthImage(depth, meter=1.0 / self.depth_scale))
             return
         if topic == M.TOPIC_CAMERA_CALIBRATION:
-            _set_time(t)
+            # the calibration is constant for a session: static, so it holds at every time
             K = np.array(pb.K, float).reshape(3, 3)
             rr.log(self.p("world/camera"), rr.Pinhole(image_from_camera=K, resolution=[pb.width, pb.height],
-                                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05))
+                                                        camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05),
+                   static=True)
             return
         if topic == M.TOPIC_TF:
-            _set_time(t)
             T = _pose_matrix(pb)
             if pb.parent_frame_id == M.FRAME_CAMERA:    # given as base in camera: invert
                 T = np.linalg.inv(T)
-            rr.log(self.p("world/camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+            rr.log(self.p("world/camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), static=True)
             return
         if topic == M.TOPIC_FRAME_SYNC:
             self.frame_at_time[int(pb.timestamp)] = int(pb.frame_number)
@@ -177,11 +177,7 @@ class _Converter:
             self._labels(pb)
             return
         if topic == M.TOPIC_LABELS_QC:
-            _set_time(pb.timestamp, pb.frame_number)
-            if pb.flags:
-                rr.log(self.p("events"), rr.TextLog(f"frame {pb.frame_number} flagged: {', '.join(pb.reasons)}",
-                                                    level="WARN"))
-            return
+            return  # per-marker flags come with /labels/markers_3d (a curve, not an event per frame)
 
     def _labels(self, pb) -> None:
         _set_time(pb.timestamp, pb.frame_number)
@@ -189,6 +185,7 @@ class _Converter:
         pts = np.array(pb.points_base, float).reshape(-1, 3)
         valid = np.array(pb.valid, bool) if len(pb.valid) else np.ones(len(pts), bool)
         flags = np.array(pb.flags, np.uint32) if len(pb.flags) else np.zeros(len(pts), np.uint32)
+        rr.log(self.p("plots/qc/flagged_markers"), rr.Scalars(float(np.count_nonzero(flags))))
         colors = [(_OK if v and not f else _BAD) for v, f in zip(valid, flags)]
         names = [f"m{k + 1}" + (f" {','.join(M.flag_names(int(f), M.LABEL_FLAGS)).lower()}" if f else "")
                  for k, f in enumerate(flags)]
@@ -225,21 +222,42 @@ class _Converter:
         self.stats.tendon_samples = len(self.tendon_t)
 
 
-def log_session(path: str | Path, labels: str | Path | None = None, prefix: str = "") -> ViewStats:
-    """Log one session (and its sidecar if present) into the current Rerun recording."""
+# topics that describe the whole session: kept whatever time window is asked for
+_SESSION_TOPICS = (M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_TF)
+
+
+def log_session(path: str | Path, labels: str | Path | None = None, prefix: str = "",
+                start_s: float = 0.0, end_s: float | None = None) -> ViewStats:
+    """Log one session (and its sidecar if present) into the current Rerun recording.
+
+    `start_s`/`end_s` (seconds from the first camera frame) keep a window of a long session.
+    """
     path = Path(path)
     rec = Recording(path)
     conv = _Converter(rec, prefix)
     _log_static_scene()
+    window: list[int | None] = [None, None]
+
+    def keep(msg) -> bool:
+        if window[0] is None:
+            t0 = msg.log_time
+            window[0] = t0 + int(start_s * 1e9)
+            window[1] = None if end_s is None else t0 + int(end_s * 1e9)
+        if msg.topic in _SESSION_TOPICS:
+            return True
+        return msg.log_time >= window[0] and (window[1] is None or msg.log_time <= window[1])
+
     # pass 1: the small per-frame topics, so images in pass 2 land on the frame timeline whatever
     # order the writer's threads put them in the file
     first = (M.TOPIC_FRAME_SYNC, M.TOPIC_SIM_TRUTH)
     for msg in iter_messages(rec, topics=first):
-        conv.handle(msg)
+        if keep(msg):
+            conv.handle(msg)
     rec = Recording(path)
     conv.rec = rec
+    frames = set(conv.frame_at_time.values())
     for msg in iter_messages(rec):
-        if msg.topic not in first:
+        if keep(msg) and msg.topic not in first:
             conv.handle(msg)
     if rec.truncated:
         note = f"{path.name}: recording is truncated near byte {rec.stopped_at}; showing what was read"
@@ -251,7 +269,8 @@ def log_session(path: str | Path, labels: str | Path | None = None, prefix: str 
     if side.exists():
         srec = Recording(side)
         for msg in iter_messages(srec, topics=[M.TOPIC_LABELS_3D, M.TOPIC_LABELS_QC]):
-            conv.handle(msg)
+            if not frames or int(msg.proto.frame_number) in frames:
+                conv.handle(msg)
         if srec.truncated:
             conv.stats.notices.append(f"{side.name}: labels truncated near byte {srec.stopped_at}")
     else:

@@ -83,3 +83,15 @@ def test_several_sessions_and_errors(tmp_path, capsys):
     bogus.write_bytes(b"not an mcap at all")
     assert main([str(bogus), "--save", str(tmp_path / "x.rrd")]) == 1
     assert "not an MCAP file" in capsys.readouterr().err
+
+
+def test_time_window_keeps_only_those_frames(tmp_path):
+    from viewer.convert import log_session
+    import rerun as rr
+
+    session = write_session(tmp_path / "s.mcap", frames=30)
+    rec = rr.RecordingStream("t", make_default=True, make_thread_default=True)
+    rec.memory_recording()
+    # frames every 33.3 ms: 0.19 s .. 0.5 s after the first frame holds frames 6..15
+    stats = log_session(session, start_s=0.19, end_s=0.5)
+    assert stats.frames == 10 and stats.labelled_frames == 10
