@@ -71,3 +71,30 @@ class ScaledClock:
 
     def sleep_until_ns(self, t_ns: int) -> None:
         self.sleep((t_ns - self.now_ns()) * 1e-9)
+
+
+class ManualClock:
+    """Host time that moves only when told to (tests, benchmarks, stepped simulations).
+
+    `sleep` advances the time instead of waiting, so code under test runs at full speed on a
+    deterministic timeline.
+    """
+
+    factor = 1.0
+
+    def __init__(self, t0: int = 1_000_000_000) -> None:
+        self.t = int(t0)
+
+    def now_ns(self) -> int:
+        return self.t
+
+    def sleep(self, seconds: float) -> None:
+        if seconds > 0:
+            self.t += int(seconds * 1e9)
+
+    def sleep_until_ns(self, t_ns: int) -> None:
+        self.t = max(self.t, int(t_ns))
+
+    def advance(self, seconds: float) -> int:
+        self.sleep(seconds)
+        return self.t
