@@ -36,6 +36,10 @@ class DetectParams:
     radius_tolerance: float = 0.12  # ... or when the free radius is off the expected by more
     edge_offset_px: float = 0.5     # boundary pixel centres lie about half a pixel inside the edge
     max_radius_ratio: float = 1.8   # blob radius vs expected: larger is not one marker
+    # a blob larger than two overlapping markers, or longer than two side by side, is not a
+    # marker (the loading mass is marker-coloured; a fixed-radius fit would hide its size)
+    max_area_ratio: float = 2.2     # blob area vs the expected disc area
+    max_extent_ratio: float = 4.4   # blob bounding-box side vs the expected radius
     occluder_probe_px: float = 2.0  # look this far outside a contour point for what borders it
     occluder_margin_m: float = 0.001  # nearer than the rim by this much: an occluder
 
@@ -188,8 +192,12 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
             if fit is None:
                 continue
             d, tan_a, cov, rms, fixed = fit
-            if exp_tan is not None and tan_a > p.max_radius_ratio * exp_tan:
-                continue
+            if exp_tan is not None:
+                r_px = exp_tan * cam.f
+                if (tan_a > p.max_radius_ratio * exp_tan
+                        or area > p.max_area_ratio * np.pi * r_px * r_px
+                        or max(bw, bh) > p.max_extent_ratio * r_px):
+                    continue
             uv = cam.project(d[None, :])[0]
             blobs.append(Blob(d, tan_a, uv, mean_uv, area, cov, rms, fixed, ix, iy,
                               (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh)),

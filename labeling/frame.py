@@ -39,6 +39,7 @@ class FrameLabel:
     flags: np.ndarray                 # K uint32
     naive_camera: np.ndarray          # K x 3 (baseline: one depth pixel at the blob mean)
     n_blobs: int = 0
+    coverage: np.ndarray | None = None   # K: true-silhouette share of each marker's outline
 
     @property
     def frame_flags(self) -> int:
@@ -134,4 +135,4 @@ class FrameLabeller:
         flags |= self.jumps(t_ns, P_b, valid)
         conf = qc.confidence(flags, cov, dsig, rms)
         return FrameLabel(int(t_ns), int(frame_number), P_b, P_c, pix, rad, valid, conf, flags,
-                          naive, J)
+                          naive, J, cov)

@@ -23,8 +23,13 @@ _BIG = 1e6
 class IdentityParams:
     sigma_px: float = 4.0           # tracking residual scale
     gate_px: float = 40.0           # farther than this from the prediction: not this marker
-    chord_min_ratio: float = 0.80   # |p_k| >= ratio * s_k - tol for any reachable shape
-    chord_tol_m: float = 0.006
+    # |p_k| >= ratio * s_k - tol for any reachable shape: 0.85 is a bend of ~110 deg at the
+    # marker (constant curvature), about twice what the paper's +-60 deg protocol reaches; with
+    # the tolerance it keeps adjacent markers' distance ranges apart (20 mm arc spacing)
+    chord_min_ratio: float = 0.85
+    chord_tol_m: float = 0.0025     # depth noise, marker-radius and calibration slack
+    chord_veto_m: float = 0.002     # beyond the range by more than this: cannot be this marker
+    sigma_hinge_m: float = 0.001    # cost scale of a violation inside the veto band
     chord_nominal_ratio: float = 0.97  # geometry-only expectation |p_k| ~ ratio * s_k
     sigma_chord_m: float = 0.004
     margin: float = 4.0             # cost margin below which an alternative assignment is "close"
@@ -55,7 +60,9 @@ class IdentityTracker:
         hi = self.s + self.p.chord_tol_m
         d = dist[:, None]
         viol = np.maximum(lo - d, 0) + np.maximum(d - hi, 0)
-        c = (viol / self.p.sigma_chord_m) ** 2
+        # a veto, not a soft preference: a soft hinge let a confident track or a missing-marker
+        # penalty pull a detection onto its neighbour's identity (a silent swap, 20 mm off)
+        c = np.where(viol > self.p.chord_veto_m, _BIG, (viol / self.p.sigma_hinge_m) ** 2)
         return np.where(np.isnan(d), 0.0, c)
 
     def _nominal_cost(self, dist: np.ndarray) -> np.ndarray:
