@@ -7,6 +7,7 @@ so `tdcr X --help` only imports what X needs (torch is not loaded to record a se
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import logging
 import sys
 
@@ -27,10 +28,18 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+def _available(module_name: str) -> bool:
+    try:
+        return importlib.util.find_spec(module_name) is not None
+    except ModuleNotFoundError:
+        return False
+
+
 def _usage() -> str:
     width = max(len(n) for n in COMMANDS)
     lines = ["usage: tdcr [-v] <command> [args]", "", "commands:"]
-    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    lines += [f"  {name:<{width}}  {help_}" + ("" if _available(mod) else "  (not implemented yet)")
+              for name, (mod, help_) in COMMANDS.items()]
     lines += ["", "Run `tdcr <command> --help` for the options of one command."]
     return "\n".join(lines)
 
