@@ -22,7 +22,8 @@ def default_blueprint(prefixes: list[str] | None = None) -> rrb.Blueprint:
             rrb.TimeSeriesView(name="label error vs truth (mm)", origin=f"{pre}plots/label_error"),
             rrb.TimeSeriesView(name="sync residual (µs)", origin=f"{pre}plots/sync"),
             rrb.TimeSeriesView(name="flagged markers per frame", origin=f"{pre}plots/qc"),
-            rrb.TextLogView(name="events", origin=f"{pre}events"),
+            rrb.Tabs(rrb.TextLogView(name="events", origin=f"{pre}events"),
+                     rrb.TextDocumentView(name="session", origin=f"{pre}session")),
             row_shares=[3, 2, 1, 1, 2],
         )
         columns.append(rrb.Horizontal(images, scene, plots, column_shares=[2, 3, 2]))
