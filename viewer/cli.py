@@ -39,6 +39,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--end", type=float, default=None, metavar="S", help="show up to S seconds after the first frame")
     p.add_argument("--window-size", default="1400x900", help="screenshot size (default %(default)s)")
     p.add_argument("--web-port", type=int, default=9090, help="web viewer port (default %(default)s)")
+    p.add_argument("--grpc-port", type=int, default=9876, help="gRPC port the web viewer reads from (default %(default)s)")
     return p
 
 
@@ -111,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
         rec = rr.RecordingStream("tdcr", make_default=True, make_thread_default=True)
         blueprint = default_blueprint(_prefixes(args.sessions))
         if args.web:
-            uri = rec.serve_grpc(default_blueprint=blueprint)
+            uri = rec.serve_grpc(grpc_port=args.grpc_port, default_blueprint=blueprint)
             rr.serve_web_viewer(web_port=args.web_port, open_browser=False, connect_to=uri)
             print(f"web viewer: http://localhost:{args.web_port}/?url={uri}")
         else:

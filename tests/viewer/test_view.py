@@ -95,3 +95,37 @@ def test_time_window_keeps_only_those_frames(tmp_path):
     # frames every 33.3 ms: 0.19 s .. 0.5 s after the first frame holds frames 6..15
     stats = log_session(session, start_s=0.19, end_s=0.5)
     assert stats.frames == 10 and stats.labelled_frames == 10
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_web_viewer_serves_on_localhost(tmp_path):
+    import time
+    import urllib.request
+
+    session = write_session(tmp_path / "s.mcap", frames=3)
+    web, grpc = _free_port(), _free_port()
+    proc = subprocess.Popen([sys.executable, "-m", "tdcr.cli", "view", str(session), "--web", "--web-port", str(web),
+                             "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert f"http://localhost:{web}/" in line
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                with urllib.request.urlopen(f"http://localhost:{web}/", timeout=5) as r:
+                    assert r.status == 200
+                    break
+            except OSError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.5)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=20)
