@@ -1,8 +1,10 @@
 """`tdcr bench label --json`: the labeller's accuracy against the simulated rig's truth, and speed.
 
 Source of frames, best first (`--source auto`):
-  rig       fake-rig sessions recorded through the capture daemon (capture.daemon.record), one per
-            load condition, reused from --dir when already there, then labelled end to end
+  rig       fake-rig sessions recorded through the capture daemon (capture.daemon.record_fake) with
+            the paper's protocol (programs/cycles.yaml: +-60 deg in five bending planes, ~880
+            frames), one per load condition, reused from --dir when already there (a recording made
+            with another program is re-recorded), then labelled end to end
             (MCAP read, JPEG decode, labelling, sidecar write) by labeling.pipeline.label_session;
   world     frames straight from sim.world.SimWorld.snapshot (JPEG round trip included), labelled
             in this process;
@@ -74,9 +76,18 @@ def run_world(loads, frames: int) -> dict:
             "timing": "JPEG decode + labelling, one process"}
 
 
+def _recorded_program(path: Path) -> str | None:
+    """The motion program's file name a recording says it was made with (None: unreadable)."""
+    try:
+        from labeling.reader import open_recording
+        return open_recording(path).metadata.get("session", {}).get("program_file")
+    except Exception:
+        return None
+
+
 def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str, Path]:
     from calibration.model import save_calibration
-    from capture.daemon import SessionConfig, record
+    from capture.daemon import record_fake
     from sim.world import SimWorld, WorldConfig
 
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -85,15 +96,15 @@ def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str
     for load in loads:
         name = f"bench-label-{load}"
         path = out_dir / f"{name}.mcap"
-        if not (reuse and path.exists()):
+        if not (reuse and path.exists() and _recorded_program(path) == Path(program).name):
             for stale in (path, path.with_name(path.name + ".part")):
                 stale.unlink(missing_ok=True)   # our own earlier (or interrupted) bench session
             cal_path = out_dir / f"{name}.calibration.json"
             cal = cal or sim_calibration(SimWorld(WorldConfig()))
             save_calibration(cal, cal_path)
-            cfg = SessionConfig(rig="fake", program=program, load=load, out_dir=str(out_dir),
-                                fast=True, calibration=str(cal_path), session_name=name, status=False)
-            summ = record(cfg)
+            log.info("bench label: recording %s with %s", name, program)
+            summ = record_fake(load, str(out_dir), program, fast=True, calibration=str(cal_path),
+                               session_name=name, status=False)
             path = Path(summ.path)
         paths[load] = path
     return paths
@@ -108,7 +119,8 @@ def measured_accuracy(paths: dict, out_dir: Path) -> dict:
     from sim.world import WorldConfig
 
     cal_path = out_dir / "bench-label-measured.calibration.json"
-    calibrate_simulated_rig(WorldConfig(), out_path=cal_path)
+    if not cal_path.exists():        # measured once, like a lab's calibration of the day
+        calibrate_simulated_rig(WorldConfig(), out_path=cal_path)
     total = Accuracy()
     for p in paths.values():
         res = label_session(p, out=out_dir / (p.stem + ".measured.labels.mcap"), calibration=cal_path)
@@ -137,7 +149,7 @@ def run_rig(loads, out_dir: Path, program: str, reuse: bool, measured: bool = Fa
             "label_only_frames_per_s": frames / label_s if label_s else None,
             "frames_per_cpu_s": frames / cpu if cpu else None, "frames": frames,
             "timing": "whole label_session per frame: MCAP read, JPEG decode, labelling, sidecar write; one process",
-            "sessions": {k: str(v) for k, v in paths.items()},
+            "sessions": {k: str(v) for k, v in paths.items()}, "program": program,
             **({"with_measured_calibration": measured_accuracy(paths, out_dir)} if measured else {})}
 
 
@@ -172,13 +184,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--source", choices=("auto", "rig", "world", "synthetic"), default="auto")
     ap.add_argument("--loads", default=",".join(LOADS), help="load conditions (comma separated)")
     ap.add_argument("--frames", type=int, default=60, help="frames per load (world/synthetic)")
-    ap.add_argument("--program", default="programs/smoke.yaml", help="motion program (rig)")
-    ap.add_argument("--dir", default="recordings/bench", help="where rig sessions are kept")
+    ap.add_argument("--program", default="programs/cycles.yaml",
+                    help="motion program (rig); default: the paper's protocol")
+    ap.add_argument("--dir", default="recordings/bench-label", help="where rig sessions are kept")
     ap.add_argument("--fresh", action="store_true", help="re-record rig sessions")
     ap.add_argument("--measured-calibration", action="store_true",
                     help="rig: also label with a calibration measured on the simulated rig")
     args = ap.parse_args(argv)
     cv2.setNumThreads(1)
+    if args.fresh:
+        (Path(args.dir) / "bench-label-measured.calibration.json").unlink(missing_ok=True)
     from labeling._fit import warm_up
     warm_up()
     loads = [s for s in args.loads.split(",") if s]

@@ -209,6 +209,8 @@ def warm_up() -> None:
     lut_mask(np.zeros((4, 4, 3), np.uint8), np.zeros(1 << 21, np.uint8), 2, 1, 7)
     centre_ranges(rays, np.full(8, 3000.0), 1e-4, 0.0, np.array([0.0, 0.0, 1.0]), 0.003, 0.99, 4, 2.5)
     blob_depth(np.ones((4, 4), np.uint16), np.arange(4), np.arange(4))
+    refine_edges(np.zeros((8, 8), np.float32), np.full(2, 4.0), np.array([4.0, 5.0]), 4.0, 4.0,
+                 2.0, 0.5, 10.0)
 
 
 @njit(cache=True)
@@ -269,3 +271,72 @@ def blob_depth(raw, ys, xs):
     if m < 3:
         return 0.0
     return np.median(vals[:m])
+
+
+@njit(cache=True)
+def _bilinear(img, x, y):
+    H, W = img.shape
+    if x < 0.0:
+        x = 0.0
+    if y < 0.0:
+        y = 0.0
+    if x > W - 1.001:
+        x = W - 1.001
+    if y > H - 1.001:
+        y = H - 1.001
+    i, j = int(y), int(x)
+    fy, fx = y - i, x - j
+    return ((1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
+            + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]))
+
+
+@njit(cache=True)
+def refine_edges(chroma, px, py, cx, cy, reach, step, min_contrast):
+    """Sub-pixel silhouette points: along the ray from (cx, cy) through each boundary pixel,
+    where the chroma profile crosses half-way between its level inside and outside.
+
+    A fixed colour threshold puts the mask's edge inside the silhouette where the marker is
+    shaded (its lit side reaches the threshold later than its dark side), which shifts the
+    fitted centre towards the light; a local half-way crossing does not depend on the shading
+    level. Points without enough contrast keep their pixel centre (ok False)."""
+    n = px.shape[0]
+    ox = np.empty(n)
+    oy = np.empty(n)
+    ok = np.zeros(n, dtype=np.bool_)
+    m = int(round(reach / step))
+    prof = np.empty(2 * m + 1)
+    for i in range(n):
+        dx, dy = px[i] - cx, py[i] - cy
+        nn = np.sqrt(dx * dx + dy * dy)
+        ox[i], oy[i] = px[i], py[i]
+        if nn < 1e-6:
+            continue
+        dx /= nn
+        dy /= nn
+        for s in range(2 * m + 1):
+            t = (s - m) * step
+            prof[s] = _bilinear(chroma, px[i] + t * dx, py[i] + t * dy)
+        inside = prof[0]
+        for s in range(m // 2 + 1):
+            if prof[s] > inside:
+                inside = prof[s]
+        outside = prof[2 * m]
+        for s in range(m + m // 2, 2 * m + 1):
+            if prof[s] < outside:
+                outside = prof[s]
+        if inside - outside < min_contrast:
+            continue
+        half = 0.5 * (inside + outside)
+        # the downward crossing nearest the boundary pixel (a tendon across the marker makes
+        # another one farther inside)
+        best = 1e9
+        for s in range(1, 2 * m + 1):
+            if prof[s - 1] >= half and prof[s] < half:
+                t = (s - 1 - m + (prof[s - 1] - half) / (prof[s - 1] - prof[s])) * step
+                if abs(t) < abs(best):
+                    best = t
+        if best < 1e8:
+            ox[i] = px[i] + best * dx
+            oy[i] = py[i] + best * dy
+            ok[i] = True
+    return ox, oy, ok

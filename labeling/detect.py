@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from labeling.camera import CameraModel
-from labeling._fit import blob_depth, fit_cone
+from labeling._fit import blob_depth, fit_cone, refine_edges
 from labeling.colour import apply_lut
 
 
@@ -42,6 +42,10 @@ class DetectParams:
     max_extent_ratio: float = 4.4   # blob bounding-box side vs the expected radius
     occluder_probe_px: float = 2.0  # look this far outside a contour point for what borders it
     occluder_margin_m: float = 0.001  # nearer than the rim by this much: an occluder
+    subpixel_edges: bool = True     # silhouette points at the chroma half-way crossing
+    edge_reach_px: float = 2.5      # profile half-length across each boundary pixel
+    edge_step_px: float = 0.5
+    edge_min_contrast: float = 12.0  # chroma step (0..255) needed to place an edge
 
 
 @dataclass
@@ -122,6 +126,24 @@ def _occluder_edges(cxp, cyp, depth, z_rim: float, p: DetectParams) -> np.ndarra
     return (zo > 0) & (zo.astype(np.float64) * scale - bias < z_rim - p.occluder_margin_m)
 
 
+def _edge_rays(cam: CameraModel, chroma: np.ndarray, px: np.ndarray, py: np.ndarray,
+               cx: float, cy: float, p: DetectParams, x0: int, y0: int) -> np.ndarray:
+    """Unit rays through the sub-pixel silhouette points of boundary pixels (ROI coordinates
+    in, camera rays out); pixels without a clear edge sit edge_offset_px outwards."""
+    fx, fy = px.astype(np.float64), py.astype(np.float64)
+    ox, oy, ok = refine_edges(chroma, fx, fy, float(cx), float(cy), p.edge_reach_px,
+                              p.edge_step_px, p.edge_min_contrast)
+    if not ok.all():
+        dx, dy = fx - cx, fy - cy
+        n = np.maximum(np.hypot(dx, dy), 1e-9)
+        bad = ~ok
+        ox[bad] = fx[bad] + p.edge_offset_px * dx[bad] / n[bad]
+        oy[bad] = fy[bad] + p.edge_offset_px * dy[bad] / n[bad]
+    xy = cam.pixel_to_xy(np.stack([ox + x0, oy + y0], axis=1))
+    r = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
+    return r / np.linalg.norm(r, axis=1, keepdims=True)
+
+
 def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
            expected_tan_fn=None, radius_ratio: float | None = None, depth=None,
            radius_m: float = 0.0) -> list[Blob]:
@@ -139,6 +161,7 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
     erode_k = np.ones((3, 3), np.uint8)
     for x0, y0, x1, y1 in coarse_regions(rgb, lut, p):
         raw = apply_lut(lut, rgb[y0:y1, x0:x1])
+        chroma = None
         m = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, kern) if kern is not None else raw
         # fragments of one marker (cut by a spacer disk, a tendon or the wire) form one group
         g = cv2.dilate(m, gkern) if gkern is not None else m
@@ -177,13 +200,20 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
                 rz = float(cam.rays_unit[iy[iy.size // 2], ix[ix.size // 2], 2])
                 rng = zm / rz + radius_m
                 exp_raw = float(np.tan(np.arcsin(min(radius_m / max(rng, 1e-3), 0.5))))
-            rays = cam.rays_unit[cyp, cxp].astype(np.float64)
+            if p.subpixel_edges:
+                if chroma is None:
+                    roi = rgb[y0:y1, x0:x1]
+                    chroma = (roi.max(axis=2).astype(np.float32) - roi.min(axis=2))
+                rays = _edge_rays(cam, chroma, cxp - x0, cyp - y0, ix.mean() - x0, iy.mean() - y0,
+                                  p, x0, y0)
+            else:
+                rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             fit = fit_sphere_silhouette(rays, cam.f, p, None)
             if exp_raw is None and expected_tan_fn is not None and ix.size:
                 exp_raw = expected_tan_fn(ix, iy)
             if exp_raw is not None:
                 exp_tan = exp_raw * radius_ratio if radius_ratio else \
-                    max(exp_raw - p.edge_offset_px / cam.f, 1e-4)
+                    max(exp_raw - (0.0 if p.subpixel_edges else p.edge_offset_px) / cam.f, 1e-4)
                 # a short outline, or one whose circle is not the marker's size: the straight
                 # edges of an occluder are in the fit; use the known size instead
                 if fit is None or fit[2] < p.min_coverage_free or \

@@ -22,7 +22,11 @@ OUT_OF_WORKSPACE = LABEL_FLAGS["OUT_OF_WORKSPACE"]
 
 @dataclass(frozen=True)
 class QCParams:
-    occluded_coverage: float = 0.45   # true-silhouette share of the outline below this: OCCLUDED
+    # true-silhouette share of the outline below this: OCCLUDED. The outline share runs well
+    # under the visible share (tendons and disk edges cut the outline more than the disc), so
+    # 0.45 flagged markers that were 60-90 % visible and measured as well as unoccluded ones; below
+    # 0.3 the centre error does rise (demo cycles sessions: RMS 0.58 mm vs 0.33 mm above)
+    occluded_coverage: float = 0.30
     min_valid_coverage: float = 0.2   # below this the centre is not located: not valid
     max_speed_m_s: float = 0.5        # faster marker motion between frames is a JUMP
     jump_floor_m: float = 0.003       # plus this much for noise
