@@ -94,52 +94,200 @@ def correlated_field(shape: tuple[int, int], corr_px: float, rng: np.random.Gene
     return _raw_field(shape, corr_px, rng) * np.float32(_field_scale(tuple(shape), float(corr_px)))
 
 
+BANK_SEED = 20240605
+BANK_SCALE = 4096.0                # int16 bank units per standard deviation (clips at 8)
+
+
+@lru_cache(maxsize=4)
+def noise_bank(shape: tuple[int, int], corr_px: float) -> np.ndarray:
+    """Two independent correlated fields (2, BH, BW), zero mean and unit variance each, stored as
+    int16 in units of 1/BANK_SCALE (half the memory traffic of float32; the rounding adds 1e-8 of
+    the variance), at least twice the frame in each direction. Built once per (shape, corr_px): drawing a fresh
+    field per frame cost more than the rest of the sensor model, while a frame's noise taken as
+    the sum of two windows at random offsets (and random signs) is still a fresh sample of the
+    same stationary field: two frames only share noise if both offsets coincide (~1e-11)."""
+    h, w = (int(x) for x in shape)
+    bh, bw = max(2 * h, h + 256), max(2 * w, w + 256)
+    rng = np.random.default_rng(BANK_SEED)
+    bank = np.stack([_raw_field((bh, bw), corr_px, rng) for _ in range(2)]).astype(np.float32)
+    bank -= bank.mean(axis=(1, 2), keepdims=True)
+    bank /= bank.std(axis=(1, 2), keepdims=True)
+    bank = np.rint(np.clip(bank * BANK_SCALE, -32767, 32767)).astype(np.int16)
+    bank.setflags(write=False)
+    return bank
+
+
+def _bank_draw(shape: tuple[int, int], rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Per-frame window offsets (oy_a, ox_a, oy_b, ox_b) and signs into the bank."""
+    h, w = shape
+    bh, bw = max(2 * h, h + 256), max(2 * w, w + 256)
+    o = rng.integers(0, [bh - h + 1, bw - w + 1, bh - h + 1, bw - w + 1]).astype(np.int64)
+    s = np.where(rng.random(2) < 0.5, -1.0, 1.0)
+    return o, s
+
+
+_NO_BANK = np.zeros((2, 1, 1), np.int16)
+_NO_BANK.setflags(write=False)
+
+
 @nb.njit(cache=True)
-def _finish(zf, edge, field, uni, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit):
-    """Occlusion band, edge dropout, disparity noise, bias, range and quantisation, one pass."""
+def _uniform(seed, v, u, w):
+    """Counter-based uniform in [0, 1) for pixel (v, u) (SplitMix64): one independent draw per
+    pixel whatever order pixels are visited in, so static rows can be skipped."""
+    x = seed + np.uint64(v * w + u + 1) * np.uint64(0x9E3779B97F4A7C15)
+    x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+    x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+    x = x ^ (x >> np.uint64(31))
+    return float(x >> np.uint64(11)) * (1.0 / 9007199254740992.0)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def _disparity_row(zr, fb, disp):
+    for u in range(zr.shape[0]):
+        disp[u] = fb / zr[u]
+
+
+@nb.njit(cache=True)
+def _scan(disp, u, left, nothing, run):
+    """One step of the occlusion scan: (hidden, new run) for pixel u of a row's disparities.
+    run is the largest (disparity -/+ column) seen so far from the shadow side's far end."""
+    dp = disp[u]
+    if dp <= nothing:                  # nothing there: no match, no occluder
+        return False, run
+    key = float(dp) - u if left else float(dp) + u
+    return run > key + 0.5, max(run, key)
+
+
+@nb.njit(cache=True, error_model="numpy")
+def static_scan(zf, fB, left):
+    """(hidden mask, run before each pixel) of the occlusion scan over a whole map, for `_finish`
+    to reuse on the rows and columns a frame leaves as they were."""
     h, w = zf.shape
-    out = np.zeros((h, w), np.uint16)
-    k = 0
-    nu = uni.shape[0]
-    inv_unit = 1.0 / unit
+    hidden = np.zeros((h, w), np.bool_)
+    prev = np.empty((h, w), np.float64)
+    disp = np.empty(w, np.float32)
+    fb = np.float32(fB)
+    nothing = np.float32(fB * 1e-5)
     for v in range(h):
+        _disparity_row(zf[v], fb, disp)
         run = -1e30
         for i in range(w):
             u = w - 1 - i if left else i
-            zz = zf[v, u]
-            if zz > 1e5:              # nothing there: no match, no occluder
-                continue
-            disp = fB / zz
-            key = disp - u if left else disp + u
-            if shadow:
-                hidden = run > key + 0.5
-                if key > run:
-                    run = key
-                if hidden:
-                    continue
-            if edge[v, u] and dropout > 0.0:
-                r = uni[k % nu]
-                k += 1
-                if r < dropout:
-                    continue
-            d = disp + subpixel * field[v, u]
-            if d <= 0.0:
-                continue
-            zm = fB / d + bias
-            if zm < zmin or zm > zmax:
-                continue
-            q = zm * inv_unit + 0.5
-            if q >= 1.0 and q < 65535.5:
-                out[v, u] = np.uint16(q)
+            prev[v, u] = run
+            hid, run = _scan(disp, u, left, nothing, run)
+            hidden[v, u] = hid
+    return hidden, prev
+
+
+@nb.njit(cache=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
+def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
+            s_hidden, s_prev, rect):
+    """Disparity noise, bias, range and quantisation, then occlusion band and edge dropout.
+
+    Per row, a branch-free float32 pass (vectorised by LLVM) turns true depth into quantised
+    noisy depth; the occlusion scan then clears what the second imager cannot see, and edge
+    pixels drop out. The disparity error of pixel (v, u) is the sum of two bank windows at
+    `offs` over sqrt(2). float32 keeps the depth within 1e-7 relative, far below the 0.1 mm
+    unit. With a static scan (s_hidden, s_prev non-empty), zf equals the static map outside
+    rect = (u0, v0, u1, v1): other rows take the static mask, and a changed row is scanned from
+    the rect only until its running maximum meets the static one again (exactly equal results)."""
+    h, w = zf.shape
+    out = np.empty((h, w), np.uint16)
+    disp = np.empty(w, np.float32)
+    f32 = np.float32
+    fb = f32(fB)
+    nothing = f32(fB * 1e-5)               # true depth beyond 1e5 m: nothing there
+    inv_unit = f32(1.0 / unit)
+    b32, lo, hi = f32(bias), f32(zmin), f32(zmax)
+    ka = f32(signs[0] * subpixel * 0.7071067811865476 / 4096.0)     # bank units -> px
+    kb = f32(signs[1] * subpixel * 0.7071067811865476 / 4096.0)
+    oya, oxa, oyb, oxb = offs[0], offs[1], offs[2], offs[3]
+    noisy = subpixel > 0.0
+    have_static = s_hidden.shape[0] == h
+    r0, r1, r2, r3 = rect[0], rect[1], rect[2], rect[3]
+    for v in range(h):
+        zr = zf[v]
+        orow = out[v]
+        if noisy:
+            ra = bank[0, v + oya, oxa:oxa + w]
+            rb = bank[1, v + oyb, oxb:oxb + w]
+            for u in range(w):
+                dp = fb / zr[u]
+                disp[u] = dp
+                d = dp + ka * f32(ra[u]) + kb * f32(rb[u])
+                zm = fb / d + b32
+                q = zm * inv_unit + f32(0.5)
+                ok = (dp > nothing) & (d > f32(0.0)) & (zm >= lo) & (zm <= hi) & (q >= f32(1.0)) & (q < f32(65535.5))
+                orow[u] = np.uint16(q if ok else f32(0.0))
+        else:
+            for u in range(w):
+                dp = fb / zr[u]
+                disp[u] = dp
+                zm = fb / dp + b32
+                q = zm * inv_unit + f32(0.5)
+                ok = (dp > nothing) & (zm >= lo) & (zm <= hi) & (q >= f32(1.0)) & (q < f32(65535.5))
+                orow[u] = np.uint16(q if ok else f32(0.0))
+        if shadow:
+            if have_static and (v < r1 or v > r3 or r2 < r0):
+                hr = s_hidden[v]
+                for u in range(w):
+                    orow[u] = 0 if hr[u] else orow[u]
+            elif have_static:
+                # static up to the rect, scanned through it, static again once the run agrees
+                hr = s_hidden[v]
+                pr = s_prev[v]
+                if left:
+                    for u in range(r2 + 1, w):
+                        orow[u] = 0 if hr[u] else orow[u]
+                    run = pr[r2]
+                    u = r2
+                    while u >= 0:
+                        if u < r0 and run == pr[u]:
+                            break
+                        hid, run = _scan(disp, u, True, nothing, run)
+                        if hid:
+                            orow[u] = 0
+                        u -= 1
+                    for x in range(0, u + 1):
+                        orow[x] = 0 if hr[x] else orow[x]
+                else:
+                    for u in range(0, r0):
+                        orow[u] = 0 if hr[u] else orow[u]
+                    run = pr[r0]
+                    u = r0
+                    while u < w:
+                        if u > r2 and run == pr[u]:
+                            break
+                        hid, run = _scan(disp, u, False, nothing, run)
+                        if hid:
+                            orow[u] = 0
+                        u += 1
+                    for x in range(u, w):
+                        orow[x] = 0 if hr[x] else orow[x]
+            else:
+                run = -1e30
+                for i in range(w):
+                    u = w - 1 - i if left else i
+                    hid, run = _scan(disp, u, left, nothing, run)
+                    if hid:
+                        orow[u] = 0
+        if dropout > 0.0:
+            er = edge[v]
+            for u in range(w):
+                if er[u] and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
+                    orow[u] = 0
     return out
 
 
-def apply(z_true: np.ndarray, f_px: float, unit_m: float, bias_m: float, cfg: DepthNoiseConfig,
-          rng: np.random.Generator) -> np.ndarray:
-    """Perfect depth (H,W float, metres, inf/0 = nothing) -> D435-like uint16 depth units."""
+def prepare(z_true: np.ndarray) -> np.ndarray:
+    """Perfect depth -> float32 with inf wherever nothing is there (NaN, 0, negative)."""
     z = np.asarray(z_true, dtype=np.float32)
     with np.errstate(invalid="ignore"):
-        z = np.where(z > 0, z, np.float32(np.inf))         # NaN, 0, negative: nothing there
+        return np.where(z > 0, z, np.float32(np.inf))
+
+
+def fatten_and_edges(z: np.ndarray, cfg: DepthNoiseConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(depth with the foreground grown by fatten_px, silhouette-edge mask) of a prepared map."""
     on = cfg.enabled
     jump = np.float32(cfg.edge_jump_m)
     if on and cfg.fatten_px > 0:
@@ -150,18 +298,62 @@ def apply(z_true: np.ndarray, f_px: float, unit_m: float, bias_m: float, cfg: De
         k3 = np.ones((3, 3), np.uint8)
         with np.errstate(invalid="ignore"):
             edge = (cv2.dilate(z, k3) - cv2.erode(z, k3)) > jump
-        uni = rng.random(4096)
     else:
         edge = np.zeros(z.shape, bool)
-        uni = np.ones(1)
+    return z, edge
+
+
+_NO_SCAN = (np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.float64))
+
+
+def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m: float,
+           cfg: DepthNoiseConfig, rng: np.random.Generator, static=None, rect=None) -> np.ndarray:
+    """The random part of the model on a fattened map and its edge mask -> uint16 depth units.
+    static: `static_scan` of a map that zf equals outside rect (u0, v0, u1, v1), to reuse."""
+    on = cfg.enabled
+    seed = np.uint64(rng.integers(0, 2 ** 63))
     if on and cfg.subpixel > 0:
-        field = correlated_field(z.shape, cfg.corr_px, rng)
+        bank = noise_bank(tuple(zf.shape), float(cfg.corr_px))
+        offs, signs = _bank_draw(zf.shape, rng)
     else:
-        field = np.zeros(z.shape, np.float32)
-    return _finish(z, edge, field, uni, float(f_px * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
-                   float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on),
-                   cfg.shadow_side == "left", float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m),
-                   float(unit_m))
+        bank, offs, signs = _NO_BANK, np.zeros(4, np.int64), np.ones(2)
+    s_hidden, s_prev = _NO_SCAN if static is None else static
+    rect = np.array((1, 1, 0, 0) if rect is None else rect, np.int64)
+    return _finish(np.ascontiguousarray(zf, np.float32), edge, bank, offs, signs, seed,
+                   float(f_px * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
+                   float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
+                   float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rect)
+
+
+def margin(cfg: DepthNoiseConfig) -> int:
+    """How far (px) a change of the true depth reaches into the fattened map and edge mask."""
+    return int(cfg.fatten_px) + 1 if cfg.enabled else 0
+
+
+def update_region(zf: np.ndarray, edge: np.ndarray, z_true: np.ndarray, rect, cfg: DepthNoiseConfig):
+    """Redo fattening and edges where the true depth changed, inside rect = (u0, v0, u1, v1)
+    (inclusive), in place on zf/edge that hold the result for the map before the change; returns
+    the box where zf/edge changed. Equal to
+    `fatten_and_edges` on the whole map: the window is widened so that its borders do not matter."""
+    h, w = z_true.shape
+    u0, v0, u1, v1 = (int(x) for x in rect)
+    m = margin(cfg)
+    # pixels whose result can change, and the source window they depend on
+    a0, b0, a1, b1 = max(u0 - m, 0), max(v0 - m, 0), min(u1 + m, w - 1), min(v1 + m, h - 1)
+    s0, t0, s1, t1 = max(a0 - m, 0), max(b0 - m, 0), min(a1 + m, w - 1), min(b1 + m, h - 1)
+    if a1 < a0 or b1 < b0:
+        return None
+    sub_zf, sub_edge = fatten_and_edges(prepare(z_true[t0:t1 + 1, s0:s1 + 1]), cfg)
+    zf[b0:b1 + 1, a0:a1 + 1] = sub_zf[b0 - t0:b1 - t0 + 1, a0 - s0:a1 - s0 + 1]
+    edge[b0:b1 + 1, a0:a1 + 1] = sub_edge[b0 - t0:b1 - t0 + 1, a0 - s0:a1 - s0 + 1]
+    return a0, b0, a1, b1          # where zf and edge may now differ
+
+
+def apply(z_true: np.ndarray, f_px: float, unit_m: float, bias_m: float, cfg: DepthNoiseConfig,
+          rng: np.random.Generator) -> np.ndarray:
+    """Perfect depth (H,W float, metres, inf/0 = nothing) -> D435-like uint16 depth units."""
+    zf, edge = fatten_and_edges(prepare(z_true), cfg)
+    return finish(zf, edge, f_px, unit_m, bias_m, cfg, rng)
 
 
 def decode(depth_u16: np.ndarray, unit_m: float) -> np.ndarray:

@@ -91,6 +91,8 @@ class Frame:
     prim_labels: np.ndarray      # (P,) label of each dynamic primitive
     stats: np.ndarray            # (P, 5) visible px, sum u, sum v, unoccluded px, -
     base_labels: np.ndarray      # (H, W) uint8 labels of the static + board layer
+    # (u0, v0, u1, v1) inclusive: outside it depth_m is the renderer's static layer (None: unknown)
+    dirty: tuple[int, int, int, int] | None = None
 
     def labels(self) -> np.ndarray:
         """(H, W) uint8 object label of every pixel centre (LABEL_*)."""
@@ -321,7 +323,7 @@ class Renderer:
         sx, sy = board.size_m
         corners = np.array([o, o + ex * sx, o + ey * sy, o + ex * sx + ey * sy])
         if (corners[:, 2] <= 1e-3).all():
-            return
+            return None
         if (corners[:, 2] <= 1e-3).any():
             u0, v0, u1, v1 = 0, 0, self.w - 1, self.h - 1
         else:
@@ -331,7 +333,7 @@ class Renderer:
             u0, u1 = max(u0, 0), min(u1, self.w - 1)
             v0, v1 = max(v0, 0), min(v1, self.h - 1)
         if u1 < u0 or v1 < v0:
-            return
+            return None
         xn = self.xn[v0:v1 + 1, u0:u1 + 1]
         yn = self.yn[v0:v1 + 1, u0:u1 + 1]
         th, tw = board.texture.shape[:2]
@@ -346,7 +348,7 @@ class Renderer:
         gy = (self.yn[min(v0 + 1, self.h - 1), u0] - self.yn[v0, u0]) if v1 > v0 else 1 / self.camera.fy
         acc = np.zeros(xn.shape + (3,), np.float32)
         cov = np.zeros(xn.shape, np.float32)
-        tc = np.full(xn.shape, np.inf, np.float32)
+        tsum = np.zeros(xn.shape, np.float32)
         offs = (-0.25, 0.25)
         for fv in offs:
             for fu in offs:
@@ -363,14 +365,18 @@ class Renderer:
                 smp = cv2.remap(tex, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
                 acc += np.where(inside[..., None], smp, 0)
                 cov += inside
-                tc = np.where(inside, np.minimum(tc, t), tc)
+                tsum += np.where(inside, t, 0).astype(np.float32)
+        # depth: the plane at the pixel centre (not the nearest sub-sample: a steeply tilted board
+        # would read 0.1-0.2 mm too close); the mean of the covered sub-samples where the centre's
+        # ray misses the plane
         with np.errstate(divide="ignore", invalid="ignore"):
-            t_mid = n_o / (nz[0] * xn + nz[1] * yn + nz[2])        # the plane's depth at pixel centres
-        tc = np.where(np.isfinite(t_mid) & (t_mid > 0), t_mid, tc).astype(np.float32)
+            t_mid = n_o / (nz[0] * xn + nz[1] * yn + nz[2])
+            t_sub = np.where(cov > 0, tsum / np.maximum(cov, 1), np.inf)
+        tc = np.where(np.isfinite(t_mid) & (t_mid > 0), t_mid, t_sub).astype(np.float32)
         sub = zcol[v0:v1 + 1, u0:u1 + 1]
         draw = (cov > 0) & (tc < sub)
         if not draw.any():
-            return
+            return None
         facing = nz if n_o < 0 else -nz          # normal towards the camera
         shade = self.ambient + sum(li * max(0.0, float(facing @ l)) for *l, li in self.lights)
         col = acc / np.maximum(cov, 1)[..., None] * shade * self.vig[v0:v1 + 1, u0:u1 + 1, None]
@@ -384,6 +390,7 @@ class Renderer:
         zd[draw] = np.minimum(zd[draw], tc[draw])
         pid[v0:v1 + 1, u0:u1 + 1][draw] = -1
         labels[v0:v1 + 1, u0:u1 + 1][draw] = LABEL_BOARD
+        return int(u0), int(v0), int(u1), int(v1)
 
     # --- per frame --------------------------------------------------------------------------------
     def render(self, prims_world: np.ndarray, boards: tuple[Board, ...] | list[Board] = ()) -> Frame:
@@ -396,10 +403,11 @@ class Renderer:
         pid = self.static_pid.copy()
         labels = self.static_labels
         base_rgb, base_z = self.static_rgb, self.static_z
+        rects = []
         if boards:
             labels = labels.copy()
             for b in boards:
-                self._draw_board(b, rgb, zcol, zdep, pid, labels)
+                rects.append(self._draw_board(b, rgb, zcol, zdep, pid, labels))
             base_rgb, base_z = rgb.copy(), zcol.copy()
         stats = np.zeros((len(prims), 5))
         if len(prims):
@@ -407,7 +415,14 @@ class Renderer:
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
                                  int(self.options.ss_marker), int(self.options.ss_edge), stats)
-        return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels)
+            ok = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
+            if ok.any():
+                b = bbox[ok]
+                rects.append((int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())))
+        rects = [r for r in rects if r is not None]
+        dirty = (min(r[0] for r in rects), min(r[1] for r in rects), max(r[2] for r in rects),
+                 max(r[3] for r in rects)) if rects else (1, 1, 0, 0)
+        return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model)."""
@@ -420,9 +435,32 @@ class Renderer:
         cfg = self.camera.depth_noise
         if not self.options.depth_noise:
             cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})
-        depth = depth_noise.apply(frame.depth_m, self.camera.fx, self.camera.depth_unit_m,
-                                  self.camera.depth_bias_m, cfg, rng)
+        if frame.dirty is not None and frame.depth_m.shape == (self.h, self.w):
+            # the static layer's fattening, edges and occlusion scan are done once; a frame only
+            # redoes its dirty box (results equal to the full model: tests/sim/test_sim_render.py)
+            zf0, edge0, scan = self._static_depth(cfg)
+            zf, edge = zf0.copy(), edge0.copy()
+            u0, v0, u1, v1 = frame.dirty
+            rect = None
+            if u1 >= u0 and v1 >= v0:
+                rect = depth_noise.update_region(zf, edge, frame.depth_m, frame.dirty, cfg)
+            depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
+                                       self.camera.depth_bias_m, cfg, rng, static=scan, rect=rect)
+        else:
+            zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(frame.depth_m), cfg)
+            depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
+                                       self.camera.depth_bias_m, cfg, rng)
         return color, depth
+
+    def _static_depth(self, cfg: depth_noise.DepthNoiseConfig) -> tuple[np.ndarray, np.ndarray, tuple]:
+        key = (cfg.enabled, int(cfg.fatten_px), float(cfg.edge_jump_m), cfg.edge_dropout > 0,
+               float(cfg.baseline_m), cfg.shadow_side)
+        cached = getattr(self, "_sd", None)
+        if cached is None or cached[0] != key:
+            zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(self.static_zdep), cfg)
+            scan = depth_noise.static_scan(zf, float(self.camera.fx * cfg.baseline_m), cfg.shadow_side == "left")
+            self._sd = cached = (key, zf, edge, scan)
+        return cached[1], cached[2], cached[3]
 
     def project_world(self, points_world: np.ndarray) -> np.ndarray:
         return self.camera.project(transform(self.cTw, points_world))

@@ -1,0 +1,80 @@
+"""The renderer's shortcuts give the full model's answers: static-layer reuse in the sensor model,
+the noise bank's frames independent, the tilted board's depth on its analytic plane."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from sim import depth_noise as dn
+from sim import raycast as rc
+from sim.camera import SimCamera, look_at
+from sim.checks import trajectory
+from sim.render import LABEL_BOARD, Board, Renderer, RenderOptions
+from sim.world import SimWorld, WorldConfig
+
+
+@pytest.mark.parametrize("load, side", [("fe1", "left"), ("fe3", "right")])
+def test_sensor_static_reuse_equals_full_model(load, side):
+    """Fattening, edges and the occlusion scan of the static layer are reused per frame; the
+    result must equal the model run on the whole frame, bit for bit, boards included."""
+    cam = SimCamera(depth_noise=dn.DepthNoiseConfig(shadow_side=side))
+    world = SimWorld(WorldConfig(load=load, camera=cam, seed=3))
+    tex = np.random.default_rng(0).integers(40, 220, (32, 48, 3)).astype(np.uint8)
+    cTb = np.eye(4)
+    cTb[:3, 3] = [0.02, 0.03, 0.30]
+    board_frame = None
+    for i, q in enumerate(trajectory(world.robot, 4)):
+        if i == 3:                                       # a board over the robot's lower part
+            world.set_boards([Board(tex, (0.06, 0.04), cam.world_T_camera @ cTb)])
+        frame = world.snapshot(q).frame
+        assert frame.dirty is not None
+        fast = world.renderer.sensor(frame, np.random.default_rng(i))[1]
+        full = world.renderer.sensor(dataclasses.replace(frame, dirty=None), np.random.default_rng(i))[1]
+        assert np.array_equal(fast, full)
+        assert (fast == 0).mean() < 0.5 and (fast > 0).mean() > 0.3   # a real depth image
+        board_frame = frame
+    assert (board_frame.labels() == LABEL_BOARD).sum() > 100
+
+
+def test_noise_bank_frames_are_independent():
+    """Frames' disparity errors come from windows of one bank: successive frames must still be
+    uncorrelated pixel by pixel, and each frame's field zero-mean with the model's RMS."""
+    z = np.full((120, 160), 0.5, np.float32)
+    cfg = dn.DepthNoiseConfig(edge_dropout=0.0)
+    rng = np.random.default_rng(11)
+    err = np.stack([dn.decode(dn.apply(z, 612.0, 1e-4, 0.0, cfg, rng), 1e-4) - 0.5 for _ in range(30)])
+    e = err.reshape(len(err), -1)
+    e = e - e.mean(axis=1, keepdims=True)
+    corr = (e[1:] * e[:-1]).sum(axis=1) / np.sqrt((e[1:] ** 2).sum(axis=1) * (e[:-1] ** 2).sum(axis=1))
+    # 19200 px with ~50 px correlation area: ~400 independent samples, sigma(r) ~ 0.05
+    assert np.abs(corr).max() < 0.25 and abs(corr.mean()) < 0.06
+    model = float(dn.depth_rms(0.5, 612.0, cfg))
+    assert np.sqrt(np.mean(err ** 2)) == pytest.approx(np.hypot(model, 1e-4 / np.sqrt(12)), rel=0.2)
+
+
+@pytest.mark.parametrize("tilt_deg", [0.0, 60.0, 75.0])
+def test_tilted_board_depth_is_the_plane(tilt_deg):
+    """Depth on a board tilted steeply away from the camera is the plane's depth at each pixel
+    centre (true depth to float precision, sensor depth within half a depth unit): the nearest
+    of the sub-samples would read ~0.1 mm too close."""
+    cam = SimCamera(color_noise_std=0.0)
+    ren = Renderer(cam, RenderOptions(color_noise=False, background=False))
+    a = np.radians(tilt_deg)
+    cTb = np.eye(4)
+    cTb[:3, :3] = look_at([0, 0, 0], [np.sin(a), 0.0, np.cos(a)], up=(0, -1, 0))[:3, :3]
+    sx, sy = 0.08, 0.06
+    cTb[:3, 3] = np.array([0.0, 0.0, 0.35]) - cTb[:3, 0] * sx / 2 - cTb[:3, 1] * sy / 2
+    tex = np.full((60, 80, 3), 128, np.uint8)
+    frame = ren.render(rc.empty_prims(0), [Board(tex, (sx, sy), cam.world_T_camera @ cTb)])
+    on = frame.labels() == LABEL_BOARD
+    assert on.sum() > 500
+    n, o = cTb[:3, 2], cTb[:3, 3]
+    plane = (n @ o) / (n[0] * ren.xn + n[1] * ren.yn + n[2])
+    err = (frame.depth_m - plane)[on]
+    assert np.abs(err).max() < 2e-6                       # float32 of ~0.35 m
+    off = dataclasses.replace(cam.depth_noise, enabled=False)
+    d = dn.apply(frame.depth_m, cam.fx, 1e-4, 0.0, off, np.random.default_rng(0))
+    got = d[on].astype(float) * 1e-4
+    assert np.abs(got - plane[on]).max() <= 0.5e-4 + 1e-6  # quantisation only
+    assert abs(np.mean(got - plane[on])) < 1e-5           # no bias towards the camera
