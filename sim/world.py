@@ -158,10 +158,9 @@ class SimWorld:
     # --- tendon state -----------------------------------------------------------------------
     def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int) -> None:
         times, qs = self.motors.history_between(t_from, t_to)
-        for t, q in zip(times, qs):
-            if t_from < t <= t_to:
-                hyst.update(q)
-        hyst.update(self.motors.position_at(t_to))
+        seq = np.vstack([qs[(times > t_from) & (times <= t_to)], self.motors.position_at(t_to)[None]])
+        for q in turning_points(hyst.q_motor, seq):
+            hyst.update(q)
 
     def tendon_state(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(q_motor, q_effective) at host time t_ns, hysteresis integrated in time order."""
@@ -265,8 +264,25 @@ class SimWorld:
         return self.camera.truth(self.world_T_base)
 
 
+def turning_points(q_prev: np.ndarray, seq: np.ndarray) -> np.ndarray:
+    """The samples of a (T, 4) motor sequence that a rate-independent play-operator cascade
+    (sim.hysteresis) needs: where some tendon reverses, and the last one. A play operator fed a
+    monotone run ends where it would after its last sample alone, bit for bit (max/min and
+    rounding are monotone), so dropping the rest is exact and saves ~30 updates per frame."""
+    seq = np.atleast_2d(np.asarray(seq, float))
+    if len(seq) <= 1:
+        return seq
+    d = np.sign(np.diff(np.vstack([np.asarray(q_prev, float)[None], seq]), axis=0))   # (T, 4)
+    last = np.maximum.accumulate(np.where(d != 0, np.arange(len(d))[:, None], 0), axis=0)
+    d_ff = np.take_along_axis(d, last, axis=0)          # direction of the last move so far
+    keep = np.zeros(len(seq), bool)
+    keep[:-1] = (d_ff[:-1] * d[1:] < 0).any(axis=1)     # the next move goes the other way
+    keep[-1] = True
+    return seq[keep]
+
+
 def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:
     return dataclasses.replace(config, load=load)
 
 
-__all__ = ["WorldConfig", "SimWorld", "Observation", "Truth", "with_load"]
+__all__ = ["WorldConfig", "SimWorld", "Observation", "Truth", "with_load", "turning_points"]

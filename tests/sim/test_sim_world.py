@@ -250,3 +250,28 @@ def test_bench_dispatcher_lists_unknown(capsys):
     assert main(["no-such-bench"]) == 2
     err = capsys.readouterr().err
     assert "no-such-bench" in err and "sim" in err
+
+
+def test_turning_points_feed_hysteresis_exactly():
+    """Feeding only the reversal samples gives the hysteresis state of feeding every sample."""
+    from sim.hysteresis import TendonHysteresis
+    from sim.world import turning_points
+    rng = np.random.default_rng(4)
+    for trial in range(20):
+        full = TendonHysteresis(HysteresisConfig())
+        short = TendonHysteresis(HysteresisConfig())
+        n_kept = n_all = 0
+        for _ in range(15):
+            # ramps with plateaus and reversals, a few 1 kHz steps of 0..0.2 mm each
+            steps = rng.choice([-1.0, 0.0, 1.0], size=(1, 4)) * rng.uniform(0, 2e-4, (rng.integers(1, 40), 4))
+            steps[rng.random(len(steps)) < 0.2] *= -1
+            seq = full.q_motor + np.cumsum(steps, axis=0)
+            kept = turning_points(short.q_motor, seq)
+            for q in seq:
+                full.update(q)
+            for q in kept:
+                short.update(q)
+            n_kept += len(kept)
+            n_all += len(seq)
+            assert np.array_equal(full.q_eff, short.q_eff) and np.array_equal(full._fric, short._fric)
+        assert n_kept < n_all
