@@ -335,8 +335,32 @@ def refine_edges(chroma, px, py, cx, cy, reach, step, min_contrast):
                 t = (s - 1 - m + (prof[s - 1] - half) / (prof[s - 1] - prof[s])) * step
                 if abs(t) < abs(best):
                     best = t
-        if best < 1e8:
-            ox[i] = px[i] + best * dx
-            oy[i] = py[i] + best * dy
+        if best > 1e8:
+            continue
+        # again with the levels taken just inside and just outside that edge: on a shading
+        # gradient the level deep inside is brighter than at the rim
+        t1 = best
+        a_in = (t1 - 1.0) / step + m
+        a_out = (t1 + 1.5) / step + m
+        if a_in < 0 or a_out > 2 * m:
+            ox[i] = px[i] + t1 * dx
+            oy[i] = py[i] + t1 * dy
             ok[i] = True
+            continue
+        j = min(int(a_in), 2 * m - 1)
+        inside = prof[j] + (a_in - j) * (prof[j + 1] - prof[j])
+        outside = prof[2 * m]
+        for s in range(min(int(np.ceil(a_out)), 2 * m), 2 * m + 1):
+            if prof[s] < outside:
+                outside = prof[s]
+        if inside - outside >= min_contrast:
+            half = 0.5 * (inside + outside)
+            for s in range(1, 2 * m + 1):
+                if prof[s - 1] >= half and prof[s] < half:
+                    t = (s - 1 - m + (prof[s - 1] - half) / (prof[s - 1] - prof[s])) * step
+                    if abs(t - t1) < abs(best - t1) or best == t1:
+                        best = t
+        ox[i] = px[i] + best * dx
+        oy[i] = py[i] + best * dy
+        ok[i] = True
     return ox, oy, ok

@@ -43,7 +43,7 @@ class DetectParams:
     occluder_probe_px: float = 2.0  # look this far outside a contour point for what borders it
     occluder_margin_m: float = 0.001  # nearer than the rim by this much: an occluder
     subpixel_edges: bool = True     # silhouette points at the chroma half-way crossing
-    edge_reach_px: float = 2.5      # profile half-length across each boundary pixel
+    edge_reach_px: float = 3.5      # profile half-length across each boundary pixel
     edge_step_px: float = 0.5
     edge_min_contrast: float = 12.0  # chroma step (0..255) needed to place an edge
 
