@@ -248,16 +248,53 @@ def _ray_jacobian(xn, yn, u, v):
 
 
 @nb.njit(cache=True)
+def _inflated(p, delta):
+    """A copy of primitive p grown by delta in every direction (a superset of the solid's
+    Minkowski sum with a ball of radius delta): a pixel's centre ray hits it whenever any ray
+    within delta (at the solid's depth) of the centre ray hits p."""
+    q = p.copy()
+    k = int(p[0])
+    if k == 3:                          # box: half extents
+        q[4] += delta
+        q[5] += delta
+        q[6] += delta
+        return q
+    q[7] += delta
+    if k == 2:                          # flat cylinder: the caps move out along the axis
+        ax, ay, az = p[4] - p[1], p[5] - p[2], p[6] - p[3]
+        ln = np.sqrt(ax * ax + ay * ay + az * az)
+        if ln > 0.0:
+            ax, ay, az = ax / ln * delta, ay / ln * delta, az / ln * delta
+            q[1] -= ax
+            q[2] -= ay
+            q[3] -= az
+            q[4] += ax
+            q[5] += ay
+            q[6] += az
+    return q
+
+
+@nb.njit(cache=True)
+def _far_z(p):
+    """Largest camera z of a primitive (bounds the lateral reach of a pixel's rays there)."""
+    k = int(p[0])
+    if k == 3:
+        return p[3] + abs(p[21]) * p[4] + abs(p[22]) * p[5] + abs(p[23]) * p[6]
+    return max(p[3], p[6]) + p[7]
+
+
+@nb.njit(cache=True)
 def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
-                 rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats):
+                 rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats, reach):
     """Draw `prims` over a base layer, z-tested, with supersampled boundary pixels.
 
     In/out: rgb (H,W,3) uint8 sRGB, zcol (H,W) colour z-buffer, zdep (H,W) depth-camera z-buffer,
     pid (H,W) int32 winning primitive index (< 0: base layer). Read-only: base_rgb/base_z, the
-    layer underneath (for boundary supersamples that miss every primitive). Boundary pixels near an
-    F_PRECISE primitive get ss_hi^2 samples, others ss_lo^2. Returns nothing;
+    layer underneath (for boundary supersamples that miss every primitive). Boundary pixels that an
+    F_PRECISE primitive may cover get ss_hi^2 samples, others ss_lo^2. Returns nothing;
     stats (P, 5) gets per primitive: [visible coverage px, sum u, sum v, unoccluded px,
-    boundary pixels it was a candidate for].
+    boundary pixels it was a candidate for]. reach: an upper bound of how far (in normalised
+    image coordinates) any point of a pixel lies from its centre (`pixel_reach`).
     """
     h, w = zcol.shape
     npr = prims.shape[0]
@@ -289,10 +326,11 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             for u in range(bu0, bu1 + 1):
                 dx = xn[v, u]
                 dy = yn[v, u]
-                if thin and force[v, u] == 0:
+                if thin:
                     tf, _a, _b, _c = _hit(fat, dx, dy, 1.0)
-                    if tf < np.inf:
-                        force[v, u] = 1
+                    if tf == np.inf:           # the grown copy holds the solid: a miss of both
+                        continue
+                    force[v, u] = 1
                 t, nx, ny, nz = _hit(p, dx, dy, 1.0)
                 if t == np.inf:
                     continue
@@ -315,86 +353,133 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     x1 = min(x1 + 1, w - 1)
     y1 = min(y1 + 1, h - 1)
     cand = np.empty(npr, dtype=np.int64)
-    for v in range(y0, y1 + 1):
-        for u in range(x0, x1 + 1):
-            me = pid[v, u]
-            edge = force[v, u] == 1
-            if not edge:
-                # 4-neighbours across a silhouette: another solid, or the same kind of solid
-                # at a different depth (joints between backbone segments are not edges)
-                zm = zcol[v, u]
-                lm = prims[me, 14] if me >= 0 else -1.0
-                for nb_i in range(4):
-                    vv = v + (nb_i == 1) - (nb_i == 0)
-                    uu = u + (nb_i == 3) - (nb_i == 2)
-                    if vv < 0 or vv >= h or uu < 0 or uu >= w:
-                        continue
-                    o = pid[vv, uu]
-                    if o == me or (o < 0 and me < 0):
-                        continue
-                    lo = prims[o, 14] if o >= 0 else -2.0
-                    if lo != lm or abs(zcol[vv, uu] - zm) > 0.002:
-                        edge = True
-                        break
-            if not edge:
-                if me >= 0:
-                    stats[me, 0] += 1.0
-                    stats[me, 1] += u
-                    stats[me, 2] += v
+    # Candidates of a boundary pixel: primitives whose bounding box holds it (binned into TxT
+    # tiles, so a pixel looks at a few, not all) and whose copy grown by the pixel's reach
+    # (half its footprint at the primitive's far depth) the centre ray hits: the others cannot
+    # be hit by any of its sub-samples, so they are not tested ss*ss times.
+    grown = np.empty_like(prims)
+    for k in range(npr):
+        grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
+    T = 8
+    ntx = (x1 - x0) // T + 1
+    nty = (y1 - y0) // T + 1
+    tcount = np.zeros(ntx * nty + 1, dtype=np.int64)
+    for k in range(npr):
+        if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
+            continue
+        for ty in range((max(bbox[k, 1], y0) - y0) // T, (min(bbox[k, 3], y1) - y0) // T + 1):
+            for tx in range((max(bbox[k, 0], x0) - x0) // T, (min(bbox[k, 2], x1) - x0) // T + 1):
+                tcount[ty * ntx + tx + 1] += 1
+    for i in range(ntx * nty):
+        tcount[i + 1] += tcount[i]
+    tlist = np.empty(tcount[ntx * nty], dtype=np.int64)
+    tfill = tcount[:-1].copy()
+    for k in range(npr):
+        if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
+            continue
+        for ty in range((max(bbox[k, 1], y0) - y0) // T, (min(bbox[k, 3], y1) - y0) // T + 1):
+            for tx in range((max(bbox[k, 0], x0) - x0) // T, (min(bbox[k, 2], x1) - x0) // T + 1):
+                tlist[tfill[ty * ntx + tx]] = k
+                tfill[ty * ntx + tx] += 1
+    # only tiles that some primitive's box touches can hold a boundary pixel (boxes have a 2 px
+    # margin round the solid, so every neighbour of a drawn pixel is inside one)
+    for ty in range(nty):
+        for tx in range(ntx):
+            tile0 = ty * ntx + tx
+            if tcount[tile0] == tcount[tile0 + 1]:
                 continue
-            nc = 0
-            precise = False
-            for k in range(npr):
-                if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
-                    cand[nc] = k
-                    nc += 1
-                    stats[k, 4] += 1.0
-                    if int(prims[k, 13]) & 4:
-                        precise = True
-            ss = ss_hi if precise else ss_lo
-            inv = 1.0 / (ss * ss)
-            zb = base_z[v, u]
-            br = DECODE[base_rgb[v, u, 0]]
-            bg = DECODE[base_rgb[v, u, 1]]
-            bb = DECODE[base_rgb[v, u, 2]]
-            s = vig[v, u]
-            ar = 0.0
-            ag = 0.0
-            ab = 0.0
-            dxu, dyu, dxv, dyv = _ray_jacobian(xn, yn, u, v)
-            x00 = xn[v, u]
-            y00 = yn[v, u]
-            for i in range(ss):
-                fv = (i + 0.5) / ss - 0.5
-                for j in range(ss):
-                    fu = (j + 0.5) / ss - 0.5
-                    dx = x00 + fu * dxu + fv * dxv
-                    dy = y00 + fu * dyu + fv * dyv
-                    best = zb
-                    bk = -1
-                    bnx = bny = bnz = 0.0
-                    for c in range(nc):
-                        k = cand[c]
-                        t, nx, ny, nz = _hit(prims[k], dx, dy, 1.0)
-                        if t < best:
-                            best = t
-                            bk = k
-                            bnx, bny, bnz = nx, ny, nz
-                    if bk < 0:
-                        ar += br
-                        ag += bg
-                        ab += bb
-                    else:
-                        r, g, b = _shade(prims[bk], dx, dy, 1.0, bnx, bny, bnz, lights, ambient)
-                        ar += r * s
-                        ag += g * s
-                        ab += b * s
-                        stats[bk, 0] += inv
-                        stats[bk, 1] += (u + fu) * inv
-                        stats[bk, 2] += (v + fv) * inv
-            rgb[v, u, 0] = _to_u8(ar * inv)
-            rgb[v, u, 1] = _to_u8(ag * inv)
-            rgb[v, u, 2] = _to_u8(ab * inv)
+            for v in range(y0 + ty * T, min(y0 + ty * T + T, y1 + 1)):
+                for u in range(x0 + tx * T, min(x0 + tx * T + T, x1 + 1)):
+                    me = pid[v, u]
+                    edge = force[v, u] == 1
+                    if not edge:
+                        # 4-neighbours across a silhouette: another solid, or the same kind of solid
+                        # at a different depth (joints between backbone segments are not edges)
+                        zm = zcol[v, u]
+                        lm = prims[me, 14] if me >= 0 else -1.0
+                        for nb_i in range(4):
+                            vv = v + (nb_i == 1) - (nb_i == 0)
+                            uu = u + (nb_i == 3) - (nb_i == 2)
+                            if vv < 0 or vv >= h or uu < 0 or uu >= w:
+                                continue
+                            o = pid[vv, uu]
+                            if o == me or (o < 0 and me < 0):
+                                continue
+                            lo = prims[o, 14] if o >= 0 else -2.0
+                            if lo != lm or abs(zcol[vv, uu] - zm) > 0.002:
+                                edge = True
+                                break
+                    if not edge:
+                        if me >= 0:
+                            stats[me, 0] += 1.0
+                            stats[me, 1] += u
+                            stats[me, 2] += v
+                        continue
+                    nc = 0
+                    precise = False
+                    tile = ((v - y0) // T) * ntx + (u - x0) // T
+                    for ti in range(tcount[tile], tcount[tile + 1]):
+                        k = tlist[ti]
+                        if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
+                            stats[k, 4] += 1.0
+                            tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
+                            if tg < np.inf:
+                                cand[nc] = k
+                                nc += 1
+                                if int(prims[k, 13]) & 4:      # a marker may cover part of this pixel
+                                    precise = True
+                    ss = ss_hi if precise else ss_lo
+                    inv = 1.0 / (ss * ss)
+                    zb = base_z[v, u]
+                    br = DECODE[base_rgb[v, u, 0]]
+                    bg = DECODE[base_rgb[v, u, 1]]
+                    bb = DECODE[base_rgb[v, u, 2]]
+                    s = vig[v, u]
+                    ar = 0.0
+                    ag = 0.0
+                    ab = 0.0
+                    dxu, dyu, dxv, dyv = _ray_jacobian(xn, yn, u, v)
+                    x00 = xn[v, u]
+                    y00 = yn[v, u]
+                    for i in range(ss):
+                        fv = (i + 0.5) / ss - 0.5
+                        for j in range(ss):
+                            fu = (j + 0.5) / ss - 0.5
+                            dx = x00 + fu * dxu + fv * dxv
+                            dy = y00 + fu * dyu + fv * dyv
+                            best = zb
+                            bk = -1
+                            bnx = bny = bnz = 0.0
+                            for c in range(nc):
+                                k = cand[c]
+                                t, nx, ny, nz = _hit(prims[k], dx, dy, 1.0)
+                                if t < best:
+                                    best = t
+                                    bk = k
+                                    bnx, bny, bnz = nx, ny, nz
+                            if bk < 0:
+                                ar += br
+                                ag += bg
+                                ab += bb
+                            else:
+                                r, g, b = _shade(prims[bk], dx, dy, 1.0, bnx, bny, bnz, lights, ambient)
+                                ar += r * s
+                                ag += g * s
+                                ab += b * s
+                                stats[bk, 0] += inv
+                                stats[bk, 1] += (u + fu) * inv
+                                stats[bk, 2] += (v + fv) * inv
+                    rgb[v, u, 0] = _to_u8(ar * inv)
+                    rgb[v, u, 1] = _to_u8(ag * inv)
+                    rgb[v, u, 2] = _to_u8(ab * inv)
+
+
+def pixel_reach(xn: np.ndarray, yn: np.ndarray) -> float:
+    """Upper bound over the image of the distance, in normalised coordinates, from a pixel's
+    centre to any point of the pixel (half its footprint's two sides), with 5 % to spare."""
+    du = np.hypot(np.diff(xn, axis=1), np.diff(yn, axis=1)).max() if xn.shape[1] > 1 else 0.0
+    dv = np.hypot(np.diff(xn, axis=0), np.diff(yn, axis=0)).max() if xn.shape[0] > 1 else 0.0
+    return float(0.5 * (du + dv) * 1.05)
 
 
 def empty_prims(n: int = 0) -> np.ndarray:

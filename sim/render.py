@@ -165,6 +165,7 @@ class Renderer:
         self.cTw = camera.camera_T_world()
         xn, yn = camera.ray_grid()
         self.xn, self.yn = np.ascontiguousarray(xn), np.ascontiguousarray(yn)
+        self.reach = raycast.pixel_reach(self.xn, self.yn)
         R = self.cTw[:3, :3]
         ls = np.array(self.options.lights, float).reshape(-1, 4)
         dirs = ls[:, :3] / np.linalg.norm(ls[:, :3], axis=1, keepdims=True)
@@ -222,7 +223,7 @@ class Renderer:
             stats = np.zeros((len(prims), 5))
             base_rgb, base_z = rgb.copy(), z.copy()
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
-                                 rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats)
+                                 rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats, self.reach)
             m = pid >= 0
             labels[m] = prims[pid[m], raycast.C_LABEL].astype(np.uint8)
             pid[m] = -2 - pid[m]
@@ -414,7 +415,7 @@ class Renderer:
             bbox = self.bboxes(prims)
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
-                                 int(self.options.ss_marker), int(self.options.ss_edge), stats)
+                                 int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach)
             ok = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
             if ok.any():
                 b = bbox[ok]
