@@ -285,7 +285,7 @@ def _far_z(p):
 
 @nb.njit(cache=True)
 def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
-                 rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats, reach):
+                 rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats, reach, spans):
     """Draw `prims` over a base layer, z-tested, with supersampled boundary pixels.
 
     In/out: rgb (H,W,3) uint8 sRGB, zcol (H,W) colour z-buffer, zdep (H,W) depth-camera z-buffer,
@@ -294,7 +294,9 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     F_PRECISE primitive may cover get ss_hi^2 samples, others ss_lo^2. Returns nothing;
     stats (P, 5) gets per primitive: [visible coverage px, sum u, sum v, unoccluded px,
     boundary pixels it was a candidate for]. reach: an upper bound of how far (in normalised
-    image coordinates) any point of a pixel lies from its centre (`pixel_reach`).
+    image coordinates) any point of a pixel lies from its centre (`pixel_reach`). spans (P, 5):
+    each primitive's image inside a pixel-space stadium (`footprints`: segment ax ay bx by, radius;
+    radius < 0: none known), so a row only visits the columns the solid can reach.
     """
     h, w = zcol.shape
     npr = prims.shape[0]
@@ -322,8 +324,29 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             pix = abs(xn[bv0, um] - xn[bv0, um - 1]) if um > 0 else 1e-3
             zmid = max(0.5 * (p[3] + p[6]), 1e-3)
             fat[7] = p[7] + 1.0 * pix * zmid
+        sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
         for v in range(bv0, bv1 + 1):
-            for u in range(bu0, bu1 + 1):
+            cu0, cu1 = bu0, bu1
+            if srad >= 0.0:
+                # columns of row v within srad of the segment: its part with |y - v| <= srad
+                s0, s1 = 0.0, 1.0
+                dyy = sby - say
+                if abs(dyy) > 1e-12:
+                    s0 = (v - srad - say) / dyy
+                    s1 = (v + srad - say) / dyy
+                    if s0 > s1:
+                        s0, s1 = s1, s0
+                    s0 = max(s0, 0.0)
+                    s1 = min(s1, 1.0)
+                elif abs(v - say) > srad:
+                    continue
+                if s0 > s1:
+                    continue
+                xa = sax + s0 * (sbx - sax)
+                xb = sax + s1 * (sbx - sax)
+                cu0 = max(bu0, int(np.floor(min(xa, xb) - srad)))
+                cu1 = min(bu1, int(np.ceil(max(xa, xb) + srad)))
+            for u in range(cu0, cu1 + 1):
                 dx = xn[v, u]
                 dy = yn[v, u]
                 if thin:
@@ -480,6 +503,42 @@ def pixel_reach(xn: np.ndarray, yn: np.ndarray) -> float:
     du = np.hypot(np.diff(xn, axis=1), np.diff(yn, axis=1)).max() if xn.shape[1] > 1 else 0.0
     dv = np.hypot(np.diff(xn, axis=0), np.diff(yn, axis=0)).max() if xn.shape[0] > 1 else 0.0
     return float(0.5 * (du + dv) * 1.05)
+
+
+def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, thin_px: float = 1.0) -> np.ndarray:
+    """(P, 5) pixel-space stadiums (segment a, b and radius) holding each camera-frame primitive's
+    image, for an undistorted pinhole camera; radius -1 where unknown (behind or at the camera).
+
+    A point P = S + r n of a capsule about axis point S projects within r (1 + |S'|) / (S_z - r)
+    of S' (normalised coordinates), and S' runs along the projected axis (lines stay lines).
+    Cylinders lie inside their capsule, boxes inside their bounding sphere. Thin solids are grown
+    by the ~1 px their forced supersampling looks at (`thin_px`), and every radius by 1 px."""
+    n = len(prims)
+    out = np.full((n, 5), -1.0)
+    if n == 0:
+        return out
+    is_box = prims[:, C_TYPE] == BOX
+    a = prims[:, C_A:C_A + 3]
+    b = np.where(is_box[:, None], a, prims[:, C_B:C_B + 3])
+    r = prims[:, C_R].copy()
+    thin = (prims[:, C_FLAGS].astype(np.int64) & F_THIN) != 0
+    zmax = np.maximum(a[:, 2], b[:, 2])
+    r = np.where(thin, r + thin_px * 1.01 * zmax / min(fx, fy), r)
+    zmin = np.minimum(a[:, 2], b[:, 2]) - r
+    ok = zmin > 1e-4
+    with np.errstate(divide="ignore", invalid="ignore"):
+        an = a[:, :2] / a[:, 2:3]
+        bn = b[:, :2] / b[:, 2:3]
+        c = np.maximum(np.linalg.norm(an, axis=1), np.linalg.norm(bn, axis=1))
+        rho = r * (1 + c) / zmin
+    out[:, 0] = fx * an[:, 0] + cx
+    out[:, 1] = fy * an[:, 1] + cy
+    out[:, 2] = fx * bn[:, 0] + cx
+    out[:, 3] = fy * bn[:, 1] + cy
+    out[:, 4] = max(fx, fy) * rho + 1.0
+    ok &= np.isfinite(out).all(axis=1)
+    out[~ok] = -1.0
+    return np.ascontiguousarray(out)
 
 
 def empty_prims(n: int = 0) -> np.ndarray:

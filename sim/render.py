@@ -223,7 +223,8 @@ class Renderer:
             stats = np.zeros((len(prims), 5))
             base_rgb, base_z = rgb.copy(), z.copy()
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
-                                 rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats, self.reach)
+                                 rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats, self.reach,
+                                 self.spans(prims))
             m = pid >= 0
             labels[m] = prims[pid[m], raycast.C_LABEL].astype(np.uint8)
             pid[m] = -2 - pid[m]
@@ -274,6 +275,13 @@ class Renderer:
             bb[:, [0, 2]] = np.clip(bb[:, [0, 2]], 0, self.w - 1)
             bb[:, [1, 3]] = np.clip(bb[:, [1, 3]], 0, self.h - 1)
         return np.ascontiguousarray(bb)
+
+    def spans(self, prims_cam: np.ndarray) -> np.ndarray:
+        """Per-row column limits of each primitive (`raycast.footprints`); none with distortion."""
+        cam = self.camera
+        if any(cam.dist):
+            return np.full((len(prims_cam), 5), -1.0)
+        return raycast.footprints(prims_cam, cam.fx, cam.fy, cam.cx, cam.cy)
 
     def _mark_thin(self, prims: np.ndarray) -> np.ndarray:
         """Flag solids whose image is under ~1 px in radius: their whole footprint is supersampled."""
@@ -415,7 +423,8 @@ class Renderer:
             bbox = self.bboxes(prims)
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
-                                 int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach)
+                                 int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach,
+                                 self.spans(prims))
             ok = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
             if ok.any():
                 b = bbox[ok]
