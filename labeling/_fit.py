@@ -209,8 +209,15 @@ def warm_up() -> None:
     lut_mask(np.zeros((4, 4, 3), np.uint8), np.zeros(1 << 21, np.uint8), 2, 1, 7)
     centre_ranges(rays, np.full(8, 3000.0), 1e-4, 0.0, np.array([0.0, 0.0, 1.0]), 0.003, 0.99, 4, 2.5)
     blob_depth(np.ones((4, 4), np.uint16), np.arange(4), np.arange(4))
-    refine_edges(np.zeros((8, 8), np.float32), np.full(2, 4.0), np.array([4.0, 5.0]), 4.0, 4.0,
-                 2.0, 0.5, 10.0)
+    # the argument types frames bring: an ROI slice of the decoded image (non-contiguous), and
+    # depth parsed in place from the recording (read-only) or made in memory (writable)
+    img = np.zeros((10, 10, 3), np.uint8)
+    for roi in (img, img[1:9, 1:9]):
+        refine_edges(roi, np.full(2, 4.0), np.array([4.0, 5.0]), 4.0, 4.0, 2.0, 0.5, 10.0, 0.5)
+    edge_rays(np.zeros((4, 4, 2), np.float32), np.array([1.5]), np.array([1.5]))
+    ro = np.frombuffer(bytes(32), dtype="<u2").reshape(4, 4)
+    for depth in (np.ones((4, 4), np.uint16), ro, ro[:, :3]):
+        occluder_edges(np.arange(3), np.arange(3), depth, 1e-4, 0.0, 0.3, 2.0, 0.001)
 
 
 @njit(cache=True)
@@ -274,8 +281,15 @@ def blob_depth(raw, ys, xs):
 
 
 @njit(cache=True)
+def _chroma(img, i, j):
+    a, b, c = np.float64(img[i, j, 0]), np.float64(img[i, j, 1]), np.float64(img[i, j, 2])
+    return max(a, b, c) - min(a, b, c)
+
+
+@njit(cache=True)
 def _bilinear(img, x, y):
-    H, W = img.shape
+    """Chroma (max - min channel) of an HxWx3 uint8 image at a sub-pixel position."""
+    H, W = img.shape[0], img.shape[1]
     if x < 0.0:
         x = 0.0
     if y < 0.0:
@@ -286,12 +300,61 @@ def _bilinear(img, x, y):
         y = H - 1.001
     i, j = int(y), int(x)
     fy, fx = y - i, x - j
-    return ((1 - fy) * ((1 - fx) * img[i, j] + fx * img[i, j + 1])
-            + fy * ((1 - fx) * img[i + 1, j] + fx * img[i + 1, j + 1]))
+    return ((1 - fy) * ((1 - fx) * _chroma(img, i, j) + fx * _chroma(img, i, j + 1))
+            + fy * ((1 - fx) * _chroma(img, i + 1, j) + fx * _chroma(img, i + 1, j + 1)))
 
 
 @njit(cache=True)
-def refine_edges(chroma, px, py, cx, cy, reach, step, min_contrast):
+def edge_rays(rays_xy, ox, oy):
+    """Unit rays at sub-pixel positions, bilinear in the undistorted (x/z, y/z) table."""
+    H, W = rays_xy.shape[0], rays_xy.shape[1]
+    n = ox.shape[0]
+    out = np.empty((n, 3))
+    for k in range(n):
+        x = min(max(ox[k], 0.0), W - 1.001)
+        y = min(max(oy[k], 0.0), H - 1.001)
+        i, j = int(y), int(x)
+        fy, fx = y - i, x - j
+        for c in range(2):
+            out[k, c] = ((1 - fy) * ((1 - fx) * rays_xy[i, j, c] + fx * rays_xy[i, j + 1, c])
+                         + fy * ((1 - fx) * rays_xy[i + 1, j, c] + fx * rays_xy[i + 1, j + 1, c]))
+        out[k, 2] = 1.0
+        nn = np.sqrt(out[k, 0] ** 2 + out[k, 1] ** 2 + 1.0)
+        out[k, 0] /= nn
+        out[k, 1] /= nn
+        out[k, 2] /= nn
+    return out
+
+
+@njit(cache=True)
+def occluder_edges(cxp, cyp, raw, scale, bias, z_rim, probe, margin):
+    """Contour points whose outside neighbour (probe px outwards from the contour's mean) has
+    valid depth nearer than z_rim - margin."""
+    n = cxp.shape[0]
+    out = np.zeros(n, dtype=np.bool_)
+    if n == 0:
+        return out
+    mx, my = 0.0, 0.0
+    for i in range(n):
+        mx += cxp[i]
+        my += cyp[i]
+    mx /= n
+    my /= n
+    H, W = raw.shape
+    for i in range(n):
+        dx, dy = cxp[i] - mx, cyp[i] - my
+        nn = max(np.sqrt(dx * dx + dy * dy), 1e-9)
+        x = int(np.rint(cxp[i] + probe * dx / nn))
+        y = int(np.rint(cyp[i] + probe * dy / nn))
+        x = min(max(x, 0), W - 1)
+        y = min(max(y, 0), H - 1)
+        z = raw[y, x]
+        out[i] = z > 0 and z * scale - bias < z_rim - margin
+    return out
+
+
+@njit(cache=True)
+def refine_edges(chroma, px, py, cx, cy, reach, step, min_contrast, edge_offset):
     """Sub-pixel silhouette points: along the ray from (cx, cy) through each boundary pixel,
     where the chroma profile crosses half-way between its level inside and outside.
 
@@ -313,6 +376,8 @@ def refine_edges(chroma, px, py, cx, cy, reach, step, min_contrast):
             continue
         dx /= nn
         dy /= nn
+        ox[i] = px[i] + edge_offset * dx
+        oy[i] = py[i] + edge_offset * dy
         for s in range(2 * m + 1):
             t = (s - m) * step
             prof[s] = _bilinear(chroma, px[i] + t * dx, py[i] + t * dy)

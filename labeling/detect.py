@@ -18,7 +18,7 @@ import cv2
 import numpy as np
 
 from labeling.camera import CameraModel
-from labeling._fit import blob_depth, fit_cone, refine_edges
+from labeling._fit import blob_depth, edge_rays, fit_cone, occluder_edges, refine_edges
 from labeling.colour import apply_lut
 
 
@@ -116,32 +116,19 @@ def _occluder_edges(cxp, cyp, depth, z_rim: float, p: DetectParams) -> np.ndarra
     """Contour points whose outside neighbour is nearer than the sphere's rim: an occluder's
     edge, not the marker's silhouette (behind a true silhouette lies background, or a hole)."""
     raw, scale, bias = depth
-    mx, my = cxp.mean(), cyp.mean()
-    dx, dy = cxp - mx, cyp - my
-    n = np.maximum(np.hypot(dx, dy), 1e-9)
-    H, W = raw.shape
-    ox = np.clip(np.rint(cxp + p.occluder_probe_px * dx / n).astype(np.int64), 0, W - 1)
-    oy = np.clip(np.rint(cyp + p.occluder_probe_px * dy / n).astype(np.int64), 0, H - 1)
-    zo = raw[oy, ox]
-    return (zo > 0) & (zo.astype(np.float64) * scale - bias < z_rim - p.occluder_margin_m)
+    return occluder_edges(np.ascontiguousarray(cxp, np.int64), np.ascontiguousarray(cyp, np.int64),
+                          raw, float(scale), float(bias), float(z_rim), p.occluder_probe_px,
+                          p.occluder_margin_m)
 
 
-def _edge_rays(cam: CameraModel, chroma: np.ndarray, px: np.ndarray, py: np.ndarray,
+def _edge_rays(cam: CameraModel, roi: np.ndarray, px: np.ndarray, py: np.ndarray,
                cx: float, cy: float, p: DetectParams, x0: int, y0: int) -> np.ndarray:
     """Unit rays through the sub-pixel silhouette points of boundary pixels (ROI coordinates
     in, camera rays out); pixels without a clear edge sit edge_offset_px outwards."""
-    fx, fy = px.astype(np.float64), py.astype(np.float64)
-    ox, oy, ok = refine_edges(chroma, fx, fy, float(cx), float(cy), p.edge_reach_px,
-                              p.edge_step_px, p.edge_min_contrast)
-    if not ok.all():
-        dx, dy = fx - cx, fy - cy
-        n = np.maximum(np.hypot(dx, dy), 1e-9)
-        bad = ~ok
-        ox[bad] = fx[bad] + p.edge_offset_px * dx[bad] / n[bad]
-        oy[bad] = fy[bad] + p.edge_offset_px * dy[bad] / n[bad]
-    xy = cam.pixel_to_xy(np.stack([ox + x0, oy + y0], axis=1))
-    r = np.concatenate([xy, np.ones((xy.shape[0], 1))], axis=1)
-    return r / np.linalg.norm(r, axis=1, keepdims=True)
+    ox, oy, _ = refine_edges(roi, px.astype(np.float64), py.astype(np.float64), float(cx),
+                             float(cy), p.edge_reach_px, p.edge_step_px, p.edge_min_contrast,
+                             p.edge_offset_px)
+    return edge_rays(cam.rays_xy, ox + x0, oy + y0)
 
 
 def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
@@ -161,7 +148,6 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
     erode_k = np.ones((3, 3), np.uint8)
     for x0, y0, x1, y1 in coarse_regions(rgb, lut, p):
         raw = apply_lut(lut, rgb[y0:y1, x0:x1])
-        chroma = None
         m = cv2.morphologyEx(raw, cv2.MORPH_CLOSE, kern) if kern is not None else raw
         # fragments of one marker (cut by a spacer disk, a tendon or the wire) form one group
         g = cv2.dilate(m, gkern) if gkern is not None else m
@@ -201,11 +187,8 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
                 rng = zm / rz + radius_m
                 exp_raw = float(np.tan(np.arcsin(min(radius_m / max(rng, 1e-3), 0.5))))
             if p.subpixel_edges:
-                if chroma is None:
-                    roi = rgb[y0:y1, x0:x1]
-                    chroma = (roi.max(axis=2).astype(np.float32) - roi.min(axis=2))
-                rays = _edge_rays(cam, chroma, cxp - x0, cyp - y0, ix.mean() - x0, iy.mean() - y0,
-                                  p, x0, y0)
+                rays = _edge_rays(cam, rgb[y0:y1, x0:x1], cxp - x0, cyp - y0, ix.mean() - x0,
+                                  iy.mean() - y0, p, x0, y0)
             else:
                 rays = cam.rays_unit[cyp, cxp].astype(np.float64)
             fit = fit_sphere_silhouette(rays, cam.f, p, None)
