@@ -56,7 +56,7 @@ class SessionConfig:
     tail_s: float = 0.5                     # recorded after the program ends (robot at rest)
     operator: str = ""
     note: str = ""
-    fast: bool = False                      # simulated rig only: run on a ScaledClock
+    fast: bool = False                      # simulated rig only: run on a capture.pacing.PacedClock
     fast_factor: float = 0.0                # x real time; 0: as fast as this machine renders (auto)
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"
@@ -69,6 +69,9 @@ class SessionConfig:
     device_timeout_s: float = 10.0          # a device gone this long ends the session
     gap_after_s: float = 0.5                # no data this long counts as a device gap
     sync_wait_s: float = 0.1                # how long a frame waits for an encoder sample after it
+    settle_s: float = 1.0                   # devices stream at least this long before the session
+    camera_offset_quantile: float = 0.1     # camera clock line: this quantile above the envelope
+    settle_max_s: float = 5.0               # ... and until both clock fits have their drift, or this
     frame_queue: int = 32
     write_queue: int = 32
     flush_interval_s: float = 0.5
@@ -82,7 +85,8 @@ class SessionConfig:
 
     def camera_config(self, serial: str | None = None) -> CameraConfig:
         return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
-                            reconnect_timeout_s=self.device_timeout_s)
+                            reconnect_timeout_s=self.device_timeout_s,
+                            clock_offset_quantile=self.camera_offset_quantile)
 
 
 @dataclass
@@ -113,6 +117,8 @@ class SessionSummary:
     daemon_cpu_s: float = 0.0
     process_cpu_s: float = 0.0
     clock_factor: float = 1.0
+    clock_held_wall_s: float = 0.0      # fast mode: wall time the simulated clock stood still
+    camera_latency_s: float | None = None
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -127,6 +133,9 @@ _STOP = object()
 CONTROLLER_EVENT_LEVELS = {"disconnected": "error", "reconnect_timeout": "error", "controller_event": "error",
                            "reconnected": "warning", "clock_reset": "warning", "nack": "warning",
                            "report_gap": "warning", "crc_errors": "warning"}
+# fast mode (a clock that can be held): frames waiting in the daemon's queues above which the
+# simulated clock is held until they are down to PACE_LOW, so a slow encoder loses nothing
+PACE_HIGH, PACE_LOW = 6, 2
 # driver threads that are the daemon's work (the sim's own threads, fake-d435/fake-controller, are not)
 DRIVER_THREADS = ("realsense-reader", "motor-reader")
 
@@ -165,6 +174,10 @@ class _Session:
         self.queue_drops_pending = 0           # frames the daemon dropped since the last written one
         self.writer: W.RecordingWriter | None = None
         self.error: BaseException | None = None
+        self._pace_lock = threading.Lock()
+        self._pace_hold: int | None = None
+        self._pace_blocked = False             # encode waits for simulated time: no hold now
+        self.pace_holds = 0
 
     # ------------------------------------------------------------ helpers
     def _register_thread(self, name: str) -> None:
@@ -181,6 +194,24 @@ class _Session:
             finally:
                 self._thread_done(name)
         return body
+
+    def pace(self, blocked: bool | None = None) -> None:
+        """Fast mode back-pressure: hold the simulated clock while frames pile up in the daemon
+        (a real-time clock cannot be held: there the queues absorb bursts and drops are counted)."""
+        hold_at = getattr(self.clock, "hold_at", None)
+        if hold_at is None:
+            return
+        with self._pace_lock:
+            if blocked is not None:
+                self._pace_blocked = blocked
+            backlog = self.frame_q.qsize() + self.heavy_q.qsize()
+            free = self._pace_blocked or self.ending.is_set()
+            if self._pace_hold is None and not free and backlog >= PACE_HIGH:
+                self._pace_hold = hold_at(self.clock.now_ns())
+                self.pace_holds += 1
+            elif self._pace_hold is not None and (free or backlog <= PACE_LOW):
+                self.clock.release(self._pace_hold)
+                self._pace_hold = None
 
     def request_stop(self, reason: str) -> None:
         with self.reason_lock:
@@ -298,6 +329,7 @@ class _Session:
                 try:
                     self.frame_q.put_nowait(frame)
                     self.stats.peak("frame_q_max", self.frame_q.qsize())
+                    self.pace()
                 except queue.Full:
                     self.stats.add("dropped_queue")
                     with self.reason_lock:
@@ -386,6 +418,7 @@ class _Session:
                 frame = self.frame_q.get()
                 if frame is _STOP:
                     break
+                self.pace()
                 self._encode_one(frame, wcfg, wait_ns, last_t)
                 last_t = max(last_t, frame.timestamp_ns)
         except BaseException as exc:
@@ -393,6 +426,7 @@ class _Session:
             while self.frame_q.get() is not _STOP:   # keep the camera thread unblocked
                 pass
         finally:
+            self.pace(blocked=True)
             self.heavy_q.put(_STOP)
             self.encode_done.set()
 
@@ -421,11 +455,15 @@ class _Session:
                        f"camera frame counter restarted ({self.last_frame} -> {frame.frame_number})")
         if explained:
             flags |= M.SYNC_FLAGS["FRAME_DROP_BEFORE"]
-        while True:
-            res = self.history.resolve(t, self.clock.now_ns(), wait_ns)
-            if res is not None:
-                break
-            self.clock.sleep(0.002)
+        res = self.history.resolve(t, self.clock.now_ns(), wait_ns)
+        if res is None:
+            self.pace(blocked=True)            # waiting for time to pass: never hold it meanwhile
+            try:
+                while res is None:
+                    self.clock.sleep(0.002)
+                    res = self.history.resolve(t, self.clock.now_ns(), wait_ns)
+            finally:
+                self.pace(blocked=False)
         self.history.trim_before(t - 1_000_000_000)
         flags |= res.flags
         model = self.rig.controller.clock_model()
@@ -555,6 +593,26 @@ class _Session:
             printer.done()
 
 
+def _settled(rig: Any, t_open: int, cfg: SessionConfig, stop: threading.Event) -> Callable[[], bool]:
+    """Settled: settle_s after the devices opened and both clock fits have their drift (the
+    controller's needs ClockSyncConfig.min_span_s of pings; the camera's a span of frames),
+    or settle_max_s at the latest (a fit that cannot settle is flagged per frame anyway)."""
+    clock = rig.clock
+
+    def done() -> bool:
+        el = (clock.now_ns() - t_open) / 1e9
+        if el < cfg.settle_s:
+            return stop.is_set()
+        if el >= cfg.settle_max_s or stop.is_set():
+            return True
+        cm = getattr(rig.controller, "clock_model", None)
+        ctrl_ok = cm is None or cm().n_samples > 1
+        cam_cm = getattr(rig.camera, "clock_model", None)
+        cam_ok = cam_cm is None or bool(getattr(cam_cm(), "good", True))
+        return ctrl_ok and cam_ok
+    return done
+
+
 def _software_version() -> str:
     try:
         from importlib.metadata import version
@@ -642,6 +700,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     threads: list[threading.Thread] = []
     try:
         rig.open()
+        t_open = clock.now_ns()
         rig.controller.subscribe(sess.on_sample)
         if hasattr(rig.controller, "subscribe_events"):
             rig.controller.subscribe_events(sess.on_controller_event)
@@ -656,9 +715,18 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
             clock.sleep(0.01)
         if sess.history.latest_ns() is None:
             raise CaptureError(f"no encoder report from the controller within {cfg.device_timeout_s} s")
+        # both clock fits settle before the program starts (the camera's converges over its
+        # first frames); the simulated rig measures its camera latency meanwhile
+        settle_done = _settled(rig, t_open, cfg, stop)
+        settle = getattr(rig, "settle", None)
+        settle_info = settle(settle_done) if settle is not None else {}
+        while not settle_done():
+            clock.sleep(0.01)
+        settle_info["settle_s"] = f"{(clock.now_ns() - t_open) / 1e9:.3f}"
         sess.t_start = clock.now_ns() + int(0.05 * 1e9)
         sess.t_end = sess.t_start + int(duration_s * 1e9)
         meta = session_metadata(cfg, rig, program, traj, name, sess.t_start, duration_s)
+        meta.update({k: str(v) for k, v in (settle_info or {}).items()})
         w = sess.writer
         w.add_metadata("session", meta)
         if rig.calibration_json:
@@ -762,7 +830,9 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         fps=c.frames_written / max(recorded_s, 1e-9), bytes=w.bytes_written,
         mb_per_s=w.bytes_written / 1e6 / max(recorded_s, 1e-9), frame_q_max=c.frame_q_max,
         write_q_max=c.write_q_max, sync_flags=c.sync_flags, thread_cpu_s=thread_cpu,
-        daemon_cpu_s=daemon_cpu, process_cpu_s=proc_cpu, clock_factor=float(clock.factor))
+        daemon_cpu_s=daemon_cpu, process_cpu_s=proc_cpu, clock_factor=float(clock.factor),
+        clock_held_wall_s=float(getattr(clock, "held_wall_s", 0.0)),
+        camera_latency_s=(settle_info or {}).get("camera_latency_s"))
 
 
 def record_fake(load: str = "free", out_dir: str = "recordings", program: str = "programs/cycles.yaml",

@@ -29,7 +29,8 @@ import yaml
 from capture.cameras.base import CameraConfig, Intrinsics, RGBDFrame
 from capture.motors.base import ControllerConfig
 from tdcr import messages as M
-from tdcr.clock import Clock, HostClock, ScaledClock
+from capture.pacing import PacedClock
+from tdcr.clock import Clock, HostClock
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +63,10 @@ class Rig:
     on_open: list[Callable[[], None]] = field(default_factory=list)
     on_close: list[Callable[[], None]] = field(default_factory=list)
     drain_events: Callable[[], list[tuple[str, str, str]]] | None = None
+    # settle(done): run until done() while the devices' clock fits settle before the session
+    # (default: wait); the simulated rig measures the camera's latency against the fake's truth
+    settle: Callable[[Callable[[], bool]], dict] | None = None
+    camera_latency_s: float | None = None      # from calibration.json `latency` (None: none)
 
     @property
     def robot_json(self) -> bytes:
@@ -229,7 +234,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
         factor = cfg.fast_factor
         if cfg.fast and not factor > 0:
             factor = auto_fast_factor(world_cfg, cfg.fps) if world_cfg is not None else 4.0
-        clock = ScaledClock(factor) if cfg.fast else HostClock()
+        clock = PacedClock(factor) if cfg.fast else HostClock()
     if world is None:
         world = SimWorld(world_cfg, clock)
     robot = _robot_of(world)
@@ -237,7 +242,12 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     fake_cam = FakeD435(world, clock, cam_cfg)
     fake_ctrl = FakeController(world.motors, clock)
     ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
-    rig = Rig(rig_id="sim", kind="fake", clock=clock, camera=_camera_of(fake_cam, cam_cfg, clock),
+    camera = _camera_of(fake_cam, cam_cfg, clock)
+    if hasattr(camera, "handled"):
+        # a held clock (fast mode) waits until the driver has taken the frames delivered so far
+        fake_cam.downstream_ready = lambda: (fake_cam.stats["sent"] - camera.handled <= 1
+                                             and camera.queue_depth <= 4)
+    rig = Rig(rig_id="sim", kind="fake", clock=clock, camera=camera,
               controller=SerialController(ctrl_cfg, clock), robot=robot,
               tendon_radius_m=_tendon_radius(robot, "simulated robot"))
     _set_load(rig, cfg.load)
@@ -245,6 +255,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     rig.on_close.append(fake_ctrl.stop)
     rig.on_close.append(fake_cam.stop)    # its producer thread feeds librealsense: stop it before exit
     rig.truth = lambda frame: truth_message(fake_cam, frame, cfg.load)
+    rig.settle = lambda done: settle_fake_camera(rig, fake_cam, done)
     if cfg.calibration:
         apply_calibration(rig, _load_calibration(Path(cfg.calibration)), cfg.calibration)
     else:
@@ -359,6 +370,50 @@ def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
         getattr(msg, name).extend(bool(x) for x in arr) if kind == "bool" else \
             getattr(msg, name).extend(float(x) for x in arr)
     return msg
+
+
+LATENCY_PROBE_MIN_FRAMES = 8
+
+
+def settle_fake_camera(rig: Rig, fake_cam: Any, done: Callable[[], bool]) -> dict:
+    """Before the session: read the simulated camera until `done()` and, unless the
+    calibration carries a camera latency, measure it against the fake's truth.
+
+    The driver maps mid-exposure to the host clock up to one constant, the minimum latency from
+    readout to host arrival; on the rig that is a calibration item (`latency` in
+    calibration.json). On the simulated rig part of it is the fake's modelled latency and part
+    the Python/librealsense delivery path of this host, which only a measurement gives: the
+    median of (driver's mid-exposure - true mid-exposure) over the second half of the frames
+    seen here, once the driver's clock fit has a few frames. Per-frame times still come from the
+    driver's own clock fit; only this constant is taken from the truth."""
+    cam, clock = rig.camera, rig.clock
+    info: dict = {"camera_latency_source": "nominal"}
+    if rig.camera_latency_s is not None and hasattr(cam, "set_latency"):
+        cam.set_latency(rig.camera_latency_s)
+        info = {"camera_latency_source": "calibration"}
+    probe = rig.camera_latency_s is None and hasattr(cam, "set_latency") and hasattr(cam, "clock_model")
+    seen: list[tuple[int, int]] = []         # (camera mid-exposure, true host mid-exposure)
+    while not done():
+        frame = cam.read(timeout_s=0.1)
+        if frame is None or not probe:
+            continue
+        ft = fake_cam.frame_truth(frame.frame_number)
+        if ft is not None:
+            seen.append((int(frame.camera_time_ns), int(ft.host_mid_ns)))
+    if probe and len(seen) >= LATENCY_PROBE_MIN_FRAMES:
+        # every frame seen, mapped by the driver's clock line as it stands now (the line the
+        # session's first frames get), against its true mid-exposure
+        model = cam.clock_model()
+        late = seen[len(seen) // 2:]
+        bias_ns = float(np.median([model.to_host(c) - cam.latency_s * 1e9 - t for c, t in late]))
+        cam.set_latency(cam.latency_s + bias_ns * 1e-9)
+        info = {"camera_latency_source": "measured against the simulator's truth",
+                "camera_latency_probe_frames": len(late), "camera_latency_bias_s": bias_ns * 1e-9}
+        log.info("simulated camera: latency %.3f ms (driver path %+.0f us, %d frames)",
+                 cam.latency_s * 1e3, bias_ns / 1e3, len(late))
+    if hasattr(cam, "latency_s"):
+        info["camera_latency_s"] = float(cam.latency_s)
+    return info
 
 
 def make_rig(cfg: Any, clock: Clock | None = None) -> Rig:

@@ -59,6 +59,8 @@ class CameraConfig:
     latency_s: float = 0.030          # readout start -> host arrival, minimum (nominal; calibrate it)
     queue_size: int = 8               # frames buffered for read(); the oldest is dropped when full
     clock_window: int = 900           # frames in the camera-clock fit (30 s at 30 fps)
+    clock_offset_quantile: float = 0.0  # line through this quantile of the delays above the
+                                        # envelope (0: the envelope itself); latency_s matches it
 
 
 class Camera(Protocol):

@@ -30,6 +30,7 @@ import dataclasses
 import logging
 import math
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from typing import Any
@@ -45,6 +46,8 @@ log = logging.getLogger(__name__)
 COLOR_FPS = (6, 15, 30, 60)
 DEPTH_WIDTHS = (640, 848)
 WRAP_US = 1 << 32
+PACE_WAIT_S = 2.0           # fast mode: longest wall wait for the host to take earlier frames
+DELIVERY_YIELD_S = 0.0003   # wall time the producer sleeps after a delivery (releases the GIL)
 
 
 @dataclass(frozen=True)
@@ -225,6 +228,10 @@ class FakeD435:
                       "skipped_late": 0, "stalled": 0, "unplugs": 0, "replugs": 0, "render_errors": 0,
                       "push_errors": 0}
         self._render_failures = 0
+        # fast mode only: a callable saying whether the host has taken what was delivered (the
+        # simulated rig wires the driver's counters here), so the held clock waits for the host
+        self.downstream_ready: Any = None
+        self._warmed = False
 
     # ------------------------------------------------------------ what the driver calls
     @property
@@ -241,7 +248,25 @@ class FakeD435:
             return self._inc.dev
 
     # ------------------------------------------------------------ lifecycle
+    def warm(self) -> None:
+        """Render once before streaming: the world's first render compiles its kernels (seconds
+        with numba), which must not count as the device stalling."""
+        if self._warmed:
+            return
+        self._warmed = True
+        warm = getattr(self.world, "warm", None)
+        try:
+            if callable(warm):
+                warm()
+            elif callable(getattr(self.world, "snapshot", None)):   # leaves motors and hysteresis alone
+                self.world.snapshot(np.zeros(4))
+            else:
+                _unpack(self.world.observe(int(self.clock.now_ns())))
+        except Exception:                       # a world that cannot render says so per frame
+            log.debug("fake D435: warm-up render failed", exc_info=True)
+
     def start(self) -> None:
+        self.warm()
         with self._lock:
             self._demand_ns = self.clock.now_ns()
             if self._thread is None:
@@ -357,6 +382,21 @@ class FakeD435:
             log.exception("fake D435 producer failed")
 
     def _one_frame(self, inc: _Incarnation, dprof: Any, cprof: Any) -> None:
+        """One frame; on a clock that can be held (capture.pacing.PacedClock, fast mode) the
+        clock stands at the frame's delivery time until it is rendered and delivered, so no
+        frame is lost to a slow renderer: simulated time waits for the world."""
+        hold = getattr(self.clock, "hold_at", None)
+        if hold is None:
+            self._frame(inc, dprof, cprof, None)
+            return
+        tokens: list[int] = []
+        try:
+            self._frame(inc, dprof, cprof, lambda t: tokens.append(hold(t)))
+        finally:
+            for tok in tokens:
+                self.clock.release(tok)
+
+    def _frame(self, inc: _Incarnation, dprof: Any, cprof: Any, hold: Any) -> None:
         f = self.fake
         fps = (cprof or dprof).fps()
         if fps != inc.fps:
@@ -378,6 +418,8 @@ class FakeD435:
             self.stats["skipped_late"] += skip
             inc.next_k = k + skip
             return
+        if hold is not None:
+            hold(push_host)
         if not self._sleep_until(mid_host):       # the world can show an instant once it has passed
             return                                 # a fault or stop: re-plan this frame
         inc.next_k = k + 1
@@ -419,17 +461,14 @@ class FakeD435:
             # rendered far too late: a camera loses such a frame rather than send it this late
             self.stats["skipped_late"] += 1
             return
-        if not self._sleep_until(push_host):
-            if self._stop.is_set():
-                return
-        with self._lock:
-            if self._inc is not inc:
-                return
         meta = {rs.frame_metadata_value.sensor_timestamp: int(mid_cam // 1000) % f.wrap_us,
                 rs.frame_metadata_value.frame_timestamp: int(readout_cam // 1000) % f.wrap_us,
                 rs.frame_metadata_value.actual_exposure: int(round(f.exposure_s * 1e6)),
                 rs.frame_metadata_value.frame_counter: k}
         ts_ms = readout_cam / 1e6
+        # the frames are built (pixel copies) before their delivery time, so that delivery is
+        # the modelled instant and not the copying after it
+        pushes = []
         if dprof is not None and not drop_d:
             d = depth
             w = dprof.width()
@@ -437,15 +476,30 @@ class FakeD435:
                 pad = (w - d.shape[1]) // 2
                 d = np.zeros((d.shape[0], w), np.uint16)
                 d[:, pad:pad + depth.shape[1]] = depth
-            self._push(inc.depth, dprof, d, 2, k, ts_ms, meta, unit)
+            pushes.append((inc.depth, _software_frame(dprof, d, 2, k, ts_ms, unit)))
         if cprof is not None and not drop_c:
-            self._push(inc.color, cprof, color, 3, k, ts_ms, meta, None)
+            pushes.append((inc.color, _software_frame(cprof, color, 3, k, ts_ms, None)))
+        if not self._sleep_until(push_host):
+            if self._stop.is_set():
+                return
+        with self._lock:
+            if self._inc is not inc:
+                return
+        if hold is not None and self.downstream_ready is not None:
+            # fast mode: the clock stands here; let the host take the previous frames first
+            deadline = time.monotonic() + PACE_WAIT_S
+            while not self.downstream_ready() and time.monotonic() < deadline and not self._stop.is_set():
+                time.sleep(0.0005)
+        for sensor, frame in pushes:
+            self._push(sensor, frame, k, meta)
+        time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
         self.stats["sent"] += 1
 
-    def _push(self, sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
-              meta: dict, unit: float | None) -> None:
+    def _push(self, sensor: Any, frame: Any, k: int, meta: dict) -> None:
         try:
-            _push_frame(sensor, profile, pixels, bpp, k, ts_ms, meta, unit)
+            for key, value in meta.items():
+                sensor.set_metadata(key, int(value))
+            sensor.on_video_frame(frame)
         except RuntimeError as exc:                # the driver stopped the sensor meanwhile
             self.stats["push_errors"] += 1
             log.debug("fake D435: frame %d not delivered: %s", k, exc)
@@ -476,8 +530,8 @@ class FakeD435:
         return color, depth
 
 
-def _push_frame(sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
-                meta: dict, unit: float | None) -> None:
+def _software_frame(profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,
+                    unit: float | None) -> Any:
     frame = rs.software_video_frame()
     frame.pixels = np.ascontiguousarray(pixels)
     frame.bpp = bpp
@@ -488,6 +542,4 @@ def _push_frame(sensor: Any, profile: Any, pixels: np.ndarray, bpp: int, k: int,
     frame.profile = profile
     if unit is not None:
         frame.depth_units = unit
-    for key, value in meta.items():
-        sensor.set_metadata(key, int(value))
-    sensor.on_video_frame(frame)
+    return frame

@@ -85,7 +85,10 @@ class CameraClockModel:
     MAX_DRIFT = 3e-4        # a real crystal is within ~100 ppm; a steeper hull edge is noise
     MIN_SPAN_NS = 500_000_000
 
-    def __init__(self, window: int = 900, refit_every: int = 10) -> None:
+    def __init__(self, window: int = 900, refit_every: int = 10, offset_quantile: float = 0.0) -> None:
+        if not 0 <= offset_quantile < 1:
+            raise CameraError(f"clock offset quantile must be in [0, 1), got {offset_quantile}")
+        self.offset_quantile = float(offset_quantile)
         self._x: deque[int] = deque(maxlen=window)
         self._y: deque[int] = deque(maxlen=window)
         self._refit_every = refit_every
@@ -120,13 +123,21 @@ class CameraClockModel:
         if len(x) >= 8 and xf.max() - xf.min() >= self.MIN_SPAN_NS:
             a, b = lower_envelope(xf, yf)
             if abs(a - 1.0) <= self.MAX_DRIFT:
-                self.a, self.b, self.good = a, b, True
+                self.a, self.b, self.good = a, b + self._lift(xf, yf, a, b), True
                 return
             # a bent floor (a transient of late frames): keep the last good slope, lower the line
             a = self.a if self.good else 1.0
             self.a, self.b = a, float(np.min(yf - a * xf))
             return
         self.a, self.b = 1.0, float(np.min(yf - xf))
+
+    def _lift(self, x: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
+        """Raise the envelope to the offset_quantile of the points' excess over it: the
+        minimum of N delivery delays keeps falling as N grows (an extreme value), a low
+        quantile does not, so a latency calibrated once holds for short and long windows."""
+        if self.offset_quantile <= 0:
+            return 0.0
+        return float(np.quantile(y - (a * x + b), self.offset_quantile))
 
     def to_host(self, camera_ns: int) -> int:
         return self.y0 + int(round(self.a * (int(camera_ns) - self.x0) + self.b))
@@ -247,7 +258,7 @@ class RealSenseCamera:
         self._cond = threading.Condition()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self._clock_model = CameraClockModel(self.cfg.clock_window)
+        self._clock_model = CameraClockModel(self.cfg.clock_window, offset_quantile=self.cfg.clock_offset_quantile)
         self._last_fn: int | None = None
         self._last_host_ns: int | None = None
         self._last_cam_ns: int | None = None
@@ -259,6 +270,8 @@ class RealSenseCamera:
                        "reconnect_drops": 0, "unpaired": 0, "reconnects": 0, "stalls": 0}
         self._removed = threading.Event()
         self._ctx: Any = None
+        self.handled = 0                  # framesets taken from the syncer (paired or not)
+        self._latency_ns = int(round(self.cfg.latency_s * 1e9))
         for name, v in (("fps", self.cfg.fps), ("width", self.cfg.width), ("height", self.cfg.height)):
             if v <= 0:
                 raise CameraError(f"CameraConfig.{name} must be > 0, got {v}")
@@ -336,6 +349,21 @@ class RealSenseCamera:
         s["fps"] = (len(times) - 1) * 1e9 / (times[-1] - times[0]) if len(times) > 2 and times[-1] > times[0] else 0.0
         s["clock"] = self._clock_model.as_dict()
         return s
+
+    @property
+    def latency_s(self) -> float:
+        return self._latency_ns * 1e-9
+
+    def set_latency(self, latency_s: float) -> None:
+        """Readout start -> host arrival, minimum: a calibrated constant (calibration.json
+        `latency`, or on the simulated rig measured against the fake's truth)."""
+        if not 0 <= latency_s < 1.0:
+            raise CameraError(f"camera latency must be in [0, 1) s, got {latency_s}")
+        self._latency_ns = int(round(latency_s * 1e9))
+
+    @property
+    def queue_depth(self) -> int:
+        return len(self._queue)
 
     def clock_model(self) -> CameraClockModel:
         return self._clock_model
@@ -437,8 +465,11 @@ class RealSenseCamera:
                         log.warning("camera %s: no frames for %.2f s; reopening", st.serial, (now - last_ns) / 1e9)
                         self._teardown()
                     continue
-                if self._handle(st, fs, now):
-                    last_ns = now
+                try:
+                    if self._handle(st, fs, now):
+                        last_ns = now
+                finally:
+                    self.handled += 1
         except BaseException as exc:
             self._error = exc
             log.exception("camera reader failed")
@@ -476,7 +507,7 @@ class RealSenseCamera:
                 meta.update(meta2)
                 y = arrival_ns - delay_ns
         self._clock_model.add(cam_mid, y)
-        host_mid = self._clock_model.to_host(cam_mid) - int(self.cfg.latency_s * 1e9)
+        host_mid = self._clock_model.to_host(cam_mid) - self._latency_ns
         dropped = 0
         if not continuous:
             meta["device_restarted"] = True

@@ -22,7 +22,7 @@ RERUN = Path(sys.executable).parent / "rerun"
 
 def _cfg(tmp, **kw):
     base = dict(program="programs/smoke.yaml", out_dir=str(tmp), fast=True, min_free_mb=1.0,
-                status=False, operator="tester", note="unit")
+                status=False, operator="tester", note="unit", settle_s=0.0)   # stand-ins' clocks are exact
     base.update(kw)
     return SessionConfig(**base)
 

@@ -17,7 +17,8 @@ from capture_standins import MotorWorld  # noqa: E402
 def test_camera_and_controller_unplugged_and_back(tmp_path):
     clock = ScaledClock(1.5)
     cfg = SessionConfig(program="programs/smoke.yaml", out_dir=str(tmp_path), min_free_mb=1.0, status=False,
-                        fast=True, duration_s=5.0, gap_after_s=0.3)
+                        fast=True, duration_s=5.0, gap_after_s=0.3,
+                        settle_s=0.0, settle_max_s=0.0)   # the faults are timed from the devices' opening
     rig = make_fake_rig(cfg, clock, world=MotorWorld(clock))
 
     def faults():
