@@ -275,6 +275,15 @@ def _inflated(p, delta):
 
 
 @nb.njit(cache=True)
+def _near_z(p):
+    """Smallest camera z of a primitive."""
+    k = int(p[0])
+    if k == 3:
+        return p[3] - (abs(p[21]) * p[4] + abs(p[22]) * p[5] + abs(p[23]) * p[6])
+    return min(p[3], p[6]) - p[7]
+
+
+@nb.njit(cache=True)
 def _far_z(p):
     """Largest camera z of a primitive (bounds the lateral reach of a pixel's rays there)."""
     k = int(p[0])
@@ -381,8 +390,11 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     # (half its footprint at the primitive's far depth) the centre ray hits: the others cannot
     # be hit by any of its sub-samples, so they are not tested ss*ss times.
     grown = np.empty_like(prims)
+    always = np.zeros(npr, dtype=np.bool_)
     for k in range(npr):
         grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
+        # a grown copy reaching the camera has no entry point in front of it: keep it always
+        always[k] = not (_near_z(grown[k]) > 1e-6)
     T = 8
     ntx = (x1 - x0) // T + 1
     nty = (y1 - y0) // T + 1
@@ -445,7 +457,9 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                         k = tlist[ti]
                         if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
                             stats[k, 4] += 1.0
-                            tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
+                            tg = 0.0
+                            if not always[k]:
+                                tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
                             if tg < np.inf:
                                 cand[nc] = k
                                 nc += 1

@@ -78,3 +78,53 @@ def test_tilted_board_depth_is_the_plane(tilt_deg):
     got = d[on].astype(float) * 1e-4
     assert np.abs(got - plane[on]).max() <= 0.5e-4 + 1e-6  # quantisation only
     assert abs(np.mean(got - plane[on])) < 1e-5           # no bias towards the camera
+
+
+def _random_solids(rng, n: int) -> np.ndarray:
+    """Camera-frame solids of every kind, random sizes and tilts, some thin, some cut by the
+    image border."""
+    rows = []
+    for i in range(n):
+        kind = i % 4
+        c = np.array([rng.uniform(-0.3, 0.3), rng.uniform(-0.22, 0.22), rng.uniform(0.15, 0.6)]) * [1, 1, 1]
+        c[:2] *= c[2] / 0.35
+        d = rng.normal(size=3)
+        d *= rng.uniform(0.002, 0.04) / np.linalg.norm(d)
+        r = rng.choice([0.0002, 0.0006, 0.003, 0.01])
+        alb = rng.uniform(0.1, 0.9, 3)
+        flags = rc.F_DEPTH | (rc.F_PRECISE if rng.random() < 0.3 else 0)
+        if kind == 0:
+            rows.append(rc.sphere(c, r, alb, 16 + i, flags=flags))
+        elif kind == 1:
+            rows.append(rc.capsule(c - d, c + d, r, alb, 4, flags=flags))
+        elif kind == 2:
+            rows.append(rc.cylinder(c - d / 4, c + d / 4, max(r, 0.002), alb, 5, flags=flags))
+        else:
+            q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+            rows.append(rc.box(c, np.abs(d) + 0.001, q, alb, 3, flags=flags))
+    return np.vstack(rows)
+
+
+def _cast(ren, prims, ss_hi, ss_lo, reach, spans):
+    rgb, z, zd, pid = ren.static_rgb.copy(), ren.static_z.copy(), ren.static_zdep.copy(), ren.static_pid.copy()
+    stats = np.zeros((len(prims), 5))
+    rc.render_prims(prims, ren.bboxes(prims), ren.xn, ren.yn, ren.lights, ren.ambient, ren.vig, rgb, z, zd, pid,
+                    ren.static_rgb, ren.static_z, ss_hi, ss_lo, stats, reach, spans)
+    return rgb, zd, pid, stats
+
+
+def test_culling_never_drops_a_hit():
+    """Row spans and the grown-candidate test only skip work: the image, depth, winner and
+    coverage equal those of casting every pixel of every box against every candidate."""
+    ren = Renderer(SimCamera(), RenderOptions(color_noise=False, depth_noise=False))
+    rng = np.random.default_rng(2)
+    for trial in range(3):
+        prims = np.ascontiguousarray(ren._mark_thin(_random_solids(rng, 40)))
+        spans = ren.spans(prims)
+        assert (spans[:, 4] > 0).mean() > 0.9
+        fast = _cast(ren, prims, 2, 2, ren.reach, spans)
+        slow = _cast(ren, prims, 2, 2, 10.0, np.full_like(spans, -1.0))
+        for a, b in zip(fast[:3], slow[:3]):
+            assert np.array_equal(a, b)
+        assert np.allclose(fast[3][:, :4], slow[3][:, :4], rtol=1e-12, atol=1e-9)
+        assert (fast[2] >= 0).sum() > 2000
