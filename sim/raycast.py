@@ -315,15 +315,28 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     x1 = -1
     y1 = -1
     for k in range(npr):
+        if bbox[k, 2] >= bbox[k, 0] and bbox[k, 3] >= bbox[k, 1]:
+            x0 = min(x0, bbox[k, 0])
+            y0 = min(y0, bbox[k, 1])
+            x1 = max(x1, bbox[k, 2])
+            y1 = max(y1, bbox[k, 3])
+    if x1 < 0:
+        return
+    # boundary-pass tiles over the union box (one pixel wider): which ones hold a drawn pixel
+    x0 = max(x0 - 1, 0)
+    y0 = max(y0 - 1, 0)
+    x1 = min(x1 + 1, w - 1)
+    y1 = min(y1 + 1, h - 1)
+    T = 8
+    ntx = (x1 - x0) // T + 1
+    nty = (y1 - y0) // T + 1
+    drawn = np.zeros((nty + 2, ntx + 2), dtype=np.uint8)     # padded by one tile
+    for k in range(npr):
         p = prims[k]
         flags = int(p[13])
         bu0, bv0, bu1, bv1 = bbox[k, 0], bbox[k, 1], bbox[k, 2], bbox[k, 3]
         if bu1 < bu0 or bv1 < bv0:
             continue
-        x0 = min(x0, bu0)
-        y0 = min(y0, bv0)
-        x1 = max(x1, bu1)
-        y1 = max(y1, bv1)
         thin = (flags & 2) != 0
         fat = p
         if thin:
@@ -363,6 +376,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                     if tf == np.inf:           # the grown copy holds the solid: a miss of both
                         continue
                     force[v, u] = 1
+                    drawn[(v - y0) // T + 1, (u - x0) // T + 1] = 1
                 t, nx, ny, nz = _hit(p, dx, dy, 1.0)
                 if t == np.inf:
                     continue
@@ -372,18 +386,15 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                 if t < zcol[v, u]:
                     zcol[v, u] = t
                     pid[v, u] = k
+                    drawn[(v - y0) // T + 1, (u - x0) // T + 1] = 1
                     r, g, b = _shade(p, dx, dy, 1.0, nx, ny, nz, lights, ambient)
                     s = vig[v, u]
                     rgb[v, u, 0] = _to_u8(r * s)
                     rgb[v, u, 1] = _to_u8(g * s)
                     rgb[v, u, 2] = _to_u8(b * s)
-    if x1 < 0 or ss_hi <= 0:
+    if ss_hi <= 0:
         return
     # boundary pass: pixels whose 8-neighbourhood mixes primitives get ss x ss samples
-    x0 = max(x0 - 1, 0)
-    y0 = max(y0 - 1, 0)
-    x1 = min(x1 + 1, w - 1)
-    y1 = min(y1 + 1, h - 1)
     cand = np.empty(npr, dtype=np.int64)
     # Candidates of a boundary pixel: primitives whose bounding box holds it (binned into TxT
     # tiles, so a pixel looks at a few, not all) and whose copy grown by the pixel's reach
@@ -395,9 +406,6 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
         # a grown copy reaching the camera has no entry point in front of it: keep it always
         always[k] = not (_near_z(grown[k]) > 1e-6)
-    T = 8
-    ntx = (x1 - x0) // T + 1
-    nty = (y1 - y0) // T + 1
     tcount = np.zeros(ntx * nty + 1, dtype=np.int64)
     for k in range(npr):
         if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
@@ -416,12 +424,18 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             for tx in range((max(bbox[k, 0], x0) - x0) // T, (min(bbox[k, 2], x1) - x0) // T + 1):
                 tlist[tfill[ty * ntx + tx]] = k
                 tfill[ty * ntx + tx] += 1
-    # only tiles that some primitive's box touches can hold a boundary pixel (boxes have a 2 px
-    # margin round the solid, so every neighbour of a drawn pixel is inside one)
+    # a boundary pixel is drawn or beside a drawn one: only tiles with a drawn pixel in them or
+    # in a neighbouring tile are looked at (and they lie in some primitive's box)
     for ty in range(nty):
         for tx in range(ntx):
             tile0 = ty * ntx + tx
             if tcount[tile0] == tcount[tile0 + 1]:
+                continue
+            near = 0
+            for a in range(3):
+                for b in range(3):
+                    near += drawn[ty + a, tx + b]
+            if near == 0:
                 continue
             for v in range(y0 + ty * T, min(y0 + ty * T + T, y1 + 1)):
                 for u in range(x0 + tx * T, min(x0 + tx * T + T, x1 + 1)):
@@ -457,6 +471,21 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                         k = tlist[ti]
                         if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
                             stats[k, 4] += 1.0
+                            sr = spans[k, 4]
+                            if sr >= 0.0:
+                                # cheap first: the pixel centre within the solid's stadium
+                                ex = spans[k, 2] - spans[k, 0]
+                                ey = spans[k, 3] - spans[k, 1]
+                                qx = u - spans[k, 0]
+                                qy = v - spans[k, 1]
+                                ee = ex * ex + ey * ey
+                                f = 0.0
+                                if ee > 1e-12:
+                                    f = min(max((qx * ex + qy * ey) / ee, 0.0), 1.0)
+                                qx -= f * ex
+                                qy -= f * ey
+                                if qx * qx + qy * qy > sr * sr:
+                                    continue
                             tg = 0.0
                             if not always[k]:
                                 tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
