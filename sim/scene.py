@@ -189,39 +189,58 @@ def load_dynamic_prims(g: LoadGeometry | None, attach_world: np.ndarray, style: 
 
 
 # --- robot ------------------------------------------------------------------------------------
-def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle) -> tuple[np.ndarray, np.ndarray]:
-    """(world-frame rows of backbone, disks, tendons and markers; row index of each marker)."""
+def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle,
+                extra_s=()) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(world-frame rows of backbone, disks, tendons and markers; row index of each marker).
+    With extra_s, also the world points of the backbone there (one interpolation for all)."""
     T = world_T_base
     L = robot.length
-    s_bb = np.linspace(0.0, L, int(style.backbone_segments) + 1)
-    pb = _tf(T, shape.points_at(s_bb))
-    backbone = rc.rows(rc.CAPSULE, pb[:-1], pb[1:], robot.backbone_radius, style.backbone_albedo,
-                       LABEL_BACKBONE, ks=0.55, shine=40)
+    nb = int(style.backbone_segments) + 1
     ds = np.asarray(robot.disk_s, float)
-    pd = shape.points_at(ds)
-    Rd = shape.frames_at(ds)
-    tng = Rd[:, :, 2]
-    half = robot.disk_thickness / 2
-    disks = rc.rows(rc.CYLINDER, _tf(T, pd - tng * half), _tf(T, pd + tng * half), robot.disk_radius,
-                    style.disk_albedo, LABEL_DISK, ks=0.08, shine=12)
-    parts = [backbone, disks]
-    if style.tendons:
+    ms = np.asarray(robot.marker_s, float)
+    ex = np.asarray(extra_s, float).ravel()
+    nd, nm = len(ds), len(ms)
+    # every backbone point and frame the rows need, in one interpolation each
+    pts = shape.points_at(np.concatenate([np.linspace(0.0, L, nb), ds, ms, ex]))
+    pb, pd, pm_b, pe = pts[:nb], pts[nb:nb + nd], pts[nb + nd:nb + nd + nm], pts[nb + nd + nm:]
+    RR = shape.frames_at(np.concatenate([[0.0], ds])) if (nd or style.tendons) else np.zeros((0, 3, 3))
+    Rd = RR[1:]
+    pbw = _tf(T, pb)
+    n_t = 4 * nd if style.tendons else 0
+    out = np.zeros((nb - 1 + nd + n_t + nm, rc.NCOL))
+    out[:, rc.C_ROT:rc.C_ROT + 9] = np.eye(3).ravel()
+
+    def fill(lo, kind, a, b, r, albedo, label, ks, shine, flags):
+        hi = lo + len(a)
+        blk = out[lo:hi]
+        blk[:, rc.C_TYPE] = kind
+        blk[:, rc.C_A:rc.C_A + 3] = a
+        blk[:, rc.C_B:rc.C_B + 3] = b
+        blk[:, rc.C_R] = r
+        blk[:, rc.C_ALBEDO:rc.C_ALBEDO + 3] = albedo
+        blk[:, rc.C_KS], blk[:, rc.C_SHINE], blk[:, rc.C_FLAGS], blk[:, rc.C_LABEL] = ks, shine, flags, label
+        return hi
+
+    i = fill(0, rc.CAPSULE, pbw[:-1], pbw[1:], robot.backbone_radius, style.backbone_albedo, LABEL_BACKBONE,
+             0.55, 40, rc.F_DEPTH)
+    if nd:
+        tng = Rd[:, :, 2]
+        half = robot.disk_thickness / 2
+        i = fill(i, rc.CYLINDER, _tf(T, pd - tng * half), _tf(T, pd + tng * half), robot.disk_radius,
+                 style.disk_albedo, LABEL_DISK, 0.08, 12, rc.F_DEPTH)
+    if style.tendons and nd:
         offs = robot.tendon_offsets                                   # (4, 3) body frame
         # hole positions on the base plate (s = 0) and every disk
-        R0 = shape.frames_at([0.0])
-        P = np.concatenate([shape.points_at([0.0]), pd])             # (n+1, 3)
-        RR = np.concatenate([R0, Rd])
+        P = np.concatenate([pb[:1], pd])                              # (n+1, 3)
         holes = P[:, None, :] + np.einsum("nij,kj->nki", RR, offs)   # (n+1, 4, 3)
-        a = _tf(T, holes[:-1].reshape(-1, 3))
-        b = _tf(T, holes[1:].reshape(-1, 3))
-        parts.append(rc.rows(rc.CAPSULE, a, b, style.tendon_radius_m, style.tendon_albedo, LABEL_TENDON,
-                             ks=0.2, shine=20))
-    ms = np.asarray(robot.marker_s, float)
-    pm = _tf(T, shape.points_at(ms))
-    k = len(ms)
-    markers = rc.rows(rc.SPHERE, pm, pm, robot.marker_radius, 0.0, LABEL_MARKER0 + np.arange(k),
-                      ks=0.12, shine=18, flags=rc.F_DEPTH | rc.F_PRECISE)
-    markers[:, rc.C_ALBEDO:rc.C_ALBEDO + 3] = style.marker_albedos(k)
-    start = sum(len(p) for p in parts)
-    parts.append(markers)
-    return np.vstack(parts), start + np.arange(k)
+        hw = _tf(T, holes.reshape(-1, 3)).reshape(-1, 4, 3)
+        i = fill(i, rc.CAPSULE, hw[:-1].reshape(-1, 3), hw[1:].reshape(-1, 3), style.tendon_radius_m,
+                 style.tendon_albedo, LABEL_TENDON, 0.2, 20, rc.F_DEPTH)
+    pm = _tf(T, pm_b)
+    start = i
+    fill(i, rc.SPHERE, pm, pm, robot.marker_radius, style.marker_albedos(nm), LABEL_MARKER0 + np.arange(nm),
+         0.12, 18, rc.F_DEPTH | rc.F_PRECISE)
+    out = out[:start + nm]
+    if len(ex):
+        return out, start + np.arange(nm), _tf(T, pe)
+    return out, start + np.arange(nm)

@@ -211,10 +211,11 @@ class SimWorld:
     def scene_prims(self, shape: Shape) -> tuple[np.ndarray, np.ndarray]:
         """World-frame primitive rows of the moving parts, and the row of each marker."""
         cfg = self.config
-        prims, marker_rows = robot_prims(self.robot, shape, self.world_T_base, cfg.scene)
-        if self._load_geom is not None:
-            att = transform(self.world_T_base, shape.points_at([self._load_geom.attach_s]))[0]
-            prims = np.vstack([prims, load_dynamic_prims(self._load_geom, att, cfg.scene)])
+        if self._load_geom is None:
+            return robot_prims(self.robot, shape, self.world_T_base, cfg.scene)
+        prims, marker_rows, att = robot_prims(self.robot, shape, self.world_T_base, cfg.scene,
+                                              extra_s=[self._load_geom.attach_s])
+        prims = np.vstack([prims, load_dynamic_prims(self._load_geom, att[0], cfg.scene)])
         return prims, marker_rows
 
     def _observe_shape(self, t_ns: int, shape: Shape, q_motor, q_eff) -> Observation:
