@@ -5,12 +5,14 @@ records `programs/cycles.yaml` for --duration seconds per run (--runs WORLD:FPS)
 
   fps, frames, dropped_frames, frame_gaps   what reached the file, what was lost (and reported)
   encoder_rate_hz                           encoder reports per recorded second
-  sync_error_rms_us                         time-equivalent error of /rig/frame_sync q against the
-                                            simulator's true motor state at true mid-exposure
-                                            (|dq| / |dq/dt| on the fastest tendon, moving frames)
+  sync_error_rms_us                         time error of /rig/frame_sync q against the truth: the
+                                            instant its q effectively belongs to minus the true
+                                            mid-exposure (camera time error - encoder time error)
   camera_time_error_rms_us                  driver's mid-exposure time vs the true one
-  encoder_sync_error_rms_us                 the same error at the driver's frame time (encoder
-                                            side alone: controller clock fit + interpolation)
+  encoder_sync_error_rms_us                 host-time error of the bracketing encoder reports
+                                            (controller clock fit), interpolated at the frame
+  sync_q_error_rms_us                       |dq| / |dq/dt| against the true motor state at true
+                                            mid-exposure (quantisation and encoder noise included)
   daemon_cpu_percent                        CPU of the daemon's threads (pipeline, camera and serial
                                             drivers) per wall second, % of one core; the simulated
                                             world's rendering/physics threads are not counted
@@ -41,29 +43,54 @@ def _rms(x: list[float]) -> float | None:
 
 
 def sync_errors(path: str, rig) -> dict:
-    """Time-equivalent sync errors of a recording against the fake rig's truth."""
+    """Time errors of a recording's frame sync against the fake rig's truth.
+
+    sync_error_rms_us: per unflagged frame, the time at which its q was effectively taken minus
+    the true mid-exposure: (driver's frame time - true mid-exposure) - (host-time error of the
+    bracketing encoder reports, interpolated), both against the fakes' truth logs. It is the
+    0.5 ms-of-motion quantity, free of encoder quantisation. sync_q_error_rms_us: |q - true q| /
+    |dq/dt| on the fastest tendon (moving frames), quantisation and encoder noise included."""
     world, fake_cam = rig.fake_world, rig.fake_camera
-    _, msgs = scan(path, topics=[M.TOPIC_FRAME_SYNC])
-    full, enc, cam, flagged = [], [], [], 0
+    true_t = {mcu: t for (_, mcu, _, t) in rig.fake_controller.sent_reports()}
+    _, msgs = scan(path, topics=[M.TOPIC_FRAME_SYNC, M.TOPIC_TENDON_STATE])
+    stamp_err = {}                                      # recorded host time -> its error
     for m in msgs:
+        if m.topic == M.TOPIC_TENDON_STATE and m.proto.mcu_time_us in true_t:
+            stamp_err[m.proto.timestamp] = m.proto.timestamp - true_t[m.proto.mcu_time_us]
+    full, enc, cam, qerr, flagged = [], [], [], [], 0
+    for m in msgs:
+        if m.topic != M.TOPIC_FRAME_SYNC:
+            continue
         fs = m.proto
         ft = fake_cam.frame_truth(fs.frame_number)
         if ft is None:
             continue
-        cam.append((fs.timestamp - ft.host_mid_ns) / 1e3)
+        c = fs.timestamp - ft.host_mid_ns
+        cam.append(c / 1e3)
         if fs.flags & ~M.SYNC_FLAGS["FRAME_DROP_BEFORE"]:
             flagged += 1
             continue
+        e0, e1 = stamp_err.get(fs.before_ns), stamp_err.get(fs.after_ns)
+        if e0 is not None and e1 is not None:
+            w = (fs.timestamp - fs.before_ns) / (fs.after_ns - fs.before_ns) if fs.after_ns > fs.before_ns else 0.0
+            s_err = (1 - w) * e0 + w * e1
+            enc.append(-s_err / 1e3)
+            full.append((c - s_err) / 1e3)
         q = np.asarray(fs.q)
-        for t, out in ((ft.host_mid_ns, full), (fs.timestamp, enc)):
-            v = (world.motors.position_at(t + 250_000) - world.motors.position_at(t - 250_000)) / 0.5e-3
-            i = int(np.argmax(np.abs(v)))
-            if abs(v[i]) < 2e-3:                      # not moving: no time-equivalent
-                continue
-            out.append((q[i] - world.motors.position_at(t)[i]) / v[i] * 1e6)
-    return {"sync_error_rms_us": _rms(full), "encoder_sync_error_rms_us": _rms(enc),
-            "camera_time_error_rms_us": _rms(cam), "sync_frames_moving": len(full),
-            "sync_frames_flagged": flagged}
+        t = ft.host_mid_ns
+        v = (world.motors.position_at(t + 250_000) - world.motors.position_at(t - 250_000)) / 0.5e-3
+        i = int(np.argmax(np.abs(v)))
+        if abs(v[i]) >= 2e-3:                            # not moving: no time-equivalent
+            qerr.append((q[i] - world.motors.position_at(t)[i]) / v[i] * 1e6)
+    return {"sync_error_rms_us": _rms(full), "sync_error_max_us": _absmax(full),
+            "encoder_sync_error_rms_us": _rms(enc), "camera_time_error_rms_us": _rms(cam),
+            "camera_time_error_mean_us": float(np.mean(cam)) if cam else None,
+            "sync_q_error_rms_us": _rms(qerr), "sync_frames": len(full),
+            "sync_frames_moving": len(qerr), "sync_frames_flagged": flagged}
+
+
+def _absmax(x: list[float]) -> float | None:
+    return float(np.max(np.abs(x))) if x else None
 
 
 class PrerenderedWorld:

@@ -204,7 +204,9 @@ class _Session:
         with self._pace_lock:
             if blocked is not None:
                 self._pace_blocked = blocked
-            backlog = self.frame_q.qsize() + self.heavy_q.qsize()
+            # frames waiting for the encoder (a slow writer backs up into it: heavy_q.put blocks);
+            # each frame taken re-checks, so a hold always ends once the encoder catches up
+            backlog = self.frame_q.qsize()
             free = self._pace_blocked or self.ending.is_set()
             if self._pace_hold is None and not free and backlog >= PACE_HIGH:
                 self._pace_hold = hold_at(self.clock.now_ns())

@@ -272,7 +272,8 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
 
 
 MAX_AUTO_FACTOR = 8.0
-RENDER_BUDGET = 0.4      # of one core for the simulated camera: 0.5 still lost ~2% of frames on a busy 2-core host
+RENDER_BUDGET = 1.0      # of one core for the simulated camera: the paced clock waits for a late render, so
+                         # a whole core is the aim (nothing is lost when it is not there)
 
 
 def auto_fast_factor(world_cfg: Any, fps: float, max_factor: float = MAX_AUTO_FACTOR) -> float:
