@@ -3,11 +3,16 @@
   solve_hz              warm-started statics solves per second, one thread (sim.checks.solve_hz)
   render_ms             mean wall time per 640x480 RGB-D frame: scene build + ray casting +
                         colour noise + D435 depth model (render_raster_ms + render_sensor_ms)
-  render_cpu_ms         the same in process CPU time (less sensitive to a shared machine)
+  render_cpu_ms         the same in process CPU time (less sensitive to a shared machine);
+                        render_raster_cpu_ms / render_sensor_cpu_ms split it
   realtime_factor       simulated seconds per wall second of a 30 fps world on one thread:
                         motors + hysteresis along the 1 kHz motor history + solve + render
-  world_frame_ms        wall time of one such world frame
+  world_frame_ms        wall time of one such world frame (SimWorld.observe + motor commands)
+  world_frame_cpu_ms    its CPU time
   realtime_factor_cpu   the same per process CPU second (what one free core would give)
+  first_frame_s         wall time of a fresh world's first observe (numba cache load, static
+                        layer, first solve) in this process
+  OpenCV runs on one thread here (--cv-threads), so CPU time is one core's time.
   arc_error_rel         tip vs the constant-curvature arc / length (sim.checks)
   cantilever_error_rel  small tip force vs F L^3 / (3 E I) (sim.checks)
   hysteresis_tip_mm     largest tip gap between up and down sweeps (sim.checks)
@@ -30,6 +35,7 @@ import os
 import sys
 import time
 
+import cv2
 import numpy as np
 
 from sim import checks
@@ -67,21 +73,24 @@ def render_figures(n_frames: int) -> dict:
     qs = trajectory(world.robot, n_frames + 1)
     shapes = [world.solve(q) for q in qs]
     world.renderer.sensor(world.renderer.render(world.scene_prims(shapes[0])[0]), np.random.default_rng(0))
-    raster, sensor, cpu = [], [], []
+    raster, sensor, cpu_r, cpu_s = [], [], [], []
     rng = np.random.default_rng(1)
     for sh in shapes[1:]:
         c0, t0 = time.process_time(), time.perf_counter()
         prims, _ = world.scene_prims(sh)
         frame = world.renderer.render(prims)
-        t1 = time.perf_counter()
+        c1, t1 = time.process_time(), time.perf_counter()
         world.renderer.sensor(frame, rng)
-        t2 = time.perf_counter()
-        cpu.append(time.process_time() - c0)
+        c2, t2 = time.process_time(), time.perf_counter()
+        cpu_r.append(c1 - c0)
+        cpu_s.append(c2 - c1)
         raster.append(t1 - t0)
         sensor.append(t2 - t1)
     r, s = np.mean(raster) * 1e3, np.mean(sensor) * 1e3
+    cr, cs = np.mean(cpu_r) * 1e3, np.mean(cpu_s) * 1e3
     return {"render_ms": round(r + s, 2), "render_raster_ms": round(r, 2), "render_sensor_ms": round(s, 2),
-            "render_cpu_ms": round(float(np.mean(cpu)) * 1e3, 2)}
+            "render_cpu_ms": round(float(cr + cs), 2), "render_raster_cpu_ms": round(float(cr), 2),
+            "render_sensor_cpu_ms": round(float(cs), 2)}
 
 
 def world_figures(n_frames: int, fps: float = 30.0) -> dict:
@@ -89,11 +98,14 @@ def world_figures(n_frames: int, fps: float = 30.0) -> dict:
     wall = cpu = 0.0
     frames = 0
     vis = []
+    first = []
     for load in ("free", "fe1", "fe2", "fe3"):
         clock = _StepClock()
+        t0 = time.perf_counter()
         world = SimWorld(WorldConfig(load=load, seed=2), clock)
         qs = trajectory(world.robot, n_frames, fps)
         world.observe(clock.now_ns())          # JIT and first solve out of the timing
+        first.append(time.perf_counter() - t0)
         t0, c0 = time.perf_counter(), time.process_time()
         for q in qs:
             world.motors.command(q)
@@ -104,7 +116,8 @@ def world_figures(n_frames: int, fps: float = 30.0) -> dict:
         frames += len(qs)
     v = np.array(vis)
     return {"realtime_factor": round((frames / fps) / wall, 3), "world_frame_ms": round(wall / frames * 1e3, 2),
-            "realtime_factor_cpu": round((frames / fps) / cpu, 3),
+            "realtime_factor_cpu": round((frames / fps) / cpu, 3), "world_frame_cpu_ms": round(cpu / frames * 1e3, 2),
+            "first_frame_s": round(first[0], 2),
             "marker_visible_fraction_mean": [round(float(x), 3) for x in v.mean(axis=0)]}
 
 
@@ -151,19 +164,34 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--solves", type=int, default=300, help="solves for solve_hz (default 300)")
     ap.add_argument("--quick", action="store_true", help="fewer frames and solves (a smoke run)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (the output anyway)")
+    ap.add_argument("--cv-threads", type=int, default=1,
+                    help="OpenCV worker threads while timing (default 1: CPU time = one core's)")
+    ap.add_argument("--only", choices=("all", "render"), default="all",
+                    help="'render': only the render and world timings (a quick look)")
     args = ap.parse_args(argv)
     if args.frames < 2 or args.solves < 2:
         ap.error("--frames and --solves must be >= 2")
     logging.basicConfig(level=logging.WARNING)
+    if args.cv_threads < 0:
+        ap.error("--cv-threads must be >= 0")
     frames, solves = (10, 50) if args.quick else (args.frames, args.solves)
-    # every physics figure, incl. the fast solver's error against a fine reference solve
-    out = {k: (float(f"{v:.4g}") if isinstance(v, float) else v)
-           for k, v in checks.physics_figures(quick=args.quick).items()}
-    out["solve_hz"] = round(checks.solve_hz(n=solves), 1)
-    out.update(render_figures(frames))
-    out.update(world_figures(max(frames // 2, 2)))
-    out.update(centroid_figures(max(frames // 4, 2)))
-    out.update(depth_figures())
+    cv_before = cv2.getNumThreads()
+    cv2.setNumThreads(args.cv_threads)
+    try:
+        out: dict = {}
+        if args.only == "all":
+            # every physics figure, incl. the fast solver's error against a fine reference solve
+            out = {k: (float(f"{v:.4g}") if isinstance(v, float) else v)
+                   for k, v in checks.physics_figures(quick=args.quick).items()}
+            out["solve_hz"] = round(checks.solve_hz(n=solves), 1)
+        out.update(world_figures(max(frames // 2, 2)))
+        out.update(render_figures(frames))
+        if args.only == "all":
+            out.update(centroid_figures(max(frames // 4, 2)))
+            out.update(depth_figures())
+    finally:
+        cv2.setNumThreads(cv_before)
+    out["cv_threads"] = args.cv_threads
     out.update(load_avg_1min=round(os.getloadavg()[0], 2), cpus=os.cpu_count())
     print(json.dumps(out, sort_keys=True))
     return 0

@@ -402,7 +402,9 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     # be hit by any of its sub-samples, so they are not tested ss*ss times.
     grown = np.empty_like(prims)
     always = np.zeros(npr, dtype=np.bool_)
+    nearz = np.empty(npr)
     for k in range(npr):
+        nearz[k] = _near_z(prims[k])
         grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
         # a grown copy reaching the camera has no entry point in front of it: keep it always
         always[k] = not (_near_z(grown[k]) > 1e-6)
@@ -490,7 +492,12 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                             if not always[k]:
                                 tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
                             if tg < np.inf:
-                                cand[nc] = k
+                                # keep candidates nearest first (insertion; lists are short)
+                                j = nc
+                                while j > 0 and nearz[cand[j - 1]] > nearz[k]:
+                                    cand[j] = cand[j - 1]
+                                    j -= 1
+                                cand[j] = k
                                 nc += 1
                                 if int(prims[k, 13]) & 4:      # a marker may cover part of this pixel
                                     precise = True
@@ -518,8 +525,10 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                             bnx = bny = bnz = 0.0
                             for c in range(nc):
                                 k = cand[c]
+                                if nearz[k] > best:      # this and the rest lie behind the hit
+                                    break
                                 t, nx, ny, nz = _hit(prims[k], dx, dy, 1.0)
-                                if t < best:
+                                if t < best or (t == best and bk >= 0 and k < bk):   # ties: lowest index
                                     best = t
                                     bk = k
                                     bnx, bny, bnz = nx, ny, nz
