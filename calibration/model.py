@@ -234,10 +234,30 @@ class MarkerColourModel:
                 & (v >= self.val_min) & (v <= self.val_max))
 
 
+@dataclass(frozen=True)
+@_normalised
+class LatencyCal:
+    """Camera latency: readout start -> host arrival, as the camera driver's clock line defines
+    it (capture.cameras.realsense: the envelope lifted to `offset_quantile` of the delays above
+    it). The driver recovers every frame's mid-exposure on the host clock up to this one
+    constant, which one-way timing cannot see: measure it against an independent clock (an LED
+    seen by the camera, a moving tendon's encoder, or on the simulated rig the fake's truth)."""
+
+    camera_latency_s: float = 0.030
+    offset_quantile: float = 0.0
+    n_frames: int = 0
+    rms_s: float | None = None               # scatter of the per-frame measurements
+    method: str = "nominal"                  # nominal | sim_truth | led | encoder
+
+
 _SECTION_TYPES: dict[str, type] = {
     "intrinsics": IntrinsicsCal, "depth": DepthCal, "extrinsics": ExtrinsicsCal,
     "encoders": EncoderCal, "clock": ClockCal, "markers": MarkerColourModel,
+    "latency": LatencyCal,
 }
+# sections added after schema 1 was frozen: written only when present, so the files (and ids)
+# of calibrations without them are unchanged
+OPTIONAL_SECTIONS = ("latency",)
 
 
 # --------------------------------------------------------------------------------------------
@@ -254,6 +274,7 @@ class Calibration:
     encoders: EncoderCal | None = None
     clock: ClockCal | None = None
     markers: MarkerColourModel | None = None
+    latency: LatencyCal | None = None            # OPTIONAL_SECTIONS: absent from older files
     errors: dict = field(default_factory=dict)   # headline figures: name -> value (SI)
     notes: dict = field(default_factory=dict)    # free-form provenance (software version, args)
     schema_version: int = SCHEMA_VERSION
@@ -265,7 +286,7 @@ class Calibration:
     def require(self, name: str):
         """The named section, or CalibrationError if this rig has not calibrated it."""
         if name not in _SECTION_TYPES:
-            raise CalibrationError(f"unknown calibration section {name!r}; known: {SECTIONS}")
+            raise CalibrationError(f"unknown calibration section {name!r}; known: {SECTIONS + OPTIONAL_SECTIONS}")
         value = getattr(self, name)
         if value is None:
             raise CalibrationError(
@@ -284,6 +305,10 @@ class Calibration:
         for name in SECTIONS:
             sec = getattr(self, name)
             d[name] = None if sec is None else _clean(asdict(sec))
+        for name in OPTIONAL_SECTIONS:
+            sec = getattr(self, name)
+            if sec is not None:
+                d[name] = _clean(asdict(sec))
         d["errors"] = _clean(dict(self.errors))
         d["notes"] = _clean(dict(self.notes))
         return d
@@ -328,14 +353,15 @@ class Calibration:
             raise CalibrationError(
                 f"{source}: field 'schema_version' is {ver}, newer than this software's "
                 f"{SCHEMA_VERSION}; update the toolkit")
-        known = {"schema_version", "id", "created_ns", "rig_id", "errors", "notes", *SECTIONS}
+        known = {"schema_version", "id", "created_ns", "rig_id", "errors", "notes", *SECTIONS,
+                 *OPTIONAL_SECTIONS}
         unknown = sorted(set(doc) - known)
         if unknown:
             raise CalibrationError(f"{source}: unknown field(s) {unknown}")
         rig_id = _req(doc, "rig_id", str, source)
         created = _req(doc, "created_ns", int, source)
         kwargs: dict[str, Any] = {}
-        for name in SECTIONS:
+        for name in SECTIONS + OPTIONAL_SECTIONS:
             raw = doc.get(name)
             kwargs[name] = None if raw is None else _section(_SECTION_TYPES[name], raw, name, source)
         for name in ("errors", "notes"):
@@ -563,6 +589,12 @@ def _validate(cal: Calibration, source: str) -> None:
             bad("markers.sat_min", "and sat_max must satisfy 0 <= sat_min <= sat_max <= 1")
         if not 0 <= mk.val_min <= mk.val_max <= 1:
             bad("markers.val_min", "and val_max must satisfy 0 <= val_min <= val_max <= 1")
+    lt = cal.latency
+    if lt is not None:
+        if not 0 <= lt.camera_latency_s < 1.0:
+            bad("latency.camera_latency_s", f"must be in [0, 1) s, got {lt.camera_latency_s}")
+        if not 0 <= lt.offset_quantile < 1:
+            bad("latency.offset_quantile", f"must be in [0, 1), got {lt.offset_quantile}")
 
 
 def new_calibration(rig_id: str, host_clock=None, **sections) -> Calibration:

@@ -76,6 +76,8 @@ class Rig:
         for fn in self.on_open:
             fn()
         self.camera.open()
+        if self.camera_latency_s is not None and hasattr(self.camera, "set_latency"):
+            self.camera.set_latency(self.camera_latency_s)        # calibration.json `latency`
         try:
             self.controller.open()
         except BaseException:
@@ -112,6 +114,13 @@ def apply_calibration(rig: Rig, cal: Any, source: str) -> None:
     if cal.intrinsics is not None:
         rig.calibrated_intrinsics = cal.intrinsics.to_intrinsics()
     rig.calibrated_depth_scale_m = float(cal.depth.depth_scale_m) if cal.depth is not None else None
+    lat = getattr(cal, "latency", None)
+    if lat is not None:
+        rig.camera_latency_s = float(lat.camera_latency_s)
+        q = getattr(getattr(rig.camera, "cfg", None), "clock_offset_quantile", None)
+        if q is not None and abs(q - lat.offset_quantile) > 1e-9:
+            log.warning("calibration latency was measured with the clock line at quantile %g, the camera "
+                        "uses %g: frame times are biased by the difference", lat.offset_quantile, q)
 
 
 def _load_calibration(path: Path) -> Any:

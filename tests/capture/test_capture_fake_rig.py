@@ -82,17 +82,23 @@ def _sync_errors(fast, at_true_mid: bool):
     return np.array(errs), np.array(bounds)
 
 
+def _worst(errs, bounds):
+    over = (errs - bounds).max(axis=1)
+    i = int(np.argmax(over))
+    return f"{int(np.sum(over > 0))} of {len(over)} frames over; worst #{i}: err {errs[i]} bound {bounds[i]}"
+
+
 def test_interpolated_state_matches_motor_state_at_frame_time(fast):
     """Encoder side: controller clock mapping + bracketing interpolation at the frame's time."""
     errs, bounds = _sync_errors(fast, at_true_mid=False)
-    assert np.all(errs <= bounds), (errs - bounds).max()
+    assert np.all(errs <= bounds), _worst(errs, bounds)
 
 
 def test_interpolated_state_matches_true_motor_state_at_true_mid_exposure(fast):
     """Both sides: the camera's mid-exposure estimate and the encoder mapping, against the truth
     the pipeline did not see (the fake camera's true mid-exposure, the motors' true state)."""
     errs, bounds = _sync_errors(fast, at_true_mid=True)
-    assert np.all(errs <= bounds), (errs - bounds).max()
+    assert np.all(errs <= bounds), _worst(errs, bounds)
 
 
 def test_real_time_30fps_drops_no_frame(tmp_path):

@@ -1,0 +1,67 @@
+"""PacedClock: fast-mode time that stands at a hold and goes on from there."""
+
+import threading
+import time
+
+import pytest
+
+from capture.pacing import PacedClock
+
+
+def test_runs_at_its_factor_without_holds():
+    c = PacedClock(10.0, start_ns=0)
+    t0, w0 = c.now_ns(), time.monotonic()
+    time.sleep(0.05)
+    rate = (c.now_ns() - t0) / ((time.monotonic() - w0) * 1e9)
+    assert 8.0 < rate <= 10.5
+
+
+def test_stands_at_a_hold_and_goes_on_from_it():
+    c = PacedClock(100.0, start_ns=0)
+    t_hold = c.now_ns() + 20_000_000                # 20 ms of simulated time ahead
+    h = c.hold_at(t_hold)
+    time.sleep(0.05)                               # 5 s simulated at 100x: it must stand
+    at = c.hold_at(0)                              # a hold in the past holds "now"
+    stood = c.now_ns()
+    assert stood == t_hold
+    c.release(at)
+    assert c.now_ns() == t_hold
+    c.release(h)
+    after = c.now_ns()
+    assert after >= stood and after - stood < 5_000_000   # no jump over the time it stood
+    time.sleep(0.01)
+    assert c.now_ns() > stood + 50_000_000
+
+
+def test_sleep_waits_out_a_hold_and_now_is_monotonic():
+    c = PacedClock(50.0, start_ns=0)
+    h = c.hold_at(10_000_000)
+    seen = []
+
+    def reader():
+        for _ in range(2000):
+            seen.append(c.now_ns())
+
+    th = threading.Thread(target=reader)
+    th.start()
+    threading.Timer(0.05, c.release, args=(h,)).start()
+    w0 = time.monotonic()
+    c.sleep_until_ns(30_000_000)
+    assert time.monotonic() - w0 >= 0.045          # it waited for the release
+    assert c.now_ns() >= 30_000_000
+    th.join()
+    assert all(b >= a for a, b in zip(seen, seen[1:]))
+
+
+def test_moving_a_hold_and_bad_factor():
+    c = PacedClock(100.0, start_ns=0)
+    h = c.hold_at(5_000_000)
+    time.sleep(0.01)
+    assert c.now_ns() == 5_000_000
+    h = c.move_hold(h, 8_000_000)
+    time.sleep(0.01)
+    assert c.now_ns() == 8_000_000
+    c.release(h)
+    c.release(h)                                   # twice: harmless
+    with pytest.raises(ValueError):
+        PacedClock(0.0)
