@@ -60,7 +60,10 @@ class FakeD435Config:
     latency_jitter_s: float = 0.001   # mean of the exponential extra latency
     drift_ppm: float = 40.0           # camera clock rate error vs the host clock
     drop_probability: float = 0.0     # random whole-frame drops (USB)
-    max_lag_frames: int | None = 3    # renderer this far behind: skip frames as a camera would
+    max_lag_frames: int | None = 6    # renderer this far behind: skip frames as a camera would
+    max_late_s: float = 0.200         # a frame rendered this late after its delivery time is lost
+                                      # (a host hiccup of the simulation up to this is absorbed:
+                                      # a real camera's frames do not depend on the host's load)
     truth_frames: int = 900           # truth kept for this many recent frames
     seed: int = 0
     wrap_us: int = WRAP_US            # the metadata us counters wrap here
@@ -457,7 +460,7 @@ class FakeD435:
                 raise
             log.exception("fake D435: world.observe failed for frame %d; frame lost", k)
             return
-        if self.clock.now_ns() - push_host > max(2 * period_cam, 50e6):
+        if self.clock.now_ns() - push_host > max(2 * period_cam, f.max_late_s * 1e9):
             # rendered far too late: a camera loses such a frame rather than send it this late
             self.stats["skipped_late"] += 1
             return
