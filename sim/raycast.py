@@ -303,12 +303,15 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     F_PRECISE primitive may cover get ss_hi^2 samples, others ss_lo^2. Returns nothing;
     stats (P, 5) gets per primitive: [visible coverage px, sum u, sum v, unoccluded px,
     boundary pixels it was a candidate for]. reach: an upper bound of how far (in normalised
-    image coordinates) any point of a pixel lies from its centre (`pixel_reach`). spans (P, 5):
+    image coordinates) any point of a pixel lies from its centre (`pixel_reach`; negative: the
+    same, but boundary candidates are not culled, for tests). spans (P, 6):
     each primitive's image inside a pixel-space stadium (`footprints`: segment ax ay bx by, radius;
     radius < 0: none known), so a row only visits the columns the solid can reach.
     """
     h, w = zcol.shape
     npr = prims.shape[0]
+    cull = reach >= 0.0            # a negative reach: the same reach, every candidate kept (tests)
+    reach = abs(reach)
     force = np.zeros((h, w), dtype=np.uint8)
     x0 = w
     y0 = h
@@ -342,10 +345,9 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         if thin:
             # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
             fat = p.copy()
-            um = min(bu0 + 1, w - 1)
-            pix = abs(xn[bv0, um] - xn[bv0, um - 1]) if um > 0 else 1e-3
-            zmid = max(0.5 * (p[3] + p[6]), 1e-3)
-            fat[7] = p[7] + 1.0 * pix * zmid
+            # (grown by the reach of a pixel's sub-samples at its far depth: every pixel that a
+            # sub-sample of the solid can touch, and no more)
+            fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
         for v in range(bv0, bv1 + 1):
             cu0, cu1 = bu0, bu1
@@ -407,7 +409,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         nearz[k] = _near_z(prims[k])
         grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
         # a grown copy reaching the camera has no entry point in front of it: keep it always
-        always[k] = not (_near_z(grown[k]) > 1e-6)
+        always[k] = not (cull and _near_z(grown[k]) > 1e-6)
     tcount = np.zeros(ntx * nty + 1, dtype=np.int64)
     for k in range(npr):
         if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
@@ -473,7 +475,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                         k = tlist[ti]
                         if bbox[k, 0] <= u <= bbox[k, 2] and bbox[k, 1] <= v <= bbox[k, 3]:
                             stats[k, 4] += 1.0
-                            sr = spans[k, 4]
+                            sr = spans[k, 5] if cull else -1.0
                             if sr >= 0.0:
                                 # cheap first: the pixel centre within the solid's stadium
                                 ex = spans[k, 2] - spans[k, 0]
@@ -489,7 +491,8 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                 if qx * qx + qy * qy > sr * sr:
                                     continue
                             tg = 0.0
-                            if not always[k]:
+                            # spheres and capsules: the stadium is as tight as the grown solid
+                            if not always[k] and (sr < 0.0 or prims[k, 0] >= 2.0):
                                 tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
                             if tg < np.inf:
                                 # keep candidates nearest first (insertion; lists are short)
@@ -557,25 +560,28 @@ def pixel_reach(xn: np.ndarray, yn: np.ndarray) -> float:
     return float(0.5 * (du + dv) * 1.05)
 
 
-def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, thin_px: float = 1.0) -> np.ndarray:
-    """(P, 5) pixel-space stadiums (segment a, b and radius) holding each camera-frame primitive's
-    image, for an undistorted pinhole camera; radius -1 where unknown (behind or at the camera).
+def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, thin_px: float = 1.0,
+               reach_px: float = 0.75) -> np.ndarray:
+    """(P, 6) pixel-space stadiums (segment a, b, radius for the main pass, radius for boundary
+    candidates) holding each camera-frame primitive's image, for an undistorted pinhole camera;
+    radii -1 where unknown (behind or at the camera).
 
     A point P = S + r n of a capsule about axis point S projects within r (1 + |S'|) / (S_z - r)
     of S' (normalised coordinates), and S' runs along the projected axis (lines stay lines).
     Cylinders lie inside their capsule, boxes inside their bounding sphere. Thin solids are grown
-    by the ~1 px their forced supersampling looks at (`thin_px`), and every radius by 1 px."""
+    by the ~1 px their forced supersampling looks at (`thin_px`), and every radius by 1 px. The
+    candidate radius adds only the reach of a pixel's sub-samples (`reach_px`) to the solid's."""
     n = len(prims)
-    out = np.full((n, 5), -1.0)
+    out = np.full((n, 6), -1.0)
     if n == 0:
         return out
     is_box = prims[:, C_TYPE] == BOX
     a = prims[:, C_A:C_A + 3]
     b = np.where(is_box[:, None], a, prims[:, C_B:C_B + 3])
-    r = prims[:, C_R].copy()
+    r0 = prims[:, C_R].copy()
     thin = (prims[:, C_FLAGS].astype(np.int64) & F_THIN) != 0
     zmax = np.maximum(a[:, 2], b[:, 2])
-    r = np.where(thin, r + thin_px * 1.01 * zmax / min(fx, fy), r)
+    r = np.where(thin, r0 + thin_px * 1.01 * zmax / min(fx, fy), r0)
     zmin = np.minimum(a[:, 2], b[:, 2]) - r
     ok = zmin > 1e-4
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -583,11 +589,13 @@ def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, th
         bn = b[:, :2] / b[:, 2:3]
         c = np.maximum(np.linalg.norm(an, axis=1), np.linalg.norm(bn, axis=1))
         rho = r * (1 + c) / zmin
+        rho0 = r0 * (1 + c) / (np.minimum(a[:, 2], b[:, 2]) - r0)
     out[:, 0] = fx * an[:, 0] + cx
     out[:, 1] = fy * an[:, 1] + cy
     out[:, 2] = fx * bn[:, 0] + cx
     out[:, 3] = fy * bn[:, 1] + cy
     out[:, 4] = max(fx, fy) * rho + 1.0
+    out[:, 5] = max(fx, fy) * rho0 + reach_px + 1e-6
     ok &= np.isfinite(out).all(axis=1)
     out[~ok] = -1.0
     return np.ascontiguousarray(out)

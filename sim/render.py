@@ -280,8 +280,9 @@ class Renderer:
         """Per-row column limits of each primitive (`raycast.footprints`); none with distortion."""
         cam = self.camera
         if any(cam.dist):
-            return np.full((len(prims_cam), 5), -1.0)
-        return raycast.footprints(prims_cam, cam.fx, cam.fy, cam.cx, cam.cy)
+            return np.full((len(prims_cam), 6), -1.0)
+        return raycast.footprints(prims_cam, cam.fx, cam.fy, cam.cx, cam.cy,
+                                  reach_px=self.reach * max(cam.fx, cam.fy))
 
     def _mark_thin(self, prims: np.ndarray) -> np.ndarray:
         """Flag solids whose image is under ~1 px in radius: their whole footprint is supersampled."""

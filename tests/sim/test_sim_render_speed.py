@@ -115,7 +115,8 @@ def _cast(ren, prims, ss_hi, ss_lo, reach, spans):
 
 def test_culling_never_drops_a_hit():
     """Row spans and the grown-candidate test only skip work: the image, depth, winner and
-    coverage equal those of casting every pixel of every box against every candidate."""
+    coverage equal those of casting every pixel of every box against every candidate (a
+    negative reach keeps every candidate)."""
     ren = Renderer(SimCamera(), RenderOptions(color_noise=False, depth_noise=False))
     rng = np.random.default_rng(2)
     for trial in range(3):
@@ -123,7 +124,7 @@ def test_culling_never_drops_a_hit():
         spans = ren.spans(prims)
         assert (spans[:, 4] > 0).mean() > 0.9
         fast = _cast(ren, prims, 2, 2, ren.reach, spans)
-        slow = _cast(ren, prims, 2, 2, 10.0, np.full_like(spans, -1.0))
+        slow = _cast(ren, prims, 2, 2, -ren.reach, np.full_like(spans, -1.0))
         for a, b in zip(fast[:3], slow[:3]):
             assert np.array_equal(a, b)
         assert np.allclose(fast[3][:, :4], slow[3][:, :4], rtol=1e-12, atol=1e-9)
