@@ -80,6 +80,8 @@ def _hit_capsule(p, dx, dy, dz):
     r = p[7]
     if a > 1e-18 * baba:
         h = b * b - a * c
+        if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
+            return np.inf, 0.0, 0.0, 0.0
         if h >= 0.0:
             t = (-b - np.sqrt(h)) / a
             y = baoa + t * bard
