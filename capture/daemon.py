@@ -70,7 +70,7 @@ class SessionConfig:
     gap_after_s: float = 0.5                # no data this long counts as a device gap
     sync_wait_s: float = 0.1                # how long a frame waits for an encoder sample after it
     settle_s: float = 1.0                   # devices stream at least this long before the session
-    camera_offset_quantile: float = 0.1     # camera clock line: this quantile above the envelope
+    camera_offset_quantile: float = 0.03    # camera clock line: this quantile above the envelope
     settle_max_s: float = 5.0               # ... and until both clock fits have their drift, or this
     frame_queue: int = 32
     write_queue: int = 32
@@ -136,6 +136,7 @@ CONTROLLER_EVENT_LEVELS = {"disconnected": "error", "reconnect_timeout": "error"
 # fast mode (a clock that can be held): frames waiting in the daemon's queues above which the
 # simulated clock is held until they are down to PACE_LOW, so a slow encoder loses nothing
 PACE_HIGH, PACE_LOW = 6, 2
+SETTLE_CAMERA_FRAMES = 15       # frames in the camera's clock fit before a session starts
 # driver threads that are the daemon's work (the sim's own threads, fake-d435/fake-controller, are not)
 DRIVER_THREADS = ("realsense-reader", "motor-reader")
 
@@ -597,7 +598,7 @@ class _Session:
 
 def _settled(rig: Any, t_open: int, cfg: SessionConfig, stop: threading.Event) -> Callable[[], bool]:
     """Settled: settle_s after the devices opened and both clock fits have their drift (the
-    controller's needs ClockSyncConfig.min_span_s of pings; the camera's a span of frames),
+    controller's needs ClockSyncConfig.min_span_s of pings; the camera's SETTLE_CAMERA_FRAMES),
     or settle_max_s at the latest (a fit that cannot settle is flagged per frame anyway)."""
     clock = rig.clock
 
@@ -610,7 +611,7 @@ def _settled(rig: Any, t_open: int, cfg: SessionConfig, stop: threading.Event) -
         cm = getattr(rig.controller, "clock_model", None)
         ctrl_ok = cm is None or cm().n_samples > 1
         cam_cm = getattr(rig.camera, "clock_model", None)
-        cam_ok = cam_cm is None or bool(getattr(cam_cm(), "good", True))
+        cam_ok = cam_cm is None or getattr(cam_cm(), "n", SETTLE_CAMERA_FRAMES) >= SETTLE_CAMERA_FRAMES
         return ctrl_ok and cam_ok
     return done
 

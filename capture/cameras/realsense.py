@@ -83,7 +83,7 @@ class CameraClockModel:
     """host = a * camera + b, fitted online to (camera time, arrival) pairs of recent frames."""
 
     MAX_DRIFT = 3e-4        # a real crystal is within ~100 ppm; a steeper hull edge is noise
-    MIN_SPAN_NS = 500_000_000
+    MIN_SPAN_NS = 4_000_000_000   # a hull slope over a shorter span is noisier than a crystal's drift
 
     def __init__(self, window: int = 900, refit_every: int = 10, offset_quantile: float = 0.0) -> None:
         if not 0 <= offset_quantile < 1:
