@@ -60,6 +60,7 @@ class SessionConfig:
     fast_factor: float = 0.0                # x real time; 0: as fast as this machine renders (auto)
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"
+    compression: str = "zstd"               # MCAP chunks: zstd (smaller) | lz4 (~5x less CPU) | none
     jpeg_quality: int = 90
     fps: int = 30
     width: int = 640
@@ -81,7 +82,7 @@ class SessionConfig:
 
     def writer_config(self) -> W.WriterConfig:
         return W.WriterConfig(color_format=self.color_format, jpeg_quality=self.jpeg_quality,
-                              flush_interval_s=self.flush_interval_s)
+                              flush_interval_s=self.flush_interval_s, compression=self.compression)
 
     def camera_config(self, serial: str | None = None) -> CameraConfig:
         return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
