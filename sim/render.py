@@ -91,8 +91,9 @@ class Frame:
     prim_labels: np.ndarray      # (P,) label of each dynamic primitive
     stats: np.ndarray            # (P, 5) visible px, sum u, sum v, unoccluded px, -
     base_labels: np.ndarray      # (H, W) uint8 labels of the static + board layer
-    # (u0, v0, u1, v1) inclusive: outside it depth_m is the renderer's static layer (None: unknown)
-    dirty: tuple[int, int, int, int] | None = None
+    # boxes (u0, v0, u1, v1), inclusive, outside which depth_m is the renderer's static layer
+    # (None: unknown; empty: nothing changed)
+    dirty: tuple[tuple[int, int, int, int], ...] | None = None
 
     def labels(self) -> np.ndarray:
         """(H, W) uint8 object label of every pixel centre (LABEL_*)."""
@@ -152,6 +153,25 @@ def _breadboard(xw: np.ndarray, yw: np.ndarray, footprint: np.ndarray, rng: np.r
     scratch = 1 + 0.06 * cv2.GaussianBlur(rng.standard_normal(xw.shape).astype(np.float32), (0, 0), 1.5)
     lum = (0.035 * scratch) * (1 - hole) + 0.004 * hole
     return np.clip(lum[..., None] * np.array([1.0, 1.0, 1.04], np.float32), 0, 1)
+
+
+def _merge_boxes(boxes, gap: int) -> tuple[tuple[int, int, int, int], ...]:
+    """Inclusive pixel boxes, those less than `gap` px apart merged into their bounding box."""
+    out = [tuple(int(x) for x in b) for b in boxes]
+    merged = True
+    while merged and len(out) > 1:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if (a[0] - gap <= b[2] and b[0] - gap <= a[2] and a[1] - gap <= b[3] and b[1] - gap <= a[3]):
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return tuple(out)
 
 
 class Renderer:
@@ -426,13 +446,14 @@ class Renderer:
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
                                  int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach,
                                  self.spans(prims))
-            ok = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
-            if ok.any():
-                b = bbox[ok]
+            # depth changes only under solids the depth camera sees: one box per object
+            ok = ((bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
+                  & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0))
+            lab = prims[:, raycast.C_LABEL]
+            for L in np.unique(lab[ok]):
+                b = bbox[ok & (lab == L)]
                 rects.append((int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())))
-        rects = [r for r in rects if r is not None]
-        dirty = (min(r[0] for r in rects), min(r[1] for r in rects), max(r[2] for r in rects),
-                 max(r[3] for r in rects)) if rects else (1, 1, 0, 0)
+        dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -451,10 +472,9 @@ class Renderer:
             # redoes its dirty box (results equal to the full model: tests/sim/test_sim_render.py)
             zf0, edge0, scan = self._static_depth(cfg)
             zf, edge = zf0.copy(), edge0.copy()
-            u0, v0, u1, v1 = frame.dirty
-            rect = None
-            if u1 >= u0 and v1 >= v0:
-                rect = depth_noise.update_region(zf, edge, frame.depth_m, frame.dirty, cfg)
+            changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
+            changed = [c for c in changed if c is not None]
+            rect = _merge_boxes(changed, gap=10 ** 9)[0] if changed else None
             depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
                                        self.camera.depth_bias_m, cfg, rng, static=scan, rect=rect)
         else:
