@@ -24,6 +24,7 @@ import dataclasses
 import itertools
 import logging
 import threading
+import time
 from collections import deque
 from typing import Callable
 
@@ -44,6 +45,9 @@ _KIND = {P.Move.TYPE: "position", P.Trajectory.TYPE: "trajectory", P.Stop.TYPE: 
 
 class ControllerError(RuntimeError):
     """The controller cannot be opened or refused the handshake (message names the port)."""
+
+
+PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
 
 
 class SerialController:
@@ -76,6 +80,10 @@ class SerialController:
         self._tx_seq = itertools.count()
         self._tokens = itertools.count(1)
         self._pending_pings: dict[int, int] = {}
+        # fast mode (a clock that can be held, capture.pacing.PacedClock): simulated time stands
+        # while a ping is out, so the link's wall-time latency does not become simulated round
+        # trip (which the factor would multiply); token -> (hold, wall time sent)
+        self._ping_holds: dict[int, tuple[int, float]] = {}
         self._next_ping_ns = 0
         self._last_raw: int | None = None      # firmware report counter, unwrapped
         self._last_seq: int | None = None      # last EncoderSample.seq handed out
@@ -116,6 +124,7 @@ class SerialController:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
+        self._release_ping_holds()
         if self._ser is not None and self._connected:
             try:
                 self._write(P.SetRate(0, 0))
@@ -347,9 +356,23 @@ class SerialController:
             self._read_once()
         return True
 
+    def _release_ping_holds(self, token: int | None = None, older_than_s: float | None = None) -> None:
+        """Release the hold of one ping (its pong came), of pings out longer than older_than_s
+        of wall time (lost: the clock must not stand for them), or all (token and age None)."""
+        if not self._ping_holds:
+            return
+        now = time.monotonic()
+        for tok, (hold, sent) in list(self._ping_holds.items()):
+            if (token is None and older_than_s is None) or tok == token or \
+                    (older_than_s is not None and now - sent > older_than_s):
+                del self._ping_holds[tok]
+                self.clock.release(hold)     # type: ignore[attr-defined]
+
     def _read_once(self) -> None:
+        self._release_ping_holds(older_than_s=PING_HOLD_WALL_S)
         ser = self._ser
         if ser is None:
+            self._release_ping_holds()
             raise serial.SerialException("port closed")
         data = ser.read(max(1, ser.in_waiting))
         if data:
@@ -363,6 +386,9 @@ class SerialController:
         if len(self._pending_pings) > 64:
             self._pending_pings.clear()
         t = self.clock.now_ns()
+        hold = getattr(self.clock, "hold_at", None)
+        if hold is not None:
+            self._ping_holds[token] = (hold(t), time.monotonic())
         self._pending_pings[token] = t
         self._write(P.Ping(next(self._tx_seq) & 0xFFFF, token))
         self._stats["pings"] += 1
@@ -393,6 +419,7 @@ class SerialController:
                 self._lost(str(exc))
 
     def _lost(self, reason: str) -> None:
+        self._release_ping_holds()
         self._close_port()
         self._stats["disconnects"] += 1
         self._lost_at = self.clock.now_ns()
@@ -441,6 +468,7 @@ class SerialController:
                 if self.sync.restarts != restarts:
                     self._rebase = True
                     self._emit("clock_reset", "controller clock went backwards (controller reset?)", t=t)
+            self._release_ping_holds(msg.token)
         elif isinstance(msg, P.Ack):
             with self._ack_cv:
                 self._acks[msg.acked_seq] = msg
