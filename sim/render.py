@@ -239,12 +239,12 @@ class Renderer:
         pid = np.full((h, w), -1, np.int32)
         prims = raycast.transform_prims(np.asarray(static_prims, float).reshape(-1, raycast.NCOL), self.cTw)
         if len(prims):
-            bbox = self.bboxes(prims)
+            bbox, spans = self.boxes_and_spans(prims)
             stats = np.zeros((len(prims), 5))
             base_rgb, base_z = rgb.copy(), z.copy()
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
                                  rgb, z, zdep, pid, base_rgb, base_z, 3, 3, stats, self.reach,
-                                 self.spans(prims))
+                                 spans)
             m = pid >= 0
             labels[m] = prims[pid[m], raycast.C_LABEL].astype(np.uint8)
             pid[m] = -2 - pid[m]
@@ -295,6 +295,31 @@ class Renderer:
             bb[:, [0, 2]] = np.clip(bb[:, [0, 2]], 0, self.w - 1)
             bb[:, [1, 3]] = np.clip(bb[:, [1, 3]], 0, self.h - 1)
         return np.ascontiguousarray(bb)
+
+    def boxes_and_spans(self, prims_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Pixel boxes and row spans of camera-frame primitives. Undistorted: the boxes are those
+        of the stadiums (`raycast.footprints`, which hold the solids' images), without projecting
+        box corners; with distortion, or for a solid at or behind the camera, `bboxes`."""
+        sp = self.spans(prims_cam)
+        n = len(prims_cam)
+        ok = sp[:, 4] >= 0
+        if not ok.any():
+            return self.bboxes(prims_cam), sp
+        bb = np.empty((n, 4), np.int64)
+        if not ok.all():
+            bb[~ok] = self.bboxes(prims_cam[~ok])
+        s = sp[ok]
+        r = s[:, 4] + 2.0                                  # the 2 px margin of `bboxes`
+        lo_u = np.floor(np.minimum(s[:, 0], s[:, 2]) - r)
+        hi_u = np.ceil(np.maximum(s[:, 0], s[:, 2]) + r)
+        lo_v = np.floor(np.minimum(s[:, 1], s[:, 3]) - r)
+        hi_v = np.ceil(np.maximum(s[:, 1], s[:, 3]) + r)
+        out = (hi_u < 0) | (lo_u > self.w - 1) | (hi_v < 0) | (lo_v > self.h - 1)
+        b = np.column_stack([np.clip(lo_u, 0, self.w - 1), np.clip(lo_v, 0, self.h - 1),
+                             np.clip(hi_u, 0, self.w - 1), np.clip(hi_v, 0, self.h - 1)]).astype(np.int64)
+        b[out] = [1, 1, 0, 0]                              # empty
+        bb[ok] = b
+        return np.ascontiguousarray(bb), sp
 
     def spans(self, prims_cam: np.ndarray) -> np.ndarray:
         """Per-row column limits of each primitive (`raycast.footprints`); none with distortion."""
@@ -441,11 +466,11 @@ class Renderer:
             base_rgb, base_z = rgb.copy(), zcol.copy()
         stats = np.zeros((len(prims), 5))
         if len(prims):
-            bbox = self.bboxes(prims)
+            bbox, spans = self.boxes_and_spans(prims)
             raycast.render_prims(prims, bbox, self.xn, self.yn, self.lights, self.ambient, self.vig,
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
                                  int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach,
-                                 self.spans(prims))
+                                 spans)
             # depth changes only under solids the depth camera sees: one box per object
             ok = ((bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
                   & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0))

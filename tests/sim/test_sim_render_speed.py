@@ -105,25 +105,26 @@ def _random_solids(rng, n: int) -> np.ndarray:
     return np.vstack(rows)
 
 
-def _cast(ren, prims, ss_hi, ss_lo, reach, spans):
+def _cast(ren, prims, ss_hi, ss_lo, reach, spans, bbox=None):
     rgb, z, zd, pid = ren.static_rgb.copy(), ren.static_z.copy(), ren.static_zdep.copy(), ren.static_pid.copy()
     stats = np.zeros((len(prims), 5))
-    rc.render_prims(prims, ren.bboxes(prims), ren.xn, ren.yn, ren.lights, ren.ambient, ren.vig, rgb, z, zd, pid,
+    bbox = ren.bboxes(prims) if bbox is None else bbox
+    rc.render_prims(prims, bbox, ren.xn, ren.yn, ren.lights, ren.ambient, ren.vig, rgb, z, zd, pid,
                     ren.static_rgb, ren.static_z, ss_hi, ss_lo, stats, reach, spans)
     return rgb, zd, pid, stats
 
 
 def test_culling_never_drops_a_hit():
-    """Row spans and the grown-candidate test only skip work: the image, depth, winner and
-    coverage equal those of casting every pixel of every box against every candidate (a
-    negative reach keeps every candidate)."""
+    """Stadium boxes, row spans and the grown-candidate test only skip work: the image, depth,
+    winner and coverage equal those of casting every pixel of every projected-corner box against
+    every candidate (a negative reach keeps every candidate)."""
     ren = Renderer(SimCamera(), RenderOptions(color_noise=False, depth_noise=False))
     rng = np.random.default_rng(2)
     for trial in range(3):
         prims = np.ascontiguousarray(ren._mark_thin(_random_solids(rng, 40)))
-        spans = ren.spans(prims)
+        boxes, spans = ren.boxes_and_spans(prims)
         assert (spans[:, 4] > 0).mean() > 0.9
-        fast = _cast(ren, prims, 2, 2, ren.reach, spans)
+        fast = _cast(ren, prims, 2, 2, ren.reach, spans, boxes)
         slow = _cast(ren, prims, 2, 2, -ren.reach, np.full_like(spans, -1.0))
         for a, b in zip(fast[:3], slow[:3]):
             assert np.array_equal(a, b)
