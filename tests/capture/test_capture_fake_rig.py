@@ -103,5 +103,6 @@ def test_interpolated_state_matches_true_motor_state_at_true_mid_exposure(fast):
 
 def test_real_time_30fps_drops_no_frame(tmp_path):
     s, _ = _session(tmp_path, HostClock())
-    assert s.dropped_frames == 0 and s.frame_gaps == 0, s
+    assert s.dropped_frames == 0 and s.frame_gaps == 0, (s.dropped_camera, s.dropped_queue,
+                                                         s.rig.fake_camera.stats, s.rig.camera.stats)
     assert abs(s.frames - s.duration_s * 30) <= 4
