@@ -568,7 +568,8 @@ def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, th
     candidates) holding each camera-frame primitive's image, for an undistorted pinhole camera;
     radii -1 where unknown (behind or at the camera).
 
-    A point P = S + r n of a capsule about axis point S projects within r (1 + |S'|) / (S_z - r)
+    A point P = S + r n (|n| <= 1) of a capsule about axis point S projects to S' + r M n / P_z,
+    M = [[1, 0, -S'x], [0, 1, -S'y]], |M| = sqrt(1 + |S'|^2): within r sqrt(1 + |S'|^2) / (S_z - r)
     of S' (normalised coordinates), and S' runs along the projected axis (lines stay lines).
     Cylinders lie inside their capsule, boxes inside their bounding sphere. Thin solids are grown
     by the ~1 px their forced supersampling looks at (`thin_px`), and every radius by 1 px. The
@@ -590,8 +591,9 @@ def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, th
         an = a[:, :2] / a[:, 2:3]
         bn = b[:, :2] / b[:, 2:3]
         c = np.maximum(np.linalg.norm(an, axis=1), np.linalg.norm(bn, axis=1))
-        rho = r * (1 + c) / zmin
-        rho0 = r0 * (1 + c) / (np.minimum(a[:, 2], b[:, 2]) - r0)
+        k = np.sqrt(1 + c * c)
+        rho = r * k / zmin
+        rho0 = r0 * k / (np.minimum(a[:, 2], b[:, 2]) - r0)
     out[:, 0] = fx * an[:, 0] + cx
     out[:, 1] = fy * an[:, 1] + cy
     out[:, 2] = fx * bn[:, 0] + cx
