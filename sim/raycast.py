@@ -41,8 +41,8 @@ GAMMA = 2.2
 
 
 @nb.njit(cache=True, fastmath=False)
-def _hit_sphere(p, dx, dy, dz):
-    cx, cy, cz, r = p[1], p[2], p[3], p[7]
+def _hit_sphere(P, k, dx, dy, dz):
+    cx, cy, cz, r = P[k, 1], P[k, 2], P[k, 3], P[k, 7]
     dd = dx * dx + dy * dy + dz * dz
     b = dx * cx + dy * cy + dz * cz
     c = cx * cx + cy * cy + cz * cz - r * r
@@ -56,11 +56,11 @@ def _hit_sphere(p, dx, dy, dz):
 
 
 @nb.njit(cache=True)
-def _hit_segment_body(p, dx, dy, dz):
+def _hit_segment_body(P, k, dx, dy, dz):
     """Ray against the infinite cylinder around segment a-b; returns (t_in, t_out, y_in scale)."""
-    ax, ay, az = p[1], p[2], p[3]
-    bax, bay, baz = p[4] - ax, p[5] - ay, p[6] - az
-    r = p[7]
+    ax, ay, az = P[k, 1], P[k, 2], P[k, 3]
+    bax, bay, baz = P[k, 4] - ax, P[k, 5] - ay, P[k, 6] - az
+    r = P[k, 7]
     oax, oay, oaz = -ax, -ay, -az
     baba = bax * bax + bay * bay + baz * baz
     bard = bax * dx + bay * dy + baz * dz
@@ -75,9 +75,9 @@ def _hit_segment_body(p, dx, dy, dz):
 
 
 @nb.njit(cache=True)
-def _hit_capsule(p, dx, dy, dz):
-    a, b, c, baba, bard, baoa = _hit_segment_body(p, dx, dy, dz)
-    r = p[7]
+def _hit_capsule(P, k, dx, dy, dz):
+    a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
+    r = P[k, 7]
     if a > 1e-18 * baba:
         h = b * b - a * c
         if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
@@ -87,17 +87,17 @@ def _hit_capsule(p, dx, dy, dz):
             y = baoa + t * bard
             if t > 0.0 and 0.0 < y < baba:
                 # normal: (w - ba*y/baba)/r with w = t*d - a
-                k = y / baba
-                nx = (t * dx - p[1] - (p[4] - p[1]) * k) / r
-                ny = (t * dy - p[2] - (p[5] - p[2]) * k) / r
-                nz = (t * dz - p[3] - (p[6] - p[3]) * k) / r
+                kk = y / baba
+                nx = (t * dx - P[k, 1] - (P[k, 4] - P[k, 1]) * kk) / r
+                ny = (t * dy - P[k, 2] - (P[k, 5] - P[k, 2]) * kk) / r
+                nz = (t * dz - P[k, 3] - (P[k, 6] - P[k, 3]) * kk) / r
                 return t, nx, ny, nz
     # end caps: the nearer hemisphere along the axis
     best = np.inf
     bnx = bny = bnz = 0.0
     for end in range(2):
         o = 1 + 3 * end
-        cx, cy, cz = p[o], p[o + 1], p[o + 2]
+        cx, cy, cz = P[k, o], P[k, o + 1], P[k, o + 2]
         dd = dx * dx + dy * dy + dz * dz
         bb = dx * cx + dy * cy + dz * cz
         cc = cx * cx + cy * cy + cz * cz - r * r
@@ -111,10 +111,10 @@ def _hit_capsule(p, dx, dy, dz):
 
 
 @nb.njit(cache=True)
-def _hit_cylinder(p, dx, dy, dz):
+def _hit_cylinder(P, k, dx, dy, dz):
     """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
-    a, b, c, baba, bard, baoa = _hit_segment_body(p, dx, dy, dz)
-    r = p[7]
+    a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
+    r = P[k, 7]
     if a > 1e-18 * baba:
         h = b * b - a * c
         if h < 0.0:
@@ -143,27 +143,27 @@ def _hit_cylinder(p, dx, dy, dz):
     ln = np.sqrt(baba)
     if s0 >= t0:  # entered through a cap
         sgn = -1.0 if bard > 0.0 else 1.0
-        return tin, sgn * (p[4] - p[1]) / ln, sgn * (p[5] - p[2]) / ln, sgn * (p[6] - p[3]) / ln
+        return tin, sgn * (P[k, 4] - P[k, 1]) / ln, sgn * (P[k, 5] - P[k, 2]) / ln, sgn * (P[k, 6] - P[k, 3]) / ln
     y = baoa + tin * bard
-    k = y / baba
-    nx = (tin * dx - p[1] - (p[4] - p[1]) * k) / r
-    ny = (tin * dy - p[2] - (p[5] - p[2]) * k) / r
-    nz = (tin * dz - p[3] - (p[6] - p[3]) * k) / r
+    kk = y / baba
+    nx = (tin * dx - P[k, 1] - (P[k, 4] - P[k, 1]) * kk) / r
+    ny = (tin * dy - P[k, 2] - (P[k, 5] - P[k, 2]) * kk) / r
+    nz = (tin * dz - P[k, 3] - (P[k, 6] - P[k, 3]) * kk) / r
     return tin, nx, ny, nz
 
 
 @nb.njit(cache=True)
-def _hit_box(p, dx, dy, dz):
+def _hit_box(P, k, dx, dy, dz):
     # into box coordinates: local = R^T (x - c)
     tin = -np.inf
     tout = np.inf
     axis = -1
     sgn = 1.0
     for i in range(3):
-        rx, ry, rz = p[15 + i], p[18 + i], p[21 + i]   # column i of R
-        o = -(rx * p[1] + ry * p[2] + rz * p[3])
+        rx, ry, rz = P[k, 15 + i], P[k, 18 + i], P[k, 21 + i]   # column i of R
+        o = -(rx * P[k, 1] + ry * P[k, 2] + rz * P[k, 3])
         d = rx * dx + ry * dy + rz * dz
-        hlf = p[4 + i]
+        hlf = P[k, 4 + i]
         if abs(d) < 1e-300:
             if abs(o) > hlf:
                 return np.inf, 0.0, 0.0, 0.0
@@ -182,23 +182,23 @@ def _hit_box(p, dx, dy, dz):
             tout = tb
     if tin > tout or tin <= 0.0 or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
-    return tin, sgn * p[15 + axis], sgn * p[18 + axis], sgn * p[21 + axis]
+    return tin, sgn * P[k, 15 + axis], sgn * P[k, 18 + axis], sgn * P[k, 21 + axis]
 
 
 @nb.njit(cache=True)
-def _hit(p, dx, dy, dz):
-    k = int(p[0])
-    if k == 0:
-        return _hit_sphere(p, dx, dy, dz)
-    if k == 1:
-        return _hit_capsule(p, dx, dy, dz)
-    if k == 2:
-        return _hit_cylinder(p, dx, dy, dz)
-    return _hit_box(p, dx, dy, dz)
+def _hit(P, k, dx, dy, dz):
+    kind = int(P[k, 0])
+    if kind == 0:
+        return _hit_sphere(P, k, dx, dy, dz)
+    if kind == 1:
+        return _hit_capsule(P, k, dx, dy, dz)
+    if kind == 2:
+        return _hit_cylinder(P, k, dx, dy, dz)
+    return _hit_box(P, k, dx, dy, dz)
 
 
 @nb.njit(cache=True)
-def _shade(p, dx, dy, dz, nx, ny, nz, lights, ambient):
+def _shade(P, k, dx, dy, dz, nx, ny, nz, lights, ambient):
     """Lambert + Blinn-Phong in linear RGB; lights rows are (direction to light xyz, intensity)."""
     dn = np.sqrt(dx * dx + dy * dy + dz * dz)
     vx, vy, vz = -dx / dn, -dy / dn, -dz / dn
@@ -216,10 +216,10 @@ def _shade(p, dx, dy, dz, nx, ny, nz, lights, ambient):
             ndh = (nx * hx + ny * hy + nz * hz) / hn
             if ndh > 0.0:
                 # Schlick's rational stand-in for ndh**n: no pow in the inner loop
-                n = p[12]
+                n = P[k, 12]
                 spec += li * ndh / (n - n * ndh + ndh)
-    ks = p[11]
-    return p[8] * diff + ks * spec, p[9] * diff + ks * spec, p[10] * diff + ks * spec
+    ks = P[k, 11]
+    return P[k, 8] * diff + ks * spec, P[k, 9] * diff + ks * spec, P[k, 10] * diff + ks * spec
 
 
 ENC_N = 4096
@@ -343,13 +343,13 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         if bu1 < bu0 or bv1 < bv0:
             continue
         thin = (flags & 2) != 0
-        fat = p
+        fat = prims[k:k + 1]
         if thin:
             # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
-            fat = p.copy()
+            fat = prims[k:k + 1].copy()
             # (grown by the reach of a pixel's sub-samples at its far depth: every pixel that a
             # sub-sample of the solid can touch, and no more)
-            fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
+            fat[0, 7] = p[7] + reach * max(_far_z(p), 1e-3)
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
         for v in range(bv0, bv1 + 1):
             cu0, cu1 = bu0, bu1
@@ -376,12 +376,12 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                 dx = xn[v, u]
                 dy = yn[v, u]
                 if thin:
-                    tf, _a, _b, _c = _hit(fat, dx, dy, 1.0)
+                    tf, _a, _b, _c = _hit(fat, 0, dx, dy, 1.0)
                     if tf == np.inf:           # the grown copy holds the solid: a miss of both
                         continue
                     force[v, u] = 1
                     drawn[(v - y0) // T + 1, (u - x0) // T + 1] = 1
-                t, nx, ny, nz = _hit(p, dx, dy, 1.0)
+                t, nx, ny, nz = _hit(prims, k, dx, dy, 1.0)
                 if t == np.inf:
                     continue
                 stats[k, 3] += 1.0
@@ -391,7 +391,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                     zcol[v, u] = t
                     pid[v, u] = k
                     drawn[(v - y0) // T + 1, (u - x0) // T + 1] = 1
-                    r, g, b = _shade(p, dx, dy, 1.0, nx, ny, nz, lights, ambient)
+                    r, g, b = _shade(prims, k, dx, dy, 1.0, nx, ny, nz, lights, ambient)
                     s = vig[v, u]
                     rgb[v, u, 0] = _to_u8(r * s)
                     rgb[v, u, 1] = _to_u8(g * s)
@@ -495,7 +495,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                             tg = 0.0
                             # spheres and capsules: the stadium is as tight as the grown solid
                             if not always[k] and (sr < 0.0 or prims[k, 0] >= 2.0):
-                                tg, _a, _b, _c = _hit(grown[k], xn[v, u], yn[v, u], 1.0)
+                                tg, _a, _b, _c = _hit(grown, k, xn[v, u], yn[v, u], 1.0)
                             if tg < np.inf:
                                 # keep candidates nearest first (insertion; lists are short)
                                 j = nc
@@ -532,7 +532,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                 k = cand[c]
                                 if nearz[k] > best:      # this and the rest lie behind the hit
                                     break
-                                t, nx, ny, nz = _hit(prims[k], dx, dy, 1.0)
+                                t, nx, ny, nz = _hit(prims, k, dx, dy, 1.0)
                                 if t < best or (t == best and bk >= 0 and k < bk):   # ties: lowest index
                                     best = t
                                     bk = k
@@ -542,7 +542,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                 ag += bg
                                 ab += bb
                             else:
-                                r, g, b = _shade(prims[bk], dx, dy, 1.0, bnx, bny, bnz, lights, ambient)
+                                r, g, b = _shade(prims, bk, dx, dy, 1.0, bnx, bny, bnz, lights, ambient)
                                 ar += r * s
                                 ag += g * s
                                 ab += b * s

@@ -111,7 +111,7 @@ def test_solids_intersect_correctly():
     for prim in kinds:
         for _ in range(300):
             d = np.array([rng.uniform(-0.06, 0.06), rng.uniform(-0.06, 0.06), 1.0])
-            t, *_ = rc._hit(prim, d[0], d[1], 1.0)
+            t, *_ = rc._hit(prim[None], 0, d[0], d[1], 1.0)
             ts = np.linspace(0.2, 0.4, 4001)
             inside = _inside(prim, ts[:, None] * d)
             if not inside.any():
