@@ -33,8 +33,9 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--operator", default="", help="who ran the session (metadata)")
     ap.add_argument("--note", default="", help="free text for the metadata")
     ap.add_argument("--fast", nargs="?", type=float, const=0.0, default=None, metavar="FACTOR",
-                    help="simulated rig only: run the world and every clock FACTOR x faster than "
-                         "real time (no FACTOR: as fast as this machine renders without drops)")
+                    help="simulated rig only: run the world and every clock up to FACTOR x faster "
+                         "than real time; the clock waits for the renderer and the encoder, so no "
+                         "frame is lost (no FACTOR: from the measured render cost, at most 8)")
     ap.add_argument("--calibration", default=None,
                     help="calibration.json to embed (default: the rig's; for --rig fake the "
                          "simulator's truth, marked as such)")
