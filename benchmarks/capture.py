@@ -115,10 +115,11 @@ class PrerenderedWorld:
 
 
 def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind: str) -> dict:
-    clock = HostClock()
+    fast = world_kind == "fast"
     cfg = SessionConfig(rig="fake", program="programs/cycles.yaml", out_dir=str(out), fps=fps,
                         duration_s=duration, status=False, min_free_mb=100.0, color_format=color_format,
-                        session_name=f"bench_{world_kind}_{fps}fps")
+                        session_name=f"bench_{world_kind}_{fps}fps", fast=fast)
+    clock = None if fast else HostClock()          # fast: the rig picks a PacedClock factor
     world = None
     if world_kind == "replay":
         from sim.loads import as_load
@@ -132,7 +133,9 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
            "process_cpu_percent": round(100 * s.process_cpu_s / s.wall_s, 1),
            "mb_per_s": round(s.mb_per_s, 2), "duration_s": round(s.duration_s, 2),
            "frame_queue_max": s.frame_q_max, "write_queue_max": s.write_q_max,
-           "sync_flags": s.sync_flags,
+           "sync_flags": s.sync_flags, "clock_factor": round(s.clock_factor, 2),
+           "wall_s": round(s.wall_s, 2), "speed_x_real_time": round(s.duration_s / max(s.wall_s, 1e-9), 2),
+           "clock_held_wall_s": round(s.clock_held_wall_s, 2),
            "thread_cpu_s": {k: round(v, 3) for k, v in s.thread_cpu_s.items()}}
     res.update({k: (round(v, 1) if isinstance(v, float) else v) for k, v in sync_errors(s.path, rig).items()})
     return res
@@ -144,7 +147,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per session")
     ap.add_argument("--runs", nargs="+", default=["replay:30", "replay:60", "sim:30"],
                     help="WORLD:FPS per session; WORLD 'replay' (pre-rendered images: the pipeline "
-                         "alone) or 'sim' (rendering live, as `tdcr capture --rig fake`)")
+                         "alone), 'sim' (rendering live, as `tdcr capture --rig fake`) or 'fast' "
+                         "(rendering live on the paced fast-mode clock, as `--fast`)")
     ap.add_argument("--color-format", choices=("jpeg", "raw"), default="jpeg")
     ap.add_argument("--keep", default=None, help="keep the recordings in this folder")
     args = ap.parse_args(argv)
@@ -154,8 +158,8 @@ def main(argv: list[str] | None = None) -> int:
         out = Path(args.keep) if args.keep else Path(tmp)
         for spec in args.runs:
             kind, _, fps = spec.partition(":")
-            if kind not in ("replay", "sim") or not fps.isdigit():
-                ap.error(f"--runs: expected WORLD:FPS with WORLD replay or sim, got {spec!r}")
+            if kind not in ("replay", "sim", "fast") or not fps.isdigit():
+                ap.error(f"--runs: expected WORLD:FPS with WORLD replay, sim or fast, got {spec!r}")
             runs.append(run_one(int(fps), args.duration, out, args.color_format, kind))
     head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sync_flags")}
     head["runs"] = runs
