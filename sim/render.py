@@ -482,7 +482,9 @@ class Renderer:
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-        """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model)."""
+        """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model).
+        A frame from this renderer's `render` reuses the static layer's depth model outside its
+        `dirty` boxes; any other frame (dirty=None) gets the model on the whole image."""
         color = frame.color
         if self._tile_pos is not None:
             oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
