@@ -46,26 +46,9 @@ from sim.render import Board
 from sim.robot import RobotConfig
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
+from tdcr.clock import ManualClock
 
 log = logging.getLogger(__name__)
-
-
-class _StepClock:
-    """Simulated host time advanced by the benchmark loop, never by the wall clock."""
-
-    factor = 1.0
-
-    def __init__(self, t0: int = 10**18) -> None:
-        self.t = t0
-
-    def now_ns(self) -> int:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += int(s * 1e9)
-
-    def sleep_until_ns(self, t: int) -> None:
-        self.t = max(self.t, int(t))
 
 
 def render_figures(n_frames: int) -> dict:
@@ -100,7 +83,7 @@ def world_figures(n_frames: int, fps: float = 30.0) -> dict:
     vis = []
     first = []
     for load in ("free", "fe1", "fe2", "fe3"):
-        clock = _StepClock()
+        clock = ManualClock(t0=10**18)
         t0 = time.perf_counter()
         world = SimWorld(WorldConfig(load=load, seed=2), clock)
         qs = trajectory(world.robot, n_frames, fps)

@@ -8,22 +8,7 @@ import numpy as np
 import pytest
 
 from sim.motors import MotorBank, MotorConfig, MotorError, MotorHistoryError
-
-
-class ManualClock:
-    factor = 1.0
-
-    def __init__(self, t: int = 1_000_000_000) -> None:
-        self.t = t
-
-    def now_ns(self) -> int:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += int(s * 1e9)
-
-    def sleep_until_ns(self, t: int) -> None:
-        self.t = max(self.t, t)
+from tdcr.clock import ManualClock
 
 
 def _trace(bank: MotorBank, clock: ManualClock, seconds: float, dt_ns: int = 1_000_000):

@@ -13,24 +13,7 @@ from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
 from sim.render import LABEL_MARKER0
 from tdcr import messages as M
-
-
-class ManualClock:
-    """Host time that only moves when the test says so."""
-
-    factor = 1.0
-
-    def __init__(self, t0: int = 1_000_000_000) -> None:
-        self.t = t0
-
-    def now_ns(self) -> int:
-        return self.t
-
-    def sleep(self, s: float) -> None:
-        self.t += int(s * 1e9)
-
-    def sleep_until_ns(self, t: int) -> None:
-        self.t = max(self.t, t)
+from tdcr.clock import ManualClock
 
 
 @pytest.fixture(scope="module")
