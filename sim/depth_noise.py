@@ -130,7 +130,7 @@ _NO_BANK = np.zeros((2, 1, 1), np.int16)
 _NO_BANK.setflags(write=False)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _uniform(seed, v, u, w):
     """Counter-based uniform in [0, 1) for pixel (v, u) (SplitMix64): one independent draw per
     pixel whatever order pixels are visited in, so static rows can be skipped."""
@@ -141,13 +141,13 @@ def _uniform(seed, v, u, w):
     return float(x >> np.uint64(11)) * (1.0 / 9007199254740992.0)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def _disparity_row(zr, fb, disp):
     for u in range(zr.shape[0]):
         disp[u] = fb / zr[u]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _scan(disp, u, left, nothing, run):
     """One step of the occlusion scan: (hidden, new run) for pixel u of a row's disparities.
     run is the largest (disparity -/+ column) seen so far from the shadow side's far end."""
@@ -158,7 +158,7 @@ def _scan(disp, u, left, nothing, run):
     return run > key + 0.5, max(run, key)
 
 
-@nb.njit(cache=True, error_model="numpy")
+@nb.njit(cache=True, nogil=True, error_model="numpy")
 def static_scan(zf, fB, left):
     """(hidden mask, run before each pixel) of the occlusion scan over a whole map, for `_finish`
     to reuse on the rows and columns a frame leaves as they were."""
@@ -179,7 +179,7 @@ def static_scan(zf, fB, left):
     return hidden, prev
 
 
-@nb.njit(cache=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
+@nb.njit(cache=True, nogil=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
 def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
             s_hidden, s_prev, rect):
     """Disparity noise, bias, range and quantisation, then occlusion band and edge dropout.

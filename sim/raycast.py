@@ -40,7 +40,7 @@ _INF = np.float32(np.inf)
 GAMMA = 2.2
 
 
-@nb.njit(cache=True, fastmath=False)
+@nb.njit(cache=True, nogil=True, fastmath=False)
 def _hit_sphere(P, k, dx, dy, dz):
     cx, cy, cz, r = P[k, 1], P[k, 2], P[k, 3], P[k, 7]
     dd = dx * dx + dy * dy + dz * dz
@@ -55,7 +55,7 @@ def _hit_sphere(P, k, dx, dy, dz):
     return t, (t * dx - cx) / r, (t * dy - cy) / r, (t * dz - cz) / r
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hit_segment_body(P, k, dx, dy, dz):
     """Ray against the infinite cylinder around segment a-b; returns (t_in, t_out, y_in scale)."""
     ax, ay, az = P[k, 1], P[k, 2], P[k, 3]
@@ -74,7 +74,7 @@ def _hit_segment_body(P, k, dx, dy, dz):
     return a, b, c, baba, bard, baoa
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hit_capsule(P, k, dx, dy, dz):
     a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
     r = P[k, 7]
@@ -110,7 +110,7 @@ def _hit_capsule(P, k, dx, dy, dz):
     return best, bnx, bny, bnz
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hit_cylinder(P, k, dx, dy, dz):
     """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
     a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
@@ -152,7 +152,7 @@ def _hit_cylinder(P, k, dx, dy, dz):
     return tin, nx, ny, nz
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hit_box(P, k, dx, dy, dz):
     # into box coordinates: local = R^T (x - c)
     tin = -np.inf
@@ -185,7 +185,7 @@ def _hit_box(P, k, dx, dy, dz):
     return tin, sgn * P[k, 15 + axis], sgn * P[k, 18 + axis], sgn * P[k, 21 + axis]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _hit(P, k, dx, dy, dz):
     kind = int(P[k, 0])
     if kind == 0:
@@ -197,7 +197,7 @@ def _hit(P, k, dx, dy, dz):
     return _hit_box(P, k, dx, dy, dz)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _shade(P, k, dx, dy, dz, nx, ny, nz, lights, ambient):
     """Lambert + Blinn-Phong in linear RGB; lights rows are (direction to light xyz, intensity)."""
     dn = np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -228,7 +228,7 @@ ENCODE = np.rint(255.0 * (np.arange(ENC_N + 1) / ENC_N) ** (1.0 / GAMMA)).astype
 DECODE = ((np.arange(256) / 255.0) ** GAMMA).astype(np.float64)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _to_u8(x):
     if x <= 0.0:
         return ENCODE[0]
@@ -237,7 +237,7 @@ def _to_u8(x):
     return ENCODE[int(x * ENC_N + 0.5)]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _ray_jacobian(xn, yn, u, v):
     """d(xn, yn)/d(u, v) at a pixel centre: sub-pixel rays to first order (distortion included)."""
     h, w = xn.shape
@@ -249,7 +249,7 @@ def _ray_jacobian(xn, yn, u, v):
             (xn[v1, u] - xn[v, u]) * sv, (yn[v1, u] - yn[v, u]) * sv)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _inflated(p, delta):
     """A copy of primitive p grown by delta in every direction (a superset of the solid's
     Minkowski sum with a ball of radius delta): a pixel's centre ray hits it whenever any ray
@@ -276,7 +276,7 @@ def _inflated(p, delta):
     return q
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _near_z(p):
     """Smallest camera z of a primitive."""
     k = int(p[0])
@@ -285,7 +285,7 @@ def _near_z(p):
     return min(p[3], p[6]) - p[7]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _far_z(p):
     """Largest camera z of a primitive (bounds the lateral reach of a pixel's rays there)."""
     k = int(p[0])
@@ -294,7 +294,7 @@ def _far_z(p):
     return max(p[3], p[6]) + p[7]
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                  rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats, reach, spans):
     """Draw `prims` over a base layer, z-tested, with supersampled boundary pixels.

@@ -50,7 +50,7 @@ class SolveError(RuntimeError):
 # compiled kernels
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
     """Body curvature u and (for a shearable/extensible rod) strain v from the cut loads M, N.
 
@@ -144,7 +144,7 @@ def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
     return ux, uy, uz, vx, vy, vz
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _step(R, ux, uy, uz, vx, vy, vz, h, Rout):
     """Rout = R exp(h [u]x); returns the position increment R * int_0^h exp(s [u]x) v ds."""
     wx = ux * h
@@ -200,7 +200,7 @@ _I_MODE, _I_FOLLOW, _I_NFIX, _I_ATTK = range(4)
 _P_H, _P_SM, _P_ST, _P_KT, _P_LEN, _P_DREF, _P_SF, _P_ATTT, _P_CX, _P_CY, _P_CZ = range(11)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store):
     """Integrate base -> tip. out[0:3] = M(L), out[3:7] = tendon path lengths, out[7:10] = the
     point at the wire attachment.
@@ -301,7 +301,7 @@ def _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store):
                       + (-2 * t3 + 3 * t2) * att[6 + i] + (t3 - t2) * h * att[9 + i])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, P, RR, store):
     """Scaled residual F (10,) and its smooth parts: M(L) / s_m, tendon stretch e / d_ref and,
     for a wire towards a stationary pulley, F / (m g) - unit(pulley - attach point)."""
@@ -342,7 +342,7 @@ def _residual(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, F, smooth, 
         F[7 + i] = smooth[7 + i] if ipar[_I_FOLLOW] == 1 else 0.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _solve_linear(A, b):
     """x = A^-1 b by Gaussian elimination with partial pivoting (m <= 10; A, b overwritten).
     Hand-written: numba's LAPACK binding costs seconds of compile time for nothing here."""
@@ -379,7 +379,7 @@ def _solve_linear(A, b):
     return x
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
             smooth_out, store):
     """Semismooth Newton with backtracking over the active unknowns; x (10,) updated in place.
