@@ -101,6 +101,18 @@ def board_texture(spec: BoardSpec, px_per_square: int = 64, margin_squares: floa
     return rgb, (tex.shape[1] * s, tex.shape[0] * s), m * s
 
 
+def _boards_at(texture: np.ndarray, size_m, offset_m, world_T_board: np.ndarray | None) -> list:
+    """The board texture placed at a pattern pose (none: an empty view)."""
+    from sim.render import Board
+
+    if world_T_board is None:
+        return []
+    # the texture's corner sits one margin up-left of the pattern origin
+    shift = np.eye(4)
+    shift[:2, 3] = -np.asarray(offset_m)
+    return [Board(texture, size_m, world_T_board @ shift)]
+
+
 class BoardRenderer:
     """Renders the rig's camera view of a board at given world poses (colour RGB + raw depth)."""
 
@@ -118,14 +130,8 @@ class BoardRenderer:
 
     def render(self, world_T_board: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         from sim import raycast
-        from sim.render import Board
 
-        boards = []
-        if world_T_board is not None:
-            # the texture's corner sits one margin up-left of the pattern origin
-            shift = np.eye(4)
-            shift[:2, 3] = -self.offset_m
-            boards.append(Board(self.texture, self.size_m, world_T_board @ shift))
+        boards = _boards_at(self.texture, self.size_m, self.offset_m, world_T_board)
         prims = self.scene_prims() if self.scene_prims is not None else raycast.empty_prims(0)
         frame = self.renderer.render(prims, boards)
         return self.renderer.sensor(frame, self.rng)
@@ -148,13 +154,7 @@ class WorldBoardRenderer:
         self._t = 0
 
     def render(self, world_T_board: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        from sim.render import Board
-
-        boards = []
-        if world_T_board is not None:
-            shift = np.eye(4)
-            shift[:2, 3] = -self.offset_m
-            boards.append(Board(self.texture, self.size_m, world_T_board @ shift))
+        boards = _boards_at(self.texture, self.size_m, self.offset_m, world_T_board)
         self.world.set_boards(boards)
         self._t += 33_333_333                 # a new instant: fresh sensor noise per frame
         obs = self.world.snapshot(np.zeros(4), t_ns=self._t)
@@ -187,13 +187,7 @@ class DriverBoardRenderer(WorldBoardRenderer):
 
     def render(self, world_T_board: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         from calibration.live import collect_frames
-        from sim.render import Board
-
-        boards = []
-        if world_T_board is not None:
-            shift = np.eye(4)
-            shift[:2, 3] = -self.offset_m
-            boards.append(Board(self.texture, self.size_m, world_T_board @ shift))
+        boards = _boards_at(self.texture, self.size_m, self.offset_m, world_T_board)
         self.world.set_boards(boards)
         placed = self.clock.now_ns() + int(0.05e9)        # frames exposed after this show it
         frame, _ = collect_frames(self.camera, 1, static=True, every=1, after_ns=placed,
