@@ -150,6 +150,16 @@ def _copy(reader: StreamReader, counted: _Counting, ofh, src: str, size: int) ->
         n_msg += 1
         last_t = max(last_t, m.log_time)
 
+    def add_record(r) -> None:
+        """Schemas, channels and messages alike, whether inside a chunk or between chunks."""
+        if isinstance(r, R.Schema):
+            pending_schemas[r.id] = r
+            add_schema(r)
+        elif isinstance(r, R.Channel):
+            add_channel(r)
+        elif isinstance(r, R.Message):
+            add_message(r)
+
     it = reader.records
     while True:
         try:
@@ -169,21 +179,10 @@ def _copy(reader: StreamReader, counted: _Counting, ofh, src: str, size: int) ->
                 reason = f"chunk ending near byte {counted.tell()} is damaged: {type(exc).__name__}: {exc}"
                 break
             for r in inner:
-                if isinstance(r, R.Schema):
-                    pending_schemas[r.id] = r
-                    add_schema(r)
-                elif isinstance(r, R.Channel):
-                    add_channel(r)
-                elif isinstance(r, R.Message):
-                    add_message(r)
+                add_record(r)
             n_chunks += 1
-        elif isinstance(rec, R.Schema):
-            pending_schemas[rec.id] = rec
-            add_schema(rec)
-        elif isinstance(rec, R.Channel):
-            add_channel(rec)
-        elif isinstance(rec, R.Message):
-            add_message(rec)
+        elif isinstance(rec, (R.Schema, R.Channel, R.Message)):
+            add_record(rec)
         elif isinstance(rec, R.Attachment):
             w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
             n_att += 1
