@@ -12,11 +12,13 @@ import math
 import threading
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from tdcr.clock import Clock
 
 DYNAMICS = ("trapezoid", "first_order", "second_order")
+_MODE = {name: i for i, name in enumerate(DYNAMICS)}
 
 
 class MotorError(ValueError):
@@ -79,7 +81,10 @@ class MotorBank:
         self._x = x0.copy()
         self._v = np.zeros(self.cfg.n)
         self._target = x0.copy()
-        self._speed = self.cfg.max_speed
+        self._speed = float(self.cfg.max_speed)
+        self._mode = _MODE[self.cfg.dynamics]
+        wn = 2.0 * math.pi * self.cfg.natural_hz       # second_order, grouped as the kernel uses them
+        self._wn2, self._cdamp = wn * wn, 2.0 * self.cfg.damping * wn
 
     # --- commands --------------------------------------------------------------------------
     def command(self, target, max_speed: float | None = None) -> None:
@@ -92,7 +97,7 @@ class MotorBank:
         with self._lock:
             self.advance_to(self.clock.now_ns())
             self._target = np.clip(tgt, self.cfg.min_q, self.cfg.max_q)
-            self._speed = self.cfg.max_speed if max_speed is None else min(max_speed, self.cfg.max_speed)
+            self._speed = float(self.cfg.max_speed if max_speed is None else min(max_speed, self.cfg.max_speed))
 
     def stop(self) -> None:
         """Decelerate at max_accel and hold where the motors come to rest."""
@@ -133,10 +138,12 @@ class MotorBank:
         """Integrate until the newest step is at or after t_ns."""
         with self._lock:
             need = -(-(int(t_ns) - self._t0) // self._step_ns)
-            while self._k < need:
-                self._step()
-                self._k += 1
-                self._q_hist[self._k % self._cap] = self._x
+            if self._k < need:
+                cfg = self.cfg
+                _advance(self._x, self._v, self._target, self._q_hist, self._k, need - self._k,
+                         self._mode, self._speed, cfg.max_accel, self._dt, cfg.tau_s, self._wn2,
+                         self._cdamp, cfg.min_q, cfg.max_q)
+                self._k = need
 
     def position_at(self, t_ns: int) -> np.ndarray:
         """Motor displacement [n] at host time t_ns, linearly interpolated on the step grid."""
@@ -174,27 +181,43 @@ class MotorBank:
             ks = np.arange(k0, k1 + 1)
             return self._t0 + ks * self._step_ns, self._q_hist[ks % self._cap].copy()
 
-    # --- dynamics --------------------------------------------------------------------------
-    def _step(self) -> None:
-        cfg, dt = self.cfg, self._dt
-        x, v = self._x, self._v
-        e = self._target - x
-        amax, vmax = cfg.max_accel, self._speed
-        if cfg.dynamics == "trapezoid":
-            v_des = np.sign(e) * np.minimum(vmax, np.sqrt(2.0 * amax * np.abs(e)))
-            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
-        elif cfg.dynamics == "first_order":
-            v_des = np.clip(e / cfg.tau_s, -vmax, vmax)
-            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
-        else:
-            wn = 2.0 * math.pi * cfg.natural_hz
-            acc = np.clip(wn * wn * e - 2.0 * cfg.damping * wn * v, -amax, amax)
-            v_new = np.clip(v + acc * dt, -vmax, vmax)
-        x_new = x + 0.5 * (v + v_new) * dt
-        # land exactly instead of chattering by a fraction of a micrometre around the target
-        settle = (np.abs(self._target - x_new) < amax * dt * dt) & (np.abs(v_new) < amax * dt)
-        x_new = np.where(settle, self._target, x_new)
-        v_new = np.where(settle, 0.0, v_new)
-        hit = (x_new <= cfg.min_q) | (x_new >= cfg.max_q)
-        self._x = np.clip(x_new, cfg.min_q, cfg.max_q)
-        self._v = np.where(hit, 0.0, v_new)
+
+
+# --- dynamics ------------------------------------------------------------------------------
+# One call integrates n steps of all motors into the history ring (a Python loop of ~15 numpy
+# calls per 1 kHz step cost ~20 us; here a step is ~20 ns). The arithmetic is the per-step
+# numpy code's, operation for operation and in the same order (no fastmath, so no contraction
+# or reassociation): trajectories are bit-identical to it (tests/devices/test_serial_motors.py
+# keeps that stepper as the reference).
+@nb.njit("void(float64[::1], float64[::1], float64[::1], float64[:, ::1], int64, int64, int64, "
+         "float64, float64, float64, float64, float64, float64, float64, float64)",
+         cache=True, nogil=True)
+def _advance(x, v, target, hist, k, n, mode, vmax, amax, dt, tau, wn2, cdamp, min_q, max_q):
+    cap = hist.shape[0]
+    dv = amax * dt
+    tol_x = amax * dt * dt
+    for _ in range(n):
+        for i in range(x.shape[0]):
+            xi, vi, ti = x[i], v[i], target[i]
+            e = ti - xi
+            if mode == 0:                                   # trapezoid
+                m = min(vmax, math.sqrt(2.0 * amax * abs(e)))
+                v_des = m if e > 0.0 else (-m if e < 0.0 else 0.0 * m)
+                v_new = vi + min(max(v_des - vi, -dv), dv)
+            elif mode == 1:                                 # first_order
+                v_des = min(max(e / tau, -vmax), vmax)
+                v_new = vi + min(max(v_des - vi, -dv), dv)
+            else:                                           # second_order
+                acc = min(max(wn2 * e - cdamp * vi, -amax), amax)
+                v_new = min(max(vi + acc * dt, -vmax), vmax)
+            x_new = xi + 0.5 * (vi + v_new) * dt
+            # land exactly instead of chattering by a fraction of a micrometre around the target
+            if abs(ti - x_new) < tol_x and abs(v_new) < dv:
+                x_new = ti
+                v_new = 0.0
+            if x_new <= min_q or x_new >= max_q:
+                v_new = 0.0
+            x[i] = min(max(x_new, min_q), max_q)
+            v[i] = v_new
+        k += 1
+        hist[k % cap, :] = x

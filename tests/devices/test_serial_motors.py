@@ -114,3 +114,94 @@ def test_thread_safe_readers_and_writer():
     for th in threads:
         th.join()
     assert not errors
+
+
+class _StepwiseBank(MotorBank):
+    """The per-step numpy integrator the kernel replaced, kept here as the reference."""
+
+    hits = 0                             # steps where a moving motor ran into a hard stop
+
+    def advance_to(self, t_ns: int) -> None:
+        with self._lock:
+            need = -(-(int(t_ns) - self._t0) // self._step_ns)
+            while self._k < need:
+                self._step_reference()
+                self._k += 1
+                self._q_hist[self._k % self._cap] = self._x
+
+    def _step_reference(self) -> None:
+        cfg, dt = self.cfg, self._dt
+        x, v = self._x, self._v
+        e = self._target - x
+        amax, vmax = cfg.max_accel, self._speed
+        if cfg.dynamics == "trapezoid":
+            v_des = np.sign(e) * np.minimum(vmax, np.sqrt(2.0 * amax * np.abs(e)))
+            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
+        elif cfg.dynamics == "first_order":
+            v_des = np.clip(e / cfg.tau_s, -vmax, vmax)
+            v_new = v + np.clip(v_des - v, -amax * dt, amax * dt)
+        else:
+            wn = 2.0 * np.pi * cfg.natural_hz
+            acc = np.clip(wn * wn * e - 2.0 * cfg.damping * wn * v, -amax, amax)
+            v_new = np.clip(v + acc * dt, -vmax, vmax)
+        x_new = x + 0.5 * (v + v_new) * dt
+        settle = (np.abs(self._target - x_new) < amax * dt * dt) & (np.abs(v_new) < amax * dt)
+        x_new = np.where(settle, self._target, x_new)
+        v_new = np.where(settle, 0.0, v_new)
+        hit = (x_new <= cfg.min_q) | (x_new >= cfg.max_q)
+        self.hits += int(np.count_nonzero(hit & (v_new != 0.0)))
+        self._x = np.clip(x_new, cfg.min_q, cfg.max_q)
+        self._v = np.where(hit, 0.0, v_new)
+
+
+def _script(seed: int, n_cmds: int = 40):
+    """A random command sequence: targets (some beyond the hard stops), speed caps, stop/halt."""
+    rng = np.random.default_rng(seed)
+    script = []
+    for _ in range(n_cmds):
+        wait_ns = int(rng.integers(1, 400)) * 1_000_000 + int(rng.integers(0, 1_000_000))
+        kind = rng.choice(["move", "move", "move", "move_capped", "stop", "halt"])
+        target = rng.uniform(-0.04, 0.04, 4)            # beyond +-0.03: clipped, lands on the stop
+        target[rng.random(4) < 0.2] = rng.choice([-0.03, 0.03])
+        near = rng.random(4) < 0.3                      # just inside a stop: overshoot runs into it
+        target[near] = rng.choice([-0.0297, 0.0297], size=int(near.sum()))
+        script.append((wait_ns, str(kind), target, float(rng.uniform(0.002, 0.03))))
+    return script
+
+
+def _run_script(bank: MotorBank, clock: ManualClock, script) -> np.ndarray:
+    for wait_ns, kind, target, speed in script:
+        clock.t += wait_ns
+        if kind == "move":
+            bank.command(target)
+        elif kind == "move_capped":
+            bank.command(target, max_speed=speed)
+        elif kind == "stop":
+            bank.stop()
+        else:
+            bank.halt()
+        # readers at odd instants between commands (interpolation, partial advances)
+        bank.position_at(clock.t - wait_ns // 3)
+    clock.t += 1_000_000_000
+    bank.position_at(clock.t)
+    return bank.history_between(bank.oldest_ns(), clock.t)[1]
+
+
+@pytest.mark.parametrize("dynamics", ["trapezoid", "first_order", "second_order"])
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_batched_kernel_matches_the_stepwise_integrator(dynamics, seed):
+    # second_order underdamped and fast, so it overshoots into the hard stops
+    extra = {"damping": 0.1, "natural_hz": 5.0, "max_accel": 5.0} if dynamics == "second_order" else {}
+    cfg = MotorConfig(dynamics=dynamics, history_s=30.0, initial=(0.01, -0.029, 0.0, 0.03), **extra)
+    script = _script(seed)
+    runs, banks = [], []
+    for cls in (MotorBank, _StepwiseBank):
+        clock = ManualClock()
+        banks.append(cls(cfg, clock, start_ns=clock.t))
+        runs.append(_run_script(banks[-1], clock, script))
+    fast, ref = runs
+    assert fast.shape == ref.shape and len(ref) > 5000
+    assert np.abs(ref).max() <= 0.03 and np.any(np.abs(ref) == 0.03)      # the stops were reached
+    if dynamics == "second_order":
+        assert banks[1].hits > 0         # and run into at speed (the others brake in time)
+    np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-12)
