@@ -41,6 +41,10 @@ def build_parser() -> argparse.ArgumentParser:
                          "simulator's truth, marked as such)")
     ap.add_argument("--color-format", choices=("jpeg", "raw"), default="jpeg")
     ap.add_argument("--jpeg-quality", type=int, default=90)
+    ap.add_argument("--compression", choices=("zstd", "lz4", "none"), default="zstd",
+                    help="MCAP chunk compression")
+    ap.add_argument("--zstd-level", type=int, default=1,
+                    help="1: half the CPU of 3 for ~12%% bigger files; 19: smallest, slow")
     ap.add_argument("--fps", type=int, default=30, choices=(6, 15, 30, 60))
     ap.add_argument("--session-name", default=None, help="file name without .mcap "
                                                          "(default: <UTC time>_<load>_<program>)")
@@ -58,7 +62,8 @@ def config_from_args(args: argparse.Namespace) -> SessionConfig:
                          duration_s=args.duration, operator=args.operator, note=args.note,
                          fast=args.fast is not None, fast_factor=args.fast or 0.0,
                          calibration=args.calibration, color_format=args.color_format,
-                         jpeg_quality=args.jpeg_quality, fps=args.fps, session_name=args.session_name,
+                         jpeg_quality=args.jpeg_quality, compression=args.compression,
+                         zstd_level=args.zstd_level, fps=args.fps, session_name=args.session_name,
                          min_free_mb=args.min_free_mb, device_timeout_s=args.device_timeout,
                          status=not args.no_status, seed=args.seed)
 

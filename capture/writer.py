@@ -1,8 +1,9 @@
 """MCAP writer of rig sessions: Foxglove schemas for images/calibration/transforms/logs, tdcr
 messages for the rest, session metadata and attachments (docs/recording-format.md).
 
-Chunks are zstd-compressed and closed at least every `flush_interval_s` of recording time (and at
-`chunk_bytes`), then flushed to the OS, so a SIGKILL loses at most that much: everything before
+Chunks are zstd-compressed (level 1 by default: half the CPU of zstd's usual 3 for ~12 % more
+bytes; `tdcr.zstd_level` explains how the level reaches mcap's writer) and closed at least every
+`flush_interval_s` of recording time (and at `chunk_bytes`), then flushed to the OS, so a SIGKILL loses at most that much: everything before
 the last closed chunk is read back by `tdcr recover`. The file is written as `<name>.mcap.part`
 and renamed to `<name>.mcap` only once complete, so a `.mcap` is always a finished recording.
 
@@ -32,6 +33,7 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 
 from capture.cameras.base import Intrinsics
 from tdcr import messages as M
+from tdcr import zstd_level
 
 log = logging.getLogger(__name__)
 
@@ -49,6 +51,7 @@ class WriterConfig:
     color_format: str = "jpeg"        # "jpeg" (foxglove.CompressedImage) | "raw" (RawImage rgb8)
     jpeg_quality: int = 90
     compression: str = "zstd"         # "zstd" | "lz4" | "none"
+    zstd_level: int = 1               # 1: ~270 MB/s a core here, 3 (zstd's default): ~140 MB/s, 12 % smaller
     chunk_bytes: int = 8 * 1024 * 1024  # upper bound of one chunk before compression
     flush_interval_s: float = 0.5     # close a chunk at least this often (recording time)
 
@@ -59,6 +62,10 @@ class WriterConfig:
             raise WriterError(f"jpeg_quality must be in 1..100, got {self.jpeg_quality}")
         if self.compression not in ("zstd", "lz4", "none"):
             raise WriterError(f"compression must be zstd, lz4 or none, got {self.compression!r}")
+        try:
+            zstd_level.check_level(self.zstd_level)
+        except ValueError as exc:
+            raise WriterError(str(exc)) from None
         if not self.flush_interval_s > 0:
             raise WriterError(f"flush_interval_s must be > 0, got {self.flush_interval_s}")
 
@@ -178,14 +185,20 @@ class RecordingWriter:
         except OSError as exc:
             raise WriterError(f"{self.part_path}: cannot create: {exc}") from exc
         comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}
+        self._level()
         self._w = ProtobufWriter(self._fh, chunk_size=self.cfg.chunk_bytes,
                                  compression=comp[self.cfg.compression])
         self._hard_flush()
+
+    def _level(self) -> None:
+        # per thread: the caller's thread is the one mcap compresses on
+        zstd_level.set_level(self.cfg.zstd_level)
 
     @property
     def _mcap(self) -> Any:
         if self._w is None:
             raise WriterError(f"{self.path}: writer is not open")
+        self._level()
         return self._w._writer  # the plain mcap Writer underneath: attachments, flush
 
     def add_metadata(self, name: str, data: dict[str, Any]) -> None:
@@ -204,6 +217,7 @@ class RecordingWriter:
             raise WriterError(f"{self.path}: writer is not open")
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
+        self._level()
         self._w.write_message(topic, msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq)
         self.messages += 1
         self._since_flush += 1
@@ -232,6 +246,7 @@ class RecordingWriter:
         """Finish the summary and rename `.mcap.part` -> `.mcap`; returns the final path."""
         if self._w is None:
             raise WriterError(f"{self.path}: writer is not open")
+        self._level()
         try:
             self._w.finish()
             self._fh.flush()

@@ -1,0 +1,69 @@
+"""The zstd level of a RecordingWriter reaches the chunks, and nobody else's."""
+
+from __future__ import annotations
+
+import threading
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from capture import writer as W
+from tdcr import zstd_level
+
+
+def _depthish(seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    return (400 + np.cumsum(rng.integers(-2, 3, (120, 160)), axis=1)).astype(np.uint16)
+
+
+def _record(path, level: int) -> tuple[int, list[np.ndarray]]:
+    w = W.RecordingWriter(path, W.WriterConfig(zstd_level=level))
+    w.open()
+    frames = [_depthish(i) for i in range(6)]
+    for i, d in enumerate(frames):
+        w.write("/camera/depth", W.depth_message(d, 1_000 + i), 1_000 + i)
+    w.close()
+    with open(path, "rb") as fh:
+        summary = make_reader(fh).get_summary()
+        sizes = [c.compressed_size for c in summary.chunk_indexes]
+    return sum(sizes), frames
+
+
+def test_levels_differ_and_read_back(tmp_path):
+    small, frames = _record(tmp_path / "l19.mcap", 19)
+    big, _ = _record(tmp_path / "l1.mcap", 1)
+    assert small < big                       # the level was used, not zstandard's default
+    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+    with open(tmp_path / "l19.mcap", "rb") as fh:
+        got = []
+        for _, _, msg in make_reader(fh).iter_messages():
+            m = RawImage()
+            m.ParseFromString(msg.data)
+            got.append(np.frombuffer(m.data, "<u2").reshape(m.height, m.width))
+    assert all(np.array_equal(a, b) for a, b in zip(got, frames)) and len(got) == len(frames)
+
+
+def test_other_threads_keep_the_default():
+    import mcap.writer as mw
+    import zstandard
+
+    data = b"".join(_depthish(i).tobytes() for i in range(20))
+    out = {}
+    zstd_level.set_level(19)                 # this thread only
+    try:
+        mine = mw.zstandard.compress(data)
+        t = threading.Thread(target=lambda: out.setdefault("other", mw.zstandard.compress(data)))
+        t.start()
+        t.join()
+    finally:
+        zstd_level.set_level(zstd_level.DEFAULT_LEVEL)
+    assert mine == zstandard.ZstdCompressor(level=19).compress(data)
+    assert out["other"] == zstandard.compress(data)          # what mcap did before
+    assert len(mine) < len(out["other"])
+
+
+@pytest.mark.parametrize("level", [0, 23, -8, 1.5])
+def test_bad_level_is_named(level):
+    with pytest.raises(W.WriterError, match="zstd level"):
+        W.WriterConfig(zstd_level=level)
