@@ -23,6 +23,7 @@ import signal
 import socket
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -60,7 +61,8 @@ class SessionConfig:
     fast_factor: float = 0.0                # x real time; 0: as fast as this machine renders (auto)
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"
-    compression: str = "zstd"               # MCAP chunks: zstd (smaller) | lz4 (~5x less CPU) | none
+    compression: str = "zstd"               # MCAP chunks: zstd (smaller) | lz4 (less CPU) | none
+    zstd_level: int = 1                     # 1: half the CPU of 3 for ~12 % bigger files
     jpeg_quality: int = 90
     fps: int = 30
     width: int = 640
@@ -82,7 +84,8 @@ class SessionConfig:
 
     def writer_config(self) -> W.WriterConfig:
         return W.WriterConfig(color_format=self.color_format, jpeg_quality=self.jpeg_quality,
-                              flush_interval_s=self.flush_interval_s, compression=self.compression)
+                              flush_interval_s=self.flush_interval_s, compression=self.compression,
+                              zstd_level=self.zstd_level)
 
     def camera_config(self, serial: str | None = None) -> CameraConfig:
         return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
@@ -137,6 +140,7 @@ CONTROLLER_EVENT_LEVELS = {"disconnected": "error", "reconnect_timeout": "error"
 # fast mode (a clock that can be held): frames waiting in the daemon's queues above which the
 # simulated clock is held until they are down to PACE_LOW, so a slow encoder loses nothing
 PACE_HIGH, PACE_LOW = 6, 2
+ACK_TIMEOUT_S = 0.5        # a command unanswered this long is logged as such in /tendons/command
 SETTLE_CAMERA_FRAMES = 15       # frames in the camera's clock fit before a session starts
 # driver threads that are the daemon's work (the sim's own threads, fake-d435/fake-controller, are not)
 DRIVER_THREADS = ("realsense-reader", "motor-reader")
@@ -160,6 +164,7 @@ class _Session:
         self.last_event_ns = 0
         self.last_state_ns = 0
         self.reorder_reported = False
+        self._pending_cmds: deque = deque()    # (TendonCommand, ack deadline ns), program thread only
         self.stop_reason = ""
         self.reason_lock = threading.Lock()
         self.ending = threading.Event()        # stop acquiring (camera, program)
@@ -375,6 +380,7 @@ class _Session:
                 if t >= self.t_end:
                     break
                 self.clock.sleep_until_ns(t)
+                self._log_acked_commands(ctrl)
                 rel = (t - self.t_start) / 1e9
                 if rel > self.traj.duration_s + 1.0 / self.program.rate_hz:
                     k += 1
@@ -393,9 +399,9 @@ class _Session:
                     elif failing and not error:
                         self.event("warning", "commands_resumed", f"targets reach the controller again (seq {seq})")
                     failing = bool(error)
-                    self.light_q.put((M.TOPIC_TENDON_COMMAND, M.TendonCommand(
+                    self._command_sent(M.TendonCommand(
                         timestamp=now, seq=int(seq or 0), kind="position", target=[float(v) for v in q],
-                        max_speed=max_speed or 0.0, error=error), now))
+                        max_speed=max_speed or 0.0, error=error))
                     self.stats.add("commands")
                     last_q, last_sent = (None if error else q), now
                 k += 1
@@ -403,11 +409,40 @@ class _Session:
             self._fail("program thread", exc)
         finally:
             try:
-                ctrl.stop()
+                seq = ctrl.stop()
                 now = max(self.clock.now_ns(), last_sent + 1)
-                self.light_q.put((M.TOPIC_TENDON_COMMAND, M.TendonCommand(timestamp=now, kind="stop"), now))
+                self._command_sent(M.TendonCommand(timestamp=now, kind="stop",
+                                                   seq=int(seq) if isinstance(seq, int) else 0))
             except Exception as exc:
                 log.warning("controller stop failed: %s", exc)
+            try:
+                self._log_acked_commands(ctrl, wait=True)
+            except Exception as exc:
+                log.warning("command acknowledgements not logged: %s", exc)
+
+    def _command_sent(self, msg: Any) -> None:
+        """A command goes to /tendons/command once its fate is known: acknowledged, refused
+        (error = the controller's code) or unanswered after ACK_TIMEOUT_S (error says so).
+        Commands that never left (error set, seq 0) are logged at once, in order."""
+        self._pending_cmds.append((msg, msg.timestamp + int(ACK_TIMEOUT_S * 1e9)))
+
+    def _log_acked_commands(self, ctrl: Any, wait: bool = False) -> None:
+        wait_ack = getattr(ctrl, "wait_ack", None)
+        while self._pending_cmds:
+            msg, deadline = self._pending_cmds[0]
+            if msg.seq and not msg.error and wait_ack is not None:
+                left = (deadline - self.clock.now_ns()) / 1e9 if wait else 0.0
+                ack = wait_ack(msg.seq, timeout_s=max(0.0, left))
+                if ack is None:
+                    if self.clock.now_ns() < deadline:
+                        return                      # not yet: the next round looks again
+                    msg.error = f"no acknowledgement within {ACK_TIMEOUT_S:g} s"
+                elif ack.ok:
+                    msg.acked = True
+                else:
+                    msg.error = ack.code_name
+            self._pending_cmds.popleft()
+            self.light_q.put((M.TOPIC_TENDON_COMMAND, msg, int(msg.timestamp)))
 
     # ------------------------------------------------------------ encode
     def encode_loop(self) -> None:

@@ -219,3 +219,35 @@ def test_losses_at_the_end_of_the_window_are_counted(tmp_path):
     assert abs(s.frames + s.dropped_frames - s.duration_s * 30) <= 1.5
     names = [m.proto.message for m in scan(s.path)[1] if m.topic == M.TOPIC_EVENTS]
     assert any("at the end of the session" in n for n in names)
+
+
+def test_refused_and_unanswered_commands_say_so(tmp_path):
+    """/tendons/command carries each command's fate: acked, the controller's refusal code, or
+    'no acknowledgement' when the answer never came."""
+    from types import SimpleNamespace
+
+    rig = stub_rig(ScaledClock(4.0))
+    ctrl = rig.controller
+
+    def wait_ack(seq, timeout_s=1.0):
+        if seq % 3 == 0:
+            return SimpleNamespace(ok=False, code_name="ERR_LIMIT")
+        if seq % 3 == 1:
+            return SimpleNamespace(ok=True, code_name="OK")
+        ctrl.clock.sleep(timeout_s)
+        return None
+
+    ctrl.wait_ack = wait_ack
+    s = record(_cfg(tmp_path, duration_s=1.5), rig)
+    _, msgs = scan(s.path)
+    moves = [m.proto for m in msgs if m.topic == M.TOPIC_TENDON_COMMAND and m.proto.kind == "position"]
+    assert len(moves) == s.commands > 10
+    for c in moves:
+        if c.seq % 3 == 0:
+            assert not c.acked and c.error == "ERR_LIMIT"
+        elif c.seq % 3 == 1:
+            assert c.acked and c.error == ""
+        else:
+            assert not c.acked and "no acknowledgement" in c.error
+    times = [m.log_time for m in msgs if m.topic == M.TOPIC_TENDON_COMMAND]
+    assert all(b > a for a, b in zip(times, times[1:]))

@@ -106,3 +106,14 @@ def test_real_time_30fps_drops_no_frame(tmp_path):
     assert s.dropped_frames == 0 and s.frame_gaps == 0, (s.dropped_camera, s.dropped_queue,
                                                          s.rig.fake_camera.stats, s.rig.camera.stats)
     assert abs(s.frames - s.duration_s * 30) <= 4
+
+
+def test_commands_are_logged_with_the_controllers_answer(fast):
+    s, world, rec, msgs = fast
+    cmds = [m.proto for m in msgs if m.topic == M.TOPIC_TENDON_COMMAND]
+    moves = [c for c in cmds if c.kind == "position"]
+    assert len(moves) == s.commands and moves
+    # the firmware emulator acknowledges every Move it takes; none was refused or unanswered
+    assert all(c.acked and not c.error for c in moves), [c for c in moves if not c.acked][:3]
+    assert len({c.seq for c in moves}) == len(moves)
+    assert cmds[-1].kind == "stop"
