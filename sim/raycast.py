@@ -197,6 +197,206 @@ def _hit(P, k, dx, dy, dz):
     return _hit_box(P, k, dx, dy, dz)
 
 
+# --- per-primitive invariants -----------------------------------------------------------------
+# A pixel loop casts thousands of rays at one primitive; every term of the `_hit_*` formulas
+# that does not depend on the ray is computed once per primitive into a row of Q (NQ columns)
+# by `_prepare`, and `_hitq` evaluates the rest. Each remaining operation is the same IEEE
+# operation on the same operands as in `_hit` (the ray's z is 1, and x * 1.0 == x exactly), so
+# the two give bit-identical hits and normals (tests/sim/test_sim_render_speed.py).
+NQ = 26
+
+
+@nb.njit(cache=True, nogil=True)
+def _prepare(p, q):
+    """Ray-independent terms of primitive row p into q (NQ,)."""
+    kind = int(p[0])
+    q[0] = kind
+    if kind == 0:                               # sphere: centre, radius, |c|^2 - r^2
+        cx, cy, cz, r = p[1], p[2], p[3], p[7]
+        q[1], q[2], q[3], q[4] = cx, cy, cz, r
+        q[5] = cx * cx + cy * cy + cz * cz - r * r
+        return
+    if kind == 3:                               # box: centre, rotation columns, slab offsets
+        for i in range(3):
+            rx, ry, rz = p[15 + i], p[18 + i], p[21 + i]
+            o = -(rx * p[1] + ry * p[2] + rz * p[3])
+            hlf = p[4 + i]
+            q[4 + 3 * i] = rx
+            q[5 + 3 * i] = ry
+            q[6 + 3 * i] = rz
+            q[13 + i] = o
+            q[16 + i] = -hlf - o
+            q[19 + i] = hlf - o
+            q[22 + i] = hlf
+        return
+    # capsule / flat cylinder: the segment a-b
+    ax, ay, az = p[1], p[2], p[3]
+    bax, bay, baz = p[4] - ax, p[5] - ay, p[6] - az
+    r = p[7]
+    oax, oay, oaz = -ax, -ay, -az
+    baba = bax * bax + bay * bay + baz * baz
+    baoa = bax * oax + bay * oay + baz * oaz
+    oaoa = oax * oax + oay * oay + oaz * oaz
+    q[1], q[2], q[3] = ax, ay, az
+    q[4], q[5], q[6] = p[4], p[5], p[6]
+    q[7] = r
+    q[8], q[9], q[10] = bax, bay, baz
+    q[11], q[12], q[13] = oax, oay, oaz
+    q[14] = baba
+    q[15] = baoa
+    q[16] = baba * oaoa - baoa * baoa - r * r * baba
+    q[17] = ax * ax + ay * ay + az * az - r * r             # end sphere at a
+    q[18] = p[4] * p[4] + p[5] * p[5] + p[6] * p[6] - r * r  # end sphere at b
+    q[19] = np.sqrt(baba)
+    q[20] = 1e-18 * baba
+
+
+@nb.njit(cache=True, nogil=True)
+def _prepare_all(P):
+    Q = np.empty((P.shape[0], NQ))
+    for k in range(P.shape[0]):
+        _prepare(P[k], Q[k])
+    return Q
+
+
+@nb.njit(cache=True, nogil=True)
+def _hitq_sphere(Q, k, dx, dy):
+    cx, cy, cz, r = Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4]
+    dd = dx * dx + dy * dy + 1.0
+    b = dx * cx + dy * cy + cz
+    h = b * b - dd * Q[k, 5]
+    if h < 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    t = (b - np.sqrt(h)) / dd
+    if t <= 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    return t, (t * dx - cx) / r, (t * dy - cy) / r, (t - cz) / r
+
+
+@nb.njit(cache=True, nogil=True)
+def _hitq_capsule(Q, k, dx, dy):
+    bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
+    baba = Q[k, 14]
+    baoa = Q[k, 15]
+    r = Q[k, 7]
+    bard = bax * dx + bay * dy + baz
+    rdoa = dx * Q[k, 11] + dy * Q[k, 12] + Q[k, 13]
+    dd = dx * dx + dy * dy + 1.0
+    a = baba * dd - bard * bard
+    b = baba * rdoa - baoa * bard
+    if a > Q[k, 20]:
+        h = b * b - a * Q[k, 16]
+        if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
+            return np.inf, 0.0, 0.0, 0.0
+        t = (-b - np.sqrt(h)) / a
+        y = baoa + t * bard
+        if t > 0.0 and 0.0 < y < baba:
+            kk = y / baba
+            return (t, (t * dx - Q[k, 1] - bax * kk) / r, (t * dy - Q[k, 2] - bay * kk) / r,
+                    (t - Q[k, 3] - baz * kk) / r)
+    best = np.inf
+    bnx = bny = bnz = 0.0
+    for end in range(2):
+        o = 1 + 3 * end
+        cx, cy, cz = Q[k, o], Q[k, o + 1], Q[k, o + 2]
+        bb = dx * cx + dy * cy + cz
+        h = bb * bb - dd * Q[k, 17 + end]
+        if h >= 0.0:
+            t = (bb - np.sqrt(h)) / dd
+            if 0.0 < t < best:
+                best = t
+                bnx, bny, bnz = (t * dx - cx) / r, (t * dy - cy) / r, (t - cz) / r
+    return best, bnx, bny, bnz
+
+
+@nb.njit(cache=True, nogil=True)
+def _hitq_cylinder(Q, k, dx, dy):
+    bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
+    baba = Q[k, 14]
+    baoa = Q[k, 15]
+    r = Q[k, 7]
+    bard = bax * dx + bay * dy + baz
+    rdoa = dx * Q[k, 11] + dy * Q[k, 12] + Q[k, 13]
+    dd = dx * dx + dy * dy + 1.0
+    a = baba * dd - bard * bard
+    b = baba * rdoa - baoa * bard
+    c = Q[k, 16]
+    if a > Q[k, 20]:
+        h = b * b - a * c
+        if h < 0.0:
+            return np.inf, 0.0, 0.0, 0.0
+        sh = np.sqrt(h)
+        t0 = (-b - sh) / a
+        t1 = (-b + sh) / a
+    else:  # ray parallel to the axis
+        if c > 0.0:
+            return np.inf, 0.0, 0.0, 0.0
+        t0, t1 = -np.inf, np.inf
+    if abs(bard) < 1e-300:
+        if not (0.0 <= baoa <= baba):
+            return np.inf, 0.0, 0.0, 0.0
+        s0, s1 = -np.inf, np.inf
+    else:
+        s0 = (0.0 - baoa) / bard
+        s1 = (baba - baoa) / bard
+        if s0 > s1:
+            s0, s1 = s1, s0
+    tin = max(t0, s0)
+    tout = min(t1, s1)
+    if tin > tout or tin <= 0.0:
+        return np.inf, 0.0, 0.0, 0.0
+    if s0 >= t0:  # entered through a cap
+        ln = Q[k, 19]
+        sgn = -1.0 if bard > 0.0 else 1.0
+        return tin, sgn * bax / ln, sgn * bay / ln, sgn * baz / ln
+    y = baoa + tin * bard
+    kk = y / baba
+    return (tin, (tin * dx - Q[k, 1] - bax * kk) / r, (tin * dy - Q[k, 2] - bay * kk) / r,
+            (tin - Q[k, 3] - baz * kk) / r)
+
+
+@nb.njit(cache=True, nogil=True)
+def _hitq_box(Q, k, dx, dy):
+    tin = -np.inf
+    tout = np.inf
+    axis = -1
+    sgn = 1.0
+    for i in range(3):
+        d = Q[k, 4 + 3 * i] * dx + Q[k, 5 + 3 * i] * dy + Q[k, 6 + 3 * i]
+        if abs(d) < 1e-300:
+            if abs(Q[k, 13 + i]) > Q[k, 22 + i]:
+                return np.inf, 0.0, 0.0, 0.0
+            continue
+        ta = Q[k, 16 + i] / d
+        tb = Q[k, 19 + i] / d
+        s = -1.0
+        if ta > tb:
+            ta, tb = tb, ta
+            s = 1.0
+        if ta > tin:
+            tin = ta
+            axis = i
+            sgn = s
+        if tb < tout:
+            tout = tb
+    if tin > tout or tin <= 0.0 or axis < 0:
+        return np.inf, 0.0, 0.0, 0.0
+    return tin, sgn * Q[k, 4 + 3 * axis], sgn * Q[k, 5 + 3 * axis], sgn * Q[k, 6 + 3 * axis]
+
+
+@nb.njit(cache=True, nogil=True)
+def _hitq(Q, k, dx, dy):
+    """`_hit(P, k, dx, dy, 1.0)` from the prepared row Q[k] of P[k], bit for bit."""
+    kind = int(Q[k, 0])
+    if kind == 0:
+        return _hitq_sphere(Q, k, dx, dy)
+    if kind == 1:
+        return _hitq_capsule(Q, k, dx, dy)
+    if kind == 2:
+        return _hitq_cylinder(Q, k, dx, dy)
+    return _hitq_box(Q, k, dx, dy)
+
+
 @nb.njit(cache=True, nogil=True)
 def _shade(P, k, dx, dy, dz, nx, ny, nz, lights, ambient):
     """Lambert + Blinn-Phong in linear RGB; lights rows are (direction to light xyz, intensity)."""
@@ -336,6 +536,8 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     ntx = (x1 - x0) // T + 1
     nty = (y1 - y0) // T + 1
     drawn = np.zeros((nty + 2, ntx + 2), dtype=np.uint8)     # padded by one tile
+    Q = _prepare_all(prims)
+    Qf = np.empty((1, NQ))
     for k in range(npr):
         p = prims[k]
         flags = int(p[13])
@@ -343,13 +545,13 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         if bu1 < bu0 or bv1 < bv0:
             continue
         thin = (flags & 2) != 0
-        fat = prims[k:k + 1]
         if thin:
             # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
-            fat = prims[k:k + 1].copy()
+            fat = p.copy()
             # (grown by the reach of a pixel's sub-samples at its far depth: every pixel that a
             # sub-sample of the solid can touch, and no more)
-            fat[0, 7] = p[7] + reach * max(_far_z(p), 1e-3)
+            fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
+            _prepare(fat, Qf[0])
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
         for v in range(bv0, bv1 + 1):
             cu0, cu1 = bu0, bu1
@@ -376,12 +578,12 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                 dx = xn[v, u]
                 dy = yn[v, u]
                 if thin:
-                    tf, _a, _b, _c = _hit(fat, 0, dx, dy, 1.0)
+                    tf, _a, _b, _c = _hitq(Qf, 0, dx, dy)
                     if tf == np.inf:           # the grown copy holds the solid: a miss of both
                         continue
                     force[v, u] = 1
                     drawn[(v - y0) // T + 1, (u - x0) // T + 1] = 1
-                t, nx, ny, nz = _hit(prims, k, dx, dy, 1.0)
+                t, nx, ny, nz = _hitq(Q, k, dx, dy)
                 if t == np.inf:
                     continue
                 stats[k, 3] += 1.0
@@ -405,11 +607,13 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     # (half its footprint at the primitive's far depth) the centre ray hits: the others cannot
     # be hit by any of its sub-samples, so they are not tested ss*ss times.
     grown = np.empty_like(prims)
+    Qg = np.empty((npr, NQ))
     always = np.zeros(npr, dtype=np.bool_)
     nearz = np.empty(npr)
     for k in range(npr):
         nearz[k] = _near_z(prims[k])
         grown[k] = _inflated(prims[k], reach * max(_far_z(prims[k]), 0.0) + 1e-9)
+        _prepare(grown[k], Qg[k])
         # a grown copy reaching the camera has no entry point in front of it: keep it always
         always[k] = not (cull and _near_z(grown[k]) > 1e-6)
     tcount = np.zeros(ntx * nty + 1, dtype=np.int64)
@@ -495,7 +699,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                             tg = 0.0
                             # spheres and capsules: the stadium is as tight as the grown solid
                             if not always[k] and (sr < 0.0 or prims[k, 0] >= 2.0):
-                                tg, _a, _b, _c = _hit(grown, k, xn[v, u], yn[v, u], 1.0)
+                                tg, _a, _b, _c = _hitq(Qg, k, xn[v, u], yn[v, u])
                             if tg < np.inf:
                                 # keep candidates nearest first (insertion; lists are short)
                                 j = nc
@@ -532,7 +736,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                 k = cand[c]
                                 if nearz[k] > best:      # this and the rest lie behind the hit
                                     break
-                                t, nx, ny, nz = _hit(prims, k, dx, dy, 1.0)
+                                t, nx, ny, nz = _hitq(Q, k, dx, dy)
                                 if t < best or (t == best and bk >= 0 and k < bk):   # ties: lowest index
                                     best = t
                                     bk = k

@@ -130,3 +130,23 @@ def test_culling_never_drops_a_hit():
             assert np.array_equal(a, b)
         assert np.allclose(fast[3][:, :4], slow[3][:, :4], rtol=1e-12, atol=1e-9)
         assert (fast[2] >= 0).sum() > 2000
+
+
+def test_prepared_hits_equal_plain_hits():
+    """`_hitq` on a primitive's prepared invariants gives `_hit`'s answer bit for bit (t and
+    normal), for every kind, thin and tilted solids, hits, misses and grazing rays."""
+    rng = np.random.default_rng(7)
+    prims = _random_solids(rng, 60)
+    grown = np.vstack([rc._inflated(p, 1e-3) for p in prims])
+    for P in (prims, grown):
+        Q = rc._prepare_all(P)
+        centres = P[:, rc.C_A:rc.C_A + 3] / P[:, rc.C_A + 2:rc.C_A + 3]
+        n_hit = 0
+        for k in range(len(P)):
+            # rays around the solid's centre: most hit or graze it, some miss
+            for dx, dy in centres[k, :2] + rng.normal(0, 0.02, (40, 2)):
+                a = rc._hit(P, k, dx, dy, 1.0)
+                b = rc._hitq(Q, k, dx, dy)
+                assert np.array_equal(np.array(a), np.array(b)), (k, int(P[k, 0]), a, b)
+                n_hit += a[0] < np.inf
+        assert n_hit > 300
