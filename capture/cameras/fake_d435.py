@@ -517,7 +517,7 @@ class FakeD435:
         if color.shape != (h, w, 3) or depth.shape != (h, w):
             raise CameraError(f"world.observe gave colour {color.shape} / depth {depth.shape}, "
                               f"the camera is {w}x{h}")
-        if abs(unit - self.world_depth_unit) > 1e-12:
+        if not _same_unit(unit, self.world_depth_unit):
             metres = depth.astype(np.float64) * self.world_depth_unit
             conv = np.rint(metres / unit)
             depth = np.where((depth > 0) & (conv <= 65535), conv, 0).astype(np.uint16)
@@ -531,6 +531,13 @@ class FakeD435:
             while len(self._truth) > self.fake.truth_frames:
                 self._truth.popitem(last=False)
         return color, depth
+
+
+def _same_unit(unit: float, world_unit: float) -> bool:
+    """True when converting 16-bit depth from world_unit to unit changes no value: the option is
+    a float32 (0.0001 reads back as 9.9999997e-05), and rescaling every frame by 1 + 2.5e-8 would
+    cost ~1 ms a frame to round each pixel back to itself."""
+    return abs(world_unit / unit - 1.0) * 65535 < 0.5
 
 
 def _software_frame(profile: Any, pixels: np.ndarray, bpp: int, k: int, ts_ms: float,

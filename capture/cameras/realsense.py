@@ -57,18 +57,11 @@ def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
     The minimiser of sum(y - a x - b) subject to y >= a x + b is the edge of the points' lower
     convex hull above mean(x) (the classic skew estimate for one-way delays).
     """
+    x = np.asarray(x, dtype=np.float64)
+    y = np.asarray(y, dtype=np.float64)
     order = np.argsort(x, kind="stable")
     xs, ys = x[order], y[order]
-    hull: list[int] = []
-    for i in range(len(xs)):
-        while len(hull) >= 2:
-            i0, i1 = hull[-2], hull[-1]
-            cross = (xs[i1] - xs[i0]) * (ys[i] - ys[i0]) - (ys[i1] - ys[i0]) * (xs[i] - xs[i0])
-            if cross <= 0:
-                hull.pop()
-            else:
-                break
-        hull.append(i)
+    hull = _lower_hull(xs, ys)
     if len(hull) == 1 or xs[hull[-1]] == xs[hull[0]]:
         return 1.0, float(np.min(y - x))
     xm = float(np.mean(x))
@@ -77,6 +70,43 @@ def lower_envelope(x: np.ndarray, y: np.ndarray) -> tuple[float, float]:
             break
     a = float((ys[i1] - ys[i0]) / (xs[i1] - xs[i0]))
     return a, float(ys[i0] - a * xs[i0])
+
+
+def _lower_hull(xs: np.ndarray, ys: np.ndarray) -> list[int]:
+    """Vertices of the lower convex hull of points sorted by x (collinear points dropped), by
+    divide and conquer on whole arrays: a hull has a handful of vertices, so this is a few numpy
+    passes where a point-by-point monotone chain spent ~5 ms of Python on a 900-frame window."""
+    n = len(xs)
+    if n == 0:
+        return []
+    # the chain starts at the lowest of the leftmost points and ends at the lowest rightmost one
+    left = np.flatnonzero(xs == xs[0])
+    first = int(left[np.argmin(ys[left])])
+    right = np.flatnonzero(xs == xs[-1])
+    last = int(right[np.argmin(ys[right])])
+    if first == last:
+        return [first]
+    # iterative in-order walk: (i, j, candidates) -> the vertices strictly between i and j
+    pending: list = [("edge", first, last, np.arange(n))]
+    result: list[int] = [first]
+    while pending:
+        item = pending.pop()
+        if item[0] == "vertex":
+            result.append(item[1])
+            continue
+        _, i, j, cand = item
+        cross = (xs[j] - xs[i]) * (ys[cand] - ys[i]) - (ys[j] - ys[i]) * (xs[cand] - xs[i])
+        below = cross < 0
+        if not below.any():
+            continue
+        sub = cand[below]
+        k = int(sub[np.argmin(cross[below])])
+        # in order: the part left of k, k itself, the part right of k (a stack: pushed reversed)
+        pending.append(("edge", k, j, sub))
+        pending.append(("vertex", k))
+        pending.append(("edge", i, k, sub))
+    result.append(last)
+    return result
 
 
 class CameraClockModel:

@@ -90,3 +90,39 @@ def test_clock_model_survives_a_start_up_transient_of_late_frames():
     errs = np.abs(np.array(errs))
     assert errs[-100:].max() < 500_000
     assert m.good and m.drift_ppm() == pytest.approx(-40.0, abs=10.0)
+
+
+def _monotone_chain_envelope(x, y):
+    """The point-by-point lower hull (Andrew's monotone chain) the fast version replaced."""
+    order = np.argsort(x, kind="stable")
+    xs, ys = x[order], y[order]
+    hull: list[int] = []
+    for i in range(len(xs)):
+        while len(hull) >= 2:
+            i0, i1 = hull[-2], hull[-1]
+            if (xs[i1] - xs[i0]) * (ys[i] - ys[i0]) - (ys[i1] - ys[i0]) * (xs[i] - xs[i0]) <= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    if len(hull) == 1 or xs[hull[-1]] == xs[hull[0]]:
+        return 1.0, float(np.min(y - x))
+    xm = float(np.mean(x))
+    for i0, i1 in zip(hull[:-1], hull[1:]):
+        if xs[i1] >= xm:
+            break
+    a = float((ys[i1] - ys[i0]) / (xs[i1] - xs[i0]))
+    return a, float(ys[i0] - a * xs[i0])
+
+
+def test_lower_envelope_equals_the_monotone_chain():
+    from capture.cameras.realsense import lower_envelope
+
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        n = int(rng.integers(1, 900))
+        x = np.cumsum(rng.uniform(3.0e7, 3.4e7, n)) + rng.uniform(0, 1e10)
+        y = x * (1 + rng.uniform(-1e-4, 1e-4)) + rng.exponential(rng.choice([1e5, 1e6]), n)
+        if trial % 3 == 0:
+            y = np.round(y / 1e4) * 1e4          # ties and collinear runs
+        assert lower_envelope(x, y) == _monotone_chain_envelope(x, y), trial

@@ -311,3 +311,15 @@ def test_camera_world_failure_loses_frames_not_the_camera():
     finally:
         cam.close()
         fake.stop()
+
+
+def test_float32_depth_unit_is_not_a_conversion():
+    """The depth_units option is a float32: 1e-4 reads back as 9.9999997e-05. Skipping the
+    rescale there must give exactly the converted values; a real change of unit must not skip."""
+    from capture.cameras.fake_d435 import _same_unit
+
+    unit = float(np.float32(1e-4))
+    d = np.arange(0, 65536, dtype=np.int64)
+    conv = np.rint(d * 1e-4 / unit)
+    assert _same_unit(unit, 1e-4) and np.array_equal(conv, d)
+    assert not _same_unit(1e-4, 1e-3) and not _same_unit(1e-4, 1e-4 * (1 + 2e-5))
