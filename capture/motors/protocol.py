@@ -80,15 +80,17 @@ class Message:
     FORMAT: ClassVar[str] = ""
     seq: int
 
+    STRUCT: ClassVar[struct.Struct]   # struct.Struct("<" + FORMAT), set once per class below
+
     def body(self) -> bytes:
-        return struct.pack("<" + self.FORMAT, *self._values())
+        return self.STRUCT.pack(*self._values())
 
     def _values(self) -> tuple:
         return tuple(getattr(self, f.name) for f in fields(self)[1:])
 
     @classmethod
     def from_body(cls, seq: int, body: bytes) -> "Message":
-        return cls(seq, *struct.unpack("<" + cls.FORMAT, body))
+        return cls(seq, *cls.STRUCT.unpack(body))
 
 
 # host -> controller
@@ -128,7 +130,7 @@ class Move(Message):
 
     @classmethod
     def from_body(cls, seq: int, body: bytes) -> "Move":
-        v = struct.unpack("<" + cls.FORMAT, body)
+        v = cls.STRUCT.unpack(body)
         return cls(seq, tuple(v[:4]), v[4])
 
 
@@ -211,7 +213,7 @@ class SetLimits(Message):
 
     @classmethod
     def from_body(cls, seq: int, body: bytes) -> "SetLimits":
-        v = struct.unpack("<" + cls.FORMAT, body)
+        v = cls.STRUCT.unpack(body)
         return cls(seq, tuple(v[0:4]), tuple(v[4:8]), v[8], v[9])
 
 
@@ -277,7 +279,7 @@ class EncoderReport(Message):
 
     @classmethod
     def from_body(cls, seq: int, body: bytes) -> "EncoderReport":
-        v = struct.unpack("<" + cls.FORMAT, body)
+        v = cls.STRUCT.unpack(body)
         return cls(seq, v[0], v[1], tuple(v[2:6]), tuple(v[6:10]), v[10])
 
 
@@ -300,11 +302,14 @@ MESSAGE_TYPES: dict[int, type[Message]] = {
 }
 
 
-def _body_size(cls: type[Message]) -> int | None:
-    return None if cls is Trajectory else struct.calcsize("<" + cls.FORMAT)
+for _cls in MESSAGE_TYPES.values():
+    _cls.STRUCT = struct.Struct("<" + _cls.FORMAT)      # Trajectory: "" (its body is built by hand)
+del _cls
 
-
-_BODY_SIZE = {t: _body_size(c) for t, c in MESSAGE_TYPES.items()}
+_BODY_SIZE = {t: (None if c is Trajectory else c.STRUCT.size) for t, c in MESSAGE_TYPES.items()}
+# an encoder report is 500 of the ~510 frames a second: header and body in one precompiled struct
+_REPORT = struct.Struct("<BH" + EncoderReport.FORMAT)
+_REPORT_RAW = _REPORT.size + _CRC.size
 
 
 # --- CRC and COBS ------------------------------------------------------------------------------
@@ -313,41 +318,59 @@ def crc32(data: bytes) -> int:
     return zlib.crc32(data) & 0xFFFFFFFF
 
 
+_CODE = [bytes((i,)) for i in range(256)]
+
+
 def cobs_encode(data: bytes) -> bytes:
-    out = bytearray([0])
-    code_at, code = 0, 1
-    for byte in data:
-        if byte == 0:
-            out[code_at] = code
-            code_at, code = len(out), 1
-            out.append(0)
-        else:
-            out.append(byte)
-            code += 1
-            if code == 0xFF:
-                out[code_at] = code
-                code_at, code = len(out), 1
-                out.append(0)
-    out[code_at] = code
-    return bytes(out)
+    """COBS by whole zero-free runs (split at the zeros, one code byte per piece) instead of per
+    byte; the output is byte for byte the classic encoder's (tests/devices/test_serial_protocol.py)."""
+    data = bytes(data)
+    if len(data) < 254:                  # every frame: no piece can need the 0xFF code
+        return b"".join([_CODE[len(run) + 1] + run for run in data.split(b"\x00")])
+    out: list[bytes] = []
+    for run in data.split(b"\x00"):
+        while len(run) >= 254:           # 254 non-zero bytes: code 0xFF, which implies no zero
+            out += (b"\xff", run[:254])
+            run = run[254:]
+        out += (_CODE[len(run) + 1], run)
+    return b"".join(out)
 
 
 def cobs_decode(data: bytes) -> bytes | None:
     """None if `data` is not valid COBS (a zero byte or a code running past the end)."""
-    out = bytearray()
-    i, n = 0, len(data)
+    n = len(data)
+    if not n:
+        return b""
+    if 0 in data:                        # every byte is a code or inside a block: never 0
+        return None
+    out = bytearray(data)
+    i = out[0]
+    if i != 0xFF:
+        # each code byte after the first stands where a zero was: overwrite the codes in place
+        # (one step per zero, not per byte) and drop the first; a 0xFF code (a 254-byte run,
+        # never in a frame of this protocol) takes the general path below
+        while i < n:
+            code = out[i]
+            if code == 0xFF:
+                break
+            out[i] = 0
+            i += code
+        else:
+            if i > n:
+                return None
+            del out[0]
+            return bytes(out)
+    parts: list[bytes] = []
+    i = 0
     while i < n:
         code = data[i]
-        if code == 0 or i + code > n:
+        if i + code > n:
             return None
-        block = data[i + 1:i + code]
-        if 0 in block:
-            return None
-        out += block
+        parts.append(data[i + 1:i + code])
         i += code
         if code != 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+            parts.append(b"\x00")
+    return b"".join(parts)
 
 
 # --- frames ------------------------------------------------------------------------------------
@@ -365,16 +388,31 @@ def encode(msg: Message) -> bytes:
     return b"\x00" + cobs_encode(raw) + b"\x00"
 
 
+def encode_report(seq: int, sample: int, mcu_time_us: int, counts, current_ma, status: int) -> bytes:
+    """`encode(EncoderReport(seq, sample, mcu_time_us, counts, current_ma, status))`, the same
+    bytes, without building the message (the emulator's per-report path)."""
+    try:
+        raw = _REPORT.pack(EncoderReport.TYPE, seq, sample, mcu_time_us, *counts, *current_ma, status)
+    except struct.error as exc:
+        raise ProtocolError(f"EncoderReport: {exc}") from exc
+    return b"\x00" + cobs_encode(raw + _CRC.pack(zlib.crc32(raw))) + b"\x00"
+
+
 def decode_frame(raw: bytes) -> Message | str:
     """A decoded (un-COBSed) frame -> message, or the name of the counter its failure goes to."""
-    if len(raw) < _HEADER.size + _CRC.size:
+    n = len(raw)
+    if n < _HEADER.size + _CRC.size:
         return "short_frames"
-    if crc32(raw[:-4]) != _CRC.unpack_from(raw, len(raw) - 4)[0]:
+    if zlib.crc32(raw[:-4]) != int.from_bytes(raw[-4:], "little"):
         return "crc_errors"
-    mtype, seq = _HEADER.unpack_from(raw)
+    mtype = raw[0]
+    if mtype == EncoderReport.TYPE and n == _REPORT_RAW:     # the stream's bulk: one unpack
+        v = _REPORT.unpack_from(raw)
+        return EncoderReport(v[1], v[2], v[3], v[4:8], v[8:12], v[12])
     cls = MESSAGE_TYPES.get(mtype)
     if cls is None:
         return "unknown_types"
+    seq = raw[1] | raw[2] << 8
     body = raw[3:-4]
     size = _BODY_SIZE[mtype]
     if size is not None and len(body) != size:
@@ -416,15 +454,19 @@ class StreamParser:
     def feed(self, data: bytes) -> list[Message]:
         out: list[Message] = []
         self.stats.bytes_in += len(data)
-        start = 0
-        while True:
-            end = data.find(b"\x00", start)
-            if end < 0:
-                self._append(data[start:])
-                return out
-            self._append(data[start:end])
-            self._finish(out)
-            start = end + 1
+        runs = bytes(data).split(b"\x00")
+        tail = runs.pop()                    # after the last delimiter: the next frame's start
+        for k, run in enumerate(runs):
+            if k == 0 and (self._buf or self._overflow):
+                self._append(run)            # completes the frame begun in an earlier feed
+                self._finish(out)
+            elif len(run) > self._MAX_ENCODED:
+                self.stats.oversize += 1
+                self.stats.bytes_discarded += len(run)
+            elif run:                        # empty: two delimiters in a row, a no-op
+                self._frame(run, out)
+        self._append(tail)
+        return out
 
     def reset(self) -> None:
         """Forget a partial frame (after a reconnect)."""
@@ -451,6 +493,9 @@ class StreamParser:
             return                       # empty frame between two delimiters: a no-op
         encoded = bytes(self._buf)
         self._buf.clear()
+        self._frame(encoded, out)
+
+    def _frame(self, encoded: bytes, out: list[Message]) -> None:
         raw = cobs_decode(encoded)
         if raw is None:
             self.stats.cobs_errors += 1

@@ -150,3 +150,125 @@ def test_protocol_document_examples_decode():
     for wire in frames:
         parser = P.StreamParser()
         assert len(parser.feed(wire)) == 1 and parser.stats.errors == 0, wire.hex(" ")
+
+
+def _cobs_encode_per_byte(data: bytes) -> bytes:
+    """The classic byte-at-a-time COBS encoder (the codec's before it worked on whole runs)."""
+    out = bytearray([0])
+    code_at, code = 0, 1
+    for byte in data:
+        if byte == 0:
+            out[code_at] = code
+            code_at, code = len(out), 1
+            out.append(0)
+        else:
+            out.append(byte)
+            code += 1
+            if code == 0xFF:
+                out[code_at] = code
+                code_at, code = len(out), 1
+                out.append(0)
+    out[code_at] = code
+    return bytes(out)
+
+
+def _cobs_decode_per_block(data: bytes) -> bytes | None:
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0 or i + code > n:
+            return None
+        block = data[i + 1:i + code]
+        if 0 in block:
+            return None
+        out += block
+        i += code
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def _random_payload(rng: random.Random) -> bytes:
+    """Zero-heavy, zero-free, long-run (>= 254, multiples of 254) and plain random byte strings."""
+    kind = rng.randrange(5)
+    n = rng.choice([0, 1, 2, 253, 254, 255, 508, 509, rng.randrange(0, 1200)])
+    if kind == 0:
+        return bytes(rng.choice([0, 0, 0, rng.randrange(256)]) for _ in range(n))
+    if kind == 1:
+        return bytes(rng.randrange(1, 256) for _ in range(n))
+    if kind == 2:                          # runs of chosen lengths between zeros
+        runs = [bytes(rng.randrange(1, 256) for _ in range(rng.choice([0, 253, 254, 255, 300])))
+                for _ in range(rng.randrange(1, 5))]
+        return b"\x00".join(runs)
+    if kind == 3:
+        return bytes(rng.choice([0, 0xFF, 1, 0xFE]) for _ in range(n))
+    return bytes(rng.randrange(256) for _ in range(n))
+
+
+def test_cobs_equals_the_per_byte_reference_on_random_data():
+    rng = random.Random(1234)
+    for _ in range(3000):
+        data = _random_payload(rng)
+        wire = P.cobs_encode(data)
+        assert wire == _cobs_encode_per_byte(data), data.hex()
+        assert 0 not in wire and P.cobs_decode(wire) == data
+        # decoding anything (valid, truncated, damaged, garbage) agrees with the reference too
+        junk = bytearray(wire)
+        if junk:
+            junk[rng.randrange(len(junk))] = rng.choice([0, 1, 0xFF, rng.randrange(256)])
+        for probe in (bytes(junk), wire[:rng.randrange(len(wire) + 1)], _random_payload(rng)):
+            assert P.cobs_decode(probe) == _cobs_decode_per_block(probe), probe.hex()
+
+
+def test_encode_report_is_encode_of_the_message():
+    rng = random.Random(99)
+    for _ in range(2000):
+        args = (rng.randrange(0x10000), rng.randrange(2**32), rng.randrange(2**64),
+                tuple(rng.choice([0, 1, -1, rng.randrange(-2**31, 2**31)]) for _ in range(4)),
+                tuple(rng.choice([0, 150, P.CURRENT_NOT_MEASURED, rng.randrange(-2**15, 2**15)])
+                      for _ in range(4)),
+                rng.randrange(0x10000))
+        wire = P.encode_report(*args)
+        assert wire == P.encode(P.EncoderReport(*args))
+        assert P.StreamParser().feed(wire) == [P.EncoderReport(*args)]
+    with pytest.raises(P.ProtocolError):
+        P.encode_report(0x10000, 0, 0, (0,) * 4, (0,) * 4, 0)
+    with pytest.raises(P.ProtocolError):
+        P.encode_report(0, 0, 0, (0,) * 3, (0,) * 4, 0)
+    with pytest.raises(P.ProtocolError):
+        P.encode_report(0, 0, 0, (2**31,) + (0,) * 3, (0,) * 4, 0)
+
+
+class _PerDelimiterParser(P.StreamParser):
+    """The parser's feed before it split whole chunks: one append/finish per delimiter."""
+
+    def feed(self, data: bytes) -> list[P.Message]:
+        out: list[P.Message] = []
+        self.stats.bytes_in += len(data)
+        start = 0
+        while True:
+            end = data.find(b"\x00", start)
+            if end < 0:
+                self._append(data[start:])
+                return out
+            self._append(data[start:end])
+            self._finish(out)
+            start = end + 1
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(pieces=st.lists(st.one_of(st.sampled_from([P.encode(m) for m in EXAMPLES]),
+                                 st.binary(max_size=80), st.just(b"\x01" * 300), st.just(b"\x00")),
+                       max_size=30),
+       cuts=st.lists(st.integers(0, 4000), max_size=10))
+def test_parser_matches_the_per_delimiter_reference(pieces, cuts):
+    wire = b"".join(pieces)
+    results = []
+    for parser in (P.StreamParser(), _PerDelimiterParser()):
+        out, last = [], 0
+        for c in sorted(min(c, len(wire)) for c in cuts) + [len(wire)]:
+            out += parser.feed(wire[last:max(last, c)])
+            last = max(last, c)
+        results.append((out, parser.stats, bytes(parser._buf), parser._overflow))
+    assert results[0] == results[1]
