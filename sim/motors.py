@@ -120,8 +120,8 @@ class MotorBank:
             return self._target.copy()
 
     def moving(self, tol: float = 1e-6) -> bool:
-        with self._lock:
-            return bool(np.any(np.abs(self._target - self._x) > tol) or np.any(np.abs(self._v) > tol))
+        with self._lock:       # asked once per encoder report: a kernel, not four numpy calls
+            return _moving(self._target, self._x, self._v, float(tol))
 
     def now_ns(self) -> int:
         return self.clock.now_ns()
@@ -221,3 +221,11 @@ def _advance(x, v, target, hist, k, n, mode, vmax, amax, dt, tau, wn2, cdamp, mi
             v[i] = v_new
         k += 1
         hist[k % cap, :] = x
+
+
+@nb.njit("boolean(float64[::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
+def _moving(target, x, v, tol):
+    for i in range(x.shape[0]):
+        if abs(target[i] - x[i]) > tol or abs(v[i]) > tol:
+            return True
+    return False

@@ -73,6 +73,15 @@ class FakeController:
         self.clock = clock
         self.cfg = cfg or FakeControllerConfig()
         self._rng = np.random.default_rng(self.cfg.seed)
+        # the reports' noise (4 encoder, 4 current, 1 timestamp jitter per report) comes from its
+        # own generator in blocks, so report i's noise is a function of (seed, i) whatever else
+        # draws from _rng, and a report costs no generator calls
+        self._noise_rng = np.random.default_rng([self.cfg.seed, 1])
+        self._noise: list[tuple] = []
+        self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
+        self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
+        self._sign_l = tuple(int(g) for g in self.cfg.sign)
+        self._drift_k = 1.0 + self.cfg.mcu_drift_ppm * 1e-6
         self._lock = threading.RLock()
         self._dir = tempfile.mkdtemp(prefix="tdcr-fake-ctrl-")
         self.port = os.path.join(self._dir, "ttyTDCR0")
@@ -102,8 +111,8 @@ class FakeController:
         self._rx_error = False
         self._tx_overflow = False
         self._last_rx_ns = 0
-        self._min = np.array(self.cfg.min_counts, dtype=np.int64)
-        self._max = np.array(self.cfg.max_counts, dtype=np.int64)
+        self._set_limits(np.array(self.cfg.min_counts, dtype=np.int64),
+                         np.array(self.cfg.max_counts, dtype=np.int64))
         self._max_speed = int(self.cfg.max_speed_cps)
         self._max_accel = int(self.cfg.max_accel_cps2)
         self._traj: deque[tuple[int, np.ndarray]] = deque()   # (mcu_us, counts)
@@ -424,21 +433,37 @@ class FakeController:
             target = self._traj_prev[1]
         self.motors.command(self._metres_of(target), self._max_speed / float(np.min(self.cfg.counts_per_m)))
 
+    _NOISE_BLOCK = 512
+
+    def _next_noise(self) -> tuple:
+        """(encoder noise [4] in counts, currents [4] in mA, jitter in ns) of the next report."""
+        if not self._noise:
+            cfg, n = self.cfg, self._NOISE_BLOCK
+            z = self._noise_rng.standard_normal((n, 9))
+            enc = (z[:, :4] * cfg.encoder_noise_counts).tolist()
+            cur = np.clip(np.round(150.0 + cfg.current_noise_ma * z[:, 4:8]), -32767, 32767)
+            cur = cur.astype(np.int64).tolist()
+            jit = (z[:, 8] * (cfg.mcu_jitter_us * 1000.0 if cfg.mcu_jitter_us > 0 else 0.0)).tolist()
+            self._noise = list(zip(enc, map(tuple, cur), jit))
+            self._noise.reverse()            # pop() from the end hands them out in order
+        return self._noise.pop()
+
     def _report(self, t_ns: int) -> None:
         sample = self._sample
         self._sample = (self._sample + 1) & 0xFFFFFFFF
-        q = self.motors.position_at(t_ns)
-        cpm = np.asarray(self.cfg.counts_per_m)
-        raw = q * cpm + self._rng.normal(0.0, self.cfg.encoder_noise_counts, size=4)
-        counts = np.asarray(self.cfg.zero_counts) + np.asarray(self.cfg.sign) * np.round(raw).astype(np.int64)
-        currents = np.clip(np.round(self._rng.normal(150.0, self.cfg.current_noise_ma, 4)), -32767, 32767)
-        mcu = max(self._last_report_us, self.mcu_time_us(t_ns, jitter=True))
+        q = self.motors.position_at(t_ns).tolist()
+        noise, currents, jitter = self._next_noise()
+        # Python floats on four values (numpy per call costs more than the arithmetic);
+        # round() is round-half-even as np.round
+        counts = tuple(z + g * round(qi * c + e) for qi, c, e, z, g in
+                       zip(q, self._cpm_l, noise, self._zero_l, self._sign_l))
+        mcu_t = self._mcu_offset_us + int(((t_ns - self._boot_ns) * self._drift_k + jitter) // 1000)
+        mcu = max(self._last_report_us, mcu_t)
         self._last_report_us = mcu
         status = self._status(counts)
         self._rx_error = self._tx_overflow = False
-        msg = P.EncoderReport(self._next_seq(), sample, mcu, tuple(int(c) for c in counts),
-                              tuple(int(c) for c in currents), status)
-        self.sent.append((sample, mcu, msg.counts, t_ns))
+        seq = self._next_seq()
+        self.sent.append((sample, mcu, counts, t_ns))
         if self._master is None:
             self.stats["lost_while_unplugged"] += 1
             return
@@ -446,7 +471,7 @@ class FakeController:
             self._drop -= 1
             self.stats["dropped"] += 1
             return
-        frame = P.encode(msg)
+        frame = P.encode_report(seq, sample, mcu, counts, currents, status)
         if self._corrupt > 0:
             self._corrupt -= 1
             self.stats["corrupted"] += 1
@@ -457,12 +482,17 @@ class FakeController:
         self._write(frame)
         self.stats["reports"] += 1
 
-    def _status(self, counts: np.ndarray) -> int:
+    def _set_limits(self, lo: np.ndarray, hi: np.ndarray) -> None:
+        self._min, self._max = lo, hi
+        self._lim_l = tuple(zip(lo.tolist(), hi.tolist()))
+
+    def _status(self, counts: tuple[int, ...]) -> int:
         s = 0
         s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
         s |= P.STATUS_BITS["FAULT"] if self._fault else 0
         s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
-        s |= P.STATUS_BITS["AT_LIMIT"] if np.any((counts <= self._min) | (counts >= self._max)) else 0
+        s |= P.STATUS_BITS["AT_LIMIT"] if any(c <= lo or c >= hi for c, (lo, hi) in
+                                              zip(counts, self._lim_l)) else 0
         s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
         s |= P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0
         s |= P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0
@@ -552,7 +582,7 @@ class FakeController:
             if np.any(lo >= hi) or msg.max_speed <= 0 or msg.max_accel <= 0:
                 self._ack(msg, "ERR_BAD_ARG")
                 return
-            self._min, self._max = lo, hi
+            self._set_limits(lo, hi)
             self._max_speed, self._max_accel = int(msg.max_speed), int(msg.max_accel)
             self._ack(msg, "OK")
         elif self._estop or self._fault:
