@@ -202,7 +202,9 @@ def _hit(P, k, dx, dy, dz):
 # that does not depend on the ray is computed once per primitive into a row of Q (NQ columns)
 # by `_prepare`, and `_hitq` evaluates the rest. Each remaining operation is the same IEEE
 # operation on the same operands as in `_hit` (the ray's z is 1, and x * 1.0 == x exactly), so
-# the two give bit-identical hits and normals (tests/sim/test_sim_render_speed.py).
+# the two give bit-identical hits and normals (tests/sim/test_sim_render_speed.py). The `_hitq*`
+# are inlined into their callers at numba level: called across the kind dispatch they cost ~4x
+# (the call and its tuple return dominate a ~5 ns intersection).
 NQ = 26
 
 
@@ -259,7 +261,7 @@ def _prepare_all(P):
     return Q
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_sphere(Q, k, dx, dy):
     cx, cy, cz, r = Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4]
     dd = dx * dx + dy * dy + 1.0
@@ -273,7 +275,7 @@ def _hitq_sphere(Q, k, dx, dy):
     return t, (t * dx - cx) / r, (t * dy - cy) / r, (t - cz) / r
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_capsule(Q, k, dx, dy):
     bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
     baba = Q[k, 14]
@@ -309,7 +311,7 @@ def _hitq_capsule(Q, k, dx, dy):
     return best, bnx, bny, bnz
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_cylinder(Q, k, dx, dy):
     bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
     baba = Q[k, 14]
@@ -355,7 +357,7 @@ def _hitq_cylinder(Q, k, dx, dy):
             (tin - Q[k, 3] - baz * kk) / r)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_box(Q, k, dx, dy):
     tin = -np.inf
     tout = np.inf
@@ -384,7 +386,7 @@ def _hitq_box(Q, k, dx, dy):
     return tin, sgn * Q[k, 4 + 3 * axis], sgn * Q[k, 5 + 3 * axis], sgn * Q[k, 6 + 3 * axis]
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _hitq(Q, k, dx, dy):
     """`_hit(P, k, dx, dy, 1.0)` from the prepared row Q[k] of P[k], bit for bit."""
     kind = int(Q[k, 0])
