@@ -525,24 +525,42 @@ class Shape:
         return self.p[-1].copy()
 
     def _locate(self, s_query) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(clipped s, segment index k, fraction t along it) of each query."""
+        sq, k, t, _ = self._lookup(s_query)
+        return sq, k, t
+
+    def _lookup(self, s_query) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple]:
+        """`_locate` and the Hermite basis of each query, memoised per (node grid, queries):
+        the renderer asks for the same arc lengths on the same grid every frame, and the
+        search, range check and basis cost more than the interpolation itself."""
         sq = np.atleast_1d(np.asarray(s_query, dtype=float))
+        key = (self.s.tobytes(), sq.tobytes())
+        hit = _LOOKUPS.get(key)
+        if hit is not None:
+            return hit
         if np.any(sq < self.s[0] - 1e-12) or np.any(sq > self.s[-1] + 1e-12):
             raise ValueError(f"s_query outside the backbone [0, {self.s[-1]}] m: {sq}")
         sq = np.clip(sq, self.s[0], self.s[-1])
         k = np.clip(np.searchsorted(self.s, sq, side="right") - 1, 0, len(self.s) - 2)
         h = self.s[k + 1] - self.s[k]
-        return sq, k, (sq - self.s[k]) / h
+        t = (sq - self.s[k]) / h
+        h, tc = h[:, None], t[:, None]
+        t2, t3 = tc * tc, tc * tc * tc
+        basis = (h, 2 * t3 - 3 * t2 + 1, t3 - 2 * t2 + tc, -2 * t3 + 3 * t2, t3 - t2)
+        for a in (sq, k, t, *basis):
+            a.setflags(write=False)
+        out = (sq, k, t, basis)
+        if len(_LOOKUPS) >= _LOOKUPS_MAX:
+            _LOOKUPS.pop(next(iter(_LOOKUPS)), None)        # oldest first
+        _LOOKUPS[key] = out
+        return out
 
     def points_at(self, s_query) -> np.ndarray:
         """(K, 3) backbone points; cubic Hermite between nodes using the exact tangents R e3."""
-        _, k, t = self._locate(s_query)
-        h = (self.s[k + 1] - self.s[k])[:, None]
-        t = t[:, None]
+        _, k, _, (h, c0, c1, c2, c3) = self._lookup(s_query)
         p0, p1 = self.p[k], self.p[k + 1]
         m0, m1 = self.R[k, :, 2] * h, self.R[k + 1, :, 2] * h
-        t2, t3 = t * t, t * t * t
-        return ((2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + t) * m0
-                + (-2 * t3 + 3 * t2) * p1 + (t3 - t2) * m1)
+        return c0 * p0 + c1 * m0 + c2 * p1 + c3 * m1
 
     def frames_at(self, s_query) -> np.ndarray:
         """(K, 3, 3) material frames, geodesic interpolation between nodes."""
@@ -550,6 +568,12 @@ class Shape:
         R0 = self.R[k]
         rel = np.einsum("kji,kjl->kil", R0, self.R[k + 1])
         return R0 @ _so3_exp(_so3_log(rel) * t[:, None])
+
+
+# memo of Shape._lookup: (node grid bytes, query bytes) -> read-only arrays; a handful of query
+# sets per world, so a small bound is plenty (dict order evicts the oldest)
+_LOOKUPS: dict[tuple[bytes, bytes], tuple] = {}
+_LOOKUPS_MAX = 64
 
 
 # ---------------------------------------------------------------------------------------------
