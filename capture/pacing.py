@@ -58,6 +58,16 @@ class PacedClock:
         with self._cond:
             return self._now_locked()
 
+    def set_factor(self, factor: float) -> None:
+        """Run at `factor` from now on; the timeline goes on from the current instant."""
+        if not factor > 0:
+            raise ValueError(f"clock factor must be > 0, got {factor}")
+        with self._cond:
+            mono = time.monotonic_ns()
+            self._start = self._start + int((mono - self._mono0) * self._factor) - self._debt
+            self._mono0, self._debt, self._factor = mono, 0, float(factor)
+            self._cond.notify_all()
+
     # ------------------------------------------------------------ holds
     def hold_at(self, t_ns: int) -> int:
         """Stop the clock at t_ns (or now, if that has passed) until `release(token)`."""

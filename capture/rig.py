@@ -234,18 +234,25 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     from capture.motors.fake_controller import FakeController
     from capture.motors.serial_controller import SerialController
 
-    world_cfg = None
-    if world is None:
-        from sim.loads import as_load
-        from sim.world import SimWorld, WorldConfig
-        world_cfg = _world_config(WorldConfig, as_load(cfg.load), cfg)
+    paced = clock is None and cfg.fast
     if clock is None:
-        factor = cfg.fast_factor
-        if cfg.fast and not factor > 0:
-            factor = auto_fast_factor(world_cfg, cfg.fps) if world_cfg is not None else 4.0
-        clock = PacedClock(factor) if cfg.fast else HostClock()
-    if world is None:
-        world = SimWorld(world_cfg, clock)
+        clock = PacedClock(cfg.fast_factor if cfg.fast_factor > 0 else 1.0) if cfg.fast else HostClock()
+    # a paced clock stands still while the world is built and its kernels compile (a cold numba
+    # cache takes ~20 s: at 8x that would be minutes of simulated time before the first frame)
+    building = clock.hold_at(clock.now_ns()) if paced else None
+    try:
+        made = world is None
+        if made:
+            from sim.loads import as_load
+            from sim.world import SimWorld, WorldConfig
+            world = SimWorld(_world_config(WorldConfig, as_load(cfg.load), cfg), clock)
+        if paced and not cfg.fast_factor > 0:
+            clock.set_factor(auto_fast_factor(world, cfg.fps) if made else 4.0)
+        elif made:
+            world.snapshot(np.zeros(4))     # compile (or load) the render kernels before any frame
+    finally:
+        if building is not None:
+            clock.release(building)
     robot = _robot_of(world)
     cam_cfg = cfg.camera_config()
     fake_cam = FakeD435(world, clock, cam_cfg)
@@ -285,15 +292,13 @@ RENDER_BUDGET = 1.0      # of one core for the simulated camera: the paced clock
                          # a whole core is the aim (nothing is lost when it is not there)
 
 
-def auto_fast_factor(world_cfg: Any, fps: float, max_factor: float = MAX_AUTO_FACTOR) -> float:
+def auto_fast_factor(world: Any, fps: float, max_factor: float = MAX_AUTO_FACTOR) -> float:
     """How much faster than real time the simulated rig can run on this machine without the fake
-    camera falling behind: time a few renders of bent shapes, keep them within RENDER_BUDGET of
-    one core. May be below 1 (slower than real time, same timeline) on a slow or busy machine."""
+    camera falling behind: time a few renders of bent shapes (world.snapshot leaves motors and
+    hysteresis alone; the first one compiles the kernels), keep them within RENDER_BUDGET of one
+    core. May be below 1 (slower than real time, same timeline) on a slow or busy machine."""
     import time as _time
 
-    from sim.world import SimWorld
-
-    world = SimWorld(world_cfg, HostClock())
     world.snapshot(np.zeros(4))                      # compiles the kernels (cached afterwards)
     r = float(world.robot.tendon_offset)
     costs = []
@@ -302,6 +307,7 @@ def auto_fast_factor(world_cfg: Any, fps: float, max_factor: float = MAX_AUTO_FA
         t0 = _time.perf_counter()                   # CPU cost of a render, not the timeline
         world.snapshot(q)
         costs.append(_time.perf_counter() - t0)
+    world.snapshot(np.zeros(4))                      # leave the statics warm start at rest
     per_frame = float(np.median(costs))
     factor = RENDER_BUDGET / max(per_frame * fps, 1e-9)
     factor = float(min(max_factor, max(0.1, round(factor, 2))))

@@ -65,3 +65,23 @@ def test_moving_a_hold_and_bad_factor():
     c.release(h)                                   # twice: harmless
     with pytest.raises(ValueError):
         PacedClock(0.0)
+
+
+def test_set_factor_goes_on_from_the_current_instant():
+    clock = PacedClock(2.0)
+    a = clock.now_ns()
+    time.sleep(0.05)
+    clock.set_factor(20.0)
+    b = clock.now_ns()
+    assert clock.factor == 20.0
+    assert 0.099e9 < b - a < 0.6e9                # >= 0.05 s at 2x, not re-timed at 20x (1 s)
+    time.sleep(0.05)
+    assert 0.99e9 < clock.now_ns() - b < 6e9      # >= 0.05 s at 20x
+    tok = clock.hold_at(clock.now_ns())
+    held = clock.now_ns()
+    clock.set_factor(5.0)
+    time.sleep(0.02)
+    assert clock.now_ns() == held                  # a hold still stands after the change
+    clock.release(tok)
+    with pytest.raises(ValueError):
+        clock.set_factor(0.0)

@@ -52,3 +52,30 @@ def test_bad_rig_yaml_names_the_file_and_field(tmp_path, text, needle):
 def test_fast_is_for_the_simulated_rig_only(tmp_path):
     with pytest.raises(RigError, match="--fast"):
         make_rig(SessionConfig(rig=str(tmp_path / "rig.yaml"), fast=True))
+
+
+def test_fast_clock_stands_while_the_world_is_built(monkeypatch):
+    """A cold numba cache compiles for ~20 s inside SimWorld(); a paced clock must not run on
+    meanwhile (at 8x that was minutes of simulated time, past the motors' kept history)."""
+    import time
+
+    import sim.world
+    from capture.rig import make_fake_rig
+
+    built = {}
+    real_init = sim.world.SimWorld.__init__
+
+    def slow_init(self, config=None, clock=None):
+        real_init(self, config, clock)
+        built["t"] = clock.now_ns()
+        time.sleep(0.3)                           # stands in for the compiler
+
+    monkeypatch.setattr(sim.world.SimWorld, "__init__", slow_init)
+    rig = make_fake_rig(SessionConfig(rig="fake", fast=True, fast_factor=50.0, status=False))
+    try:
+        assert rig.clock.factor == 50.0
+        # 0.3 s of wall time at 50x would be 15 s of simulated time; standing, it is ~none
+        assert rig.clock.now_ns() - built["t"] < 2e9
+    finally:
+        for fn in rig.on_close:
+            fn()
