@@ -18,6 +18,11 @@ records `programs/cycles.yaml` for --duration seconds per run (--runs WORLD:FPS)
                                             world's rendering/physics threads are not counted
   process_cpu_percent                       everything in the process, sim included
   mb_per_s                                  file bytes per recorded second
+  wall_s, total_wall_s                      the session's wall time; with building the rig and
+                                            closing the file (what `tdcr capture --fast` takes)
+
+A 'fast' run (the --fast paced clock) records --fast-duration seconds (default 30: the whole
+cycles program) and is reported at the top level as fast_session_wall_s / fast_speed_x_real_time.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import json
 import logging
 import sys
 import tempfile
+import time
 from pathlib import Path
 
 import numpy as np
@@ -120,6 +126,7 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
                         duration_s=duration, status=False, min_free_mb=100.0, color_format=color_format,
                         session_name=f"bench_{world_kind}_{fps}fps", fast=fast)
     clock = None if fast else HostClock()          # fast: the rig picks a PacedClock factor
+    wall0 = time.monotonic()
     world = None
     if world_kind == "replay":
         from sim.loads import as_load
@@ -127,6 +134,7 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
         world = PrerenderedWorld(SimWorld(WorldConfig(load=as_load("free")), clock))
     rig = make_fake_rig(cfg, clock, world=world)
     s = record(cfg, rig)
+    total_wall = time.monotonic() - wall0
     res = {"world": world_kind, "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
            "frame_gaps": s.frame_gaps, "encoder_rate_hz": round(s.encoder_rate_hz, 1),
            "daemon_cpu_percent": round(100 * s.daemon_cpu_s / s.wall_s, 1),
@@ -134,7 +142,8 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
            "mb_per_s": round(s.mb_per_s, 2), "duration_s": round(s.duration_s, 2),
            "frame_queue_max": s.frame_q_max, "write_queue_max": s.write_q_max,
            "sync_flags": s.sync_flags, "clock_factor": round(s.clock_factor, 2),
-           "wall_s": round(s.wall_s, 2), "speed_x_real_time": round(s.duration_s / max(s.wall_s, 1e-9), 2),
+           "wall_s": round(s.wall_s, 2), "total_wall_s": round(total_wall, 2),
+           "bytes": s.bytes, "speed_x_real_time": round(s.duration_s / max(s.wall_s, 1e-9), 2),
            "clock_held_wall_s": round(s.clock_held_wall_s, 2),
            "thread_cpu_s": {k: round(v, 3) for k, v in s.thread_cpu_s.items()}}
     res.update({k: (round(v, 1) if isinstance(v, float) else v) for k, v in sync_errors(s.path, rig).items()})
@@ -145,7 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="tdcr bench capture", description=__doc__.split("\n\n")[0])
     ap.add_argument("--json", action="store_true", help="print one JSON object (the default output)")
     ap.add_argument("--duration", type=float, default=10.0, help="seconds per session")
-    ap.add_argument("--runs", nargs="+", default=["replay:30", "replay:60", "sim:30"],
+    ap.add_argument("--fast-duration", type=float, default=30.0, help="seconds of a 'fast' session")
+    ap.add_argument("--runs", nargs="+", default=["replay:30", "replay:60", "sim:30", "fast:30"],
                     help="WORLD:FPS per session; WORLD 'replay' (pre-rendered images: the pipeline "
                          "alone), 'sim' (rendering live, as `tdcr capture --rig fake`) or 'fast' "
                          "(rendering live on the paced fast-mode clock, as `--fast`)")
@@ -160,9 +170,16 @@ def main(argv: list[str] | None = None) -> int:
             kind, _, fps = spec.partition(":")
             if kind not in ("replay", "sim", "fast") or not fps.isdigit():
                 ap.error(f"--runs: expected WORLD:FPS with WORLD replay, sim or fast, got {spec!r}")
-            runs.append(run_one(int(fps), args.duration, out, args.color_format, kind))
+            duration = args.fast_duration if kind == "fast" else args.duration
+            runs.append(run_one(int(fps), duration, out, args.color_format, kind))
     head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sync_flags")}
     head["runs"] = runs
+    fast = [r for r in runs if r["world"] == "fast"]
+    if fast:
+        head["fast_session_s"] = fast[0]["duration_s"]
+        head["fast_session_wall_s"] = fast[0]["total_wall_s"]
+        head["fast_speed_x_real_time"] = round(fast[0]["duration_s"] / max(fast[0]["total_wall_s"], 1e-9), 2)
+        head["fast_dropped_frames"] = fast[0]["dropped_frames"]
     head["note"] = ("real-time simulated rig on this machine; the first run's figures at the top "
                     "level; daemon_cpu_percent excludes the simulated world's threads; 'replay' "
                     "isolates the pipeline from the renderer's cost")

@@ -48,6 +48,7 @@ DEPTH_WIDTHS = (640, 848)
 WRAP_US = 1 << 32
 PACE_WAIT_S = 2.0           # fast mode: longest wall wait for the host to take earlier frames
 DELIVERY_YIELD_S = 0.0003   # wall time the producer sleeps after a delivery (releases the GIL)
+TAKEN_WAIT_S = 0.02         # fast mode: longest wall wait for the host to stamp a delivered frame
 
 
 @dataclass(frozen=True)
@@ -234,6 +235,9 @@ class FakeD435:
         # fast mode only: a callable saying whether the host has taken what was delivered (the
         # simulated rig wires the driver's counters here), so the held clock waits for the host
         self.downstream_ready: Any = None
+        # fast mode: () -> int, how many framesets the host has taken (and stamped) so far; the
+        # clock stands at the delivery instant until it grows, so the arrival time is exact
+        self.host_taken: Any = None
         self._warmed = False
 
     # ------------------------------------------------------------ what the driver calls
@@ -493,9 +497,15 @@ class FakeD435:
             deadline = time.monotonic() + PACE_WAIT_S
             while not self.downstream_ready() and time.monotonic() < deadline and not self._stop.is_set():
                 time.sleep(0.0005)
+        taken = self.host_taken() if hold is not None and self.host_taken is not None else None
         for sensor, frame in pushes:
             self._push(sensor, frame, k, meta)
-        time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
+        if taken is None:
+            time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
+        else:
+            deadline = time.monotonic() + TAKEN_WAIT_S
+            while self.host_taken() <= taken and time.monotonic() < deadline and not self._stop.is_set():
+                time.sleep(0.00005)
         self.stats["sent"] += 1
 
     def _push(self, sensor: Any, frame: Any, k: int, meta: dict) -> None:

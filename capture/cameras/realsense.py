@@ -301,6 +301,7 @@ class RealSenseCamera:
         self._removed = threading.Event()
         self._ctx: Any = None
         self.handled = 0                  # framesets taken from the syncer (paired or not)
+        self.received = 0                 # ... of which the arrival time has been taken
         self._latency_ns = int(round(self.cfg.latency_s * 1e9))
         for name, v in (("fps", self.cfg.fps), ("width", self.cfg.width), ("height", self.cfg.height)):
             if v <= 0:
@@ -489,6 +490,8 @@ class RealSenseCamera:
                     continue
                 ok, fs = st.syncer.try_wait_for_frames(100)
                 now = self.clock.now_ns()
+                if ok:
+                    self.received += 1
                 if not ok:
                     if self._removed.is_set() or now - last_ns > self.cfg.stall_timeout_s * 1e9:
                         self._stats["stalls"] += 1
