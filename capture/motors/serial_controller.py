@@ -21,8 +21,11 @@ Events (`events()` / `subscribe_events`) are tuples `(kind, t_ns, *detail)`:
 from __future__ import annotations
 
 import dataclasses
+import errno
 import itertools
 import logging
+import os
+import select
 import threading
 import time
 from collections import deque
@@ -30,6 +33,11 @@ from typing import Callable
 
 import numpy as np
 import serial
+
+try:
+    from serial.serialposix import Serial as _PosixSerial
+except ImportError:                          # not a POSIX host: pyserial's read everywhere
+    _PosixSerial = None
 
 from capture.motors import protocol as P
 from capture.motors.base import ClockModel, ControllerConfig, EncoderSample
@@ -49,6 +57,51 @@ class ControllerError(RuntimeError):
 
 PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
 
+_SAMPLE_FIELDS = ("seq", "mcu_time_us", "host_ns", "arrival_ns", "counts", "q", "current", "status")
+assert tuple(f.name for f in dataclasses.fields(EncoderSample)) == _SAMPLE_FIELDS, \
+    "EncoderSample changed: update _encoder_sample"
+
+
+_RETRY_ERRNOS = (errno.EAGAIN, errno.EALREADY, errno.EWOULDBLOCK, errno.EINPROGRESS, errno.EINTR)
+
+
+def _read_available(ser: serial.SerialBase, timeout_s: float) -> bytes:
+    """What the port holds, waiting up to timeout_s for the first byte.
+
+    pyserial's `read(max(1, in_waiting))` wakes on the first byte of a burst, returns that one
+    (a frame's leading delimiter) and needs a second pass for the rest: an ioctl, two selects and
+    its Timeout bookkeeping per burst. On a POSIX port this is one select and one os.read, with
+    pyserial's error semantics (no data after readiness = disconnected); other ports (URLs)
+    keep pyserial's read."""
+    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
+    if fd is None:                           # also a closed port: pyserial raises PortNotOpenError
+        return ser.read(max(1, ser.in_waiting))
+    abort = getattr(ser, "pipe_abort_read_r", None)
+    try:
+        ready, _, _ = select.select([fd] if abort is None else [fd, abort], [], [], timeout_s)
+        if not ready:
+            return b""
+        if abort is not None and abort in ready:    # cancel_read()
+            os.read(abort, 1000)
+            return b""
+        data = os.read(fd, 65536)
+    except OSError as exc:
+        if exc.errno in _RETRY_ERRNOS:
+            return b""
+        raise serial.SerialException(f"read failed: {exc}") from exc
+    if not data:
+        raise serial.SerialException("device reports readiness to read but returned no data "
+                                     "(device disconnected or multiple access on port?)")
+    return data
+
+
+def _encoder_sample(*values) -> EncoderSample:
+    """EncoderSample(*values) without the frozen dataclass's __init__ (one object.__setattr__ per
+    field: ~5 of the reader's ~30 us a report). The instance is the same: frozen, equal, hashable."""
+    s = object.__new__(EncoderSample)
+    s.__dict__.update(zip(_SAMPLE_FIELDS, values))
+    return s
+
 
 class SerialController:
     """MotorController on a serial port, a pty path or any pyserial URL."""
@@ -64,6 +117,9 @@ class SerialController:
         self._cpm = np.asarray(self.cfg.counts_per_m, dtype=float)
         self._zero = np.asarray(self.cfg.zero_counts, dtype=np.int64)
         self._sign = np.asarray(self.cfg.sign, dtype=np.int64)
+        self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
+        self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
+        self._sign_l = tuple(int(g) for g in self.cfg.sign)
         self.sync = ClockSync(sync_cfg)
         self._ser: serial.SerialBase | None = None
         self._parser = P.StreamParser()
@@ -374,7 +430,7 @@ class SerialController:
         if ser is None:
             self._release_ping_holds()
             raise serial.SerialException("port closed")
-        data = ser.read(max(1, ser.in_waiting))
+        data = _read_available(ser, self.cfg.read_timeout_s)
         if data:
             t = self.clock.now_ns()
             for msg in self._parser.feed(data):
@@ -450,14 +506,17 @@ class SerialController:
 
     # --- frames in -------------------------------------------------------------------------
     def _dispatch(self, msg: P.Message, t: int) -> None:
-        if self._last_rx_seq is not None:
-            seq = P.unwrap(self._last_rx_seq, msg.seq, 16)
-            if seq > self._last_rx_seq + 1:
-                self._stats["link_lost_frames"] += seq - self._last_rx_seq - 1
-            self._last_rx_seq = max(seq, self._last_rx_seq)
+        last = self._last_rx_seq
+        if last is not None and (last + 1) & 0xFFFF == msg.seq:
+            self._last_rx_seq = last + 1         # the usual case: the next frame, no unwrap
+        elif last is not None:
+            seq = P.unwrap(last, msg.seq, 16)
+            if seq > last + 1:
+                self._stats["link_lost_frames"] += seq - last - 1
+            self._last_rx_seq = max(seq, last)
         else:
             self._last_rx_seq = msg.seq
-        if isinstance(msg, P.EncoderReport):
+        if type(msg) is P.EncoderReport:
             self._on_report(msg, t)
         elif isinstance(msg, P.Pong):
             sent = self._pending_pings.pop(msg.token, None)
@@ -497,35 +556,39 @@ class SerialController:
             return
         # EncoderSample.seq = the firmware's counter, unwrapped, and shifted after a controller
         # restart so that it keeps increasing within this driver's life
-        raw = P.unwrap(self._last_raw, msg.sample, 32)
-        if self._last_raw is not None and not self._rebase:
-            if raw <= self._last_raw:
-                if self._last_raw - raw < 4 * self.cfg.ring_size:
-                    return                   # duplicate or stale: never hand it out twice
-                self._rebase = True          # went far back: the counter restarted
-            elif raw > self._last_raw + 1:
-                missing = raw - self._last_raw - 1
-                self._stats["gaps"] += 1
-                self._stats["lost_reports"] += missing
-                self._emit("report_gap", self._last_seq + 1, missing, t=t)
-        if self._rebase:
-            raw = msg.sample
-            if self._last_seq is not None:
-                log.warning("controller report counter restarted at %d", msg.sample)
-                self._emit("report_counter_reset", self._last_seq, msg.sample, t=t)
-                self._seq_base = self._last_seq + 1 - raw
-            self._rebase = False
+        last_raw = self._last_raw
+        if last_raw is not None and not self._rebase and (last_raw + 1) & 0xFFFFFFFF == msg.sample:
+            raw = last_raw + 1                   # the usual case: the next report
+        else:
+            raw = P.unwrap(last_raw, msg.sample, 32)
+            if last_raw is not None and not self._rebase:
+                if raw <= last_raw:
+                    if last_raw - raw < 4 * self.cfg.ring_size:
+                        return               # duplicate or stale: never hand it out twice
+                    self._rebase = True      # went far back: the counter restarted
+                elif raw > last_raw + 1:
+                    missing = raw - last_raw - 1
+                    self._stats["gaps"] += 1
+                    self._stats["lost_reports"] += missing
+                    self._emit("report_gap", self._last_seq + 1, missing, t=t)
+            if self._rebase:
+                raw = msg.sample
+                if self._last_seq is not None:
+                    log.warning("controller report counter restarted at %d", msg.sample)
+                    self._emit("report_counter_reset", self._last_seq, msg.sample, t=t)
+                    self._seq_base = self._last_seq + 1 - raw
+                self._rebase = False
         self._last_raw = raw
         self._last_rx_ns = t
         sample = self._last_seq = raw + self._seq_base
-        counts = np.array(msg.counts, dtype=np.int64)
-        q = self._sign * (counts - self._zero) / self._cpm
-        current = None
-        if all(c != P.CURRENT_NOT_MEASURED for c in msg.current_ma):
-            current = np.array(msg.current_ma, dtype=float) * 1e-3
-        host = model.to_host_ns(msg.mcu_time_us)
-        s = EncoderSample(seq=sample, mcu_time_us=msg.mcu_time_us, host_ns=host, arrival_ns=t,
-                          counts=counts, q=q, current=current, status=msg.status)
+        # four values: Python scalars, one array each (exactly sign * (counts - zero) / cpm and
+        # current * 1e-3 in float64, as the numpy expressions gave)
+        c = msg.counts
+        q = np.array([g * (ci - z) / m for ci, z, g, m in zip(c, self._zero_l, self._sign_l, self._cpm_l)])
+        cur = msg.current_ma
+        current = None if P.CURRENT_NOT_MEASURED in cur else np.array([x * 1e-3 for x in cur])
+        s = _encoder_sample(sample, msg.mcu_time_us, model.to_host_ns(msg.mcu_time_us), t,
+                            np.array(c, dtype=np.int64), q, current, msg.status)
         with self._lock:
             if len(self._queue) == self._queue.maxlen:
                 self._stats["ring_overflow"] += 1

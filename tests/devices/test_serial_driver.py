@@ -288,3 +288,35 @@ def test_version_refusal_is_a_clear_error(monkeypatch):
         assert clock.now_ns() - t0 < 0.5e9
     finally:
         fake.stop()
+
+
+def test_report_to_sample_conversion_is_the_numpy_formula():
+    """The reader's scalar fast path gives exactly sign * (counts - zero) / cpm and mA * 1e-3."""
+    from capture.motors import protocol as P
+    from capture.motors.base import ClockModel
+
+    cfg = ControllerConfig(port="unused", counts_per_m=(200_000.0, 123_456.7, 5_000.0, 1e6),
+                           zero_counts=(0, 17, -300, 2**20), sign=(1, -1, 1, -1))
+    drv = SerialController(cfg)
+    drv.sync._model = ClockModel(a=1.0 + 3e-5, b=-12345.0, residual_ns=1.0, n_samples=8)
+    got = []
+    drv.subscribe(got.append)
+    rng = np.random.default_rng(5)
+    msgs = []
+    for k in range(200):
+        counts = tuple(int(c) for c in rng.integers(-2**31, 2**31, 4))
+        cur = tuple(int(c) for c in rng.integers(-2**15, 2**15, 4)) if k % 7 else (150, P.CURRENT_NOT_MEASURED, 0, 1)
+        msgs.append(P.EncoderReport(k, 1000 + k, 7_000_000 + 2000 * k, counts, cur, k & 0xFF))
+        drv._dispatch(msgs[-1], 10**9 + k)
+    assert len(got) == len(msgs)
+    for m, s in zip(msgs, got):
+        counts = np.array(m.counts, dtype=np.int64)
+        np.testing.assert_array_equal(s.counts, counts)
+        np.testing.assert_array_equal(s.q, np.asarray(cfg.sign) * (counts - np.asarray(cfg.zero_counts))
+                                      / np.asarray(cfg.counts_per_m, dtype=float))
+        if P.CURRENT_NOT_MEASURED in m.current_ma:
+            assert s.current is None
+        else:
+            np.testing.assert_array_equal(s.current, np.array(m.current_ma, dtype=float) * 1e-3)
+        assert s.host_ns == drv.clock_model().to_host_ns(m.mcu_time_us) and s.status == m.status
+    assert [s.seq for s in got] == list(range(1000, 1200))
