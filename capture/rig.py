@@ -250,6 +250,9 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
             clock.set_factor(auto_fast_factor(world, cfg.fps) if made else 4.0)
         elif made:
             world.snapshot(np.zeros(4))     # compile (or load) the render kernels before any frame
+        if made and getattr(cfg, "render_process", False):
+            from sim.render_worker import ProcessWorld
+            world = ProcessWorld(world)
     finally:
         if building is not None:
             clock.release(building)
@@ -271,6 +274,8 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     rig.on_open.append(lambda: fake_ctrl.start())
     rig.on_close.append(fake_ctrl.stop)
     rig.on_close.append(fake_cam.stop)    # its producer thread feeds librealsense: stop it before exit
+    if hasattr(world, "close"):
+        rig.on_close.append(world.close)  # the render process
     rig.truth = lambda frame: truth_message(fake_cam, frame, cfg.load)
     rig.settle = lambda done: settle_fake_camera(rig, fake_cam, done)
     if cfg.calibration:
