@@ -181,7 +181,7 @@ def static_scan(zf, fB, left):
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
 def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
-            s_hidden, s_prev, rect):
+            s_hidden, s_prev, rect, hptr, hcol, eptr, ecol):
     """Disparity noise, bias, range and quantisation, then occlusion band and edge dropout.
 
     Per row, a branch-free float32 pass (vectorised by LLVM) turns true depth into quantised
@@ -190,7 +190,10 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
     `offs` over sqrt(2). float32 keeps the depth within 1e-7 relative, far below the 0.1 mm
     unit. With a static scan (s_hidden, s_prev non-empty), zf equals the static map outside
     rect = (u0, v0, u1, v1): other rows take the static mask, and a changed row is scanned from
-    the rect only until its running maximum meets the static one again (exactly equal results)."""
+    the rect only until its running maximum meets the static one again (exactly equal results).
+    Static pixels are visited from per-row lists (CSR: row v's columns are col[ptr[v]:ptr[v+1]])
+    of the static map's hidden (hptr, hcol) and edge (eptr, ecol) pixels instead of row scans:
+    only they can be cleared there, and the dropout draw is per pixel, so the result is the same."""
     h, w = zf.shape
     out = np.empty((h, w), np.uint16)
     disp = np.empty(w, np.float32)
@@ -227,18 +230,18 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
                 q = zm * inv_unit + f32(0.5)
                 ok = (dp > nothing) & (zm >= lo) & (zm <= hi) & (q >= f32(1.0)) & (q < f32(65535.5))
                 orow[u] = np.uint16(q if ok else f32(0.0))
+        static_row = have_static and (v < r1 or v > r3 or r2 < r0)
         if shadow:
-            if have_static and (v < r1 or v > r3 or r2 < r0):
-                hr = s_hidden[v]
-                for u in range(w):
-                    orow[u] = 0 if hr[u] else orow[u]
+            if static_row:
+                for j in range(hptr[v], hptr[v + 1]):
+                    orow[hcol[j]] = 0
             elif have_static:
                 # static up to the rect, scanned through it, static again once the run agrees
-                hr = s_hidden[v]
                 pr = s_prev[v]
                 if left:
-                    for u in range(r2 + 1, w):
-                        orow[u] = 0 if hr[u] else orow[u]
+                    for j in range(hptr[v], hptr[v + 1]):
+                        if hcol[j] > r2:
+                            orow[hcol[j]] = 0
                     run = pr[r2]
                     u = r2
                     while u >= 0:
@@ -248,11 +251,13 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
                         if hid:
                             orow[u] = 0
                         u -= 1
-                    for x in range(0, u + 1):
-                        orow[x] = 0 if hr[x] else orow[x]
+                    for j in range(hptr[v], hptr[v + 1]):
+                        if hcol[j] <= u:
+                            orow[hcol[j]] = 0
                 else:
-                    for u in range(0, r0):
-                        orow[u] = 0 if hr[u] else orow[u]
+                    for j in range(hptr[v], hptr[v + 1]):
+                        if hcol[j] < r0:
+                            orow[hcol[j]] = 0
                     run = pr[r0]
                     u = r0
                     while u < w:
@@ -262,8 +267,9 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
                         if hid:
                             orow[u] = 0
                         u += 1
-                    for x in range(u, w):
-                        orow[x] = 0 if hr[x] else orow[x]
+                    for j in range(hptr[v], hptr[v + 1]):
+                        if hcol[j] >= u:
+                            orow[hcol[j]] = 0
             else:
                 run = -1e30
                 for i in range(w):
@@ -273,9 +279,20 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
                         orow[u] = 0
         if dropout > 0.0:
             er = edge[v]
-            for u in range(w):
-                if er[u] and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
-                    orow[u] = 0
+            if have_static:
+                # static edge pixels from the list (outside the rect's columns on its rows)
+                for j in range(eptr[v], eptr[v + 1]):
+                    u = ecol[j]
+                    if (static_row or u < r0 or u > r2) and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
+                        orow[u] = 0
+                if not static_row:
+                    for u in range(r0, r2 + 1):
+                        if er[u] and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
+                            orow[u] = 0
+            else:
+                for u in range(w):
+                    if er[u] and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
+                        orow[u] = 0
     return out
 
 
@@ -304,6 +321,7 @@ def fatten_and_edges(z: np.ndarray, cfg: DepthNoiseConfig) -> tuple[np.ndarray, 
 
 
 _NO_SCAN = (np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.float64))
+_NO_LISTS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64))
 
 
 def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m: float,
@@ -317,12 +335,32 @@ def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m:
         offs, signs = _bank_draw(zf.shape, rng)
     else:
         bank, offs, signs = _NO_BANK, np.zeros(4, np.int64), np.ones(2)
-    s_hidden, s_prev = _NO_SCAN if static is None else static
+    if static is None:
+        s_hidden, s_prev, lists = _NO_SCAN[0], _NO_SCAN[1], _NO_LISTS
+    else:
+        s_hidden, s_prev = static[0], static[1]
+        # (hidden, prev) from `static_scan`, optionally + `static_lists(hidden, static edge)`
+        # (outside rect the current edge mask is the static one, and inside it every pixel is checked)
+        lists = static[2:] if len(static) == 6 else static_lists(s_hidden, edge)
     rect = np.array((1, 1, 0, 0) if rect is None else rect, np.int64)
     return _finish(np.ascontiguousarray(zf, np.float32), edge, bank, offs, signs, seed,
                    float(f_px * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
                    float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
-                   float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rect)
+                   float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rect,
+                   *lists)
+
+
+def static_lists(hidden: np.ndarray, edge: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-row column lists (CSR: ptr (H+1,), col) of a static map's hidden and edge pixels,
+    for `finish(static=(hidden, prev, *static_lists(hidden, edge)))`."""
+    out = []
+    for mask in (hidden, edge):
+        rows, cols = np.nonzero(mask)
+        ptr = np.zeros(mask.shape[0] + 1, np.int64)
+        np.cumsum(np.bincount(rows, minlength=mask.shape[0]), out=ptr[1:])
+        out += [ptr, cols.astype(np.int64)]
+    return tuple(out)
+
 
 
 def margin(cfg: DepthNoiseConfig) -> int:
@@ -333,20 +371,98 @@ def margin(cfg: DepthNoiseConfig) -> int:
 def update_region(zf: np.ndarray, edge: np.ndarray, z_true: np.ndarray, rect, cfg: DepthNoiseConfig):
     """Redo fattening and edges where the true depth changed, inside rect = (u0, v0, u1, v1)
     (inclusive), in place on zf/edge that hold the result for the map before the change; returns
-    the box where zf/edge changed. Equal to
-    `fatten_and_edges` on the whole map: the window is widened so that its borders do not matter."""
+    the box where zf/edge changed. Equal to `fatten_and_edges` on the whole map, bit for bit
+    (`_fatten_edges_box` is OpenCV's erode/dilate with its constant border, in one pass)."""
     h, w = z_true.shape
     u0, v0, u1, v1 = (int(x) for x in rect)
     m = margin(cfg)
-    # pixels whose result can change, and the source window they depend on
+    # pixels whose result can change
     a0, b0, a1, b1 = max(u0 - m, 0), max(v0 - m, 0), min(u1 + m, w - 1), min(v1 + m, h - 1)
-    s0, t0, s1, t1 = max(a0 - m, 0), max(b0 - m, 0), min(a1 + m, w - 1), min(b1 + m, h - 1)
     if a1 < a0 or b1 < b0:
         return None
-    sub_zf, sub_edge = fatten_and_edges(prepare(z_true[t0:t1 + 1, s0:s1 + 1]), cfg)
-    zf[b0:b1 + 1, a0:a1 + 1] = sub_zf[b0 - t0:b1 - t0 + 1, a0 - s0:a1 - s0 + 1]
-    edge[b0:b1 + 1, a0:a1 + 1] = sub_edge[b0 - t0:b1 - t0 + 1, a0 - s0:a1 - s0 + 1]
+    on = cfg.enabled
+    _fatten_edges_box(np.asarray(z_true, np.float32), zf, edge, a0, b0, a1, b1, int(cfg.fatten_px),
+                      np.float32(cfg.edge_jump_m), bool(on and cfg.fatten_px > 0), bool(on and cfg.edge_dropout > 0))
     return a0, b0, a1, b1          # where zf and edge may now differ
+
+
+_FLT_MAX = np.float32(np.finfo(np.float32).max)    # OpenCV's erode/dilate border value (+-)
+
+
+@nb.njit(cache=True, nogil=True)
+def _min_filter(a, r, rows, cols):
+    """out[y, x] = min of a[y:y + 2r + 1, x:x + 2r + 1], for y < rows, x < cols (separable)."""
+    tmp = a[:, :cols].copy()
+    for d in range(1, 2 * r + 1):
+        for y in range(a.shape[0]):
+            for x in range(cols):
+                tmp[y, x] = min(tmp[y, x], a[y, x + d])
+    out = tmp[:rows].copy()
+    for d in range(1, 2 * r + 1):
+        for y in range(rows):
+            for x in range(cols):
+                out[y, x] = min(out[y, x], tmp[y + d, x])
+    return out
+
+
+@nb.njit(cache=True, nogil=True)
+def _fatten_edges_box(z_true, zf, edge, a0, b0, a1, b1, f, jump, fat, edges):
+    """`fatten_and_edges(prepare(z_true))` written into zf/edge on the box (a0, b0)-(a1, b1):
+    erosion over (2f+1)^2, then 3x3 dilation minus erosion; pixels outside the image count as
+    +FLT_MAX (erode) / -FLT_MAX (dilate), as with cv2's default constant border. min and max are
+    exact, so the separable filters here equal OpenCV's bit for bit."""
+    h, w = z_true.shape
+    big = _FLT_MAX
+    inf = np.float32(np.inf)
+    F = f if fat else 0
+    # z2 (the fattened map) is needed on the box grown by 1; its erosion reads F further
+    g0, h0, g1, h1 = a0 - 1, b0 - 1, a1 + 1, b1 + 1
+    n_r, n_c = h1 - h0 + 1, g1 - g0 + 1
+    P = np.full((n_r + 2 * F, n_c + 2 * F), inf, np.float32)        # prepared depth, +inf outside
+    for y in range(max(h0 - F, 0), min(h1 + F, h - 1) + 1):
+        for x in range(max(g0 - F, 0), min(g1 + F, w - 1) + 1):
+            z = z_true[y, x]
+            P[y - h0 + F, x - g0 + F] = z if z > np.float32(0.0) else inf
+    z2 = P[F:F + n_r, F:F + n_c].copy()
+    if fat:
+        mn = _min_filter(P, F, n_r, n_c)
+        for y in range(n_r):
+            v = h0 + y
+            for x in range(n_c):
+                u = g0 + x
+                m = mn[y, x]
+                if v - F < 0 or v + F > h - 1 or u - F < 0 or u + F > w - 1:
+                    m = min(m, big)
+                if z2[y, x] - m > jump:
+                    z2[y, x] = m
+    for v in range(b0, b1 + 1):
+        for u in range(a0, a1 + 1):
+            zf[v, u] = z2[v - h0, u - g0]
+    if not edges:
+        for v in range(b0, b1 + 1):
+            for u in range(a0, a1 + 1):
+                edge[v, u] = False
+        return
+    # 3x3 erosion / dilation (as the erosion of -z2) over the box; the ring outside the image
+    # is +inf for both (never the minimum), FLT_MAX enters for pixels on the image border
+    for y in range(n_r):
+        for x in range(n_c):
+            if h0 + y < 0 or h0 + y > h - 1 or g0 + x < 0 or g0 + x > w - 1:
+                z2[y, x] = inf
+    lo = _min_filter(z2, 1, n_r - 2, n_c - 2)
+    for y in range(n_r):
+        for x in range(n_c):
+            if not (h0 + y < 0 or h0 + y > h - 1 or g0 + x < 0 or g0 + x > w - 1):
+                z2[y, x] = -z2[y, x]
+    hi = _min_filter(z2, 1, n_r - 2, n_c - 2)                    # -max
+    for v in range(b0, b1 + 1):
+        for u in range(a0, a1 + 1):
+            mn_ = lo[v - b0, u - a0]
+            mx_ = -hi[v - b0, u - a0]
+            if v == 0 or v == h - 1 or u == 0 or u == w - 1:
+                mn_ = min(mn_, big)
+                mx_ = max(mx_, -big)
+            edge[v, u] = mx_ - mn_ > jump
 
 
 def apply(z_true: np.ndarray, f_px: float, unit_m: float, bias_m: float, cfg: DepthNoiseConfig,

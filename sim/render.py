@@ -517,6 +517,7 @@ class Renderer:
         if cached is None or cached[0] != key:
             zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(self.static_zdep), cfg)
             scan = depth_noise.static_scan(zf, float(self.camera.fx * cfg.baseline_m), cfg.shadow_side == "left")
+            scan = scan + depth_noise.static_lists(scan[0], edge)
             self._sd = cached = (key, zf, edge, scan)
         return cached[1], cached[2], cached[3]
 

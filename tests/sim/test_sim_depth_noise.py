@@ -103,3 +103,32 @@ def test_deterministic_with_seed():
 def test_bad_config_is_named(kw, field):
     with pytest.raises(DepthNoiseError, match=field):
         DepthNoiseConfig(**kw)
+
+
+@pytest.mark.parametrize("cfg", [DepthNoiseConfig(), DepthNoiseConfig(fatten_px=2), DepthNoiseConfig(fatten_px=0),
+                                 DepthNoiseConfig(edge_dropout=0.0), DepthNoiseConfig(enabled=False)])
+def test_update_region_equals_full_fattening(cfg):
+    """Redoing fattening and edges in a changed box (at the image border too, with holes of no
+    depth) gives what `fatten_and_edges` gives on the whole new map, bit for bit."""
+    rng = np.random.default_rng(3)
+    h, w = 60, 80
+    base = rng.uniform(0.3, 0.9, (h, w)).astype(np.float32)
+    base[rng.random((h, w)) < 0.1] = 0.0                      # holes: nothing there
+    base[:6, :9] = np.inf
+    zf, edge = dn.fatten_and_edges(dn.prepare(base), cfg)
+    for box in [(0, 0, 10, 7), (30, 20, 44, 35), (70, 50, 79, 59), (5, 40, 5, 40), (0, 0, 79, 59)]:
+        new = base.copy()
+        u0, v0, u1, v1 = box
+        patch = rng.uniform(0.25, 0.5, (v1 - v0 + 1, u1 - u0 + 1)).astype(np.float32)
+        patch[rng.random(patch.shape) < 0.2] = np.nan
+        new[v0:v1 + 1, u0:u1 + 1] = patch
+        new[v0:min(v0 + 3, v1 + 1), u0:min(u0 + 3, u1 + 1)] = 0.0    # a hole (at a corner: OpenCV's border)
+        a, b = zf.copy(), edge.copy()
+        changed = dn.update_region(a, b, new, box, cfg)
+        want_zf, want_edge = dn.fatten_and_edges(dn.prepare(new), cfg)
+        assert np.array_equal(a, want_zf) and np.array_equal(b, want_edge), box
+        a0, b0, a1, b1 = changed
+        outside = np.ones((h, w), bool)
+        outside[b0:b1 + 1, a0:a1 + 1] = False
+        assert np.array_equal(a[outside], zf[outside])     # nothing outside the returned box moved
+    assert want_edge.any() == (cfg.enabled and cfg.edge_dropout > 0)
