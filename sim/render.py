@@ -12,6 +12,8 @@ Colours are shaded in linear RGB and written as sRGB; albedos below are linear.
 
 from __future__ import annotations
 
+import sys
+import threading
 from dataclasses import dataclass, field
 
 import cv2
@@ -197,6 +199,12 @@ class Renderer:
         self._build_static(np.zeros((0, raycast.NCOL)) if static_prims is None else static_prims, rng)
         self._noise_tiles(rng)
         self._mips: dict[int, list[np.ndarray]] = {}
+        # reused per-frame buffers (see `_frame_buffers`) and the boxes the last frame drew in;
+        # the lock serialises the frames that share them
+        self._lock = threading.RLock()
+        self._work: tuple[np.ndarray, ...] | None = None
+        self._drawn = np.zeros((0, 4), np.int64)
+        self._zwork: tuple | None = None           # (static zf, zf, edge, changed boxes)
 
     # --- static layer ---------------------------------------------------------------------------
     def _build_static(self, static_prims: np.ndarray, rng: np.random.Generator) -> None:
@@ -448,14 +456,44 @@ class Renderer:
         return int(u0), int(v0), int(u1), int(v1)
 
     # --- per frame --------------------------------------------------------------------------------
+    def _frame_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(rgb, zcol, zdep, pid) holding the static layer, for a frame to draw into.
+
+        The last frame's buffers are reused when nobody else holds them any more (the fake
+        camera drops each observation once encoded): only the boxes it drew in go back to the
+        static layer, not four full frames. Any that a caller still holds (an Observation or
+        one of its arrays, a view included: a view keeps its base alive) are left to the caller
+        and a fresh copy is made, so a frame handed out never changes afterwards."""
+        w = self._work
+        if w is None:
+            w = (self.static_rgb.copy(), self.static_z.copy(), self.static_zdep.copy(), self.static_pid.copy())
+        else:
+            statics = (self.static_rgb, self.static_z, self.static_zdep, self.static_pid)
+            fresh = []
+            for i in range(4):
+                if sys.getrefcount(w[i]) > 2:          # the tuple's reference and getrefcount's
+                    fresh.append(statics[i].copy())
+                else:
+                    raycast.restore_boxes(w[i], statics[i], self._drawn)
+                    fresh.append(w[i])
+            w = tuple(fresh)
+        self._work = w
+        return w
+
     def render(self, prims_world: np.ndarray, boards: tuple[Board, ...] | list[Board] = ()) -> Frame:
         """Noiseless colour and true depth of the dynamic primitives over the static layer."""
         prims = raycast.transform_prims(np.asarray(prims_world, float).reshape(-1, raycast.NCOL), self.cTw)
         prims = np.ascontiguousarray(self._mark_thin(prims))
-        rgb = self.static_rgb.copy()
-        zcol = self.static_z.copy()
-        zdep = self.static_zdep.copy()
-        pid = self.static_pid.copy()
+        with self._lock:
+            try:
+                return self._render(prims, boards)
+            except BaseException:
+                self._work = None           # half drawn: start from fresh copies next time
+                raise
+
+    def _render(self, prims: np.ndarray, boards) -> Frame:
+        rgb, zcol, zdep, pid = self._frame_buffers()
+        self._drawn = np.zeros((0, 4), np.int64)
         labels = self.static_labels
         base_rgb, base_z = self.static_rgb, self.static_z
         rects = []
@@ -464,6 +502,7 @@ class Renderer:
             for b in boards:
                 rects.append(self._draw_board(b, rgb, zcol, zdep, pid, labels))
             base_rgb, base_z = rgb.copy(), zcol.copy()
+        drawn = [r for r in rects if r is not None]
         stats = np.zeros((len(prims), 5))
         if len(prims):
             bbox, spans = self.boxes_and_spans(prims)
@@ -472,12 +511,19 @@ class Renderer:
                                  int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach,
                                  spans)
             # depth changes only under solids the depth camera sees: one box per object
-            ok = ((bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
-                  & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0))
+            nonempty = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
+            ok = nonempty & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0)
             lab = prims[:, raycast.C_LABEL]
             for L in np.unique(lab[ok]):
                 b = bbox[ok & (lab == L)]
                 rects.append((int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())))
+            # what the next frame restores: every solid's box, and a 1 px ring (the boundary pass
+            # rewrites pixels beside drawn ones, which lie 2 px inside a box: a safety margin)
+            grown = bbox[nonempty] + np.array([-1, -1, 1, 1])
+            grown[:, [0, 2]] = np.clip(grown[:, [0, 2]], 0, self.w - 1)
+            grown[:, [1, 3]] = np.clip(grown[:, [1, 3]], 0, self.h - 1)
+            drawn.extend(grown.tolist())
+        self._drawn = np.array(drawn, np.int64).reshape(-1, 4)
         dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
 
@@ -497,13 +543,22 @@ class Renderer:
         if frame.dirty is not None and frame.depth_m.shape == (self.h, self.w):
             # the static layer's fattening, edges and occlusion scan are done once; a frame only
             # redoes its dirty box (results equal to the full model: tests/sim/test_sim_render.py)
-            zf0, edge0, scan = self._static_depth(cfg)
-            zf, edge = zf0.copy(), edge0.copy()
-            changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
-            changed = [c for c in changed if c is not None]
-            rect = _merge_boxes(changed, gap=10 ** 9)[0] if changed else None
-            depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
-                                       self.camera.depth_bias_m, cfg, rng, static=scan, rect=rect)
+            with self._lock:
+                zf0, edge0, scan = self._static_depth(cfg)
+                zw = self._zwork
+                if zw is None or zw[0] is not zf0:
+                    zf, edge = zf0.copy(), edge0.copy()
+                else:                   # never handed out: back to static where the last frame changed
+                    zf, edge = zw[1], zw[2]
+                    raycast.restore_boxes(zf, zf0, zw[3])
+                    raycast.restore_boxes(edge, edge0, zw[3])
+                self._zwork = None
+                changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
+                changed = [c for c in changed if c is not None]
+                self._zwork = (zf0, zf, edge, np.array(changed, np.int64).reshape(-1, 4))
+                rect = _merge_boxes(changed, gap=10 ** 9)[0] if changed else None
+                depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
+                                           self.camera.depth_bias_m, cfg, rng, static=scan, rect=rect)
         else:
             zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(frame.depth_m), cfg)
             depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,

@@ -150,3 +150,47 @@ def test_prepared_hits_equal_plain_hits():
                 assert np.array_equal(np.array(a), np.array(b)), (k, int(P[k, 0]), a, b)
                 n_hit += a[0] < np.inf
         assert n_hit > 300
+
+
+def test_reused_frame_buffers_match_fresh_ones_and_kept_frames_stay():
+    """A renderer reuses its frame buffers once nobody holds the last frame (restoring only the
+    boxes it drew in); the images must equal those of a renderer whose frames are all kept (so
+    it always starts from fresh copies), and a kept frame must not change under later frames."""
+    def world():
+        return SimWorld(WorldConfig(load="fe1", seed=4))
+
+    reuse, keep = world(), world()
+    tex = np.random.default_rng(1).integers(40, 220, (24, 32, 3)).astype(np.uint8)
+    cTb = np.eye(4)
+    cTb[:3, 3] = [0.0, 0.02, 0.30]
+    kept, restores = [], 0
+    orig = rc.restore_boxes
+
+    def counting(*a):
+        nonlocal restores
+        restores += 1
+        return orig(*a)
+
+    rc.restore_boxes = counting
+    try:
+        for i, q in enumerate(trajectory(reuse.robot, 8)):
+            if i == 4:                                       # a board for one frame, then gone
+                for w in (reuse, keep):
+                    w.set_boards([Board(tex, (0.05, 0.04), w.camera.world_T_camera @ cTb)])
+            if i == 5:
+                for w in (reuse, keep):
+                    w.set_boards([])
+            o = keep.snapshot(q, t_ns=i)
+            kept.append((o, o.color.copy(), o.depth.copy(), o.frame.color.copy(), o.frame.pid.copy()))
+            a = reuse.snapshot(q, t_ns=i)
+            for x, y in ((a.color, o.color), (a.depth, o.depth), (a.frame.color, o.frame.color),
+                         (a.frame.depth_m, o.frame.depth_m), (a.frame.labels(), o.frame.labels()),
+                         (a.frame.stats, o.frame.stats)):
+                assert np.array_equal(x, y), i
+            del a                                            # dropped, as the fake camera does
+    finally:
+        rc.restore_boxes = orig
+    assert restores >= 7 * 4                                 # the reuse path did run
+    for o, c, d, fc, pid in kept:
+        assert np.array_equal(o.color, c) and np.array_equal(o.depth, d)
+        assert np.array_equal(o.frame.color, fc) and np.array_equal(o.frame.pid, pid)
