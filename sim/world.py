@@ -78,6 +78,10 @@ class WorldConfig:
         return self
 
 
+# the repeated fields of tdcr.SimTruth and their kinds
+_REPEATED = tuple((name, kind) for name, kind, repeated in M.SCHEMAS["SimTruth"] if repeated)
+
+
 @dataclass(eq=False)          # numpy fields: compare by identity
 class Truth:
     """Everything true about one frame. Field names match tdcr.messages.SimTruth (arrays here)."""
@@ -103,17 +107,13 @@ class Truth:
 
     def to_message(self) -> "M.SimTruth":
         msg = M.SimTruth(timestamp=int(self.timestamp), frame_number=int(self.frame_number), load=self.load)
-        for name, kind, repeated in M.SCHEMAS["SimTruth"]:
-            if not repeated:
-                continue
+        for name, kind in _REPEATED:
             value = getattr(self, name, None)
             if value is None:
                 continue
+            # one extend from a list: protobuf converts a list in C, a generator item by item
             arr = np.asarray(value).ravel()
-            if kind == "bool":
-                getattr(msg, name).extend(bool(x) for x in arr)
-            else:
-                getattr(msg, name).extend(float(x) for x in arr)
+            getattr(msg, name).extend(arr.astype(bool if kind == "bool" else float).tolist())
         return msg
 
 

@@ -258,3 +258,19 @@ def test_turning_points_feed_hysteresis_exactly():
             n_all += len(seq)
             assert np.array_equal(full.q_eff, short.q_eff) and np.array_equal(full._fric, short._fric)
         assert n_kept < n_all
+
+
+def test_truth_message_equals_field_by_field_build(world):
+    """to_message extends each repeated field from one list; the bytes must equal a message
+    built value by value (the plain way), NaN centroids and bools included."""
+    tr = world.snapshot(bend_to_q(world.robot, np.radians(50), 2.5), t_ns=77).truth
+    want = M.SimTruth(timestamp=77, frame_number=int(tr.frame_number), load=tr.load)
+    for name, kind, repeated in M.SCHEMAS["SimTruth"]:
+        value = getattr(tr, name, None)
+        if repeated and value is not None:
+            conv = bool if kind == "bool" else float
+            for x in np.asarray(value).ravel():
+                getattr(want, name).append(conv(x))
+    got = tr.to_message()
+    assert got.SerializeToString() == want.SerializeToString()
+    assert len(got.marker_visible) == len(world.robot.marker_s) and len(got.base_T_camera) == 16
