@@ -274,3 +274,25 @@ def test_truth_message_equals_field_by_field_build(world):
     got = tr.to_message()
     assert got.SerializeToString() == want.SerializeToString()
     assert len(got.marker_visible) == len(world.robot.marker_s) and len(got.base_T_camera) == 16
+
+
+def test_shape_points_equal_plain_hermite(world):
+    """Shape.points_at memoises its segment search and basis per query set: repeated and mixed
+    queries give the plain cubic Hermite formula's points bit for bit, and a query off the
+    backbone is still refused."""
+    shape = world.solve(bend_to_q(world.robot, np.radians(40), 1.0))
+    s = shape.s
+    for sq in (np.asarray(world.robot.marker_s, float), np.linspace(0, shape.length, 41),
+               np.array([0.0, shape.length, s[3], 0.5 * (s[3] + s[4])])):
+        for _ in range(2):                                   # a miss, then a hit of the memo
+            got = shape.points_at(sq)
+            k = np.clip(np.searchsorted(s, sq, side="right") - 1, 0, len(s) - 2)
+            h = (s[k + 1] - s[k])[:, None]
+            t = ((sq - s[k]) / (s[k + 1] - s[k]))[:, None]
+            m0, m1 = shape.R[k, :, 2] * h, shape.R[k + 1, :, 2] * h
+            t2, t3 = t * t, t * t * t
+            want = ((2 * t3 - 3 * t2 + 1) * shape.p[k] + (t3 - 2 * t2 + t) * m0
+                    + (-2 * t3 + 3 * t2) * shape.p[k + 1] + (t3 - t2) * m1)
+            assert np.array_equal(got, want)
+    with pytest.raises(ValueError, match="outside"):
+        shape.points_at([shape.length + 1e-3])
