@@ -399,7 +399,7 @@ def _hitq(Q, k, dx, dy):
     return _hitq_box(Q, k, dx, dy)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _shade(P, k, dx, dy, dz, nx, ny, nz, lights, ambient):
     """Lambert + Blinn-Phong in linear RGB; lights rows are (direction to light xyz, intensity)."""
     dn = np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -430,7 +430,7 @@ ENCODE = np.rint(255.0 * (np.arange(ENC_N + 1) / ENC_N) ** (1.0 / GAMMA)).astype
 DECODE = ((np.arange(256) / 255.0) ** GAMMA).astype(np.float64)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(cache=True, nogil=True, inline="always")
 def _to_u8(x):
     if x <= 0.0:
         return ENCODE[0]
