@@ -181,7 +181,7 @@ def static_scan(zf, fB, left):
 
 @nb.njit(cache=True, nogil=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
 def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
-            s_hidden, s_prev, rect, hptr, hcol, eptr, ecol):
+            s_hidden, s_prev, rows, hptr, hcol, eptr, ecol):
     """Disparity noise, bias, range and quantisation, then occlusion band and edge dropout.
 
     Per row, a branch-free float32 pass (vectorised by LLVM) turns true depth into quantised
@@ -189,8 +189,9 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
     pixels drop out. The disparity error of pixel (v, u) is the sum of two bank windows at
     `offs` over sqrt(2). float32 keeps the depth within 1e-7 relative, far below the 0.1 mm
     unit. With a static scan (s_hidden, s_prev non-empty), zf equals the static map outside
-    rect = (u0, v0, u1, v1): other rows take the static mask, and a changed row is scanned from
-    the rect only until its running maximum meets the static one again (exactly equal results).
+    columns rows[v, 0]..rows[v, 1] of each row v (none where rows[v, 1] < rows[v, 0]): other rows
+    take the static mask, and a changed row is scanned from its changed columns only until its
+    running maximum meets the static one again (exactly equal results).
     Static pixels are visited from per-row lists (CSR: row v's columns are col[ptr[v]:ptr[v+1]])
     of the static map's hidden (hptr, hcol) and edge (eptr, ecol) pixels instead of row scans:
     only they can be cleared there, and the dropout draw is per pixel, so the result is the same."""
@@ -207,7 +208,6 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
     oya, oxa, oyb, oxb = offs[0], offs[1], offs[2], offs[3]
     noisy = subpixel > 0.0
     have_static = s_hidden.shape[0] == h
-    r0, r1, r2, r3 = rect[0], rect[1], rect[2], rect[3]
     for v in range(h):
         zr = zf[v]
         orow = out[v]
@@ -230,13 +230,14 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
                 q = zm * inv_unit + f32(0.5)
                 ok = (dp > nothing) & (zm >= lo) & (zm <= hi) & (q >= f32(1.0)) & (q < f32(65535.5))
                 orow[u] = np.uint16(q if ok else f32(0.0))
-        static_row = have_static and (v < r1 or v > r3 or r2 < r0)
+        r0, r2 = (rows[v, 0], rows[v, 1]) if have_static else (1, 0)
+        static_row = have_static and r2 < r0
         if shadow:
             if static_row:
                 for j in range(hptr[v], hptr[v + 1]):
                     orow[hcol[j]] = 0
             elif have_static:
-                # static up to the rect, scanned through it, static again once the run agrees
+                # static up to the changed columns, scanned through them, static again once the run agrees
                 pr = s_prev[v]
                 if left:
                     for j in range(hptr[v], hptr[v + 1]):
@@ -280,7 +281,7 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
         if dropout > 0.0:
             er = edge[v]
             if have_static:
-                # static edge pixels from the list (outside the rect's columns on its rows)
+                # static edge pixels from the list (outside the changed columns of the row)
                 for j in range(eptr[v], eptr[v + 1]):
                     u = ecol[j]
                     if (static_row or u < r0 or u > r2) and orow[u] != 0 and _uniform(seed, v, u, w) < dropout:
@@ -325,9 +326,11 @@ _NO_LISTS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64)
 
 
 def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m: float,
-           cfg: DepthNoiseConfig, rng: np.random.Generator, static=None, rect=None) -> np.ndarray:
+           cfg: DepthNoiseConfig, rng: np.random.Generator, static=None, rect=None,
+           boxes=None) -> np.ndarray:
     """The random part of the model on a fattened map and its edge mask -> uint16 depth units.
-    static: `static_scan` of a map that zf equals outside rect (u0, v0, u1, v1), to reuse."""
+    static: `static_scan` of a map that zf equals outside rect (u0, v0, u1, v1), or outside the
+    union of boxes (inclusive boxes like rect; tighter per row than their bounding rect), to reuse."""
     on = cfg.enabled
     seed = np.uint64(rng.integers(0, 2 ** 63))
     if on and cfg.subpixel > 0:
@@ -340,14 +343,28 @@ def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m:
     else:
         s_hidden, s_prev = static[0], static[1]
         # (hidden, prev) from `static_scan`, optionally + `static_lists(hidden, static edge)`
-        # (outside rect the current edge mask is the static one, and inside it every pixel is checked)
+        # (outside the changed columns the current edge mask is the static one; inside, every pixel is checked)
         lists = static[2:] if len(static) == 6 else static_lists(s_hidden, edge)
-    rect = np.array((1, 1, 0, 0) if rect is None else rect, np.int64)
+    rows = changed_rows(zf.shape[0], [rect] if boxes is None and rect is not None else (boxes or ()))
     return _finish(np.ascontiguousarray(zf, np.float32), edge, bank, offs, signs, seed,
                    float(f_px * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
                    float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
-                   float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rect,
+                   float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rows,
                    *lists)
+
+
+def changed_rows(h: int, boxes) -> np.ndarray:
+    """(h, 2) first and last changed column of each row under inclusive boxes (u0, v0, u1, v1);
+    (1, 0) for a row that none covers."""
+    rows = np.empty((h, 2), np.int64)
+    rows[:, 0] = np.iinfo(np.int64).max
+    rows[:, 1] = -1
+    for u0, v0, u1, v1 in boxes:
+        sl = slice(max(int(v0), 0), max(int(v1) + 1, 0))
+        np.minimum(rows[sl, 0], int(u0), out=rows[sl, 0])
+        np.maximum(rows[sl, 1], int(u1), out=rows[sl, 1])
+    rows[rows[:, 1] < 0] = (1, 0)
+    return rows
 
 
 def static_lists(hidden: np.ndarray, edge: np.ndarray) -> tuple[np.ndarray, ...]:

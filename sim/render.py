@@ -556,9 +556,8 @@ class Renderer:
                 changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
                 changed = [c for c in changed if c is not None]
                 self._zwork = (zf0, zf, edge, np.array(changed, np.int64).reshape(-1, 4))
-                rect = _merge_boxes(changed, gap=10 ** 9)[0] if changed else None
                 depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
-                                           self.camera.depth_bias_m, cfg, rng, static=scan, rect=rect)
+                                           self.camera.depth_bias_m, cfg, rng, static=scan, boxes=changed)
         else:
             zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(frame.depth_m), cfg)
             depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
