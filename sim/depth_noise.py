@@ -359,10 +359,10 @@ def changed_rows(h: int, boxes) -> np.ndarray:
     rows = np.empty((h, 2), np.int64)
     rows[:, 0] = np.iinfo(np.int64).max
     rows[:, 1] = -1
-    for u0, v0, u1, v1 in boxes:
-        sl = slice(max(int(v0), 0), max(int(v1) + 1, 0))
-        np.minimum(rows[sl, 0], int(u0), out=rows[sl, 0])
-        np.maximum(rows[sl, 1], int(u1), out=rows[sl, 1])
+    for u0, v0, u1, v1 in np.asarray(boxes, np.int64).reshape(-1, 4).tolist():
+        sl = slice(max(v0, 0), max(v1 + 1, 0))
+        np.minimum(rows[sl, 0], u0, out=rows[sl, 0])
+        np.maximum(rows[sl, 1], u1, out=rows[sl, 1])
     rows[rows[:, 1] < 0] = (1, 0)
     return rows
 

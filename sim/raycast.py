@@ -760,16 +760,6 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                     rgb[v, u, 2] = _to_u8(ab * inv)
 
 
-@nb.njit(cache=True, nogil=True)
-def restore_boxes(dst, src, boxes):
-    """dst = src on each inclusive box (u0, v0, u1, v1) of boxes (n, 4): a reused frame buffer
-    back to the static layer where the last frame drew, instead of a full-frame copy."""
-    for i in range(boxes.shape[0]):
-        u0, v0, u1, v1 = boxes[i, 0], boxes[i, 1], boxes[i, 2], boxes[i, 3]
-        for v in range(v0, v1 + 1):
-            dst[v, u0:u1 + 1] = src[v, u0:u1 + 1]
-
-
 def pixel_reach(xn: np.ndarray, yn: np.ndarray) -> float:
     """Upper bound over the image of the distance, in normalised coordinates, from a pixel's
     centre to any point of the pixel (half its footprint's two sides), with 5 % to spare."""

@@ -176,6 +176,21 @@ def _merge_boxes(boxes, gap: int) -> tuple[tuple[int, int, int, int], ...]:
     return tuple(out)
 
 
+def _union(boxes) -> tuple[int, int, int, int] | None:
+    """Bounding box of inclusive pixel boxes (u0, v0, u1, v1), None for none."""
+    b = np.asarray(boxes, np.int64).reshape(-1, 4)
+    if not len(b):
+        return None
+    return int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())
+
+
+def _restore(dst: np.ndarray, src: np.ndarray, box) -> None:
+    """dst = src on an inclusive box (one strided copy: cheaper than per-box or per-row ones)."""
+    if box is not None:
+        u0, v0, u1, v1 = box
+        dst[v0:v1 + 1, u0:u1 + 1] = src[v0:v1 + 1, u0:u1 + 1]
+
+
 class Renderer:
     """Renders rig primitives (world-frame rows of `sim.raycast`) for one fixed camera."""
 
@@ -203,8 +218,8 @@ class Renderer:
         # the lock serialises the frames that share them
         self._lock = threading.RLock()
         self._work: tuple[np.ndarray, ...] | None = None
-        self._drawn = np.zeros((0, 4), np.int64)
-        self._zwork: tuple | None = None           # (static zf, zf, edge, changed boxes)
+        self._drawn: tuple[int, int, int, int] | None = None    # the box the last frame drew in
+        self._zwork: tuple | None = None           # (static zf, zf, edge, box of the last changes)
 
     # --- static layer ---------------------------------------------------------------------------
     def _build_static(self, static_prims: np.ndarray, rng: np.random.Generator) -> None:
@@ -460,8 +475,8 @@ class Renderer:
         """(rgb, zcol, zdep, pid) holding the static layer, for a frame to draw into.
 
         The last frame's buffers are reused when nobody else holds them any more (the fake
-        camera drops each observation once encoded): only the boxes it drew in go back to the
-        static layer, not four full frames. Any that a caller still holds (an Observation or
+        camera drops each observation once encoded): only the box it drew in goes back to the
+        static layer (~35 us), not four full frames (~100 us). Any that a caller still holds (an Observation or
         one of its arrays, a view included: a view keeps its base alive) are left to the caller
         and a fresh copy is made, so a frame handed out never changes afterwards."""
         w = self._work
@@ -474,7 +489,7 @@ class Renderer:
                 if sys.getrefcount(w[i]) > 2:          # the tuple's reference and getrefcount's
                     fresh.append(statics[i].copy())
                 else:
-                    raycast.restore_boxes(w[i], statics[i], self._drawn)
+                    _restore(w[i], statics[i], self._drawn)
                     fresh.append(w[i])
             w = tuple(fresh)
         self._work = w
@@ -493,7 +508,6 @@ class Renderer:
 
     def _render(self, prims: np.ndarray, boards) -> Frame:
         rgb, zcol, zdep, pid = self._frame_buffers()
-        self._drawn = np.zeros((0, 4), np.int64)
         labels = self.static_labels
         base_rgb, base_z = self.static_rgb, self.static_z
         rects = []
@@ -513,17 +527,22 @@ class Renderer:
             # depth changes only under solids the depth camera sees: one box per object
             nonempty = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
             ok = nonempty & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0)
-            lab = prims[:, raycast.C_LABEL]
-            for L in np.unique(lab[ok]):
-                b = bbox[ok & (lab == L)]
-                rects.append((int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())))
+            if ok.any():                       # per label, in label order: one reduceat per side
+                lab = prims[ok, raycast.C_LABEL]
+                order = np.argsort(lab, kind="stable")
+                b = bbox[ok][order]
+                starts = np.flatnonzero(np.r_[True, lab[order][1:] != lab[order][:-1]])
+                rects.extend(zip(np.minimum.reduceat(b[:, 0], starts).tolist(),
+                                 np.minimum.reduceat(b[:, 1], starts).tolist(),
+                                 np.maximum.reduceat(b[:, 2], starts).tolist(),
+                                 np.maximum.reduceat(b[:, 3], starts).tolist()))
             # what the next frame restores: every solid's box, and a 1 px ring (the boundary pass
             # rewrites pixels beside drawn ones, which lie 2 px inside a box: a safety margin)
             grown = bbox[nonempty] + np.array([-1, -1, 1, 1])
             grown[:, [0, 2]] = np.clip(grown[:, [0, 2]], 0, self.w - 1)
             grown[:, [1, 3]] = np.clip(grown[:, [1, 3]], 0, self.h - 1)
             drawn.extend(grown.tolist())
-        self._drawn = np.array(drawn, np.int64).reshape(-1, 4)
+        self._drawn = _union(drawn)
         dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
 
@@ -550,12 +569,12 @@ class Renderer:
                     zf, edge = zf0.copy(), edge0.copy()
                 else:                   # never handed out: back to static where the last frame changed
                     zf, edge = zw[1], zw[2]
-                    raycast.restore_boxes(zf, zf0, zw[3])
-                    raycast.restore_boxes(edge, edge0, zw[3])
+                    _restore(zf, zf0, zw[3])
+                    _restore(edge, edge0, zw[3])
                 self._zwork = None
                 changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
                 changed = [c for c in changed if c is not None]
-                self._zwork = (zf0, zf, edge, np.array(changed, np.int64).reshape(-1, 4))
+                self._zwork = (zf0, zf, edge, _union(changed))
                 depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
                                            self.camera.depth_bias_m, cfg, rng, static=scan, boxes=changed)
         else:

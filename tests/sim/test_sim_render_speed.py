@@ -2,6 +2,7 @@
 the noise bank's frames independent, the tilted board's depth on its analytic plane."""
 
 import dataclasses
+import weakref
 
 import numpy as np
 import pytest
@@ -163,34 +164,25 @@ def test_reused_frame_buffers_match_fresh_ones_and_kept_frames_stay():
     tex = np.random.default_rng(1).integers(40, 220, (24, 32, 3)).astype(np.uint8)
     cTb = np.eye(4)
     cTb[:3, 3] = [0.0, 0.02, 0.30]
-    kept, restores = [], 0
-    orig = rc.restore_boxes
-
-    def counting(*a):
-        nonlocal restores
-        restores += 1
-        return orig(*a)
-
-    rc.restore_boxes = counting
-    try:
-        for i, q in enumerate(trajectory(reuse.robot, 8)):
-            if i == 4:                                       # a board for one frame, then gone
-                for w in (reuse, keep):
-                    w.set_boards([Board(tex, (0.05, 0.04), w.camera.world_T_camera @ cTb)])
-            if i == 5:
-                for w in (reuse, keep):
-                    w.set_boards([])
-            o = keep.snapshot(q, t_ns=i)
-            kept.append((o, o.color.copy(), o.depth.copy(), o.frame.color.copy(), o.frame.pid.copy()))
-            a = reuse.snapshot(q, t_ns=i)
-            for x, y in ((a.color, o.color), (a.depth, o.depth), (a.frame.color, o.frame.color),
-                         (a.frame.depth_m, o.frame.depth_m), (a.frame.labels(), o.frame.labels()),
-                         (a.frame.stats, o.frame.stats)):
-                assert np.array_equal(x, y), i
-            del a                                            # dropped, as the fake camera does
-    finally:
-        rc.restore_boxes = orig
-    assert restores >= 7 * 4                                 # the reuse path did run
+    kept, reused, prev = [], 0, None
+    for i, q in enumerate(trajectory(reuse.robot, 8)):
+        if i == 4:                                           # a board for one frame, then gone
+            for w in (reuse, keep):
+                w.set_boards([Board(tex, (0.05, 0.04), w.camera.world_T_camera @ cTb)])
+        if i == 5:
+            for w in (reuse, keep):
+                w.set_boards([])
+        o = keep.snapshot(q, t_ns=i)
+        kept.append((o, o.color.copy(), o.depth.copy(), o.frame.color.copy(), o.frame.pid.copy()))
+        a = reuse.snapshot(q, t_ns=i)
+        for x, y in ((a.color, o.color), (a.depth, o.depth), (a.frame.color, o.frame.color),
+                     (a.frame.depth_m, o.frame.depth_m), (a.frame.labels(), o.frame.labels()),
+                     (a.frame.stats, o.frame.stats)):
+            assert np.array_equal(x, y), i
+        reused += prev is not None and prev() is a.frame.color
+        prev = weakref.ref(a.frame.color)
+        del a                                                # dropped, as the fake camera does
+    assert reused >= 6                                       # the reuse path did run
     for o, c, d, fc, pid in kept:
         assert np.array_equal(o.color, c) and np.array_equal(o.depth, d)
         assert np.array_equal(o.frame.color, fc) and np.array_equal(o.frame.pid, pid)
