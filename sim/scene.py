@@ -179,13 +179,35 @@ def load_dynamic_prims(g: LoadGeometry | None, attach_world: np.ndarray, style: 
     top = g.t2 + g.down * hang
     pts = np.vstack([attach_world[None], g.arc, top[None]]) if g.has_pulley else \
         np.vstack([attach_world[None], top[None]])
-    wr = style.wire_radius_m
-    wire = rc.rows(rc.CAPSULE, pts[:-1], pts[1:], wr, style.wire_albedo, LABEL_WIRE, ks=0.3, shine=30, flags=0)
-    hook = rc.rows(rc.CAPSULE, top, top + g.down * 0.004, 0.0008, (0.5, 0.5, 0.5), LABEL_MASS, ks=0.4, shine=40)
+    out = _load_template(g, style, len(pts) - 1).copy()
+    n = len(pts) - 1
+    out[:n, rc.C_A:rc.C_A + 3] = pts[:-1]
+    out[:n, rc.C_B:rc.C_B + 3] = pts[1:]
+    out[n, rc.C_A:rc.C_A + 3] = top
+    out[n, rc.C_B:rc.C_B + 3] = top + g.down * 0.004
     m0 = top + g.down * 0.004
-    mass = rc.rows(rc.CYLINDER, m0, m0 + g.down * style.mass_height_m, style.mass_radius_m, style.mass_albedo,
-                   LABEL_MASS, ks=0.6, shine=45)
-    return np.vstack([wire, hook, mass])
+    out[n + 1, rc.C_A:rc.C_A + 3] = m0
+    out[n + 1, rc.C_B:rc.C_B + 3] = m0 + g.down * style.mass_height_m
+    return out
+
+
+def _load_template(g: LoadGeometry, style: SceneStyle, n_wire: int) -> np.ndarray:
+    """Rows of wire, hook and mass without their end points (the same every frame): built once
+    per load geometry and look, then copied."""
+    key = (n_wire, style.wire_radius_m, tuple(style.wire_albedo), style.mass_radius_m, tuple(style.mass_albedo))
+    memo = g.__dict__.setdefault("_templates", {})
+    out = memo.get(key)
+    if out is None:
+        z = np.zeros((n_wire, 3))
+        wire = rc.rows(rc.CAPSULE, z, z, style.wire_radius_m, style.wire_albedo, LABEL_WIRE, ks=0.3, shine=30,
+                       flags=0)
+        hook = rc.rows(rc.CAPSULE, z[:1], z[:1], 0.0008, (0.5, 0.5, 0.5), LABEL_MASS, ks=0.4, shine=40)
+        mass = rc.rows(rc.CYLINDER, z[:1], z[:1], style.mass_radius_m, style.mass_albedo, LABEL_MASS, ks=0.6,
+                       shine=45)
+        out = np.vstack([wire, hook, mass])
+        out.setflags(write=False)
+        memo[key] = out
+    return out
 
 
 # --- robot ------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ import threading
 from collections import deque
 from dataclasses import dataclass, field
 
+import numba as nb
 import numpy as np
 
 from sim.camera import SimCamera, invert, transform
@@ -273,13 +274,28 @@ def turning_points(q_prev: np.ndarray, seq: np.ndarray) -> np.ndarray:
     seq = np.atleast_2d(np.asarray(seq, float))
     if len(seq) <= 1:
         return seq
-    d = np.sign(np.diff(np.vstack([np.asarray(q_prev, float)[None], seq]), axis=0))   # (T, 4)
-    last = np.maximum.accumulate(np.where(d != 0, np.arange(len(d))[:, None], 0), axis=0)
-    d_ff = np.take_along_axis(d, last, axis=0)          # direction of the last move so far
-    keep = np.zeros(len(seq), bool)
-    keep[:-1] = (d_ff[:-1] * d[1:] < 0).any(axis=1)     # the next move goes the other way
-    keep[-1] = True
-    return seq[keep]
+    return seq[_turning_keep(np.ascontiguousarray(q_prev, float), np.ascontiguousarray(seq))]
+
+
+@nb.njit(cache=True, nogil=True)
+def _turning_keep(q_prev, seq):
+    """keep[i]: after sample i some tendon's next move reverses the direction of its last
+    non-zero move (the first move counts as the last one until there is one); keep[-1] always.
+    One pass instead of ~15 small numpy calls a frame."""
+    n, m = seq.shape
+    keep = np.zeros(n, np.bool_)
+    keep[n - 1] = True
+    last = np.empty(m)                  # direction of each tendon's last non-zero move so far
+    for j in range(m):
+        last[j] = np.sign(seq[0, j] - q_prev[j])
+    for i in range(n - 1):
+        for j in range(m):
+            d = np.sign(seq[i + 1, j] - seq[i, j])
+            if last[j] * d < 0.0:
+                keep[i] = True
+            if d != 0.0:
+                last[j] = d
+    return keep
 
 
 def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:

@@ -296,3 +296,26 @@ def test_shape_points_equal_plain_hermite(world):
             assert np.array_equal(got, want)
     with pytest.raises(ValueError, match="outside"):
         shape.points_at([shape.length + 1e-3])
+
+
+def test_turning_points_equal_the_array_formulation():
+    """The compiled turning-point pass keeps exactly the samples of the plain array version
+    (direction of each tendon's last move, carried forward, against its next move)."""
+    from sim.world import turning_points
+
+    def plain(q_prev, seq):
+        d = np.sign(np.diff(np.vstack([q_prev[None], seq]), axis=0))
+        last = np.maximum.accumulate(np.where(d != 0, np.arange(len(d))[:, None], 0), axis=0)
+        d_ff = np.take_along_axis(d, last, axis=0)
+        keep = np.zeros(len(seq), bool)
+        keep[:-1] = (d_ff[:-1] * d[1:] < 0).any(axis=1)
+        keep[-1] = True
+        return seq[keep]
+
+    rng = np.random.default_rng(9)
+    for trial in range(200):
+        n = int(rng.integers(1, 30))
+        steps = rng.choice([-1.0, 0.0, 0.0, 1.0], size=(n, 4)) * rng.uniform(0, 1e-4, (n, 4))
+        q_prev = rng.uniform(-1e-3, 1e-3, 4)
+        seq = q_prev + np.cumsum(steps, axis=0)
+        assert np.array_equal(turning_points(q_prev, seq), plain(q_prev, seq))
