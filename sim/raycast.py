@@ -811,6 +811,62 @@ def footprints(prims: np.ndarray, fx: float, fy: float, cx: float, cy: float, th
     return np.ascontiguousarray(out)
 
 
+@nb.njit(cache=True, nogil=True)
+def stadium_boxes(prims, fx, fy, cx, cy, thin_px, reach_px, w, h):
+    """`footprints` and the pixel boxes of `Renderer.boxes_and_spans` in one compiled pass, the
+    same operations in the same order per row (bit-identical, tests/sim/test_sim_render_speed.py).
+    Returns (spans (P, 6), boxes (P, 4) int64, ok (P,)): rows not ok (at or behind the camera)
+    have spans -1 and need `Renderer.bboxes`."""
+    n = prims.shape[0]
+    out = np.full((n, 6), -1.0)
+    bb = np.empty((n, 4), np.int64)
+    good = np.zeros(n, np.bool_)
+    fmin = min(fx, fy)
+    fmax = max(fx, fy)
+    for i in range(n):
+        is_box = prims[i, 0] == BOX
+        ax, ay, az = prims[i, 1], prims[i, 2], prims[i, 3]
+        if is_box:
+            bx, by, bz = ax, ay, az
+        else:
+            bx, by, bz = prims[i, 4], prims[i, 5], prims[i, 6]
+        r0 = prims[i, 7]
+        thin = (np.int64(prims[i, 13]) & F_THIN) != 0
+        zmax = max(az, bz)
+        r = r0 + thin_px * 1.01 * zmax / fmin if thin else r0
+        zmin = min(az, bz) - r
+        anx, any_ = ax / az, ay / az
+        bnx, bny = bx / bz, by / bz
+        c = max(np.sqrt(anx * anx + any_ * any_), np.sqrt(bnx * bnx + bny * bny))
+        k = np.sqrt(1 + c * c)
+        rho = r * k / zmin
+        rho0 = r0 * k / (min(az, bz) - r0)
+        o0 = fx * anx + cx
+        o1 = fy * any_ + cy
+        o2 = fx * bnx + cx
+        o3 = fy * bny + cy
+        o4 = fmax * rho + 1.0
+        o5 = fmax * rho0 + reach_px + 1e-6
+        if not (zmin > 1e-4 and np.isfinite(o0) and np.isfinite(o1) and np.isfinite(o2)
+                and np.isfinite(o3) and np.isfinite(o4) and np.isfinite(o5)):
+            continue
+        good[i] = True
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3], out[i, 4], out[i, 5] = o0, o1, o2, o3, o4, o5
+        rr = o4 + 2.0                                  # the 2 px margin of `Renderer.bboxes`
+        lo_u = np.floor(min(o0, o2) - rr)
+        hi_u = np.ceil(max(o0, o2) + rr)
+        lo_v = np.floor(min(o1, o3) - rr)
+        hi_v = np.ceil(max(o1, o3) + rr)
+        if hi_u < 0 or lo_u > w - 1 or hi_v < 0 or lo_v > h - 1:
+            bb[i, 0], bb[i, 1], bb[i, 2], bb[i, 3] = 1, 1, 0, 0      # empty
+            continue
+        bb[i, 0] = np.int64(min(max(lo_u, 0.0), w - 1.0))
+        bb[i, 1] = np.int64(min(max(lo_v, 0.0), h - 1.0))
+        bb[i, 2] = np.int64(min(max(hi_u, 0.0), w - 1.0))
+        bb[i, 3] = np.int64(min(max(hi_v, 0.0), h - 1.0))
+    return out, bb, good
+
+
 def empty_prims(n: int = 0) -> np.ndarray:
     return np.zeros((n, NCOL), dtype=np.float64)
 

@@ -323,6 +323,14 @@ class Renderer:
         """Pixel boxes and row spans of camera-frame primitives. Undistorted: the boxes are those
         of the stadiums (`raycast.footprints`, which hold the solids' images), without projecting
         box corners; with distortion, or for a solid at or behind the camera, `bboxes`."""
+        cam = self.camera
+        if not any(cam.dist) and len(prims_cam):
+            sp, bb, ok = raycast.stadium_boxes(np.ascontiguousarray(prims_cam, float), float(cam.fx), float(cam.fy),
+                                               float(cam.cx), float(cam.cy), 1.0,
+                                               float(self.reach * max(cam.fx, cam.fy)), self.w, self.h)
+            if not ok.all():
+                bb[~ok] = self.bboxes(prims_cam[~ok])
+            return bb, sp
         sp = self.spans(prims_cam)
         n = len(prims_cam)
         ok = sp[:, 4] >= 0

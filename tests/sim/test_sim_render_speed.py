@@ -186,3 +186,32 @@ def test_reused_frame_buffers_match_fresh_ones_and_kept_frames_stay():
     for o, c, d, fc, pid in kept:
         assert np.array_equal(o.color, c) and np.array_equal(o.depth, d)
         assert np.array_equal(o.frame.color, fc) and np.array_equal(o.frame.pid, pid)
+
+
+def test_compiled_stadium_boxes_equal_numpy_footprints():
+    """`stadium_boxes` (one compiled pass) gives `footprints`' spans and the stadium boxes of
+    the array formulation bit for bit, solids behind the camera or outside the view included."""
+    ren = Renderer(SimCamera(), RenderOptions(color_noise=False, depth_noise=False))
+    cam = ren.camera
+    rng = np.random.default_rng(5)
+    prims = ren._mark_thin(_random_solids(rng, 80))
+    prims[::9, rc.C_A + 2] *= -1                               # behind the camera
+    prims[1::11, rc.C_A:rc.C_A + 2] += 0.5                     # far outside the view
+    prims = np.ascontiguousarray(prims)
+    reach_px = ren.reach * max(cam.fx, cam.fy)
+    want = rc.footprints(prims, cam.fx, cam.fy, cam.cx, cam.cy, reach_px=reach_px)
+    sp, bb, ok = rc.stadium_boxes(prims, cam.fx, cam.fy, cam.cx, cam.cy, 1.0, reach_px, cam.width, cam.height)
+    assert np.array_equal(sp, want) and np.array_equal(ok, want[:, 4] >= 0)
+    assert 5 < (~ok).sum() < len(prims) - 40
+    s = want[ok]
+    r = s[:, 4] + 2.0
+    lo_u, hi_u = np.floor(np.minimum(s[:, 0], s[:, 2]) - r), np.ceil(np.maximum(s[:, 0], s[:, 2]) + r)
+    lo_v, hi_v = np.floor(np.minimum(s[:, 1], s[:, 3]) - r), np.ceil(np.maximum(s[:, 1], s[:, 3]) + r)
+    out = (hi_u < 0) | (lo_u > cam.width - 1) | (hi_v < 0) | (lo_v > cam.height - 1)
+    b = np.column_stack([np.clip(lo_u, 0, cam.width - 1), np.clip(lo_v, 0, cam.height - 1),
+                         np.clip(hi_u, 0, cam.width - 1), np.clip(hi_v, 0, cam.height - 1)]).astype(np.int64)
+    b[out] = [1, 1, 0, 0]
+    assert out.any() and np.array_equal(bb[ok], b)
+    boxes, spans = ren.boxes_and_spans(prims)
+    assert np.array_equal(spans, want) and np.array_equal(boxes[ok], b)
+    assert np.array_equal(boxes[~ok], ren.bboxes(prims[~ok]))
