@@ -550,9 +550,10 @@ class Shape:
         for a in (sq, k, t, *basis):
             a.setflags(write=False)
         out = (sq, k, t, basis)
-        if len(_LOOKUPS) >= _LOOKUPS_MAX:
-            _LOOKUPS.pop(next(iter(_LOOKUPS)), None)        # oldest first
-        _LOOKUPS[key] = out
+        with _LOOKUPS_LOCK:                                  # (misses only: a few per world)
+            while len(_LOOKUPS) >= _LOOKUPS_MAX:
+                _LOOKUPS.pop(next(iter(_LOOKUPS)))           # oldest first
+            _LOOKUPS[key] = out
         return out
 
     def points_at(self, s_query) -> np.ndarray:
@@ -574,6 +575,7 @@ class Shape:
 # sets per world, so a small bound is plenty (dict order evicts the oldest)
 _LOOKUPS: dict[tuple[bytes, bytes], tuple] = {}
 _LOOKUPS_MAX = 64
+_LOOKUPS_LOCK = threading.Lock()
 
 
 # ---------------------------------------------------------------------------------------------
