@@ -120,11 +120,13 @@ class PrerenderedWorld:
         return color, depth, {"q_motor": q, "load": "free", "timestamp": t_ns}
 
 
-def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind: str) -> dict:
+def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind: str,
+            render_process: bool = SessionConfig.render_process) -> dict:
     fast = world_kind == "fast"
     cfg = SessionConfig(rig="fake", program="programs/cycles.yaml", out_dir=str(out), fps=fps,
                         duration_s=duration, status=False, min_free_mb=100.0, color_format=color_format,
-                        session_name=f"bench_{world_kind}_{fps}fps", fast=fast)
+                        session_name=f"bench_{world_kind}_{fps}fps{'_proc' if render_process else ''}",
+                        fast=fast, render_process=render_process)
     clock = None if fast else HostClock()          # fast: the rig picks a PacedClock factor
     wall0 = time.monotonic()
     world = None
@@ -135,7 +137,7 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
     rig = make_fake_rig(cfg, clock, world=world)
     s = record(cfg, rig)
     total_wall = time.monotonic() - wall0
-    res = {"world": world_kind, "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
+    res = {"world": world_kind, "render_process": bool(render_process and world is None), "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
            "frame_gaps": s.frame_gaps, "encoder_rate_hz": round(s.encoder_rate_hz, 1),
            "daemon_cpu_percent": round(100 * s.daemon_cpu_s / s.wall_s, 1),
            "process_cpu_percent": round(100 * s.process_cpu_s / s.wall_s, 1),
@@ -160,6 +162,8 @@ def main(argv: list[str] | None = None) -> int:
                          "alone), 'sim' (rendering live, as `tdcr capture --rig fake`) or 'fast' "
                          "(rendering live on the paced fast-mode clock, as `--fast`)")
     ap.add_argument("--color-format", choices=("jpeg", "raw"), default="jpeg")
+    ap.add_argument("--render-process", choices=("on", "off"), default=None,
+                    help="the simulated camera renders in a child process (default: SessionConfig's)")
     ap.add_argument("--keep", default=None, help="keep the recordings in this folder")
     args = ap.parse_args(argv)
     logging.getLogger().setLevel(logging.WARNING)
@@ -171,7 +175,8 @@ def main(argv: list[str] | None = None) -> int:
             if kind not in ("replay", "sim", "fast") or not fps.isdigit():
                 ap.error(f"--runs: expected WORLD:FPS with WORLD replay, sim or fast, got {spec!r}")
             duration = args.fast_duration if kind == "fast" else args.duration
-            runs.append(run_one(int(fps), duration, out, args.color_format, kind))
+            rp = SessionConfig.render_process if args.render_process is None else args.render_process == "on"
+            runs.append(run_one(int(fps), duration, out, args.color_format, kind, rp))
     head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sync_flags")}
     head["runs"] = runs
     fast = [r for r in runs if r["world"] == "fast"]
