@@ -87,15 +87,17 @@ class MotorBank:
         self._wn2, self._cdamp = wn * wn, 2.0 * self.cfg.damping * wn
 
     # --- commands --------------------------------------------------------------------------
-    def command(self, target, max_speed: float | None = None) -> None:
-        """New position target [n] in metres, taking effect from the current host time."""
+    def command(self, target, max_speed: float | None = None, at_ns: int | None = None) -> None:
+        """New position target [n] in metres, taking effect from the current host time, or from
+        at_ns (a controller's control tick handled late) where the history does not yet reach
+        past it: the steps already integrated are never rewritten."""
         tgt = np.asarray(target, dtype=float).reshape(-1)
         if tgt.shape != (self.cfg.n,) or not np.all(np.isfinite(tgt)):
             raise MotorError(f"MotorBank.command: target must be {self.cfg.n} finite values, got {target!r}")
         if max_speed is not None and not (math.isfinite(max_speed) and max_speed > 0):
             raise MotorError(f"MotorBank.command: max_speed must be > 0, got {max_speed!r}")
         with self._lock:
-            self.advance_to(self.clock.now_ns())
+            self.advance_to(self.clock.now_ns() if at_ns is None else at_ns)
             self._target = np.clip(tgt, self.cfg.min_q, self.cfg.max_q)
             self._speed = float(self.cfg.max_speed if max_speed is None else min(max_speed, self.cfg.max_speed))
 
@@ -188,10 +190,12 @@ class MotorBank:
 # calls per 1 kHz step cost ~20 us; here a step is ~20 ns). The arithmetic is the per-step
 # numpy code's, operation for operation and in the same order (no fastmath, so no contraction
 # or reassociation): trajectories are bit-identical to it (tests/devices/test_serial_motors.py
-# keeps that stepper as the reference).
+# keeps that stepper as the reference). The GIL is kept: a call is a microsecond or two, and
+# releasing it would hand the GIL to another thread (the renderer's Python glue, the reader)
+# several times per encoder report, making the emulator's control loop wait for it back.
 @nb.njit("void(float64[::1], float64[::1], float64[::1], float64[:, ::1], int64, int64, int64, "
          "float64, float64, float64, float64, float64, float64, float64, float64)",
-         cache=True, nogil=True)
+         cache=True)
 def _advance(x, v, target, hist, k, n, mode, vmax, amax, dt, tau, wn2, cdamp, min_q, max_q):
     cap = hist.shape[0]
     dv = amax * dt
@@ -223,7 +227,7 @@ def _advance(x, v, target, hist, k, n, mode, vmax, amax, dt, tau, wn2, cdamp, mi
         hist[k % cap, :] = x
 
 
-@nb.njit("boolean(float64[::1], float64[::1], float64[::1], float64)", cache=True, nogil=True)
+@nb.njit("boolean(float64[::1], float64[::1], float64[::1], float64)", cache=True)
 def _moving(target, x, v, tol):
     for i in range(x.shape[0]):
         if abs(target[i] - x[i]) > tol or abs(v[i]) > tol:

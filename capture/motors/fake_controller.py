@@ -20,6 +20,7 @@ import select
 import shutil
 import tempfile
 import threading
+import time
 import tty
 from collections import deque
 from dataclasses import dataclass
@@ -32,6 +33,8 @@ from sim.motors import MotorBank
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)
+
+LISTEN_GAP_S = 0.1      # a loop turn longer than this (wall): the emulator was not scheduled
 
 
 class FakeControllerError(RuntimeError):
@@ -110,7 +113,11 @@ class FakeController:
         self._watchdog = False
         self._rx_error = False
         self._tx_overflow = False
-        self._last_rx_ns = 0
+        # host silence for the watchdog, counted only while this emulator ran on time (a turn of
+        # its loop longer than LISTEN_GAP_S wall means it was not scheduled: a real MCU never
+        # starves, and the host's silence over that stretch is the same starvation's)
+        self._host_quiet_ns = 0
+        self._poll_ns, self._poll_wall = 0, 0.0
         self._set_limits(np.array(self.cfg.min_counts, dtype=np.int64),
                          np.array(self.cfg.max_counts, dtype=np.int64))
         self._max_speed = int(self.cfg.max_speed_cps)
@@ -138,7 +145,8 @@ class FakeController:
             if self._running:
                 return self.port
             self._boot_ns = self.clock.now_ns()
-            self._last_rx_ns = self._boot_ns
+            self._host_quiet_ns = 0
+            self._poll_ns, self._poll_wall = self._boot_ns, time.monotonic()
             self._open_pty()
             self._running = True
         self._thread = threading.Thread(target=self._run, name="fake-controller", daemon=True)
@@ -324,6 +332,10 @@ class FakeController:
                     if not self._running:
                         return
                     now = self.clock.now_ns()
+                    wall = time.monotonic()
+                    if wall - self._poll_wall < LISTEN_GAP_S:
+                        self._host_quiet_ns += now - self._poll_ns
+                    self._poll_ns, self._poll_wall = now, wall
                     if self._reconnect_at is not None and now >= self._reconnect_at:
                         self.reconnect()
                     stalled = now < self._stall_until
@@ -377,29 +389,34 @@ class FakeController:
             waits.append(self._reconnect_at - now)
         return max(0, min(waits))
 
-    def _receive(self, now: int) -> None:
+    def _receive(self, now: int) -> bool:
+        """Read and handle what the host sent; True if anything was read."""
         try:
             data = os.read(self._master, 4096)
         except BlockingIOError:
-            return
+            return False
         except OSError as exc:
             if exc.errno == errno.EIO:     # no process holds the slave open: nothing to read
-                return
+                return False
             raise
         if not data:
-            return
+            return False
         before = self._parser.stats.errors
         for msg in self._parser.feed(data):
             self.stats["rx_frames"] += 1
-            self._last_rx_ns = now
+            self._host_quiet_ns = 0
             self._handle(msg, now)
         if self._parser.stats.errors != before:
             self.stats["rx_errors"] += self._parser.stats.errors - before
             self._rx_error = True
+        return True
 
     def _tick(self, now: int) -> None:
-        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog \
-                and now - self._last_rx_ns > self.cfg.watchdog_s * 1e9:
+        limit_ns = self.cfg.watchdog_s * 1e9
+        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog and self._host_quiet_ns > limit_ns:
+            if self._master is not None:
+                self._receive(now)          # host frames waiting unread (this thread was late) are not silence
+        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog and self._host_quiet_ns > limit_ns:
             self._watchdog = True
             self._traj.clear()
             self.motors.stop()
@@ -431,7 +448,10 @@ class FakeController:
             target = c0 + (c1 - c0) * ((mcu - t0) / max(1, t1 - t0))
         else:
             target = self._traj_prev[1]
-        self.motors.command(self._metres_of(target), self._max_speed / float(np.min(self.cfg.counts_per_m)))
+        # at the tick's own time: a late thread (a loaded host, a GC pause) catching up its ticks
+        # moves the motors as the firmware would have, not shifted by its lateness
+        self.motors.command(self._metres_of(target), self._max_speed / float(np.min(self.cfg.counts_per_m)),
+                            at_ns=t_ns)
 
     _NOISE_BLOCK = 512
 

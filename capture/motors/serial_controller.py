@@ -56,6 +56,10 @@ class ControllerError(RuntimeError):
 
 
 PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
+# the silence timeout counts only time this reader was there to hear: a loop turn that took
+# longer than this (wall) means the process was not scheduled (a loaded host; in the simulated
+# rig the emulator starved with it), and that stretch is not the controller's silence
+LISTEN_GAP_S = 0.1
 
 _SAMPLE_FIELDS = ("seq", "mcu_time_us", "host_ns", "arrival_ns", "counts", "q", "current", "status")
 assert tuple(f.name for f in dataclasses.fields(EncoderSample)) == _SAMPLE_FIELDS, \
@@ -153,6 +157,10 @@ class SerialController:
         self._connected = False
         self._lost_at = 0
         self._last_rx_ns = 0
+        self._quiet_from = 0                   # _last_rx_ns the silence counters started from
+        self._quiet_ns = 0                     # silence while listening, clock ns and wall s
+        self._quiet_wall = 0.0
+        self._poll_ns, self._poll_wall = 0, 0.0
         self._streaming = False
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
@@ -399,6 +407,8 @@ class SerialController:
             raise ControllerError(f"motor controller at {self.cfg.port!r} refused report rate "
                                   f"{self.cfg.report_hz} Hz: {ack.code_name}")
         self._next_ping_ns = self._last_rx_ns = self.clock.now_ns()
+        self._quiet_from, self._quiet_ns, self._quiet_wall = self._last_rx_ns, 0, 0.0
+        self._poll_ns, self._poll_wall = self._last_rx_ns, time.monotonic()
         self._streaming = True
         log.info("motor controller %s: protocol %d.%d firmware %06x id %r, %g Hz, clock %s",
                  self.cfg.port, info.major, info.minor, info.firmware, info.device_id.rstrip(b"\0"),
@@ -460,19 +470,34 @@ class SerialController:
                 continue
             try:
                 self._read_once()
-                if silence_ns and self.clock.now_ns() - self._last_rx_ns > silence_ns:
+                now = self.clock.now_ns()
+                if silence_ns and self._silent(now, silence_ns):
                     # the port is there but no reports come (controller reset or hung): handshake again
                     self._lost(f"no encoder report for {self.cfg.silence_timeout_s:g} s")
                     continue
-                if period_ns and self.clock.now_ns() >= self._next_ping_ns:
-                    self._next_ping_ns += period_ns
-                    self._next_ping_ns = max(self._next_ping_ns, self.clock.now_ns())
+                if period_ns and now >= self._next_ping_ns:
+                    self._next_ping_ns = max(self._next_ping_ns + period_ns, now)
                     self._send_ping()
             except (serial.SerialException, OSError, TypeError) as exc:
                 # TypeError: pyserial reading a port closed by close() from another thread
                 if not self._running:
                     break
                 self._lost(str(exc))
+
+    def _silent(self, now: int, silence_ns: int) -> bool:
+        """No encoder report for silence_timeout_s, counted only over the loop turns this
+        reader ran on time (LISTEN_GAP_S), and long both on the session clock and on the wall:
+        a host too loaded to schedule us (or a scaled clock running ahead of a starved emulator)
+        is not a controller that went quiet."""
+        wall = time.monotonic()
+        gap = wall - self._poll_wall
+        if self._last_rx_ns != self._quiet_from:     # a report came: the silence starts over
+            self._quiet_from, self._quiet_ns, self._quiet_wall = self._last_rx_ns, 0, 0.0
+        elif gap < LISTEN_GAP_S:
+            self._quiet_ns += now - self._poll_ns
+            self._quiet_wall += gap
+        self._poll_ns, self._poll_wall = now, wall
+        return self._quiet_ns > silence_ns and self._quiet_wall > silence_ns * 1e-9
 
     def _lost(self, reason: str) -> None:
         self._release_ping_holds()

@@ -159,7 +159,8 @@ def test_stall_gap_and_recovery(make_rig):
     clock.sleep(0.5)
     stats = drv.stats
     assert stats["disconnects"] == 0 and 99 <= stats["lost_reports"] <= 101   # 0.2 s at 500 Hz
-    assert drv.latest().host_ns > clock.now_ns() - 50_000_000
+    # current again (within a moment: a loaded host may be just catching up)
+    assert _wait(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
 
 
 def test_limits_estop_and_refusals(make_rig):
@@ -320,3 +321,47 @@ def test_report_to_sample_conversion_is_the_numpy_formula():
             np.testing.assert_array_equal(s.current, np.array(m.current_ma, dtype=float) * 1e-3)
         assert s.host_ns == drv.clock_model().to_host_ns(m.mcu_time_us) and s.status == m.status
     assert [s.seq for s in got] == list(range(1000, 1200))
+
+
+def test_host_silence_still_trips_the_watchdog(make_rig):
+    """A host that stops pinging (ping_hz=0, nothing else sent) is stopped by the firmware."""
+    clock, bank, fake, drv = make_rig(fake_cfg=FakeControllerConfig(watchdog_s=0.3), ping_hz=0.0)
+    drv.move_to([0.02, 0.0, 0.0, 0.0])
+    assert _wait(clock, lambda: any(e[0] == "controller_event" and e[2] == "WATCHDOG"
+                                    for e in drv.events()), 2.0)
+    clock.sleep(0.05)
+    assert drv.latest().status & 0x80                   # WATCHDOG bit
+    assert drv.stats["disconnects"] == 0                # the reports kept coming
+
+
+def _hold_the_gil(seconds: float) -> None:
+    """Keep every other thread of this process off the CPU (a host too loaded to schedule us)."""
+    import sys
+    import time
+
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(100.0)
+    try:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            pass
+    finally:
+        sys.setswitchinterval(old)
+
+
+def test_a_process_that_was_not_scheduled_is_not_a_silent_controller(make_rig):
+    """Neither the driver's silence timeout nor the firmware's watchdog counts a stretch in which
+    the process did not run (the flake of the tests above on a loaded 2-core host)."""
+    clock, bank, fake, drv = make_rig(fake_cfg=FakeControllerConfig(watchdog_s=0.3), silence_timeout_s=0.3)
+    clock.sleep(0.3)
+    drv.drain()
+    for _ in range(2):
+        _hold_the_gil(0.8)
+        clock.sleep(0.4)
+    assert _wait(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
+    events = drv.events()
+    assert drv.stats["disconnects"] == 0, events
+    assert not any(e[0] == "controller_event" and e[2] == "WATCHDOG" for e in events), events
+    samples = drv.drain()
+    assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
+    _check_against_sent(fake, samples)

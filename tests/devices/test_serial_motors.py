@@ -205,3 +205,26 @@ def test_batched_kernel_matches_the_stepwise_integrator(dynamics, seed):
     if dynamics == "second_order":
         assert banks[1].hits > 0         # and run into at speed (the others brake in time)
     np.testing.assert_allclose(fast, ref, rtol=0, atol=1e-12)
+
+
+def test_command_at_a_past_instant_takes_effect_there_unless_already_integrated():
+    clock = ManualClock()
+    late, now_ = MotorBank(MotorConfig(), clock), MotorBank(MotorConfig(), clock)
+    t0 = clock.t
+    clock.t += 100_000_000                      # a control tick due at t0 + 20 ms, handled at +100 ms
+    late.command([0.005, 0, 0, 0], at_ns=t0 + 20_000_000)
+    ref = MotorBank(MotorConfig(), clock, start_ns=t0)
+    ref.position_at(t0 + 20_000_000)
+    clock.t = t0 + 20_000_000
+    ref.command([0.005, 0, 0, 0])
+    clock.t = t0 + 100_000_000
+    now_.command([0.005, 0, 0, 0])
+    end = t0 + 500_000_000
+    np.testing.assert_array_equal(late.history_between(t0, end)[1], ref.history_between(t0, end)[1])
+    # history already integrated past at_ns is not rewritten: the target applies from there
+    bank = MotorBank(MotorConfig(), clock, start_ns=t0)
+    bank.position_at(t0 + 60_000_000)
+    bank.command([0.005, 0, 0, 0], at_ns=t0 + 20_000_000)
+    q = bank.history_between(t0, end)[1]
+    assert np.all(q[:61] == 0.0) and q[62, 0] > 0.0
+    assert now_.position_at(t0 + 100_000_000)[0] == 0.0
