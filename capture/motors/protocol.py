@@ -310,6 +310,8 @@ _BODY_SIZE = {t: (None if c is Trajectory else c.STRUCT.size) for t, c in MESSAG
 # an encoder report is 500 of the ~510 frames a second: header and body in one precompiled struct
 _REPORT = struct.Struct("<BH" + EncoderReport.FORMAT)
 _REPORT_RAW = _REPORT.size + _CRC.size
+assert [f.name for f in fields(EncoderReport)] == \
+    ["seq", "sample", "mcu_time_us", "counts", "current_ma", "status"], "update decode_frame"
 
 
 # --- CRC and COBS ------------------------------------------------------------------------------
@@ -408,7 +410,12 @@ def decode_frame(raw: bytes) -> Message | str:
     mtype = raw[0]
     if mtype == EncoderReport.TYPE and n == _REPORT_RAW:     # the stream's bulk: one unpack
         v = _REPORT.unpack_from(raw)
-        return EncoderReport(v[1], v[2], v[3], v[4:8], v[8:12], v[12])
+        # the frozen dataclass's __init__ (one object.__setattr__ per field) bypassed: the
+        # same instance, built in a third of the time
+        msg = object.__new__(EncoderReport)
+        msg.__dict__.update(seq=v[1], sample=v[2], mcu_time_us=v[3], counts=v[4:8],
+                            current_ma=v[8:12], status=v[12])
+        return msg
     cls = MESSAGE_TYPES.get(mtype)
     if cls is None:
         return "unknown_types"
