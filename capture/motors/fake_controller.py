@@ -44,6 +44,10 @@ class FakeControllerError(RuntimeError):
 @dataclass(frozen=True)
 class FakeControllerConfig:
     report_hz: float = 500.0               # rate after the host's SetRate(0 < hz); host may change it
+    report_batch: int = 1                  # reports per write: 1 sends each when sampled; k > 1 wakes
+                                           # the emulator (and the host's reader) once per k reports,
+                                           # each still sampled at its own time (a USB MCU packing
+                                           # transfers); delivery is up to (k-1)/report_hz later
     max_report_hz: int = 2000
     counts_per_m: tuple[float, ...] = (200_000.0,) * 4   # the encoders' true resolution
     zero_counts: tuple[int, ...] = (0, 0, 0, 0)          # counts at motor displacement 0
@@ -380,7 +384,8 @@ class FakeController:
     def _wait_ns(self, now: int) -> int:
         waits = [50_000_000]
         if self._rate > 0:
-            waits.append(self._next_tick - now)
+            batch = max(1, int(self.cfg.report_batch)) - 1
+            waits.append(self._next_tick + batch * int(round(1e9 / self._rate)) - now)
         if self._traj:
             waits.append(self._next_ctrl - now)
         if self._stall_until > now:

@@ -365,3 +365,21 @@ def test_a_process_that_was_not_scheduled_is_not_a_silent_controller(make_rig):
     samples = drv.drain()
     assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
     _check_against_sent(fake, samples)
+
+
+def test_batched_reports_are_the_same_stream(make_rig):
+    """report_batch=4: one write per four reports, each still sampled at its own time, none lost."""
+    clock, bank, fake, drv = make_rig(fake_cfg=FakeControllerConfig(report_batch=4))
+    drv.move_to([0.003, -0.002, 0.001, 0.0])
+    clock.sleep(0.2)
+    drv.drain()
+    t0 = clock.now_ns()
+    assert _wait(clock, lambda: drv.latest().host_ns >= t0 + 1_000_000_000, 3.0)
+    samples = drv.drain()
+    assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
+    _check_against_sent(fake, samples)
+    when = {s: t for s, _, _, t in fake.sent_reports()}
+    true_t = np.array([when[s.seq] for s in samples])
+    assert np.all(np.diff(true_t) == 2_000_000)           # the 500 Hz sampling grid, exactly
+    # delivered at most a batch (3 periods) after sampling, plus the host's own latency
+    assert np.median([s.arrival_ns - when[s.seq] for s in samples]) < 8_000_000
