@@ -484,9 +484,9 @@ class Renderer:
 
         The last frame's buffers are reused when nobody else holds them any more (the fake
         camera drops each observation once encoded): only the box it drew in goes back to the
-        static layer (~35 us), not four full frames (~100 us). Any that a caller still holds (an Observation or
-        one of its arrays, a view included: a view keeps its base alive) are left to the caller
-        and a fresh copy is made, so a frame handed out never changes afterwards."""
+        static layer (~35 us), not four full frames (~100 us). Any that a caller still holds (an
+        Observation or one of its arrays, a view included: a view keeps its base alive) are left
+        to the caller and a fresh copy is made, so a frame handed out never changes afterwards."""
         w = self._work
         if w is None:
             w = (self.static_rgb.copy(), self.static_z.copy(), self.static_zdep.copy(), self.static_pid.copy())
