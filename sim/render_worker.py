@@ -75,7 +75,9 @@ def _serve(conn: Any) -> None:
                     obs = world.snapshot(q_motor, q_eff, t_ns=int(t_ns))
                     color[...] = obs.color
                     depth[...] = obs.depth
-                    conn.send(("ok", obs.truth))
+                    truth = obs.truth
+                    del obs                 # the renderer reuses its buffers once nobody holds them
+                    conn.send(("ok", truth))
                 elif kind == "boards":
                     world.set_boards(req[1])
                     conn.send(("ok", None))

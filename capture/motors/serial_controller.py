@@ -249,11 +249,11 @@ class SerialController:
             seqs.append(self._command(P.Trajectory(0, start_us, 1 if i else 0, tuple(chunk))))
         return seqs
 
-    def stop(self) -> None:
-        self._command(P.Stop(0))
+    def stop(self) -> int:
+        return self._command(P.Stop(0))
 
-    def estop(self) -> None:
-        self._command(P.EStop(0))
+    def estop(self) -> int:
+        return self._command(P.EStop(0))
 
     def clear(self) -> int:
         return self._command(P.Clear(0))

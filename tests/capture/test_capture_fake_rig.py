@@ -116,4 +116,4 @@ def test_commands_are_logged_with_the_controllers_answer(fast):
     # the firmware emulator acknowledges every Move it takes; none was refused or unanswered
     assert all(c.acked and not c.error for c in moves), [c for c in moves if not c.acked][:3]
     assert len({c.seq for c in moves}) == len(moves)
-    assert cmds[-1].kind == "stop"
+    assert cmds[-1].kind == "stop" and cmds[-1].seq and cmds[-1].acked
