@@ -231,7 +231,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     `world`: anything with `motors` (sim.motors.MotorBank), `camera` and `observe(t_ns)` on
     `clock` (default: a sim.world.SimWorld for cfg.load)."""
     from capture.cameras.fake_d435 import FakeD435
-    from capture.motors.fake_controller import FakeController
+    from capture.motors.fake_controller import FakeController, FakeControllerConfig
     from capture.motors.serial_controller import SerialController
 
     paced = clock is None and cfg.fast
@@ -259,7 +259,11 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     robot = _robot_of(world)
     cam_cfg = cfg.camera_config()
     fake_cam = FakeD435(world, clock, cam_cfg)
-    fake_ctrl = FakeController(world.motors, clock)
+    # fast mode: the emulated firmware packs 4 reports a transfer (8 ms at 500 Hz; each still
+    # sampled and stamped at its own time), which wakes the emulator and the driver's reader a
+    # quarter as often: 5-9 % off a 30 s fast session here. Real time: one report a transfer.
+    fake_ctrl = FakeController(world.motors, clock,
+                               FakeControllerConfig(report_batch=FAST_REPORT_BATCH) if cfg.fast else None)
     ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
     camera = _camera_of(fake_cam, cam_cfg, clock)
     if hasattr(camera, "handled"):
@@ -294,6 +298,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
 
 
 MAX_AUTO_FACTOR = 8.0
+FAST_REPORT_BATCH = 4
 RENDER_BUDGET = 1.0      # of one core for the simulated camera: the paced clock waits for a late render, so
                          # a whole core is the aim (nothing is lost when it is not there)
 
