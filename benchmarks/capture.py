@@ -137,7 +137,8 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
     rig = make_fake_rig(cfg, clock, world=world)
     s = record(cfg, rig)
     total_wall = time.monotonic() - wall0
-    res = {"world": world_kind, "render_process": bool(render_process and world is None), "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
+    res = {"world": world_kind, "render_process": bool(render_process and world is None),
+           "fps_target": fps, "fps": round(s.fps, 2), "frames": s.frames, "dropped_frames": s.dropped_frames,
            "frame_gaps": s.frame_gaps, "encoder_rate_hz": round(s.encoder_rate_hz, 1),
            "daemon_cpu_percent": round(100 * s.daemon_cpu_s / s.wall_s, 1),
            "process_cpu_percent": round(100 * s.process_cpu_s / s.wall_s, 1),
@@ -147,7 +148,8 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
            "wall_s": round(s.wall_s, 2), "total_wall_s": round(total_wall, 2),
            "bytes": s.bytes, "speed_x_real_time": round(s.duration_s / max(s.wall_s, 1e-9), 2),
            "clock_held_wall_s": round(s.clock_held_wall_s, 2),
-           "thread_cpu_s": {k: round(v, 3) for k, v in s.thread_cpu_s.items()}}
+           "thread_cpu_s": {k: round(v, 3) for k, v in s.thread_cpu_s.items()},
+           "sim_thread_cpu_s": {k: round(v, 3) for k, v in s.sim_thread_cpu_s.items()}}
     res.update({k: (round(v, 1) if isinstance(v, float) else v) for k, v in sync_errors(s.path, rig).items()})
     return res
 
@@ -177,7 +179,7 @@ def main(argv: list[str] | None = None) -> int:
             duration = args.fast_duration if kind == "fast" else args.duration
             rp = SessionConfig.render_process if args.render_process is None else args.render_process == "on"
             runs.append(run_one(int(fps), duration, out, args.color_format, kind, rp))
-    head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sync_flags")}
+    head = {k: v for k, v in runs[0].items() if k not in ("thread_cpu_s", "sim_thread_cpu_s", "sync_flags")}
     head["runs"] = runs
     fast = [r for r in runs if r["world"] == "fast"]
     if fast:

@@ -119,6 +119,7 @@ class SessionSummary:
     write_q_max: int
     sync_flags: dict = field(default_factory=dict)
     thread_cpu_s: dict = field(default_factory=dict)   # daemon thread name -> CPU seconds
+    sim_thread_cpu_s: dict = field(default_factory=dict)  # simulated devices' threads (fake rig)
     daemon_cpu_s: float = 0.0
     process_cpu_s: float = 0.0
     clock_factor: float = 1.0
@@ -145,6 +146,7 @@ ACK_TIMEOUT_S = 0.5        # a command unanswered this long is logged as such in
 SETTLE_CAMERA_FRAMES = 15       # frames in the camera's clock fit before a session starts
 # driver threads that are the daemon's work (the sim's own threads, fake-d435/fake-controller, are not)
 DRIVER_THREADS = ("realsense-reader", "motor-reader")
+SIM_THREADS = ("fake-d435", "fake-controller")    # the simulated rig's devices (not the daemon)
 
 
 class _Session:
@@ -814,6 +816,8 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
             if th.name in DRIVER_THREADS and th.native_id is not None and th.native_id not in seen:
                 thread_cpu[th.name] = cpu1.get(th.native_id, 0.0) - cpu0.get(th.native_id, 0.0)
                 seen.add(th.native_id)
+        sim_cpu = {th.name: cpu1.get(th.native_id, 0.0) - cpu0.get(th.native_id, 0.0)
+                   for th in threading.enumerate() if th.name in SIM_THREADS and th.native_id is not None}
         tid = sess.thread_ids.get("serial")
         if tid is not None and tid not in seen:
             thread_cpu["serial"] = cpu1.get(tid, 0.0) - cpu0.get(tid, 0.0)
@@ -869,7 +873,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         commands=c.commands, events=c.events, duration_s=recorded_s, wall_s=wall,
         fps=c.frames_written / max(recorded_s, 1e-9), bytes=w.bytes_written,
         mb_per_s=w.bytes_written / 1e6 / max(recorded_s, 1e-9), frame_q_max=c.frame_q_max,
-        write_q_max=c.write_q_max, sync_flags=c.sync_flags, thread_cpu_s=thread_cpu,
+        write_q_max=c.write_q_max, sync_flags=c.sync_flags, thread_cpu_s=thread_cpu, sim_thread_cpu_s=sim_cpu,
         daemon_cpu_s=daemon_cpu, process_cpu_s=proc_cpu, clock_factor=float(clock.factor),
         clock_held_wall_s=float(getattr(clock, "held_wall_s", 0.0)),
         camera_latency_s=(settle_info or {}).get("camera_latency_s"))

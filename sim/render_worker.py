@@ -134,8 +134,8 @@ class ProcessWorld:
         try:
             if not self._conn.poll(timeout_s):
                 code = self._proc.poll()
-                raise RenderWorkerError(f"render process {'exited with code ' + str(code) if code is not None else 'did not answer'} "
-                                        f"within {timeout_s:.0f} s")
+                what = "did not answer" if code is None else f"exited with code {code}"
+                raise RenderWorkerError(f"render process {what} within {timeout_s:.0f} s")
             status, payload = self._conn.recv()
         except (EOFError, OSError):
             try:

@@ -57,7 +57,8 @@ def _install() -> None:
 
 def check_level(level: int) -> int:
     if int(level) != level or not MIN_LEVEL <= level <= MAX_LEVEL or level == 0:
-        raise ValueError(f"zstd level must be an integer in {MIN_LEVEL}..{MAX_LEVEL} other than 0, got {level}")
+        raise ValueError(f"zstd level must be an integer in {MIN_LEVEL}..{MAX_LEVEL} other than 0, "
+                         f"got {level}")
     return int(level)
 
 

@@ -50,6 +50,10 @@ def test_fast_session_counts(fast):
     assert rec.counts[M.TOPIC_FRAME_SYNC] == rec.counts[M.TOPIC_COLOR] == s.frames
     assert rec.counts[M.TOPIC_SIM_TRUTH] == s.frames
     assert 450 < s.encoder_rate_hz < 550
+    # the simulated devices' own threads are measured apart from the daemon's
+    assert set(s.sim_thread_cpu_s) == {"fake-d435", "fake-controller"}
+    assert all(v > 0 for v in s.sim_thread_cpu_s.values())
+    assert not set(s.sim_thread_cpu_s) & set(s.thread_cpu_s)
     by_topic = {}
     for m in msgs:
         by_topic.setdefault(m.topic, []).append(m.log_time)
