@@ -713,6 +713,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     validated against the rig's robot before any device opens.
     """
     program = load_program(cfg.program)
+    cfg.writer_config()                              # bad writer settings fail before any device opens
     if rig is None:
         from capture.rig import make_rig
         rig = make_rig(cfg)

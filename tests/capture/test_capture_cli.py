@@ -12,6 +12,9 @@ def test_help_and_defaults():
     cfg = config_from_args(build_parser().parse_args(["--fast", "--color-format", "raw", "--load", "fe2"]))
     assert cfg.fast and cfg.fast_factor == 0.0 and cfg.color_format == "raw" and cfg.load == "fe2"
     assert config_from_args(build_parser().parse_args(["--fast", "3"])).fast_factor == 3.0
+    cfg = config_from_args(build_parser().parse_args(["--compression", "lz4", "--zstd-level", "5"]))
+    assert (cfg.compression, cfg.zstd_level) == ("lz4", 5)
+    assert config_from_args(build_parser().parse_args([])).zstd_level == 1
     out = subprocess.run([sys.executable, "-m", "tdcr.cli", "capture", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--program" in out.stdout and "--fast" in out.stdout
 
@@ -29,6 +32,8 @@ def test_bad_inputs_exit_nonzero_with_a_message(tmp_path, capsys):
     assert main(["--rig", str(rig), "--fast", "--out", str(tmp_path)]) == 1
     assert "--fast" in capsys.readouterr().err
     assert main(["--duration", "-1"]) == 2
+    assert main(["--fast", "--zstd-level", "0", "--out", str(tmp_path), "--no-status"]) == 1
+    assert "zstd level" in capsys.readouterr().err
     assert not list(Path(tmp_path).glob("*.mcap*"))
 
 
