@@ -209,15 +209,22 @@ class _Converter:
                     self.stats.label_error_mm.append(float(err[k]))
 
     def flush_series(self) -> None:
-        """Tendon curves as columns: one call for thousands of 500 Hz samples."""
+        """Tendon curves as columns: one call for thousands of 500 Hz samples. Each sample is
+        also on the frame timeline, at the frame shown when it was taken (the last frame at or
+        before it; the first frame for samples before it), so scrubbing frames moves the curves."""
+        frame_t = np.array(sorted(self.frame_at_time), dtype=np.int64)
+        frame_n = np.array([self.frame_at_time[t] for t in frame_t], dtype=np.int64)
         for name, ts, qs in (("q", self.tendon_t, self.tendon_q), ("cmd", self.cmd_t, self.cmd_q)):
             if not ts:
                 continue
-            t = np.array(ts, dtype="datetime64[ns]")
+            t_ns = np.array(ts, dtype=np.int64)
+            indexes = [rr.TimeColumn("host_time", timestamp=t_ns.astype("datetime64[ns]"))]
+            if len(frame_t):
+                k = np.clip(np.searchsorted(frame_t, t_ns, side="right") - 1, 0, len(frame_t) - 1)
+                indexes.append(rr.TimeColumn("frame", sequence=frame_n[k]))
             q = np.array(qs, float) * 1e3
             for i in range(min(4, q.shape[1])):
-                rr.send_columns(self.p(f"plots/tendons/{name}{i + 1}"),
-                                indexes=[rr.TimeColumn("host_time", timestamp=t)],
+                rr.send_columns(self.p(f"plots/tendons/{name}{i + 1}"), indexes=indexes,
                                 columns=rr.Scalars.columns(scalars=q[:, i]))
         self.stats.tendon_samples = len(self.tendon_t)
 

@@ -129,3 +129,14 @@ def test_web_viewer_serves_on_localhost(tmp_path):
     finally:
         proc.terminate()
         proc.wait(timeout=20)
+
+
+def test_tendon_curves_are_on_the_frame_timeline_too(tmp_path):
+    session = write_session(tmp_path / "s.mcap", frames=6)
+    rrd = tmp_path / "s.rrd"
+    assert main([str(session), "--save", str(rrd)]) == 0
+    out = subprocess.run([RERUN, "rrd", "print", "-vv", str(rrd)], capture_output=True, text=True, check=True).stdout
+    blocks = out.split("Chunk(")
+    q1 = [b for b in blocks if " - /plots/tendons/q1 - " in b and "Scalars:scalars" in b]
+    assert q1, "no tendon curve chunk"
+    assert all("index_name: frame" in b and "index_name: host_time" in b for b in q1)
