@@ -414,8 +414,7 @@ class _Session:
             try:
                 seq = ctrl.stop()
                 now = max(self.clock.now_ns(), last_sent + 1)
-                self._command_sent(M.TendonCommand(timestamp=now, kind="stop",
-                                                   seq=int(seq) if isinstance(seq, int) else 0))
+                self._command_sent(M.TendonCommand(timestamp=now, kind="stop", seq=int(seq or 0)))
             except Exception as exc:
                 log.warning("controller stop failed: %s", exc)
             try:

@@ -18,16 +18,14 @@ import itertools
 import threading
 import time
 
-from tdcr.clock import HostClock
+from tdcr.clock import HostClock, check_factor
 
 
 class PacedClock:
     """Simulated host time at `factor` x real time that never passes a held instant."""
 
     def __init__(self, factor: float = 1.0, start_ns: int | None = None) -> None:
-        if not factor > 0:
-            raise ValueError(f"clock factor must be > 0, got {factor}")
-        self._factor = float(factor)
+        self._factor = check_factor(factor)
         self._mono0 = time.monotonic_ns()
         self._start = HostClock().now_ns() if start_ns is None else int(start_ns)
         self._debt = 0                      # simulated ns the clock stood still
@@ -60,12 +58,11 @@ class PacedClock:
 
     def set_factor(self, factor: float) -> None:
         """Run at `factor` from now on; the timeline goes on from the current instant."""
-        if not factor > 0:
-            raise ValueError(f"clock factor must be > 0, got {factor}")
+        factor = check_factor(factor)
         with self._cond:
             mono = time.monotonic_ns()
             self._start = self._start + int((mono - self._mono0) * self._factor) - self._debt
-            self._mono0, self._debt, self._factor = mono, 0, float(factor)
+            self._mono0, self._debt, self._factor = mono, 0, factor
             self._cond.notify_all()
 
     # ------------------------------------------------------------ holds

@@ -250,7 +250,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
             clock.set_factor(auto_fast_factor(world, cfg.fps) if made else 4.0)
         elif made:
             world.snapshot(np.zeros(4))     # compile (or load) the render kernels before any frame
-        if made and getattr(cfg, "render_process", False):
+        if made and cfg.render_process:
             from sim.render_worker import ProcessWorld
             world = ProcessWorld(world)
     finally:

@@ -3,8 +3,8 @@ messages for the rest, session metadata and attachments (docs/recording-format.m
 
 Chunks are zstd-compressed (level 1 by default: half the CPU of zstd's usual 3 for ~12 % more
 bytes; `tdcr.zstd_level` explains how the level reaches mcap's writer) and closed at least every
-`flush_interval_s` of recording time (and at `chunk_bytes`), then flushed to the OS, so a SIGKILL loses at most that much: everything before
-the last closed chunk is read back by `tdcr recover`. The file is written as `<name>.mcap.part`
+`flush_interval_s` of recording time (and at `chunk_bytes`), then flushed to the OS, so a SIGKILL
+loses at most that much: everything before the last closed chunk is read back by `tdcr recover`. The file is written as `<name>.mcap.part`
 and renamed to `<name>.mcap` only once complete, so a `.mcap` is always a finished recording.
 
 Only one thread may call a RecordingWriter (the daemon's writer thread); the message builders

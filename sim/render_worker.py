@@ -120,15 +120,18 @@ class ProcessWorld:
         return getattr(self.world, name)
 
     # ------------------------------------------------------------ requests
+    def _exited(self) -> RenderWorkerError:
+        try:
+            code = self._proc.wait(2.0)
+        except subprocess.TimeoutExpired:
+            code = None
+        return RenderWorkerError(f"render process exited (code {code})")
+
     def _send(self, msg: Any) -> None:
         try:
             self._conn.send(msg)
         except OSError:
-            try:
-                code = self._proc.wait(2.0)
-            except subprocess.TimeoutExpired:
-                code = None
-            raise RenderWorkerError(f"render process exited (code {code})") from None
+            raise self._exited() from None
 
     def _reply(self, timeout_s: float) -> Any:
         try:
@@ -138,11 +141,7 @@ class ProcessWorld:
                 raise RenderWorkerError(f"render process {what} within {timeout_s:.0f} s")
             status, payload = self._conn.recv()
         except (EOFError, OSError):
-            try:
-                code = self._proc.wait(2.0)
-            except subprocess.TimeoutExpired:
-                code = None
-            raise RenderWorkerError(f"render process exited (code {code})") from None
+            raise self._exited() from None
         if status == "error":
             raise RenderWorkerError(f"render process: {payload}")
         return payload

@@ -48,13 +48,18 @@ class HostClock:
         self.sleep((t_ns - self.now_ns()) * 1e-9)
 
 
+def check_factor(factor: float) -> float:
+    """A time-scale factor as a float; > 0 or ValueError."""
+    if not factor > 0:
+        raise ValueError(f"clock factor must be > 0, got {factor}")
+    return float(factor)
+
+
 class ScaledClock:
     """Simulated host time running `factor` times faster than the wall clock."""
 
     def __init__(self, factor: float = 1.0, start_ns: int | None = None) -> None:
-        if not factor > 0:
-            raise ValueError(f"clock factor must be > 0, got {factor}")
-        self._factor = float(factor)
+        self._factor = check_factor(factor)
         self._mono0 = time.monotonic_ns()
         self._start = HostClock().now_ns() if start_ns is None else int(start_ns)
 

@@ -494,19 +494,21 @@ class FakeD435:
                 return
         if hold is not None and self.downstream_ready is not None:
             # fast mode: the clock stands here; let the host take the previous frames first
-            deadline = time.monotonic() + PACE_WAIT_S
-            while not self.downstream_ready() and time.monotonic() < deadline and not self._stop.is_set():
-                time.sleep(0.0005)
+            self._wait_wall(self.downstream_ready, PACE_WAIT_S, 0.0005)
         taken = self.host_taken() if hold is not None and self.host_taken is not None else None
         for sensor, frame in pushes:
             self._push(sensor, frame, k, meta)
         if taken is None:
             time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
         else:
-            deadline = time.monotonic() + TAKEN_WAIT_S
-            while self.host_taken() <= taken and time.monotonic() < deadline and not self._stop.is_set():
-                time.sleep(0.00005)
+            self._wait_wall(lambda: self.host_taken() > taken, TAKEN_WAIT_S, 0.00005)
         self.stats["sent"] += 1
+
+    def _wait_wall(self, done: Any, timeout_s: float, poll_s: float) -> None:
+        """Poll `done()` for up to timeout_s of wall time (fast mode: the clock stands meanwhile)."""
+        deadline = time.monotonic() + timeout_s
+        while not done() and time.monotonic() < deadline and not self._stop.is_set():
+            time.sleep(poll_s)
 
     def _push(self, sensor: Any, frame: Any, k: int, meta: dict) -> None:
         try:

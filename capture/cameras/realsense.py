@@ -490,14 +490,13 @@ class RealSenseCamera:
                     continue
                 ok, fs = st.syncer.try_wait_for_frames(100)
                 now = self.clock.now_ns()
-                if ok:
-                    self.received += 1
                 if not ok:
                     if self._removed.is_set() or now - last_ns > self.cfg.stall_timeout_s * 1e9:
                         self._stats["stalls"] += 1
                         log.warning("camera %s: no frames for %.2f s; reopening", st.serial, (now - last_ns) / 1e9)
                         self._teardown()
                     continue
+                self.received += 1
                 try:
                     if self._handle(st, fs, now):
                         last_ns = now

@@ -416,12 +416,15 @@ class FakeController:
             self._rx_error = True
         return True
 
+    def _host_silent(self) -> bool:
+        """The watchdog's condition: the host said nothing for watchdog_s while we listened."""
+        return (self.cfg.watchdog_s > 0 and self._ready and not self._watchdog
+                and self._host_quiet_ns > self.cfg.watchdog_s * 1e9)
+
     def _tick(self, now: int) -> None:
-        limit_ns = self.cfg.watchdog_s * 1e9
-        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog and self._host_quiet_ns > limit_ns:
-            if self._master is not None:
-                self._receive(now)          # host frames waiting unread (this thread was late) are not silence
-        if self.cfg.watchdog_s > 0 and self._ready and not self._watchdog and self._host_quiet_ns > limit_ns:
+        if self._host_silent() and self._master is not None:
+            self._receive(now)              # host frames waiting unread (this thread was late) are not silence
+        if self._host_silent():
             self._watchdog = True
             self._traj.clear()
             self.motors.stop()
