@@ -239,6 +239,7 @@ class FakeD435:
         # clock stands at the delivery instant until it grows, so the arrival time is exact
         self.host_taken: Any = None
         self._warmed = False
+        self._ahead: int | None = None          # fast mode: the hold kept between two frames
 
     # ------------------------------------------------------------ what the driver calls
     @property
@@ -366,6 +367,7 @@ class FakeD435:
                 with self._lock:
                     inc = self._inc
                 if inc is None:
+                    self._release_ahead()         # unplugged: nothing to wait for
                     with self._lock:
                         if self._replug_at_ns is None and \
                                 self.clock.now_ns() - self._demand_ns > self.IDLE_EXIT_S * 1e9:
@@ -376,6 +378,7 @@ class FakeD435:
                 dprof, cprof = inc.active()
                 if dprof is None and cprof is None:
                     inc.next_k = None
+                    self._release_ahead()         # not streaming: the clock runs free
                     with self._lock:      # nobody streams or asked for the device: end the thread
                         if self.clock.now_ns() - self._demand_ns > self.IDLE_EXIT_S * 1e9:
                             self._thread = None
@@ -387,21 +390,45 @@ class FakeD435:
         except BaseException as exc:  # surfaced to tests; the driver sees a stalled device
             self.error = exc
             log.exception("fake D435 producer failed")
+        finally:
+            self._release_ahead()
 
     def _one_frame(self, inc: _Incarnation, dprof: Any, cprof: Any) -> None:
         """One frame; on a clock that can be held (capture.pacing.PacedClock, fast mode) the
         clock stands at the frame's delivery time until it is rendered and delivered, so no
-        frame is lost to a slow renderer: simulated time waits for the world."""
+        frame is lost to a slow renderer: simulated time waits for the world. Between frames
+        a hold at the next frame's readout stays, so a producer thread the OS does not run for
+        a while (a loaded machine) cannot let the clock run past frames it has not rendered."""
         hold = getattr(self.clock, "hold_at", None)
         if hold is None:
             self._frame(inc, dprof, cprof, None)
             return
         tokens: list[int] = []
+
+        def hold_here(t_ns: int) -> None:
+            tokens.append(hold(t_ns))
+            self._release_ahead()               # this frame's own hold takes over
+
         try:
-            self._frame(inc, dprof, cprof, lambda t: tokens.append(hold(t)))
+            self._frame(inc, dprof, cprof, hold_here)
         finally:
+            self._hold_ahead(inc)
             for tok in tokens:
                 self.clock.release(tok)
+
+    def _hold_ahead(self, inc: _Incarnation) -> None:
+        """Hold the clock at the next frame's readout until that frame is planned (fast mode)."""
+        old, self._ahead = self._ahead, None
+        with self._lock:
+            current = self._inc is inc
+        if current and inc.next_k is not None and inc.fps and not self._stop.is_set():
+            self._ahead = self.clock.hold_at(inc.host_ns(inc.next_k * 1e9 / inc.fps))
+        self.clock.release(old)
+
+    def _release_ahead(self) -> None:
+        tok, self._ahead = self._ahead, None
+        if tok is not None:
+            self.clock.release(tok)
 
     def _frame(self, inc: _Incarnation, dprof: Any, cprof: Any, hold: Any) -> None:
         f = self.fake

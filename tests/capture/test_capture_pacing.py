@@ -1,7 +1,9 @@
 """PacedClock: fast-mode time that stands at a hold and goes on from there."""
 
+import sys
 import threading
 import time
+from pathlib import Path
 
 import pytest
 
@@ -85,3 +87,41 @@ def test_set_factor_goes_on_from_the_current_instant():
     clock.release(tok)
     with pytest.raises(ValueError):
         clock.set_factor(0.0)
+
+
+class _DeschedulingClock(PacedClock):
+    """A paced clock on a loaded machine: each time the fake camera lets the clock go, its
+    thread is not run again for 50 ms of wall time (400 ms of simulated time at 8x)."""
+
+    def release(self, token):
+        super().release(token)
+        if token is not None and threading.current_thread().name == "fake-d435":
+            time.sleep(0.05)
+
+
+def test_fast_mode_loses_no_frame_when_the_camera_thread_is_not_run():
+    sys.path.insert(0, str(Path(__file__).parents[1] / "devices"))
+    from test_camera_driver import StandInWorld
+    from capture.cameras.base import CameraConfig
+    from capture.cameras.fake_d435 import FakeD435
+    from capture.cameras.realsense import RealSenseCamera
+
+    clock = _DeschedulingClock(8.0)
+    cfg = CameraConfig(stall_timeout_s=5.0)
+    fake = FakeD435(StandInWorld(), clock, cfg)
+    cam = RealSenseCamera(cfg, clock, device=fake)
+    cam.open()
+    try:
+        got = []
+        while len(got) < 15:
+            f = cam.read(5.0)
+            assert f is not None, cam.stats
+            got.append(f)
+    finally:
+        cam.close()
+        fake.stop()
+    assert fake.error is None, fake.error
+    # the clock waited for the camera between frames too: nothing skipped as late, no gap
+    assert fake.stats["skipped_late"] == 0, fake.stats
+    assert [f.frame_number for f in got] == list(range(got[0].frame_number, got[0].frame_number + 15))
+    assert all(f.dropped_before == 0 for f in got[1:])
