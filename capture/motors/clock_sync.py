@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import logging
 import threading
-from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -39,13 +38,17 @@ class ClockSync:
     def __init__(self, cfg: ClockSyncConfig | None = None) -> None:
         self.cfg = cfg or ClockSyncConfig()
         self._lock = threading.Lock()
-        self._rows: deque[tuple[int, int, int, int]] = deque(maxlen=self.cfg.window)
+        # the window's exchanges (send, recv, mcu_us, burst) as rows of a buffer twice its size:
+        # rows [_lo, _hi) are the window, kept contiguous so a fit reads them as one view (the
+        # deque of tuples it was rebuilt from cost a quarter of each fit)
+        self._buf = np.zeros((2 * max(1, self.cfg.window), 4), dtype=np.int64)
+        self._lo = self._hi = 0
         self._model = ClockModel(n_samples=0)
         self.restarts = 0               # times the MCU clock went backwards (a controller reset)
 
     def reset(self) -> None:
         with self._lock:
-            self._rows.clear()
+            self._lo = self._hi = 0
             self._model = ClockModel(n_samples=0)
 
     def add(self, host_send_ns: int, host_recv_ns: int, mcu_time_us: int, burst: bool = False) -> ClockModel:
@@ -56,14 +59,26 @@ class ClockSync:
         if rtt < 0 or rtt > self.cfg.max_rtt_s * 1e9:
             return self.model
         with self._lock:
-            if self._rows and mcu_time_us < self._rows[-1][2]:
+            if self._hi > self._lo and mcu_time_us < self._buf[self._hi - 1, 2]:
                 log.warning("controller clock went backwards (%d -> %d us): clock fit restarted",
-                            self._rows[-1][2], mcu_time_us)
-                self._rows.clear()
+                            int(self._buf[self._hi - 1, 2]), mcu_time_us)
+                self._lo = self._hi = 0
                 self.restarts += 1
-            self._rows.append((int(host_send_ns), int(host_recv_ns), int(mcu_time_us), int(burst)))
+            self._append(int(host_send_ns), int(host_recv_ns), int(mcu_time_us), int(burst))
             self._model = self._fit()
             return self._model
+
+    def _append(self, *row: int) -> None:
+        """Append a row, dropping the oldest beyond `window` (a deque's maxlen)."""
+        window = max(1, self.cfg.window)
+        if self._hi == len(self._buf):           # buffer end: move the newest window-1 rows down
+            keep = min(window - 1, self._hi - self._lo)
+            self._buf[:keep] = self._buf[self._hi - keep:self._hi]
+            self._lo, self._hi = 0, keep
+        self._buf[self._hi] = row
+        self._hi += 1
+        if self._hi - self._lo > window:
+            self._lo = self._hi - window
 
     @property
     def model(self) -> ClockModel:
@@ -76,10 +91,10 @@ class ClockSync:
 
     def __len__(self) -> int:
         with self._lock:
-            return len(self._rows)
+            return self._hi - self._lo
 
     def _fit(self) -> ClockModel:
-        rows = np.array(self._rows, dtype=np.int64)
+        rows = self._buf[self._lo:self._hi]
         steady = rows[rows[:, 3] == 0]
         if len(steady) >= self.cfg.min_samples and \
                 (steady[-1, 2] - steady[0, 2]) * 1e-6 >= self.cfg.min_span_s:
@@ -117,9 +132,9 @@ class ClockSync:
         exchanges far off the line and refit: one slow-but-kept exchange must not tilt it."""
         for _ in range(3):
             w = 1.0 / (rtt[keep] + max(1.0, float(rtt[keep].min()))).astype(float)
-            a, c = np.polyfit(x[keep], y[keep], 1, w=w)
+            a, c = _weighted_line(x[keep], y[keep], w)
             r = y[keep] - (a * x[keep] + c)
-            sigma = 1.4826 * np.median(np.abs(r - np.median(r)))
+            sigma = 1.4826 * _median(np.abs(r - _median(r)))
             ok = np.abs(r) <= max(self.cfg.reject_sigma * sigma, 2_000.0)
             if ok.all() or ok.sum() < 3:
                 break
@@ -127,12 +142,39 @@ class ClockSync:
         return float(a), float(c), keep
 
     def _select(self, x: np.ndarray, rtt: np.ndarray) -> np.ndarray:
-        edges = np.linspace(x[0], x[-1], self.cfg.bins + 1)
-        which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, self.cfg.bins - 1)
-        keep: list[np.ndarray] = []
-        for b in range(self.cfg.bins):
-            idx = np.flatnonzero(which == b)
-            if idx.size:
-                n = max(1, int(round(idx.size * self.cfg.keep_fraction)))
-                keep.append(idx[np.argsort(rtt[idx], kind="stable")[:n]])
-        return np.sort(np.concatenate(keep))
+        """The fastest keep_fraction (at least one) of each of `bins` equal stretches of MCU
+        time, as indices in time order; ties in rtt go to the earlier exchange. One sort by
+        (bin, rtt) instead of a sort per bin."""
+        bins = self.cfg.bins
+        edges = np.linspace(x[0], x[-1], bins + 1)
+        which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, bins - 1)
+        order = np.lexsort((rtt, which))                   # stable: by bin, then rtt, then index
+        count = np.bincount(which, minlength=bins)
+        start = np.cumsum(count) - count                   # first position of each bin in `order`
+        take = np.maximum(1, np.rint(count * self.cfg.keep_fraction).astype(np.int64))
+        b = which[order]
+        rank = np.arange(len(order)) - start[b]
+        return np.sort(order[rank < take[b]])
+
+
+def _median(v: np.ndarray) -> float:
+    """np.median of a 1-D float array (mean of the middle two for an even length), through one
+    partition instead of np.median's generic machinery."""
+    n = len(v)
+    h = n // 2
+    if n % 2:
+        return float(np.partition(v, h)[h])
+    p = np.partition(v, (h - 1, h))
+    return float((p[h - 1] + p[h]) / 2.0)
+
+
+def _weighted_line(x: np.ndarray, y: np.ndarray, w: np.ndarray) -> tuple[float, float]:
+    """(a, c) minimising sum((w * (y - a x - c))^2): np.polyfit(x, y, 1, w=w) in closed form.
+    Centred on the weighted means, so the sums stay small and the precision is polyfit's."""
+    ww = w * w
+    sw = ww.sum()
+    xm = float((ww * x).sum() / sw)
+    ym = float((ww * y).sum() / sw)
+    dx = x - xm
+    a = float((ww * dx * (y - ym)).sum() / (ww * dx * dx).sum())
+    return a, ym - a * xm
