@@ -12,6 +12,7 @@ that vector linearly interpolates the tendon displacements linearly too.
 
 from __future__ import annotations
 
+import bisect
 import hashlib
 import math
 from dataclasses import dataclass, field
@@ -65,8 +66,47 @@ class Trajectory:
         return float(self.t[-1])
 
     def q_at(self, t_s: float) -> np.ndarray:
+        """np.interp of each tendon at t_s (clamped to [0, duration]), bit for bit: the knots,
+        rows and segment slopes are Python floats computed once, so a call (the program thread
+        asks 50 times a second) is one bisect and four multiply-adds instead of four np.interp."""
         t_s = min(max(t_s, 0.0), self.duration_s)
-        return np.array([np.interp(t_s, self.t, self.q[:, i]) for i in range(N_TENDONS)])
+        knots, rows, slopes = self._interp_tables()
+        if t_s != t_s:                                # NaN: np.interp returns it
+            return np.full(N_TENDONS, t_s)
+        if t_s >= knots[-1]:
+            return np.array(rows[-1])
+        j = bisect.bisect_right(knots, t_s) - 1
+        if j < 0:
+            return np.array(rows[0])
+        t0 = knots[j]
+        if t0 == t_s:                                 # on a knot: its value (as np.interp)
+            return np.array(rows[j])
+        y0, y1 = rows[j], rows[j + 1]
+        out = []
+        for s, a, b in zip(slopes[j], y0, y1):
+            v = s * (t_s - t0) + a
+            if v != v:                                # np.interp's NaN fallbacks
+                v = s * (t_s - knots[j + 1]) + b
+                if v != v and a == b:
+                    v = a
+            out.append(v)
+        return np.array(out)
+
+    def _interp_tables(self) -> tuple[list[float], list[tuple[float, ...]], list[tuple[float, ...]]]:
+        """(knot times, knot rows, per-segment slopes) of the current t and q, cached while
+        those arrays stay the same objects (a Trajectory is built once and not mutated)."""
+        cache = self.__dict__.get("_interp_cache")
+        if cache is None or cache[0] is not self.t or cache[1] is not self.q:
+            knots = [float(v) for v in self.t]
+            rows = [tuple(float(v) for v in r) for r in self.q]
+            slopes = []
+            for j in range(len(knots) - 1):
+                dt = knots[j + 1] - knots[j]
+                # a zero-length segment is never interpolated in (t_s lands on its end knot)
+                slopes.append(tuple((b - a) / dt if dt else 0.0 for a, b in zip(rows[j], rows[j + 1])))
+            cache = (self.t, self.q, knots, rows, slopes)
+            self.__dict__["_interp_cache"] = cache
+        return cache[2], cache[3], cache[4]
 
     def speed_at(self, t_s: float) -> float:
         """Largest tendon speed (m/s) of the segment containing t_s; 0 while dwelling."""

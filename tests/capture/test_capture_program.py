@@ -79,3 +79,24 @@ def test_unreadable_and_bad_yaml(tmp_path):
     p.write_text("name: [unclosed\n")
     with pytest.raises(ProgramError, match="not valid YAML"):
         load_program(p)
+
+
+def test_q_at_is_np_interp_bit_for_bit():
+    """q_at's cached tables give exactly np.interp per tendon: between, on and next to knots,
+    outside the program (clamped), over a zero-length segment, and after t/q are replaced."""
+    from capture.program import Trajectory
+
+    def reference(tr, t_s):
+        t_s = min(max(t_s, 0.0), tr.duration_s)
+        return np.array([np.interp(t_s, tr.t, tr.q[:, i]) for i in range(4)])
+
+    rng = np.random.default_rng(3)
+    t = np.array([0.0, 0.5, 0.5, 1.25, 2.0, 3.5, 3.5])
+    tr = Trajectory(t, rng.normal(0.0, 0.004, (len(t), 4)))
+    ts = np.concatenate([rng.uniform(-0.5, 4.0, 3000), t, np.nextafter(t, -np.inf), np.nextafter(t, np.inf)])
+    for x in ts:
+        assert np.array_equal(tr.q_at(float(x)), reference(tr, float(x))), x
+    assert np.isnan(tr.q_at(float("nan"))).all()
+    tr.q = tr.q * 2.0                                  # a new array: the tables follow
+    for x in ts[:200]:
+        assert np.array_equal(tr.q_at(float(x)), reference(tr, float(x))), x
