@@ -24,6 +24,7 @@ import dataclasses
 import errno
 import itertools
 import logging
+import math
 import os
 import select
 import threading
@@ -97,6 +98,25 @@ def _read_available(ser: serial.SerialBase, timeout_s: float) -> bytes:
         raise serial.SerialException("device reports readiness to read but returned no data "
                                      "(device disconnected or multiple access on port?)")
     return data
+
+
+def _write_all(ser: serial.SerialBase, data: bytes) -> None:
+    """ser.write(data) for a frame. On a POSIX port (opened non-blocking by pyserial) one
+    os.write takes a frame whole whenever the link's buffer has room, without pyserial's
+    Timeout objects and its select after every write; a partial or refused write hands the rest
+    to pyserial's write, which waits within write_timeout and raises as it always did."""
+    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
+    if fd is None:                           # not POSIX, or closed: pyserial raises PortNotOpenError
+        ser.write(data)
+        return
+    try:
+        n = os.write(fd, data)
+    except OSError as exc:
+        if exc.errno not in _RETRY_ERRNOS:
+            raise serial.SerialException(f"write failed: {exc}") from exc
+        n = 0
+    if n < len(data):
+        ser.write(data[n:])
 
 
 def _encoder_sample(*values) -> EncoderSample:
@@ -209,10 +229,13 @@ class SerialController:
 
     # --- commands --------------------------------------------------------------------------
     def counts_of(self, q) -> tuple[int, ...]:
+        """zero + sign * round(q * counts_per_m) per motor, in Python scalars on four values
+        (what the numpy expression gave: round() is round-half-even as np.round)."""
         q = np.asarray(q, dtype=float).reshape(-1)
-        if q.shape != (P.N_MOTORS,) or not np.all(np.isfinite(q)):
+        vals = q.tolist()
+        if len(vals) != P.N_MOTORS or not all(map(math.isfinite, vals)):
             raise ValueError(f"tendon target must be {P.N_MOTORS} finite values in metres, got {q!r}")
-        return tuple(int(c) for c in self._zero + self._sign * np.round(q * self._cpm).astype(np.int64))
+        return tuple(z + g * round(v * m) for v, z, g, m in zip(vals, self._zero_l, self._sign_l, self._cpm_l))
 
     def _speed_cps(self, max_speed: float | None) -> int:
         if max_speed is None or max_speed == 0:
@@ -356,7 +379,7 @@ class SerialController:
             raise serial.SerialException("port not open (controller disconnected)")
         data = P.encode(msg)
         with self._wlock:
-            ser.write(data)
+            _write_all(ser, data)
 
     def _connect(self) -> None:
         """Open, handshake, fit the clock on a ping burst, then start streaming."""

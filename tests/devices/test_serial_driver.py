@@ -383,3 +383,23 @@ def test_batched_reports_are_the_same_stream(make_rig):
     assert np.all(np.diff(true_t) == 2_000_000)           # the 500 Hz sampling grid, exactly
     # delivered at most a batch (3 periods) after sampling, plus the host's own latency
     assert np.median([s.arrival_ns - when[s.seq] for s in samples]) < 8_000_000
+
+
+def test_counts_of_is_the_numpy_expression():
+    """Targets to counts in Python scalars give zero + sign * np.round(q * cpm) exactly,
+    half-way values (round half to even) included; bad targets are refused as before."""
+    cfg = ControllerConfig(counts_per_m=(200_000.0, 150_000.3, 99_999.7, 200_000.0),
+                           zero_counts=(5, -7, 0, 3), sign=(1, -1, 1, -1))
+    drv = SerialController(cfg)
+    zero, sign, cpm = (np.asarray(v) for v in (cfg.zero_counts, cfg.sign, cfg.counts_per_m))
+    rng = np.random.default_rng(5)
+    for k in range(3000):
+        q = rng.normal(0.0, 0.01, 4)
+        if k % 3 == 0:
+            q = np.round(q * 400_000) / 400_000          # many exact halves of a count
+        want = tuple(int(c) for c in zero + sign * np.round(q * cpm).astype(np.int64))
+        assert drv.counts_of(q) == want
+        assert drv.counts_of(list(q)) == want and drv.counts_of(q.reshape(2, 2)) == want
+    for bad in ([0.0, 0.0, 0.0], [0.0, float("nan"), 0.0, 0.0], [0.0, 0.0, float("inf"), 0.0]):
+        with pytest.raises(ValueError, match="finite values"):
+            drv.counts_of(bad)
