@@ -149,6 +149,55 @@ DRIVER_THREADS = ("realsense-reader", "motor-reader")
 SIM_THREADS = ("fake-d435", "fake-controller")    # the simulated rig's devices (not the daemon)
 
 
+class LightQueue:
+    """The writer's queue of small messages (encoder reports, commands, events), many a frame.
+
+    A deque: its append and popleft are atomic, so a message costs a tenth of queue.Queue's
+    lock and condition round trip each way. Encoder reports are refused past `maxsize` (the
+    caller counts them); events and commands are always taken (they never waited long on the
+    old queue's bound either: the writer drains it every 50 ms)."""
+
+    def __init__(self, maxsize: int) -> None:
+        self._d: deque = deque()
+        self.maxsize = int(maxsize)
+
+    def put(self, item: Any) -> None:
+        self._d.append(item)
+
+    def offer(self, item: Any) -> bool:
+        """Append unless `maxsize` items wait already; False: not taken."""
+        if len(self._d) >= self.maxsize:
+            return False
+        self._d.append(item)
+        return True
+
+    def drain(self) -> Any:
+        """The items waiting, oldest first, each removed as it is yielded (and those that
+        arrive meanwhile)."""
+        d = self._d
+        while True:
+            try:
+                yield d.popleft()
+            except IndexError:
+                return
+
+    def qsize(self) -> int:
+        return len(self._d)
+
+
+def _floats(v: Any) -> list[float]:
+    """A float vector as a list for protobuf; ndarray.tolist() gives the same floats ~3x faster."""
+    if isinstance(v, np.ndarray) and v.dtype.kind == "f":
+        return v.tolist()
+    return [float(x) for x in v]
+
+
+def _ints(v: Any) -> list[int]:
+    if isinstance(v, np.ndarray) and v.dtype.kind in "iu":
+        return v.tolist()
+    return [int(x) for x in v]
+
+
 class _Session:
     """One recording; `run()` blocks until it ended and returns the summary."""
 
@@ -162,7 +211,7 @@ class _Session:
         self.cam_fit = CameraClockFit()
         self.frame_q: queue.Queue = queue.Queue(maxsize=cfg.frame_queue)
         self.heavy_q: queue.Queue = queue.Queue(maxsize=cfg.write_queue)
-        self.light_q: queue.Queue = queue.Queue(maxsize=200_000)
+        self.light_q = LightQueue(maxsize=200_000)
         self.event_lock = threading.Lock()
         self.last_event_ns = 0
         self.last_state_ns = 0
@@ -266,13 +315,10 @@ class _Session:
             t = self.last_state_ns + 1
         self.last_state_ns = t
         msg = M.TendonState(timestamp=t, seq=int(s.seq), mcu_time_us=int(s.mcu_time_us),
-                            arrival_ns=int(s.arrival_ns), q=[float(v) for v in s.q],
-                            counts=[int(c) for c in s.counts],
-                            current=[] if s.current is None else [float(c) for c in s.current],
+                            arrival_ns=int(s.arrival_ns), q=_floats(s.q), counts=_ints(s.counts),
+                            current=[] if s.current is None else _floats(s.current),
                             status=int(s.status))
-        try:
-            self.light_q.put_nowait((M.TOPIC_TENDON_STATE, msg, t))
-        except queue.Full:
+        if not self.light_q.offer((M.TOPIC_TENDON_STATE, msg, t)):
             self.stats.add("state_drops")
 
     def on_controller_event(self, ev: tuple) -> None:
@@ -524,7 +570,7 @@ class _Session:
                            before_ns=int(res.before_ns), after_ns=int(res.after_ns),
                            sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
         msgs = [(M.TOPIC_COLOR, W.color_message(frame.color, t, wcfg)),
-                (M.TOPIC_DEPTH, W.depth_message(frame.depth, t)),
+                (M.TOPIC_DEPTH, W.encoded_depth_message(frame.depth, t)),
                 (M.TOPIC_FRAME_SYNC, sync)]
         truth_fn: Callable | None = getattr(self.rig, "truth", None)
         if truth_fn is not None:
@@ -568,11 +614,7 @@ class _Session:
                     pass
 
     def _drain_light(self, w: W.RecordingWriter) -> None:
-        while True:
-            try:
-                topic, msg, t = self.light_q.get_nowait()
-            except queue.Empty:
-                return
+        for topic, msg, t in self.light_q.drain():
             w.write(topic, msg, t)
 
     # ------------------------------------------------------------ status

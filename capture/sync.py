@@ -17,6 +17,7 @@ import bisect
 import threading
 from collections import deque
 from dataclasses import dataclass
+from itertools import islice
 
 import numpy as np
 
@@ -75,13 +76,20 @@ class EncoderHistory:
             return self._t[-1] if self._t else None
 
     def period_ns(self) -> int:
-        """Median spacing of the recent samples (nominal until there are a few)."""
+        """Median spacing of the recent samples (nominal until there are a few).
+
+        Of the last 64 samples' 63 spacings (fewer at first), in plain Python: for so few
+        numbers numpy's per-call overheads cost more than the sort; the same value (an even
+        count takes the mean of the middle two, truncated, as int(np.median) did)."""
         with self._lock:
-            n = len(self._t)
-            if n < 8:
+            if len(self._t) < 8:
                 return self._nominal
-            ts = np.fromiter((self._t[i] for i in range(n - min(n, 64), n)), dtype=np.int64)
-        return int(np.median(np.diff(ts)))
+            ts = list(islice(reversed(self._t), 64))      # newest first
+        gaps = sorted(a - b for a, b in zip(ts, ts[1:]))
+        m = len(gaps)
+        if m % 2:
+            return int(gaps[m // 2])
+        return int((gaps[m // 2 - 1] + gaps[m // 2]) / 2)
 
     def resolve(self, t_ns: int, now_ns: int, max_wait_ns: int) -> SyncResult | None:
         """SyncResult for a frame at t_ns, or None if a bracketing sample may still arrive."""

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import logging
 import os
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,9 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType
+from mcap_protobuf.schema import register_schema
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
 from capture.cameras.base import Intrinsics
@@ -96,12 +99,60 @@ def color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Any:
 
 def depth_message(depth: np.ndarray, t_ns: int) -> RawImage:
     """/camera/depth: 16UC1 RawImage in depth units (scale in /camera/depth channel metadata)."""
-    if depth.ndim != 2 or depth.dtype != np.uint16:
-        raise WriterError(f"depth image must be HxW uint16, got {depth.shape} {depth.dtype}")
+    _check_depth(depth)
     h, w = depth.shape
     return RawImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
                     encoding="16UC1", step=2 * w,
                     data=np.ascontiguousarray(depth, dtype="<u2").tobytes())
+
+
+def _check_depth(depth: np.ndarray) -> None:
+    if depth.ndim != 2 or depth.dtype != np.uint16:
+        raise WriterError(f"depth image must be HxW uint16, got {depth.shape} {depth.dtype}")
+
+
+@dataclass(frozen=True)
+class Encoded:
+    """A protobuf message already serialised (`data`), of class `type`: what RecordingWriter
+    writes as is, so an image's pixels are copied once into the message bytes."""
+
+    type: Any
+    data: bytes
+
+
+def _varint(n: int) -> bytes:
+    out = bytearray()
+    while n > 0x7F:
+        out.append((n & 0x7F) | 0x80)
+        n >>= 7
+    out.append(n)
+    return bytes(out)
+
+
+def _with_bytes_field(cls: Any, field: str, payload: Any, **fields: Any) -> Encoded:
+    """cls(field=payload, **fields) serialised, the payload (any buffer) copied once.
+
+    Protobuf writes fields in field-number order; the fields numbered below the payload's are
+    serialised by the library before it and those above after it, so the bytes are the
+    library's own (test_camera_writer checks them against SerializeToString)."""
+    number = cls.DESCRIPTOR.fields_by_name[field].number
+    nums = {k: cls.DESCRIPTOR.fields_by_name[k].number for k in fields}
+    head = cls(**{k: v for k, v in fields.items() if nums[k] < number}).SerializeToString()
+    tail = cls(**{k: v for k, v in fields.items() if nums[k] > number}).SerializeToString()
+    body = memoryview(payload)
+    if not body.nbytes:                      # proto3 leaves an empty bytes field out
+        return Encoded(cls, head + tail)
+    body = body.cast("B")
+    return Encoded(cls, b"".join((head, _varint(number << 3 | 2), _varint(body.nbytes), body, tail)))
+
+
+def encoded_depth_message(depth: np.ndarray, t_ns: int) -> Encoded:
+    """depth_message, serialised with the pixels copied once (the daemon's per-frame path)."""
+    _check_depth(depth)
+    h, w = depth.shape
+    return _with_bytes_field(RawImage, "data", np.ascontiguousarray(depth, dtype="<u2"),
+                             timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
+                             encoding="16UC1", step=2 * w)
 
 
 def calibration_message(intr: Intrinsics, t_ns: int) -> CameraCalibration:
@@ -169,6 +220,8 @@ class RecordingWriter:
         self._fh: Any = None
         self._w: ProtobufWriter | None = None
         self._seq: dict[str, int] = {}
+        self._channels: dict[str, tuple[int, Any]] = {}   # topic -> (channel id, message class)
+        self._level_thread: int | None = None
         self._last_flush_ns: int | None = None
         self._since_flush = 0
         self.bytes_written = 0
@@ -191,8 +244,11 @@ class RecordingWriter:
         self._hard_flush()
 
     def _level(self) -> None:
-        # per thread: the caller's thread is the one mcap compresses on
-        zstd_level.set_level(self.cfg.zstd_level)
+        # per thread: the caller's thread is the one mcap compresses on (once per thread)
+        me = threading.get_ident()
+        if me != self._level_thread:
+            zstd_level.set_level(self.cfg.zstd_level)
+            self._level_thread = me
 
     @property
     def _mcap(self) -> Any:
@@ -213,12 +269,19 @@ class RecordingWriter:
         self._hard_flush()
 
     def write(self, topic: str, msg: Any, t_ns: int) -> None:
+        """One message: a protobuf message or an `Encoded` one (serialised already)."""
         if self._w is None:
             raise WriterError(f"{self.path}: writer is not open")
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         self._level()
-        self._w.write_message(topic, msg, log_time=int(t_ns), publish_time=int(t_ns), sequence=seq)
+        if type(msg) is Encoded:
+            cls, data = msg.type, msg.data
+        else:
+            cls, data = type(msg), msg.SerializeToString()
+        t = int(t_ns)
+        self._w._writer.add_message(channel_id=self._channel(topic, cls), log_time=t, data=data,
+                                    publish_time=t, sequence=seq)
         self.messages += 1
         self._since_flush += 1
         self.counts[topic] = self.counts.get(topic, 0) + 1
@@ -226,6 +289,23 @@ class RecordingWriter:
             self._last_flush_ns = int(t_ns)
         elif t_ns - self._last_flush_ns >= self.cfg.flush_interval_s * 1e9:
             self.flush(int(t_ns))
+
+    def _channel(self, topic: str, cls: Any) -> int:
+        """The topic's channel id; its schema and channel are registered on its first message
+        as mcap_protobuf's Writer.write_message does (same records, same order), whose
+        per-message work (type name, two lookups) this skips."""
+        known = self._channels.get(topic)
+        if known is not None:
+            cid, kcls = known
+            if cls is not kcls and cls.DESCRIPTOR.full_name != kcls.DESCRIPTOR.full_name:
+                raise WriterError(f"{self.path}: topic {topic!r} has type {kcls.DESCRIPTOR.full_name}, "
+                                  f"cannot write a {cls.DESCRIPTOR.full_name}")
+            return cid
+        mw = self._w._writer
+        schema_id = register_schema(mw, cls)
+        cid = mw.register_channel(topic=topic, message_encoding=MessageEncoding.Protobuf, schema_id=schema_id)
+        self._channels[topic] = (cid, cls)
+        return cid
 
     def flush(self, t_ns: int | None = None) -> None:
         """Close the chunk in progress and hand it to the OS (survives a SIGKILL from here on)."""

@@ -119,8 +119,12 @@ class CameraClockModel:
         if not 0 <= offset_quantile < 1:
             raise CameraError(f"clock offset quantile must be in [0, 1), got {offset_quantile}")
         self.offset_quantile = float(offset_quantile)
-        self._x: deque[int] = deque(maxlen=window)
-        self._y: deque[int] = deque(maxlen=window)
+        # the window as offsets from (x0, y0), each point stored twice (at i and i + window) so
+        # the window is always one chronological slice: a refit reads it without a conversion
+        self._window = int(window)
+        self._xy = np.zeros((2, 2 * self._window), dtype=np.int64)
+        self._len = 0                 # points in the window
+        self._head = 0                # where the next point goes (mod window)
         self._refit_every = refit_every
         self._since = 0
         self.x0 = self.y0 = 0
@@ -129,17 +133,19 @@ class CameraClockModel:
         self.good = False             # a hull slope has been accepted since the last reset
 
     def reset(self) -> None:
-        self._x.clear()
-        self._y.clear()
+        self._len = self._head = 0
         self.n = 0
         self.a, self.b = 1.0, 0.0
         self.good = False
 
     def add(self, camera_ns: int, arrival_ns: int) -> None:
-        if not self._x:
+        if not self._len:
             self.x0, self.y0 = int(camera_ns), int(arrival_ns)
-        self._x.append(int(camera_ns))
-        self._y.append(int(arrival_ns))
+        h, w = self._head, self._window
+        self._xy[0, h] = self._xy[0, h + w] = int(camera_ns) - self.x0
+        self._xy[1, h] = self._xy[1, h + w] = int(arrival_ns) - self.y0
+        self._head = (h + 1) % w
+        self._len = min(self._len + 1, w)
         self.n += 1
         self._since += 1
         if self.n <= 2 * self._refit_every or self._since >= self._refit_every:
@@ -147,10 +153,8 @@ class CameraClockModel:
 
     def _fit(self) -> None:
         self._since = 0
-        x = np.asarray(self._x, dtype=np.int64) - self.x0
-        y = np.asarray(self._y, dtype=np.int64) - self.y0
-        xf, yf = x.astype(np.float64), y.astype(np.float64)
-        if len(x) >= 8 and xf.max() - xf.min() >= self.MIN_SPAN_NS:
+        xf, yf = self._window_points()
+        if len(xf) >= 8 and xf.max() - xf.min() >= self.MIN_SPAN_NS:
             a, b = lower_envelope(xf, yf)
             if abs(a - 1.0) <= self.MAX_DRIFT:
                 self.a, self.b, self.good = a, b + self._lift(xf, yf, a, b), True
@@ -160,6 +164,12 @@ class CameraClockModel:
             self.a, self.b = a, float(np.min(yf - a * xf))
             return
         self.a, self.b = 1.0, float(np.min(yf - xf))
+
+    def _window_points(self) -> tuple[np.ndarray, np.ndarray]:
+        """The window's (camera, arrival) offsets from (x0, y0), oldest first, as float64."""
+        start = self._head if self._len == self._window else 0
+        xy = self._xy[:, start:start + self._len].astype(np.float64)
+        return xy[0], xy[1]
 
     def _lift(self, x: np.ndarray, y: np.ndarray, a: float, b: float) -> float:
         """Raise the envelope to the offset_quantile of the points' excess over it: the

@@ -1,0 +1,83 @@
+"""The writer's cheaper per-message paths write what the libraries' own paths write."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+from mcap_protobuf.writer import Writer as ProtobufWriter
+
+from capture import writer as W
+from tdcr import messages as M
+
+
+@pytest.mark.parametrize("shape", [(480, 640), (480, 848), (3, 5), (1, 1), (0, 4)])
+def test_encoded_depth_is_the_library_serialisation(shape):
+    rng = np.random.default_rng(len(shape) + shape[0])
+    depth = rng.integers(0, 65535, shape, dtype=np.uint16)
+    t = 1_765_000_000_123_456_789
+    enc = W.encoded_depth_message(depth, t)
+    assert enc.type is RawImage
+    assert enc.data == W.depth_message(depth, t).SerializeToString()
+
+
+def test_encoded_depth_of_a_non_contiguous_view():
+    depth = np.arange(48 * 64, dtype=np.uint16).reshape(48, 64)[:, ::2]
+    enc = W.encoded_depth_message(depth, 5)
+    msg = RawImage.FromString(enc.data)
+    assert (msg.width, msg.height, msg.step) == (32, 48, 64)
+    assert np.array_equal(np.frombuffer(msg.data, "<u2").reshape(48, 32), depth)
+    with pytest.raises(W.WriterError):
+        W.encoded_depth_message(depth.astype(np.int32), 5)
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        r = make_reader(f, decoder_factories=[DecoderFactory()])
+        return [(c.topic, s.name, s.data, m.log_time, m.sequence, p.SerializeToString())
+                for s, c, m, p in r.iter_decoded_messages(log_time_order=False)]
+
+
+def test_writer_file_equals_mcap_protobuf_write_message(tmp_path):
+    """Same messages through RecordingWriter (direct add_message, Encoded depth) and through
+    mcap_protobuf's write_message: the same schemas, channels, records, byte for byte."""
+    rng = np.random.default_rng(0)
+    stream = []
+    for k in range(40):
+        t = 1_000_000_000 + k * 33_333_333
+        for j in range(16):
+            stream.append((M.TOPIC_TENDON_STATE, M.TendonState(timestamp=t + j, seq=16 * k + j, q=[0.1 * j, 0, 0, 0],
+                                                               counts=[j, -j, 0, 1]), t + j))
+        depth = rng.integers(0, 4000, (48, 64), dtype=np.uint16)
+        stream.append((M.TOPIC_DEPTH, depth, t))
+        stream.append((M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k), t))
+    cfg = W.WriterConfig(flush_interval_s=0.2)
+    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
+    ours.open()
+    for topic, msg, t in stream:
+        ours.write(topic, W.encoded_depth_message(msg, t) if topic == M.TOPIC_DEPTH else msg, t)
+    ours.close()
+
+    ref_path = tmp_path / "ref.mcap"
+    with open(ref_path, "wb") as fh:
+        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes)
+        seq: dict[str, int] = {}
+        for topic, msg, t in stream:
+            if topic == M.TOPIC_DEPTH:
+                msg = W.depth_message(msg, t)
+            n = seq.get(topic, 0)
+            seq[topic] = n + 1
+            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
+        ref.finish()
+    assert _messages(tmp_path / "ours.mcap") == _messages(ref_path)
+
+
+def test_writer_refuses_a_second_type_on_a_topic(tmp_path):
+    w = W.RecordingWriter(tmp_path / "a.mcap")
+    w.open()
+    w.write(M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=1), 1)
+    with pytest.raises(W.WriterError, match="cannot write a tdcr.TendonState"):
+        w.write(M.TOPIC_FRAME_SYNC, M.TendonState(timestamp=2), 2)
+    w.close()
