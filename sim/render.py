@@ -12,6 +12,7 @@ Colours are shaded in linear RGB and written as sRGB; albedos below are linear.
 
 from __future__ import annotations
 
+import itertools
 import sys
 import threading
 from dataclasses import dataclass, field
@@ -96,6 +97,9 @@ class Frame:
     # boxes (u0, v0, u1, v1), inclusive, outside which depth_m is the renderer's static layer
     # (None: unknown; empty: nothing changed)
     dirty: tuple[tuple[int, int, int, int], ...] | None = None
+    # which render drew these buffers: frames with the same number hold the same pixels (an
+    # unchanged scene hands out the last frame's buffers again), so the sensor may reuse its work
+    render_id: int | None = field(default=None, repr=False)
 
     def labels(self) -> np.ndarray:
         """(H, W) uint8 object label of every pixel centre (LABEL_*)."""
@@ -184,6 +188,9 @@ def _union(boxes) -> tuple[int, int, int, int] | None:
     return int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())
 
 
+_RENDER_IDS = itertools.count(1)       # Frame.render_id: unique over all renderers of a process
+
+
 def _restore(dst: np.ndarray, src: np.ndarray, box) -> None:
     """dst = src on an inclusive box (one strided copy: cheaper than per-box or per-row ones)."""
     if box is not None:
@@ -219,7 +226,11 @@ class Renderer:
         self._lock = threading.RLock()
         self._work: tuple[np.ndarray, ...] | None = None
         self._drawn: tuple[int, int, int, int] | None = None    # the box the last frame drew in
-        self._zwork: tuple | None = None           # (static zf, zf, edge, box of the last changes)
+        # the last board-free frame: (camera-frame prims, stats, dirty, render_id), so the same
+        # scene again (the rig at rest) is that frame's buffers again, not a new render
+        self._last: tuple | None = None
+        # (static zf, zf, edge, box of the last changes, render_id they were made for, changed boxes)
+        self._zwork: tuple | None = None
 
     # --- static layer ---------------------------------------------------------------------------
     def _build_static(self, static_prims: np.ndarray, rng: np.random.Generator) -> None:
@@ -479,6 +490,10 @@ class Renderer:
         return int(u0), int(v0), int(u1), int(v1)
 
     # --- per frame --------------------------------------------------------------------------------
+    def _free(self) -> bool:
+        """Whether nobody but this renderer holds the reused buffers (see `_frame_buffers`)."""
+        return self._work is not None and all(sys.getrefcount(b) <= 3 for b in self._work)
+
     def _frame_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(rgb, zcol, zdep, pid) holding the static layer, for a frame to draw into.
 
@@ -508,11 +523,23 @@ class Renderer:
         prims = raycast.transform_prims(np.asarray(prims_world, float).reshape(-1, raycast.NCOL), self.cTw)
         prims = np.ascontiguousarray(self._mark_thin(prims))
         with self._lock:
+            last = self._last
+            if (not boards and last is not None and last[0].shape == prims.shape
+                    and np.array_equal(last[0], prims) and self._free()):
+                # the same solids as the last frame, whose buffers nobody else holds: they are
+                # this frame already (rendering is a function of the primitives alone)
+                rgb, _, zdep, pid = self._work
+                return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), last[1].copy(),
+                             self.static_labels, last[2], last[3])
+            self._last = None
             try:
-                return self._render(prims, boards)
+                frame = self._render(prims, boards)
             except BaseException:
                 self._work = None           # half drawn: start from fresh copies next time
                 raise
+            if not boards:
+                self._last = (prims, frame.stats.copy(), frame.dirty, frame.render_id)
+            return frame
 
     def _render(self, prims: np.ndarray, boards) -> Frame:
         rgb, zcol, zdep, pid = self._frame_buffers()
@@ -552,7 +579,8 @@ class Renderer:
             drawn.extend(grown.tolist())
         self._drawn = _union(drawn)
         dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
-        return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty)
+        return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty,
+                     next(_RENDER_IDS))
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model).
@@ -573,16 +601,20 @@ class Renderer:
             with self._lock:
                 zf0, edge0, scan = self._static_depth(cfg)
                 zw = self._zwork
-                if zw is None or zw[0] is not zf0:
-                    zf, edge = zf0.copy(), edge0.copy()
-                else:                   # never handed out: back to static where the last frame changed
-                    zf, edge = zw[1], zw[2]
-                    _restore(zf, zf0, zw[3])
-                    _restore(edge, edge0, zw[3])
-                self._zwork = None
-                changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
-                changed = [c for c in changed if c is not None]
-                self._zwork = (zf0, zf, edge, _union(changed))
+                if (zw is not None and zw[0] is zf0 and frame.render_id is not None
+                        and zw[4] == frame.render_id):
+                    zf, edge, changed = zw[1], zw[2], zw[5]      # the pixels the last call had
+                else:
+                    if zw is None or zw[0] is not zf0:
+                        zf, edge = zf0.copy(), edge0.copy()
+                    else:               # never handed out: back to static where the last frame changed
+                        zf, edge = zw[1], zw[2]
+                        _restore(zf, zf0, zw[3])
+                        _restore(edge, edge0, zw[3])
+                    self._zwork = None
+                    changed = [depth_noise.update_region(zf, edge, frame.depth_m, box, cfg) for box in frame.dirty]
+                    changed = [c for c in changed if c is not None]
+                    self._zwork = (zf0, zf, edge, _union(changed), frame.render_id, changed)
                 depth = depth_noise.finish(zf, edge, self.camera.fx, self.camera.depth_unit_m,
                                            self.camera.depth_bias_m, cfg, rng, static=scan, boxes=changed)
         else:

@@ -13,6 +13,7 @@ from sim.camera import SimCamera, look_at
 from sim.checks import trajectory
 from sim.render import LABEL_BOARD, Board, Renderer, RenderOptions
 from sim.world import SimWorld, WorldConfig
+from tdcr.clock import ManualClock
 
 
 @pytest.mark.parametrize("load, side", [("fe1", "left"), ("fe3", "right")])
@@ -186,6 +187,46 @@ def test_reused_frame_buffers_match_fresh_ones_and_kept_frames_stay():
     for o, c, d, fc, pid in kept:
         assert np.array_equal(o.color, c) and np.array_equal(o.depth, d)
         assert np.array_equal(o.frame.color, fc) and np.array_equal(o.frame.pid, pid)
+
+
+def test_scene_at_rest_hands_out_the_last_frame_and_equals_a_render():
+    """The same solids as the last frame (the rig at rest) give that frame's buffers again, not
+    a new render, when nobody holds them, and the sensor reuses its fattening and edges; every
+    image, stat and truth must equal those of a world whose frames are kept (so it renders each
+    one), a kept frame must not change, and the reused depth must equal the full model's."""
+    def world():
+        clock = ManualClock(t0=10**18)
+        w = SimWorld(WorldConfig(load="fe1", seed=4), clock)
+        w.motors.command([0.004, -0.002, -0.004, 0.002])
+        clock.sleep(1.0)                                     # the motors have arrived and stopped
+        return w
+
+    rest, keep = world(), world()
+    kept, ids = [], []
+    for i in range(5):
+        if i == 3:                                           # held: the next one must render
+            held = rest.observe(rest.clock.now_ns())
+            kept.append(keep.observe(keep.clock.now_ns()))  # (the same frame count in both)
+            held_img = (held.color.copy(), held.frame.color.copy(), held.frame.pid.copy())
+        for w in (rest, keep):
+            w.clock.sleep(1 / 30)
+        o = keep.observe(keep.clock.now_ns())
+        kept.append(o)
+        a = rest.observe(rest.clock.now_ns())
+        for x, y in ((a.color, o.color), (a.depth, o.depth), (a.frame.color, o.frame.color),
+                     (a.frame.depth_m, o.frame.depth_m), (a.frame.pid, o.frame.pid),
+                     (a.frame.labels(), o.frame.labels()), (a.frame.stats, o.frame.stats)):
+            assert np.array_equal(x, y), i
+        assert a.frame.dirty == o.frame.dirty
+        assert a.truth.to_message().SerializeToString() == o.truth.to_message().SerializeToString()
+        full = rest.renderer.sensor(dataclasses.replace(a.frame, dirty=None), np.random.default_rng(i))[1]
+        assert np.array_equal(rest.renderer.sensor(a.frame, np.random.default_rng(i))[1], full)
+        ids.append(a.frame.render_id)
+        del a, o
+    assert ids[0] == ids[1] == ids[2] and ids[3] != ids[2]   # reused at rest, rendered when held
+    assert len({o.frame.render_id for o in kept}) == len(kept)
+    assert np.array_equal(held.color, held_img[0]) and np.array_equal(held.frame.color, held_img[1])
+    assert np.array_equal(held.frame.pid, held_img[2])
 
 
 def test_compiled_stadium_boxes_equal_numpy_footprints():
