@@ -165,6 +165,31 @@ class MotorBank:
             q1 = self._q_hist[(k + 1) % self._cap]
             return q0 + (q1 - q0) * (rem / self._step_ns)
 
+    def sample_at(self, ts_ns: np.ndarray, tol: float = 1e-6) -> tuple[np.ndarray, np.ndarray]:
+        """For each time in ts_ns (int64, non-decreasing): `position_at(t)` then `moving(tol)`,
+        as that sequence of calls gives them (the state of `moving` is the one integrated up to
+        that t), in one kernel call (the fake controller samples a burst of encoder reports).
+        Times the kept history or the bank's start do not cover go the per-call way."""
+        ts = np.ascontiguousarray(ts_ns, dtype=np.int64)
+        n = len(ts)
+        q, moving = np.empty((n, self.cfg.n)), np.empty(n, dtype=np.bool_)
+        with self._lock:
+            if n == 0:
+                return q, moving
+            last_need = -(-(int(ts[-1]) - self._t0) // self._step_ns)
+            oldest = self._t0 + max(0, max(self._k, last_need) - self._cap + 1) * self._step_ns
+            if int(ts[0]) < max(self._t0, oldest):
+                for i in range(n):
+                    q[i] = self.position_at(int(ts[i]))
+                    moving[i] = self.moving(tol)
+                return q, moving
+            cfg = self.cfg
+            self._k = _sample(self._x, self._v, self._target, self._q_hist, self._k, ts, self._t0,
+                              self._step_ns, q, moving, float(tol), self._mode, self._speed,
+                              cfg.max_accel, self._dt, cfg.tau_s, self._wn2, self._cdamp, cfg.min_q,
+                              cfg.max_q)
+        return q, moving
+
     def history_between(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """Steps covering [t0, t1] (the bracketing steps included): times_ns (M,), q (M, n).
 
@@ -233,3 +258,33 @@ def _moving(target, x, v, tol):
         if abs(target[i] - x[i]) > tol or abs(v[i]) > tol:
             return True
     return False
+
+
+@nb.njit("int64(float64[::1], float64[::1], float64[::1], float64[:, ::1], int64, int64[::1], int64, "
+         "int64, float64[:, ::1], boolean[::1], float64, int64, float64, float64, float64, float64, "
+         "float64, float64, float64, float64)", cache=True)
+def _sample(x, v, target, hist, k, ts, t0, step, q, moving, tol, mode, vmax, amax, dt, tau, wn2,
+            cdamp, min_q, max_q):
+    """MotorBank.sample_at's loop: per time, advance_to + position_at + moving, the same
+    operations in the same order (so the same bits); returns the new newest step index."""
+    cap = hist.shape[0]
+    for i in range(ts.shape[0]):
+        rel = ts[i] - t0
+        need = -((-rel) // step)
+        if k < need:
+            _advance(x, v, target, hist, k, need - k, mode, vmax, amax, dt, tau, wn2, cdamp,
+                     min_q, max_q)
+            k = need
+        j = rel // step
+        rem = rel - j * step
+        row = j % cap
+        if rem == 0:
+            for m in range(q.shape[1]):
+                q[i, m] = hist[row, m]
+        else:
+            f = rem / step
+            nxt = (j + 1) % cap
+            for m in range(q.shape[1]):
+                q[i, m] = hist[row, m] + (hist[nxt, m] - hist[row, m]) * f
+        moving[i] = _moving(target, x, v, tol)
+    return k

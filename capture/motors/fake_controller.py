@@ -25,6 +25,7 @@ import tty
 from collections import deque
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from capture.motors import protocol as P
@@ -84,7 +85,15 @@ class FakeController:
         # own generator in blocks, so report i's noise is a function of (seed, i) whatever else
         # draws from _rng, and a report costs no generator calls
         self._noise_rng = np.random.default_rng([self.cfg.seed, 1])
-        self._noise: list[tuple] = []
+        self._noise: list[tuple] = []                  # the block's rows, handed out from _noise_i
+        self._noise_i = 0
+        self._noise_enc = np.zeros((0, 4))             # the same block as arrays (batch path)
+        self._noise_cur = np.zeros((0, 4), dtype=np.int64)
+        self._noise_jit: list[float] = []
+        self._cpm_a = np.asarray(self.cfg.counts_per_m, dtype=np.float64)
+        self._zero_a = np.asarray(self.cfg.zero_counts, dtype=np.int64)
+        self._sign_a = np.asarray(self.cfg.sign, dtype=np.int64)
+        self._wire = np.empty(0, dtype=np.uint8)       # batch path: encoded frames
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
@@ -438,10 +447,11 @@ class FakeController:
         if self._rate <= 0:
             return
         period = int(round(1e9 / self._rate))
-        while self._next_tick <= now:
-            t = self._next_tick
-            self._next_tick += period
-            self._report(t)
+        if self._next_tick <= now:
+            n = (now - self._next_tick) // period + 1
+            ts = [self._next_tick + i * period for i in range(n)]
+            self._next_tick += n * period
+            self._reports(ts)
 
     def _run_trajectory(self, t_ns: int) -> None:
         if not self._traj:
@@ -465,16 +475,67 @@ class FakeController:
 
     def _next_noise(self) -> tuple:
         """(encoder noise [4] in counts, currents [4] in mA, jitter in ns) of the next report."""
-        if not self._noise:
-            cfg, n = self.cfg, self._NOISE_BLOCK
-            z = self._noise_rng.standard_normal((n, 9))
-            enc = (z[:, :4] * cfg.encoder_noise_counts).tolist()
-            cur = np.clip(np.round(150.0 + cfg.current_noise_ma * z[:, 4:8]), -32767, 32767)
-            cur = cur.astype(np.int64).tolist()
-            jit = (z[:, 8] * (cfg.mcu_jitter_us * 1000.0 if cfg.mcu_jitter_us > 0 else 0.0)).tolist()
-            self._noise = list(zip(enc, map(tuple, cur), jit))
-            self._noise.reverse()            # pop() from the end hands them out in order
-        return self._noise.pop()
+        if self._noise_i >= len(self._noise):
+            self._new_noise_block()
+        i = self._noise_i
+        self._noise_i = i + 1
+        return self._noise[i]
+
+    def _new_noise_block(self) -> None:
+        cfg, n = self.cfg, self._NOISE_BLOCK
+        z = self._noise_rng.standard_normal((n, 9))
+        enc = z[:, :4] * cfg.encoder_noise_counts
+        cur = np.clip(np.round(150.0 + cfg.current_noise_ma * z[:, 4:8]), -32767, 32767).astype(np.int64)
+        jit = (z[:, 8] * (cfg.mcu_jitter_us * 1000.0 if cfg.mcu_jitter_us > 0 else 0.0)).tolist()
+        self._noise = list(zip(enc.tolist(), map(tuple, cur.tolist()), jit))
+        self._noise_enc, self._noise_cur, self._noise_jit = enc, cur, jit
+        self._noise_i = 0
+
+    def _reports(self, ts: list[int]) -> None:
+        """The reports sampled at ts (one tick each, in order). Normally in one go: the motor
+        states of all of them in one MotorBank.sample_at call, the frames in one kernel
+        (_encode_reports), the same bytes as `_report` one by one (the path taken whenever a
+        fault is being injected, the link is away, the TX buffer could fill or the noise block
+        ends within the burst)."""
+        n = len(ts)
+        i0 = self._noise_i
+        sample_at = getattr(self.motors, "sample_at", None)
+        if (sample_at is None or self._master is None or self._drop or self._corrupt or self._garbage
+                or i0 + n > len(self._noise) or len(self._out) + _MAX_REPORT_WIRE * n > self.cfg.tx_buffer_bytes):
+            for t in ts:
+                self._report(t)
+            return
+        q, moving = sample_at(np.array(ts, dtype=np.int64))
+        jit = self._noise_jit
+        mcus, last, off, boot, k = [], self._last_report_us, self._mcu_offset_us, self._boot_ns, self._drift_k
+        for i, t in enumerate(ts):
+            last = max(last, off + int(((t - boot) * k + jit[i0 + i]) // 1000))
+            mcus.append(last)
+        base = self._status_base()
+        first = base | (P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0) \
+            | (P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0)
+        counts = np.empty((n, 4), dtype=np.int64)
+        if len(self._wire) < _MAX_REPORT_WIRE * n:
+            self._wire = np.empty(_MAX_REPORT_WIRE * max(n, 16), dtype=np.uint8)
+        size = _encode_reports(self._tx_seq, self._sample, np.array(mcus, dtype=np.int64), q,
+                               self._noise_enc[i0:i0 + n], self._noise_cur[i0:i0 + n], self._cpm_a,
+                               self._zero_a, self._sign_a, self._lo_a, self._hi_a, moving, base, first,
+                               counts, self._wire)
+        if size < 0:                        # a field out of range: the codec says which
+            for t in ts:
+                self._report(t)
+            return
+        self._noise_i = i0 + n
+        self._last_report_us = last
+        self._rx_error = self._tx_overflow = False
+        sample = self._sample
+        self._sample = (sample + n) & 0xFFFFFFFF
+        self._tx_seq = (self._tx_seq + n) & 0xFFFF
+        self.sent.extend(zip([(sample + i) & 0xFFFFFFFF for i in range(n)], mcus,
+                             map(tuple, counts.tolist()), ts))
+        self._out += memoryview(self._wire)[:size]
+        self.stats["frames"] += n
+        self.stats["reports"] += n
 
     def _report(self, t_ns: int) -> None:
         sample = self._sample
@@ -513,17 +574,24 @@ class FakeController:
     def _set_limits(self, lo: np.ndarray, hi: np.ndarray) -> None:
         self._min, self._max = lo, hi
         self._lim_l = tuple(zip(lo.tolist(), hi.tolist()))
+        self._lo_a = np.ascontiguousarray(lo, dtype=np.int64)
+        self._hi_a = np.ascontiguousarray(hi, dtype=np.int64)
 
     def _status(self, counts: tuple[int, ...]) -> int:
-        s = 0
-        s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
-        s |= P.STATUS_BITS["FAULT"] if self._fault else 0
+        s = self._status_base()
         s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
         s |= P.STATUS_BITS["AT_LIMIT"] if any(c <= lo or c >= hi for c, (lo, hi) in
                                               zip(counts, self._lim_l)) else 0
-        s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
         s |= P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0
         s |= P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0
+        return s
+
+    def _status_base(self) -> int:
+        """The status bits that hold for a whole burst of reports (latched states, trajectory)."""
+        s = 0
+        s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
+        s |= P.STATUS_BITS["FAULT"] if self._fault else 0
+        s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
         s |= P.STATUS_BITS["WATCHDOG"] if self._watchdog else 0
         return s
 
@@ -664,3 +732,86 @@ class FakeController:
         self._traj.clear()
         self._traj_prev = None
         self.motors.halt()
+
+
+# --- encoder reports in bulk ----------------------------------------------------------------
+# P.encode_report's bytes for a burst of reports, in one call: the struct layout "<BH" +
+# EncoderReport.FORMAT, CRC-32/ISO-HDLC (zlib's), COBS and the delimiters, written out by hand.
+# tests/devices/test_serial_fake.py checks it against the codec byte for byte.
+_REPORT_RAW = 3 + P.EncoderReport.STRUCT.size + 4          # 45 decoded bytes
+_MAX_REPORT_WIRE = _REPORT_RAW + 1 + 2                      # COBS adds one byte (< 254), delimiters
+_MOVING, _AT_LIMIT = P.STATUS_BITS["MOVING"], P.STATUS_BITS["AT_LIMIT"]
+
+
+def _crc_table() -> np.ndarray:
+    table = np.zeros(256, dtype=np.uint32)
+    for i in range(256):
+        c = i
+        for _ in range(8):
+            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
+        table[i] = c
+    return table
+
+
+_CRC_TABLE = _crc_table()
+
+
+@nb.njit(cache=True)
+def _put(raw, at, value, nbytes):
+    for b in range(nbytes):
+        raw[at + b] = (value >> (8 * b)) & 0xFF
+
+
+@nb.njit("int64(int64, int64, int64[::1], float64[:, ::1], float64[:, ::1], int64[:, ::1], "
+         "float64[::1], int64[::1], int64[::1], int64[::1], int64[::1], boolean[::1], int64, int64, "
+         "int64[:, ::1], uint8[::1])", cache=True)
+def _encode_reports(seq0, sample0, mcu, q, enc, cur, cpm, zero, sign, lo, hi, moving, base, first,
+                    counts, out):
+    """Counts (zero + sign * round-half-even(q * cpm + noise)), status (base, MOVING, AT_LIMIT;
+    `first` for the first report) and the wire frames of len(mcu) reports into `out`; returns
+    the bytes written, or -1 if a field does not fit its type (the caller takes the codec's path)."""
+    raw = np.empty(_REPORT_RAW, dtype=np.uint8)
+    o = 0
+    for i in range(mcu.shape[0]):
+        status = first if i == 0 else base
+        for m in range(4):
+            c = zero[m] + sign[m] * np.int64(np.rint(q[i, m] * cpm[m] + enc[i, m]))
+            counts[i, m] = c
+            if c < -2147483648 or c > 2147483647 or cur[i, m] < -32768 or cur[i, m] > 32767:
+                return -1
+            if c <= lo[m] or c >= hi[m]:
+                status |= _AT_LIMIT
+        if moving[i]:
+            status |= _MOVING
+        if mcu[i] < 0 or status > 0xFFFF:
+            return -1
+        raw[0] = 0x90
+        _put(raw, 1, (seq0 + i) & 0xFFFF, 2)
+        _put(raw, 3, (sample0 + i) & 0xFFFFFFFF, 4)
+        _put(raw, 7, mcu[i], 8)
+        for m in range(4):
+            _put(raw, 15 + 4 * m, counts[i, m] & 0xFFFFFFFF, 4)
+            _put(raw, 31 + 2 * m, cur[i, m] & 0xFFFF, 2)
+        _put(raw, 39, status, 2)
+        crc = np.uint32(0xFFFFFFFF)
+        for b in range(_REPORT_RAW - 4):
+            crc = _CRC_TABLE[(crc ^ raw[b]) & 0xFF] ^ (crc >> np.uint32(8))
+        _put(raw, _REPORT_RAW - 4, np.int64(crc ^ np.uint32(0xFFFFFFFF)), 4)
+        out[o] = 0                                           # delimiter, then COBS
+        code_at = o + 1
+        o += 2
+        code = 1
+        for b in range(_REPORT_RAW):
+            if raw[b] == 0:
+                out[code_at] = code
+                code_at = o
+                o += 1
+                code = 1
+            else:
+                out[o] = raw[b]
+                o += 1
+                code += 1
+        out[code_at] = code
+        out[o] = 0
+        o += 1
+    return o

@@ -83,3 +83,52 @@ def test_tx_overflow_drops_frames_and_says_so():
     assert jumps, "lost reports must show as a jump in the sample counter"
     assert any(reports[i].status & P.STATUS_BITS["TX_OVERFLOW"] for i in jumps)
     assert parser.stats.errors == 0         # whole frames are dropped, never half of one
+
+
+def _emulate(burst_path: bool, seed: int = 2) -> tuple[bytes, list, dict]:
+    """Wire bytes, truth log and stats of the emulator ticking on a manual clock through moves,
+    soft limits, an rx error, a drop and a corruption, with report bursts of 0..16 ticks."""
+    import numpy as np
+
+    from sim.motors import MotorConfig
+    from tdcr.clock import ManualClock
+
+    clock = ManualClock()
+    bank = MotorBank(MotorConfig(), clock)
+    fake = FakeController(bank, clock, FakeControllerConfig(report_batch=4, max_counts=(900,) * 4,
+                                                            seed=seed))
+    if not burst_path:
+        fake._reports = lambda ts: [fake._report(t) for t in ts]     # the one-by-one codec path
+    fake._master = -1                   # "connected": frames stay in fake._out, read from there
+    fake._ready, fake._rate, fake._next_tick = True, 500.0, clock.now_ns()
+    rng = np.random.default_rng(seed)
+    wire = bytearray()
+    for i in range(2500):
+        if i % 90 == 0:
+            bank.command(rng.uniform(-0.006, 0.006, 4))
+        if i == 700:
+            fake._rx_error = True
+        if i == 1100:
+            fake.drop_next(3)
+        if i == 1500:
+            fake.corrupt_next(2)
+        clock.advance(float(rng.choice([0.0005, 0.002, 0.008, 0.031])))
+        fake._tick(clock.now_ns())
+        wire += fake._out
+        fake._out.clear()
+    return bytes(wire), list(fake.sent), dict(fake.stats)
+
+
+def test_report_bursts_are_the_codecs_bytes():
+    """Reports sampled a burst at a time (MotorBank.sample_at, one encoding kernel) put the same
+    bytes on the wire, log the same truth and count the same as one report at a time through
+    P.encode_report: status bits (MOVING, AT_LIMIT, RX_ERROR), noise, timestamps, drops and
+    corruptions included."""
+    burst, single = _emulate(True), _emulate(False)
+    assert burst[0] == single[0] and burst[1] == single[1] and burst[2] == single[2]
+    msgs = P.StreamParser().feed(burst[0])
+    status = [m.status for m in msgs if isinstance(m, P.EncoderReport)]
+    for bit in ("MOVING", "AT_LIMIT", "RX_ERROR"):
+        assert any(s & P.STATUS_BITS[bit] for s in status), bit
+    assert any(not s & P.STATUS_BITS["MOVING"] for s in status)
+    assert burst[2]["dropped"] == 3 and burst[2]["corrupted"] == 2 and len(status) > 10_000

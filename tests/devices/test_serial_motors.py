@@ -228,3 +228,33 @@ def test_command_at_a_past_instant_takes_effect_there_unless_already_integrated(
     q = bank.history_between(t0, end)[1]
     assert np.all(q[:61] == 0.0) and q[62, 0] > 0.0
     assert now_.position_at(t0 + 100_000_000)[0] == 0.0
+
+
+@pytest.mark.parametrize("dynamics", ["trapezoid", "second_order"])
+def test_sample_at_is_position_at_then_moving(dynamics):
+    """sample_at (one kernel call for a burst of report times) gives, bit for bit, what
+    position_at(t) then moving() give one time after the other, the MOVING state being the one
+    integrated up to each t; times on and between steps, in bursts and alone, and before the
+    bank's start (the per-call way)."""
+    rng = np.random.default_rng(11)
+    banks = []
+    for _ in range(2):
+        clock = ManualClock(5_000_000_000)
+        banks.append((clock, MotorBank(MotorConfig(dynamics=dynamics), clock)))
+    t, seen = 5_000_000_000 - 3_000_000, set()
+    for k in range(400):
+        n = int(rng.integers(1, 6))
+        ts = t + np.cumsum(rng.choice([0, 250_000, 1_000_000, 2_000_000, 1_333_333], n))
+        t = int(ts[-1]) + 1
+        if k % 100 == 0:
+            target = rng.uniform(-0.001, 0.001, 4)
+            for clock, bank in banks:
+                clock.advance((t - clock.now_ns()) * 1e-9 if t > clock.now_ns() else 0.0)
+                bank.command(target)
+        (_, a), (_, b) = banks
+        q, moving = a.sample_at(ts)
+        for i, ti in enumerate(ts):
+            assert np.array_equal(q[i], b.position_at(int(ti))), (k, i)
+            assert moving[i] == b.moving(), (k, i)
+        seen.update(moving.tolist())
+    assert seen == {True, False}
