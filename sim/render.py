@@ -18,6 +18,7 @@ import threading
 from dataclasses import dataclass, field
 
 import cv2
+import numba as nb
 import numpy as np
 
 from sim import depth_noise, raycast
@@ -188,6 +189,30 @@ def _union(boxes) -> tuple[int, int, int, int] | None:
     return int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _add_noise(color, tile, oy, ox):
+    """clip(color + tile[oy:oy + h, ox:ox + w], 0, 255) as a new image: the colour sensor noise in
+    one int16 pass (two saturating OpenCV passes over a positive and a negative tile, before,
+    gave the same bytes: only one of the two was non-zero per value, at 2-3x the time)."""
+    h, w, c = color.shape
+    n = w * c
+    out = np.empty_like(color)
+    src = color.reshape(h, n)
+    dst = out.reshape(h, n)
+    off = ox * c
+    for v in range(h):
+        _noise_row(src[v], tile[v + oy].reshape(-1)[off:off + n], dst[v])
+    return out
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _noise_row(src, noise, dst):
+    lo, hi = np.int16(0), np.int16(255)
+    for i in range(src.shape[0]):
+        x = np.int16(np.int16(src[i]) + np.int16(noise[i]))
+        dst[i] = np.uint8(min(max(x, lo), hi))
+
+
 _RENDER_IDS = itertools.count(1)       # Frame.render_id: unique over all renderers of a process
 
 
@@ -289,12 +314,10 @@ class Renderer:
         std = self.camera.color_noise_std if self.options.color_noise else 0.0
         self._pad = 32
         if std <= 0:
-            self._tile_pos = self._tile_neg = None
+            self._tile = None
             return
         n = np.rint(rng.normal(0, std, (self.h + self._pad, self.w + self._pad, 3)))
-        n = np.clip(n, -127, 127)
-        self._tile_pos = np.maximum(n, 0).astype(np.uint8)
-        self._tile_neg = np.maximum(-n, 0).astype(np.uint8)
+        self._tile = np.clip(n, -127, 127).astype(np.int8)
 
     # --- geometry helpers -----------------------------------------------------------------------
     def bboxes(self, prims_cam: np.ndarray) -> np.ndarray:
@@ -587,11 +610,11 @@ class Renderer:
         A frame from this renderer's `render` reuses the static layer's depth model outside its
         `dirty` boxes; any other frame (dirty=None) gets the model on the whole image."""
         color = frame.color
-        if self._tile_pos is not None:
+        if self._tile is not None:
             oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
-            pos = self._tile_pos[oy:oy + self.h, ox:ox + self.w]
-            neg = self._tile_neg[oy:oy + self.h, ox:ox + self.w]
-            color = cv2.subtract(cv2.add(color, pos), neg)
+            if color.shape != (self.h, self.w, 3):
+                raise RenderError(f"sensor: colour must be {self.h}x{self.w}x3, got {color.shape}")
+            color = _add_noise(np.ascontiguousarray(color, np.uint8), self._tile, oy, ox)
         cfg = self.camera.depth_noise
         if not self.options.depth_noise:
             cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})
