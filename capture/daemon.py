@@ -565,11 +565,11 @@ class _Session:
         rel = (t - self.t_start) / 1e9
         cycle = self.traj.cycle_at(rel) + 1 if 0 <= rel <= self.traj.duration_s else 0
         sync = M.FrameSync(timestamp=t, frame_number=int(frame.frame_number),
-                           camera_time_ns=int(frame.camera_time_ns), q=[float(v) for v in res.q],
+                           camera_time_ns=int(frame.camera_time_ns), q=_floats(res.q),
                            before_seq=int(res.before_seq), after_seq=int(res.after_seq),
                            before_ns=int(res.before_ns), after_ns=int(res.after_ns),
                            sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
-        msgs = [(M.TOPIC_COLOR, W.color_message(frame.color, t, wcfg)),
+        msgs = [(M.TOPIC_COLOR, W.encoded_color_message(frame.color, t, wcfg)),
                 (M.TOPIC_DEPTH, W.encoded_depth_message(frame.depth, t)),
                 (M.TOPIC_FRAME_SYNC, sync)]
         truth_fn: Callable | None = getattr(self.rig, "truth", None)

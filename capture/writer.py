@@ -83,18 +83,46 @@ def _stamp(t_ns: int) -> Timestamp:
 
 def color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Any:
     """/camera/color: JPEG CompressedImage or rgb8 RawImage of an HxWx3 uint8 RGB image."""
-    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
-        raise WriterError(f"colour image must be HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
+    _check_color(rgb)
     if cfg.color_format == "jpeg":
-        ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR),
-                               [cv2.IMWRITE_JPEG_QUALITY, int(cfg.jpeg_quality)])
-        if not ok:
-            raise WriterError("JPEG encoding failed")
-        return CompressedImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, data=buf.tobytes(),
-                               format="jpeg")
+        return CompressedImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA,
+                               data=_jpeg(rgb, cfg.jpeg_quality).tobytes(), format="jpeg")
     h, w, _ = rgb.shape
     return RawImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
                     encoding="rgb8", step=3 * w, data=np.ascontiguousarray(rgb).tobytes())
+
+
+def encoded_color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Encoded:
+    """color_message, serialised with the image bytes copied once (the daemon's path)."""
+    _check_color(rgb)
+    if cfg.color_format == "jpeg":
+        return _with_bytes_field(CompressedImage, "data", _jpeg(rgb, cfg.jpeg_quality),
+                                 timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, format="jpeg")
+    h, w, _ = rgb.shape
+    return _with_bytes_field(RawImage, "data", np.ascontiguousarray(rgb), timestamp=_stamp(t_ns),
+                             frame_id=M.FRAME_CAMERA, width=w, height=h, encoding="rgb8", step=3 * w)
+
+
+def _check_color(rgb: np.ndarray) -> None:
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise WriterError(f"colour image must be HxWx3 uint8, got {rgb.shape} {rgb.dtype}")
+
+
+_scratch = threading.local()
+
+
+def _jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """JPEG bytes (a uint8 array) of an RGB image. OpenCV encodes BGR: the swapped copy goes
+    into this thread's scratch image, reused while the size stays (a fresh 0.9 MB array a
+    frame is most of what the swap costs)."""
+    bgr = getattr(_scratch, "bgr", None)
+    if bgr is None or bgr.shape != rgb.shape:
+        bgr = _scratch.bgr = np.empty(rgb.shape, np.uint8)
+    cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR, dst=bgr)
+    ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise WriterError("JPEG encoding failed")
+    return buf
 
 
 def depth_message(depth: np.ndarray, t_ns: int) -> RawImage:

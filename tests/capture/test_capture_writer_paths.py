@@ -81,3 +81,26 @@ def test_writer_refuses_a_second_type_on_a_topic(tmp_path):
     with pytest.raises(W.WriterError, match="cannot write a tdcr.TendonState"):
         w.write(M.TOPIC_FRAME_SYNC, M.TendonState(timestamp=2), 2)
     w.close()
+
+
+@pytest.mark.parametrize("color_format", ["jpeg", "raw"])
+def test_encoded_color_is_the_library_serialisation(color_format):
+    cfg = W.WriterConfig(color_format=color_format, jpeg_quality=85)
+    rng = np.random.default_rng(3)
+    for shape in [(48, 64, 3), (480, 640, 3), (48, 64, 3)]:       # the scratch image resized and back
+        rgb = rng.integers(0, 255, shape, dtype=np.uint8)
+        enc = W.encoded_color_message(rgb, 77, cfg)
+        assert enc.data == W.color_message(rgb, 77, cfg).SerializeToString()
+    with pytest.raises(W.WriterError):
+        W.encoded_color_message(np.zeros((4, 4), np.uint8), 1, cfg)
+
+
+def test_jpeg_of_an_rgb_image_is_bgr_encoded():
+    """The reused scratch image is the BGR swap: a red image decodes red."""
+    import cv2
+    rgb = np.zeros((32, 32, 3), np.uint8)
+    rgb[..., 0] = 255
+    from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+    msg = CompressedImage.FromString(W.encoded_color_message(rgb, 1, W.WriterConfig()).data)
+    bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
+    assert bgr[..., 2].min() > 240 and bgr[..., :2].max() < 15
