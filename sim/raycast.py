@@ -496,6 +496,99 @@ def _far_z(p):
     return max(p[3], p[6]) + p[7]
 
 
+HULL_SIDES = 12            # rims of a flat cylinder as circumscribed polygons (`_cylinder_hull_px`)
+HULL_PAD = 0.01            # px of slack round a hull for rounding (the errors are ~1e-10 px)
+
+
+@nb.njit(cache=True, nogil=True)
+def _cylinder_hull_px(p, fx, fy, cx, cy, hx, hy):
+    """Convex hull, in pixels, of the projected circumscribed HULL_SIDES-gons of a flat
+    cylinder's two rims (a prism holding the solid, so its image holds the solid's image) into
+    hx, hy (room for 4 * HULL_SIDES + 1); returns the number of hull vertices, 0 where some
+    vertex is not in front of the camera. Monotone chain, counter-clockwise."""
+    m = HULL_SIDES
+    ax, ay, az = p[4] - p[1], p[5] - p[2], p[6] - p[3]
+    ln = np.sqrt(ax * ax + ay * ay + az * az)
+    if not ln > 0.0:
+        return 0
+    ax, ay, az = ax / ln, ay / ln, az / ln
+    if abs(ax) < 0.9:                           # e1 = axis x ref, ref = x or y
+        e1x, e1y, e1z = 0.0, az, -ay
+    else:
+        e1x, e1y, e1z = -az, 0.0, ax
+    n1 = np.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
+    e1x, e1y, e1z = e1x / n1, e1y / n1, e1z / n1
+    e2x, e2y, e2z = ay * e1z - az * e1y, az * e1x - ax * e1z, ax * e1y - ay * e1x
+    rc_ = p[7] / np.cos(np.pi / m) * (1.0 + 1e-9)
+    n = 2 * m
+    px = np.empty(n)
+    py = np.empty(n)
+    for end in range(2):
+        o = 1 + 3 * end
+        for i in range(m):
+            th = i * (2.0 * np.pi / m)
+            c, sn = np.cos(th) * rc_, np.sin(th) * rc_
+            x = p[o] + c * e1x + sn * e2x
+            y = p[o + 1] + c * e1y + sn * e2y
+            z = p[o + 2] + c * e1z + sn * e2z
+            if not z > 1e-4:
+                return 0
+            px[end * m + i] = fx * (x / z) + cx
+            py[end * m + i] = fy * (y / z) + cy
+    order = _lex_order(px, py)
+    k = 0
+    for j in range(n):                          # lower chain
+        i = order[j]
+        while k >= 2 and (hx[k - 1] - hx[k - 2]) * (py[i] - hy[k - 2]) - (hy[k - 1] - hy[k - 2]) * (px[i] - hx[k - 2]) <= 0.0:
+            k -= 1
+        hx[k], hy[k] = px[i], py[i]
+        k += 1
+    lo = k + 1
+    for j in range(n - 2, -1, -1):              # upper chain
+        i = order[j]
+        while k >= lo and (hx[k - 1] - hx[k - 2]) * (py[i] - hy[k - 2]) - (hy[k - 1] - hy[k - 2]) * (px[i] - hx[k - 2]) <= 0.0:
+            k -= 1
+        hx[k], hy[k] = px[i], py[i]
+        k += 1
+    return k - 1                                # the last vertex repeats the first
+
+
+@nb.njit(cache=True, nogil=True)
+def _lex_order(px, py):
+    """Indices sorting points by x, then y (insertion sort: a few dozen points)."""
+    n = px.shape[0]
+    order = np.arange(n)
+    for i in range(1, n):
+        j = i
+        while j > 0 and (px[order[j - 1]] > px[order[j]]
+                         or (px[order[j - 1]] == px[order[j]] and py[order[j - 1]] > py[order[j]])):
+            order[j - 1], order[j] = order[j], order[j - 1]
+            j -= 1
+    return order
+
+
+@nb.njit(cache=True, nogil=True)
+def _hull_band(hx, hy, nh, y0, y1):
+    """(x min, x max) of a convex polygon (nh vertices) within the band y0 <= y <= y1; min > max
+    where the band misses it. The extremes lie on a vertex inside the band or where an edge
+    crosses one of the band's lines."""
+    lo = np.inf
+    hi = -np.inf
+    for i in range(nh):
+        xa, ya = hx[i], hy[i]
+        xb, yb = hx[(i + 1) % nh], hy[(i + 1) % nh]
+        if y0 <= ya <= y1:
+            lo = min(lo, xa)
+            hi = max(hi, xa)
+        if ya != yb:
+            for yl in (y0, y1):
+                if min(ya, yb) <= yl <= max(ya, yb):
+                    x = xa + (yl - ya) * (xb - xa) / (yb - ya)
+                    lo = min(lo, x)
+                    hi = max(hi, x)
+    return lo, hi
+
+
 @nb.njit(cache=True, nogil=True)
 def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                  rgb, zcol, zdep, pid, base_rgb, base_z, ss_hi, ss_lo, stats, reach, spans):
@@ -540,6 +633,14 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     drawn = np.zeros((nty + 2, ntx + 2), dtype=np.uint8)     # padded by one tile
     Q = _prepare_all(prims)
     Qf = np.empty((1, NQ))
+    # where spans are known the grid is a pinhole's (xn = (u - cx) / fx): its intrinsics, for the
+    # hulls of flat cylinders (a disk seen edge-on fills a small part of its stadium)
+    fxp = (w - 1) / (xn[0, w - 1] - xn[0, 0]) if w > 1 else 1.0
+    fyp = (h - 1) / (yn[h - 1, 0] - yn[0, 0]) if h > 1 else 1.0
+    cxp = -xn[0, 0] * fxp
+    cyp = -yn[0, 0] * fyp
+    hx = np.empty(4 * HULL_SIDES + 1)
+    hy = np.empty(4 * HULL_SIDES + 1)
     for k in range(npr):
         p = prims[k]
         flags = int(p[13])
@@ -555,6 +656,9 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
             _prepare(fat, Qf[0])
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
+        nh = 0
+        if srad >= 0.0 and int(p[0]) == 2 and not thin and w > 1 and h > 1:
+            nh = _cylinder_hull_px(p, fxp, fyp, cxp, cyp, hx, hy)
         for v in range(bv0, bv1 + 1):
             cu0, cu1 = bu0, bu1
             if srad >= 0.0:
@@ -576,6 +680,16 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                 xb = sax + s1 * (sbx - sax)
                 cu0 = max(bu0, int(np.floor(min(xa, xb) - srad)))
                 cu1 = min(bu1, int(np.ceil(max(xa, xb) + srad)))
+            if nh > 0:
+                # a pixel whose centre ray hits the solid projects into the solid's image, inside
+                # the hull (to ~1e-10 px): the hull's extent on the row, in a band of +-HULL_PAD
+                lo_x, hi_x = _hull_band(hx, hy, nh, v - HULL_PAD, v + HULL_PAD)
+                if lo_x > hi_x:
+                    continue
+                cu0 = max(cu0, int(np.floor(lo_x - HULL_PAD)))
+                cu1 = min(cu1, int(np.ceil(hi_x + HULL_PAD)))
+                if cu1 < cu0:
+                    continue
             for u in range(cu0, cu1 + 1):
                 dx = xn[v, u]
                 dy = yn[v, u]

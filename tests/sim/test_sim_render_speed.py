@@ -134,6 +134,40 @@ def test_culling_never_drops_a_hit():
         assert (fast[2] >= 0).sum() > 2000
 
 
+def test_cylinder_hulls_hold_every_hit_pixel():
+    """The main pass visits a flat cylinder's rows only within its projected rim hull: every
+    pixel whose centre ray hits the solid must lie inside the hull's row span (tilted, edge-on,
+    face-on and near disks), and the spans must be much tighter than the stadium's."""
+    ren = Renderer(SimCamera(), RenderOptions(color_noise=False, depth_noise=False))
+    cam = ren.camera
+    rng = np.random.default_rng(9)
+    hx, hy = np.empty(4 * rc.HULL_SIDES + 1), np.empty(4 * rc.HULL_SIDES + 1)
+    n_hit = span_px = box_px = 0
+    for trial in range(60):
+        c = np.array([rng.uniform(-0.05, 0.05), rng.uniform(-0.04, 0.04), rng.uniform(0.12, 0.5)])
+        ax = rng.normal(size=3)
+        if trial % 4 == 0:
+            ax = np.array([0.0, 1.0, 0.0])                     # edge-on from the camera's view
+        elif trial % 4 == 1:
+            ax = np.array([0.0, 0.0, 1.0])                     # face-on
+        ax /= np.linalg.norm(ax)
+        p = rc.cylinder(c - ax * 0.001, c + ax * 0.001, rng.uniform(0.003, 0.01), (0.5, 0.5, 0.5), 5)
+        nh = rc._cylinder_hull_px(p, cam.fx, cam.fy, cam.cx, cam.cy, hx, hy)
+        assert nh >= 3
+        bb = ren.bboxes(p[None])[0]
+        P = p[None]
+        for v in range(bb[1], bb[3] + 1):
+            lo, hi = rc._hull_band(hx, hy, nh, v - rc.HULL_PAD, v + rc.HULL_PAD)
+            for u in range(bb[0], bb[2] + 1):
+                inside = lo <= hi and np.floor(lo - rc.HULL_PAD) <= u <= np.ceil(hi + rc.HULL_PAD)
+                box_px += 1
+                span_px += inside
+                if rc._hit(P, 0, ren.xn[v, u], ren.yn[v, u], 1.0)[0] < np.inf:
+                    n_hit += 1
+                    assert inside, (trial, u, v)
+    assert n_hit > 5000 and span_px < 0.7 * box_px
+
+
 def test_prepared_hits_equal_plain_hits():
     """`_hitq` on a primitive's prepared invariants gives `_hit`'s answer bit for bit (t and
     normal), for every kind, thin and tilted solids, hits, misses and grazing rays."""
