@@ -70,20 +70,55 @@ assert tuple(f.name for f in dataclasses.fields(EncoderSample)) == _SAMPLE_FIELD
 _RETRY_ERRNOS = (errno.EAGAIN, errno.EALREADY, errno.EWOULDBLOCK, errno.EINPROGRESS, errno.EINTR)
 
 
-def _read_available(ser: serial.SerialBase, timeout_s: float) -> bytes:
+class _PortPoll:
+    """An epoll holding a POSIX port's fd and pyserial's cancel pipe for as long as the port is
+    open: the reader waits on it 500 times a second, and select() would register and unregister
+    both fds at every wait. `poll` answers as select's readable list."""
+
+    def __init__(self, ser: serial.SerialBase) -> None:
+        self.ser = ser
+        self._ep = select.epoll()
+        try:
+            self._ep.register(ser.fd, select.EPOLLIN)
+            abort = getattr(ser, "pipe_abort_read_r", None)
+            if abort is not None:
+                self._ep.register(abort, select.EPOLLIN)
+        except OSError:
+            self._ep.close()
+            raise
+
+    @classmethod
+    def of(cls, ser: serial.SerialBase) -> "_PortPoll | None":
+        """One for an open POSIX port where the OS has epoll, else None (select is used)."""
+        if _PosixSerial is None or not isinstance(ser, _PosixSerial) or not hasattr(select, "epoll") \
+                or getattr(ser, "fd", None) is None:
+            return None
+        return cls(ser)
+
+    def poll(self, timeout_s: float) -> list[int]:
+        return [fd for fd, _ in self._ep.poll(timeout_s)]   # IN, or HUP/ERR: read() says which
+
+    def close(self) -> None:
+        self._ep.close()
+
+
+def _read_available(ser: serial.SerialBase, timeout_s: float, poll: _PortPoll | None = None) -> bytes:
     """What the port holds, waiting up to timeout_s for the first byte.
 
     pyserial's `read(max(1, in_waiting))` wakes on the first byte of a burst, returns that one
     (a frame's leading delimiter) and needs a second pass for the rest: an ioctl, two selects and
-    its Timeout bookkeeping per burst. On a POSIX port this is one select and one os.read, with
-    pyserial's error semantics (no data after readiness = disconnected); other ports (URLs)
-    keep pyserial's read."""
+    its Timeout bookkeeping per burst. On a POSIX port this is one wait (on `poll`, the port's
+    _PortPoll, else select) and one os.read, with pyserial's error semantics (no data after
+    readiness = disconnected); other ports (URLs) keep pyserial's read."""
     fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
     if fd is None:                           # also a closed port: pyserial raises PortNotOpenError
         return ser.read(max(1, ser.in_waiting))
     abort = getattr(ser, "pipe_abort_read_r", None)
     try:
-        ready, _, _ = select.select([fd] if abort is None else [fd, abort], [], [], timeout_s)
+        if poll is not None and poll.ser is ser:
+            ready = poll.poll(timeout_s)
+        else:
+            ready, _, _ = select.select([fd] if abort is None else [fd, abort], [], [], timeout_s)
         if not ready:
             return b""
         if abort is not None and abort in ready:    # cancel_read()
@@ -93,6 +128,8 @@ def _read_available(ser: serial.SerialBase, timeout_s: float) -> bytes:
     except OSError as exc:
         if exc.errno in _RETRY_ERRNOS:
             return b""
+        raise serial.SerialException(f"read failed: {exc}") from exc
+    except ValueError as exc:                # the poll closed under us (port closed)
         raise serial.SerialException(f"read failed: {exc}") from exc
     if not data:
         raise serial.SerialException("device reports readiness to read but returned no data "
@@ -146,6 +183,7 @@ class SerialController:
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
         self.sync = ClockSync(sync_cfg)
         self._ser: serial.SerialBase | None = None
+        self._poll: _PortPoll | None = None
         self._parser = P.StreamParser()
         self._wlock = threading.Lock()
         self._lock = threading.Lock()
@@ -361,11 +399,18 @@ class SerialController:
             ser.reset_input_buffer()
         except (serial.SerialException, OSError, AttributeError):
             pass
+        try:
+            self._poll = _PortPoll.of(ser)
+        except OSError:                      # no epoll for this fd: select it is
+            self._poll = None
         self._ser = ser
         self._parser.reset()
 
     def _close_port(self) -> None:
         ser, self._ser = self._ser, None
+        poll, self._poll = self._poll, None
+        if poll is not None:
+            poll.close()
         self._connected = False
         if ser is not None:
             try:
@@ -463,7 +508,7 @@ class SerialController:
         if ser is None:
             self._release_ping_holds()
             raise serial.SerialException("port closed")
-        data = _read_available(ser, self.cfg.read_timeout_s)
+        data = _read_available(ser, self.cfg.read_timeout_s, self._poll)
         if data:
             t = self.clock.now_ns()
             for msg in self._parser.feed(data):
