@@ -568,8 +568,7 @@ class RealSenseCamera:
         meta["sync_residual_ns"] = int(arrival_ns - delay_ns - self._clock_model.to_host(cam_mid))
         meta["depth_frame_number"] = int(depth.get_frame_number())
         frame = RGBDFrame(frame_number=fn, timestamp_ns=int(host_mid), camera_time_ns=int(cam_mid),
-                          color=np.array(np.asanyarray(color.get_data()), dtype=np.uint8, copy=True),
-                          depth=np.array(np.asanyarray(depth.get_data()), dtype=np.uint16, copy=True),
+                          color=_pixels(color, np.uint8), depth=_pixels(depth, np.uint16),
                           depth_scale=float(depth.get_units()), dropped_before=dropped, meta=meta)
         self._fps_times.append(int(host_mid))
         with self._cond:
@@ -585,6 +584,19 @@ class RealSenseCamera:
             self._stats["frames"] += 1
             self._cond.notify()
         return True
+
+
+def _pixels(f: Any, dtype: Any) -> np.ndarray:
+    """A frame's pixels without a copy: an array over librealsense's buffer that keeps the
+    frame alive for as long as anyone holds it (get_data()'s buffer holds the frame).
+
+    `keep()` takes the frame out of its pool's count of frames in flight (librealsense's way
+    to hold frames for long: recording, queues), so frames held in the daemon's queues do
+    not starve the device or the aligner of buffers; without it, a few dozen frames held
+    make align fail. A frame of another pixel type than asked (none on a D435) is copied."""
+    f.keep()
+    a = np.asanyarray(f.get_data())
+    return a if a.dtype == dtype else a.astype(dtype)
 
 
 def frame_camera_time(f: Any, prev: dict) -> tuple[int, int, dict]:
