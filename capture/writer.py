@@ -8,7 +8,9 @@ loses at most that much: everything before the last closed chunk is read back by
 and renamed to `<name>.mcap` only once complete, so a `.mcap` is always a finished recording.
 
 Only one thread may call a RecordingWriter (the daemon's writer thread); the message builders
-below are free functions so the encoding thread can do the expensive part (JPEG).
+below are free functions so the encoding thread can do the expensive part (JPEG). The daemon's
+per-frame images go as `Encoded` messages (serialised with the pixels copied once, the same bytes
+as the library's) and every message goes to mcap's add_message on a cached channel.
 """
 
 from __future__ import annotations
@@ -162,7 +164,7 @@ def _with_bytes_field(cls: Any, field: str, payload: Any, **fields: Any) -> Enco
 
     Protobuf writes fields in field-number order; the fields numbered below the payload's are
     serialised by the library before it and those above after it, so the bytes are the
-    library's own (test_camera_writer checks them against SerializeToString)."""
+    library's own (tests/capture/test_capture_writer_paths.py checks them)."""
     number = cls.DESCRIPTOR.fields_by_name[field].number
     nums = {k: cls.DESCRIPTOR.fields_by_name[k].number for k in fields}
     head = cls(**{k: v for k, v in fields.items() if nums[k] < number}).SerializeToString()
@@ -249,7 +251,6 @@ class RecordingWriter:
         self._w: ProtobufWriter | None = None
         self._seq: dict[str, int] = {}
         self._channels: dict[str, tuple[int, Any]] = {}   # topic -> (channel id, message class)
-        self._level_thread: int | None = None
         self._last_flush_ns: int | None = None
         self._since_flush = 0
         self.bytes_written = 0
@@ -272,11 +273,9 @@ class RecordingWriter:
         self._hard_flush()
 
     def _level(self) -> None:
-        # per thread: the caller's thread is the one mcap compresses on (once per thread)
-        me = threading.get_ident()
-        if me != self._level_thread:
+        # per thread: the caller's thread is the one mcap compresses on
+        if zstd_level.thread_level() != self.cfg.zstd_level:
             zstd_level.set_level(self.cfg.zstd_level)
-            self._level_thread = me
 
     @property
     def _mcap(self) -> Any:

@@ -31,6 +31,9 @@ class _LevelledZstd:
     def set_level(self, level: int) -> None:
         self._tls.level = int(level)
 
+    def thread_level(self) -> int | None:
+        return getattr(self._tls, "level", None)
+
     def compress(self, data: bytes) -> bytes:
         level = getattr(self._tls, "level", DEFAULT_LEVEL)
         cache = getattr(self._tls, "compressors", None)
@@ -67,6 +70,11 @@ def set_level(level: int) -> None:
     _SHIM.set_level(check_level(level))
 
 
+def thread_level() -> int | None:
+    """The level this thread asked for with set_level (None: never; it compresses at 3)."""
+    return _SHIM.thread_level()
+
+
 _install()
 
-__all__ = ["set_level", "check_level", "DEFAULT_LEVEL"]
+__all__ = ["set_level", "thread_level", "check_level", "DEFAULT_LEVEL"]

@@ -67,3 +67,27 @@ def test_other_threads_keep_the_default():
 def test_bad_level_is_named(level):
     with pytest.raises(W.WriterError, match="zstd level"):
         W.WriterConfig(zstd_level=level)
+
+
+def test_a_writer_used_from_a_new_thread_compresses_at_its_level(tmp_path):
+    """The daemon opens the writer on one thread and writes on another: each thread that
+    writes gets the writer's level (the level is set per thread, checked per message)."""
+    def record(path, level, threaded):
+        w = W.RecordingWriter(path, W.WriterConfig(zstd_level=level))
+        w.open()
+
+        def body():
+            for i in range(6):
+                w.write("/camera/depth", W.depth_message(_depthish(i), 1_000 + i), 1_000 + i)
+            w.flush()
+        if threaded:
+            t = threading.Thread(target=body)
+            t.start()
+            t.join()
+        else:
+            body()
+        w.close()
+        with open(path, "rb") as fh:
+            return [c.compressed_size for c in make_reader(fh).get_summary().chunk_indexes]
+    assert record(tmp_path / "t19.mcap", 19, True) == record(tmp_path / "m19.mcap", 19, False)
+    assert record(tmp_path / "t19b.mcap", 19, True) != record(tmp_path / "t1.mcap", 1, True)
