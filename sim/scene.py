@@ -9,6 +9,8 @@ real fishing line, is not seen by the depth camera.
 
 from __future__ import annotations
 
+import copy
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -211,58 +213,109 @@ def _load_template(g: LoadGeometry, style: SceneStyle, n_wire: int) -> np.ndarra
 
 
 # --- robot ------------------------------------------------------------------------------------
+class _RobotTemplate:
+    """What `robot_prims` rebuilds identically every frame, built once per (robot, style): the
+    rows with every column but the end points filled, the arc-length queries and the tendon
+    offsets. Only the solved points and frames are new per frame."""
+
+    def __init__(self, robot, style: SceneStyle) -> None:
+        L = robot.length
+        self.nb = nb = int(style.backbone_segments) + 1
+        ds = np.asarray(robot.disk_s, float)
+        ms = np.asarray(robot.marker_s, float)
+        self.nd, self.nm = nd, nm = len(ds), len(ms)
+        self.queries = np.concatenate([np.linspace(0.0, L, nb), ds, ms])
+        self.frame_queries = np.concatenate([[0.0], ds])
+        self.need_frames = bool(nd or style.tendons)
+        self.half = robot.disk_thickness / 2
+        self.offsets = robot.tendon_offsets                            # (4, 3) body frame
+        n_t = 4 * nd if style.tendons else 0
+        self.tendons = bool(style.tendons and nd)
+        out = np.zeros((nb - 1 + nd + n_t + nm, rc.NCOL))
+        out[:, rc.C_ROT:rc.C_ROT + 9] = np.eye(3).ravel()
+
+        def fill(lo, n, kind, r, albedo, label, ks, shine, flags):
+            blk = out[lo:lo + n]
+            blk[:, rc.C_TYPE] = kind
+            blk[:, rc.C_R] = r
+            blk[:, rc.C_ALBEDO:rc.C_ALBEDO + 3] = albedo
+            blk[:, rc.C_KS], blk[:, rc.C_SHINE], blk[:, rc.C_FLAGS], blk[:, rc.C_LABEL] = ks, shine, flags, label
+            return lo + n
+
+        i = fill(0, nb - 1, rc.CAPSULE, robot.backbone_radius, style.backbone_albedo, LABEL_BACKBONE, 0.55, 40,
+                 rc.F_DEPTH)
+        self.disk0 = i
+        if nd:
+            i = fill(i, nd, rc.CYLINDER, robot.disk_radius, style.disk_albedo, LABEL_DISK, 0.08, 12, rc.F_DEPTH)
+        self.tendon0 = i
+        if self.tendons:
+            i = fill(i, 4 * nd, rc.CAPSULE, style.tendon_radius_m, style.tendon_albedo, LABEL_TENDON, 0.2, 20,
+                     rc.F_DEPTH)
+        self.marker0 = i
+        fill(i, nm, rc.SPHERE, robot.marker_radius, style.marker_albedos(nm), LABEL_MARKER0 + np.arange(nm),
+             0.12, 18, rc.F_DEPTH | rc.F_PRECISE)
+        out.setflags(write=False)
+        self.rows = out
+        self.marker_rows = i + np.arange(nm)
+
+
+# (id(robot), id(style)) -> (robot fields, style fields, template); a template is only used while
+# both configs still hold the values it was built from (they are plain, editable dataclasses)
+_TEMPLATES: dict[tuple[int, int], tuple[dict, dict, _RobotTemplate]] = {}
+_TEMPLATES_LOCK = threading.Lock()
+
+
+def _robot_template(robot, style: SceneStyle) -> _RobotTemplate:
+    key = (id(robot), id(style))
+    hit = _TEMPLATES.get(key)
+    try:
+        if hit is not None and hit[0] == robot.__dict__ and hit[1] == style.__dict__:
+            return hit[2]
+    except ValueError:                  # a field that does not compare to a bool (an array)
+        return _RobotTemplate(robot, style)
+    tpl = _RobotTemplate(robot, style)
+    with _TEMPLATES_LOCK:
+        while len(_TEMPLATES) >= 64:
+            _TEMPLATES.pop(next(iter(_TEMPLATES)))
+        _TEMPLATES[key] = (copy.deepcopy(robot.__dict__), copy.deepcopy(style.__dict__), tpl)
+    return tpl
+
+
 def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle,
                 extra_s=()) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(world-frame rows of backbone, disks, tendons and markers; row index of each marker).
     With extra_s, also the world points of the backbone there (one interpolation for all)."""
     T = world_T_base
-    L = robot.length
-    nb = int(style.backbone_segments) + 1
-    ds = np.asarray(robot.disk_s, float)
-    ms = np.asarray(robot.marker_s, float)
+    tpl = _robot_template(robot, style)
+    nb, nd, nm = tpl.nb, tpl.nd, tpl.nm
     ex = np.asarray(extra_s, float).ravel()
-    nd, nm = len(ds), len(ms)
     # every backbone point and frame the rows need, in one interpolation each
-    pts = shape.points_at(np.concatenate([np.linspace(0.0, L, nb), ds, ms, ex]))
+    pts = shape.points_at(np.concatenate([tpl.queries, ex]) if len(ex) else tpl.queries)
     pb, pd, pm_b, pe = pts[:nb], pts[nb:nb + nd], pts[nb + nd:nb + nd + nm], pts[nb + nd + nm:]
-    RR = shape.frames_at(np.concatenate([[0.0], ds])) if (nd or style.tendons) else np.zeros((0, 3, 3))
+    RR = shape.frames_at(tpl.frame_queries) if tpl.need_frames else np.zeros((0, 3, 3))
     Rd = RR[1:]
     pbw = _tf(T, pb)
-    n_t = 4 * nd if style.tendons else 0
-    out = np.zeros((nb - 1 + nd + n_t + nm, rc.NCOL))
-    out[:, rc.C_ROT:rc.C_ROT + 9] = np.eye(3).ravel()
-
-    def fill(lo, kind, a, b, r, albedo, label, ks, shine, flags):
-        hi = lo + len(a)
-        blk = out[lo:hi]
-        blk[:, rc.C_TYPE] = kind
-        blk[:, rc.C_A:rc.C_A + 3] = a
-        blk[:, rc.C_B:rc.C_B + 3] = b
-        blk[:, rc.C_R] = r
-        blk[:, rc.C_ALBEDO:rc.C_ALBEDO + 3] = albedo
-        blk[:, rc.C_KS], blk[:, rc.C_SHINE], blk[:, rc.C_FLAGS], blk[:, rc.C_LABEL] = ks, shine, flags, label
-        return hi
-
-    i = fill(0, rc.CAPSULE, pbw[:-1], pbw[1:], robot.backbone_radius, style.backbone_albedo, LABEL_BACKBONE,
-             0.55, 40, rc.F_DEPTH)
+    out = tpl.rows.copy()
+    A, B = slice(rc.C_A, rc.C_A + 3), slice(rc.C_B, rc.C_B + 3)
+    out[:nb - 1, A] = pbw[:-1]
+    out[:nb - 1, B] = pbw[1:]
     if nd:
         tng = Rd[:, :, 2]
-        half = robot.disk_thickness / 2
-        i = fill(i, rc.CYLINDER, _tf(T, pd - tng * half), _tf(T, pd + tng * half), robot.disk_radius,
-                 style.disk_albedo, LABEL_DISK, 0.08, 12, rc.F_DEPTH)
-    if style.tendons and nd:
-        offs = robot.tendon_offsets                                   # (4, 3) body frame
+        i = tpl.disk0
+        out[i:i + nd, A] = _tf(T, pd - tng * tpl.half)
+        out[i:i + nd, B] = _tf(T, pd + tng * tpl.half)
+    if tpl.tendons:
         # hole positions on the base plate (s = 0) and every disk
         P = np.concatenate([pb[:1], pd])                              # (n+1, 3)
-        holes = P[:, None, :] + np.einsum("nij,kj->nki", RR, offs)   # (n+1, 4, 3)
+        holes = P[:, None, :] + np.einsum("nij,kj->nki", RR, tpl.offsets)   # (n+1, 4, 3)
         hw = _tf(T, holes.reshape(-1, 3)).reshape(-1, 4, 3)
-        i = fill(i, rc.CAPSULE, hw[:-1].reshape(-1, 3), hw[1:].reshape(-1, 3), style.tendon_radius_m,
-                 style.tendon_albedo, LABEL_TENDON, 0.2, 20, rc.F_DEPTH)
+        i = tpl.tendon0
+        out[i:i + 4 * nd, A] = hw[:-1].reshape(-1, 3)
+        out[i:i + 4 * nd, B] = hw[1:].reshape(-1, 3)
     pm = _tf(T, pm_b)
-    start = i
-    fill(i, rc.SPHERE, pm, pm, robot.marker_radius, style.marker_albedos(nm), LABEL_MARKER0 + np.arange(nm),
-         0.12, 18, rc.F_DEPTH | rc.F_PRECISE)
-    out = out[:start + nm]
+    i = tpl.marker0
+    out[i:i + nm, A] = pm
+    out[i:i + nm, B] = pm
     if len(ex):
-        return out, start + np.arange(nm), _tf(T, pe)
-    return out, start + np.arange(nm)
+        return out, tpl.marker_rows.copy(), _tf(T, pe)
+    return out, tpl.marker_rows.copy()
