@@ -21,6 +21,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+import numba as nb
 import numpy as np
 
 from sim.robot import ConfigError
@@ -92,6 +93,36 @@ def _play(x: np.ndarray, y: np.ndarray, r: np.ndarray) -> np.ndarray:
     return np.clip(y, x - r, x + r)
 
 
+@nb.njit(cache=True, nogil=True)
+def _clip(y, lo, hi):
+    """np.clip's float rule, for bit-equal results: max first (y unless lo is larger), then min."""
+    y = y if not (lo > y) else lo
+    return y if not (hi < y) else hi
+
+
+@nb.njit(cache=True, nogil=True)
+def _feed(seq, fric, out, radii, weights, backlash, no_friction, last):
+    """`TendonHysteresis.update` for each row of seq in order, in place on fric (n, 4), out (4,)
+    and last (4,): the same operations as the numpy form (the weighted sum over the n plays
+    accumulated row by row from the first, as numpy sums an (n, 4) array over axis 0)."""
+    n = fric.shape[0]
+    mid = np.empty(4)
+    for t in range(seq.shape[0]):
+        for i in range(4):
+            q = seq[t, i]
+            for j in range(n):
+                fric[j, i] = _clip(fric[j, i], q - radii[j, i], q + radii[j, i])
+            if no_friction[i]:
+                mid[i] = q
+            else:
+                acc = weights[0, 0] * fric[0, i]
+                for j in range(1, n):
+                    acc = acc + weights[j, 0] * fric[j, i]
+                mid[i] = acc
+            out[i] = _clip(out[i], mid[i] - backlash[i], mid[i] + backlash[i])
+            last[i] = q
+
+
 class TendonHysteresis:
     """Stateful, rate-independent map from successive motor samples (time order) to q_eff."""
 
@@ -120,6 +151,18 @@ class TendonHysteresis:
         self._out = _play(mid, self._out, self._backlash)
         self._last_motor = q
         return self._out.copy()
+
+    def feed(self, q_motor_seq) -> None:
+        """`update` with each row of a (T, 4) sequence in time order, in one compiled pass (the
+        same results bit for bit, tests/sim/test_sim_hysteresis.py); nothing returned."""
+        seq = np.ascontiguousarray(q_motor_seq, dtype=float)
+        if seq.ndim != 2 or seq.shape[1] != 4 or not np.all(np.isfinite(seq)):
+            raise ValueError(f"q_motor_seq: expected (T, 4) finite displacements (m), got shape {seq.shape}")
+        if not len(seq):
+            return
+        fric, out, last = self._fric.copy(), self._out.copy(), np.empty(4)
+        _feed(seq, fric, out, self._radii, self._weights, self._backlash, self._no_friction, last)
+        self._fric, self._out, self._last_motor = fric, out, last
 
     def update_many(self, q_motor_seq) -> np.ndarray:
         """Feed (T, 4) samples in time order; returns (T, 4) effective displacements.

@@ -501,6 +501,22 @@ HULL_PAD = 0.01            # px of slack round a hull for rounding (the errors a
 
 
 @nb.njit(cache=True, nogil=True)
+def _stadium_radius_px(p, r, f):
+    """`footprints`' bound on how far (px) the image of primitive p, taken with radius r about its
+    axis (a box: its centre), lies from the projected axis, + HULL_PAD; inf where unknown."""
+    ax, ay, az = p[1], p[2], p[3]
+    if int(p[0]) == 3:
+        bx, by, bz = ax, ay, az
+    else:
+        bx, by, bz = p[4], p[5], p[6]
+    zmin = min(az, bz) - r
+    if not zmin > 1e-4:
+        return np.inf
+    c = max(np.sqrt((ax / az) ** 2 + (ay / az) ** 2), np.sqrt((bx / bz) ** 2 + (by / bz) ** 2))
+    return f * (r * np.sqrt(1.0 + c * c) / zmin) + HULL_PAD
+
+
+@nb.njit(cache=True, nogil=True)
 def _cylinder_hull_px(p, fx, fy, cx, cy, hx, hy):
     """Convex hull, in pixels, of the projected circumscribed HULL_SIDES-gons of a flat
     cylinder's two rims (a prism holding the solid, so its image holds the solid's image) into
@@ -648,6 +664,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
         if bu1 < bu0 or bv1 < bv0:
             continue
         thin = (flags & 2) != 0
+        r_main = p[7]                 # what a centre ray must reach: the solid, or its grown copy
         if thin:
             # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
             fat = p.copy()
@@ -655,7 +672,12 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
             # sub-sample of the solid can touch, and no more)
             fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
             _prepare(fat, Qf[0])
+            r_main = fat[7]
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
+        if srad >= 0.0:
+            # the stadium holds the image with a pixel to spare (and thin solids grown by one);
+            # centre rays only need the image of what they test: the same bound, for r_main
+            srad = min(srad, _stadium_radius_px(p, r_main, max(fxp, fyp)))
         nh = 0
         if srad >= 0.0 and int(p[0]) == 2 and not thin and w > 1 and h > 1:
             nh = _cylinder_hull_px(p, fxp, fyp, cxp, cyp, hx, hy)

@@ -155,13 +155,18 @@ class SimWorld:
         self._snaps: deque[tuple[int, TendonHysteresis]] = deque(maxlen=256)
         self._snaps.append((t0, self.hysteresis.copy()))
         self._frames = 0
+        # the truth's arc lengths (markers, then the dense backbone): the same every frame
+        self._marker_s = np.asarray(self.robot.marker_s, float)
+        self._dense_s = np.linspace(0.0, self.robot.length, int(cfg.dense_points))
+        self._truth_s = np.concatenate([self._marker_s, self._dense_s])
 
     # --- tendon state -----------------------------------------------------------------------
-    def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int) -> None:
+    def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int, q_to: np.ndarray | None = None) -> None:
+        """Feed hyst the motor steps in (t_from, t_to], then the position at t_to (q_to if known)."""
         times, qs = self.motors.history_between(t_from, t_to)
-        seq = np.vstack([qs[(times > t_from) & (times <= t_to)], self.motors.position_at(t_to)[None]])
-        for q in turning_points(hyst.q_motor, seq):
-            hyst.update(q)
+        q_to = self.motors.position_at(t_to) if q_to is None else q_to
+        seq = np.vstack([qs[(times > t_from) & (times <= t_to)], q_to[None]])
+        hyst.feed(turning_points(hyst.q_motor, seq))
 
     def tendon_state(self, t_ns: int) -> tuple[np.ndarray, np.ndarray]:
         """(q_motor, q_effective) at host time t_ns, hysteresis integrated in time order."""
@@ -169,7 +174,7 @@ class SimWorld:
         with self._lock:
             q_motor = self.motors.position_at(t_ns)
             if t_ns >= self._t_fed:
-                self._integrate(self.hysteresis, self._t_fed, t_ns)
+                self._integrate(self.hysteresis, self._t_fed, t_ns, q_motor)
                 self._t_fed = t_ns
                 self._snaps.append((t_ns, self.hysteresis.copy()))
                 return q_motor, self.hysteresis.q_eff
@@ -181,7 +186,7 @@ class SimWorld:
             t_snap, snap = self._snaps[i]
             h = snap.copy()
             if t_ns > t_snap:
-                self._integrate(h, t_snap, t_ns)
+                self._integrate(h, t_snap, t_ns, q_motor)
             return q_motor, h.q_eff
 
     def solve(self, q_motor, q_eff=None) -> Shape:
@@ -230,8 +235,9 @@ class SimWorld:
 
     def _truth(self, t_ns, shape, q_motor, q_eff, frame: Frame, marker_rows) -> Truth:
         rb = self.robot
-        ms = np.asarray(rb.marker_s, float)
-        centres_b = shape.points_at(ms)
+        nm = len(self._marker_s)
+        pts = shape.points_at(self._truth_s)       # one interpolation (points are per query)
+        centres_b, dense_b = pts[:nm], pts[nm:]
         cTb = self.camera_T_base
         centres_c = transform(cTb, centres_b)
         # the marker surface point an RGB-D sensor measures: on the sphere, facing the camera
@@ -244,12 +250,12 @@ class SimWorld:
         with np.errstate(invalid="ignore", divide="ignore"):
             frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
             cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
-        dense_s = np.linspace(0.0, rb.length, int(self.config.dense_points))
+        dense_s = self._dense_s.copy()
         return Truth(
             timestamp=t_ns, frame_number=self._frames,
             markers_base=surf_b, markers_camera=surf_c,
             backbone_at_markers_base=centres_b,
-            backbone_base=shape.points_at(dense_s), backbone_s=dense_s,
+            backbone_base=dense_b, backbone_s=dense_s,
             q_motor=np.asarray(q_motor, float).copy(), q_effective=np.asarray(q_eff, float).copy(),
             tension=np.asarray(shape.tension, float).copy(),
             marker_visible=frac >= self.config.visible_fraction,

@@ -69,3 +69,26 @@ def test_update_many_matches_sample_by_sample():
     np.testing.assert_array_equal(a.update_many(seq), np.array([b.update(q) for q in seq]))
     with pytest.raises(ValueError, match="q_motor_seq"):
         a.update_many(np.zeros((3, 5)))
+
+
+def test_feed_equals_update_bit_for_bit():
+    """`feed` (one compiled pass, what the world uses) must leave the state `update` row by row
+    leaves, bit for bit, signed zeros included, for default, partly-zero and odd configurations."""
+    rng = np.random.default_rng(1)
+    cfgs = [HysteresisConfig(), HysteresisConfig(backlash_m=(0.0, 2e-4, 0.0, 1e-4), friction_m=(0.0, 3e-4, 1e-4, 0.0),
+                                                 friction_elements=5),
+            HysteresisConfig(friction_elements=1), HysteresisConfig.zero()]
+    for trial in range(120):
+        cfg = cfgs[trial % len(cfgs)]
+        a, b = TendonHysteresis(cfg), TendonHysteresis(cfg)
+        seq = np.cumsum(rng.normal(0, 2e-4, (int(rng.integers(1, 40)), 4)), axis=0)
+        if trial % 5 == 0:
+            seq[:, 1] = 0.0
+            seq[::2, 2] = -0.0
+        for q in seq:
+            a.update(q)
+        b.feed(seq)
+        for x, y in ((a._fric, b._fric), (a.q_eff, b.q_eff), (a.q_motor, b.q_motor)):
+            assert np.array_equal(x, y) and np.array_equal(np.signbit(x), np.signbit(y)), trial
+    with pytest.raises(ValueError):
+        TendonHysteresis().feed([[0.0, np.nan, 0.0, 0.0]])
