@@ -86,6 +86,13 @@ class ClockSync:
             return self._model
 
     @property
+    def current(self) -> ClockModel:
+        """`model` without taking the lock, for the one thread that calls `add` and `reset`
+        (the driver's reader, once per encoder report): nobody else writes it, and reading a
+        reference is atomic."""
+        return self._model
+
+    @property
     def fitted(self) -> bool:
         return self.model.n_samples > 0
 

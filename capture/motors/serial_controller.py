@@ -181,6 +181,8 @@ class SerialController:
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
+        # (zero, sign, counts_per_m) of motor 0, 1, 2, 3 in one flat tuple (_on_report unpacks it)
+        self._conv = tuple(v for zgm in zip(self._zero_l, self._sign_l, self._cpm_l) for v in zgm)
         self.sync = ClockSync(sync_cfg)
         self._ser: serial.SerialBase | None = None
         self._poll: _PortPoll | None = None
@@ -641,7 +643,7 @@ class SerialController:
             self.info = msg
 
     def _on_report(self, msg: P.EncoderReport, t: int) -> None:
-        model = self.sync.model
+        model = self.sync.current
         if model.n_samples == 0:
             # no clock model yet (stale reports of an earlier session at connect, or no pong so
             # far): a sample without a trustworthy host time is not handed out
@@ -674,12 +676,15 @@ class SerialController:
         self._last_raw = raw
         self._last_rx_ns = t
         sample = self._last_seq = raw + self._seq_base
-        # four values: Python scalars, one array each (exactly sign * (counts - zero) / cpm and
-        # current * 1e-3 in float64, as the numpy expressions gave)
+        # four values: Python scalars written out, one array each (exactly sign * (counts - zero)
+        # / cpm and current * 1e-3 in float64, as the numpy expressions gave)
         c = msg.counts
-        q = np.array([g * (ci - z) / m for ci, z, g, m in zip(c, self._zero_l, self._sign_l, self._cpm_l)])
+        c0, c1, c2, c3 = c
+        z0, g0, m0, z1, g1, m1, z2, g2, m2, z3, g3, m3 = self._conv
+        q = np.array((g0 * (c0 - z0) / m0, g1 * (c1 - z1) / m1, g2 * (c2 - z2) / m2, g3 * (c3 - z3) / m3))
         cur = msg.current_ma
-        current = None if P.CURRENT_NOT_MEASURED in cur else np.array([x * 1e-3 for x in cur])
+        current = None if P.CURRENT_NOT_MEASURED in cur else \
+            np.array((cur[0] * 1e-3, cur[1] * 1e-3, cur[2] * 1e-3, cur[3] * 1e-3))
         s = _encoder_sample(sample, msg.mcu_time_us, model.to_host_ns(msg.mcu_time_us), t,
                             np.array(c, dtype=np.int64), q, current, msg.status)
         with self._lock:
