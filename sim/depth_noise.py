@@ -356,14 +356,22 @@ def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m:
 def changed_rows(h: int, boxes) -> np.ndarray:
     """(h, 2) first and last changed column of each row under inclusive boxes (u0, v0, u1, v1);
     (1, 0) for a row that none covers."""
+    return _changed_rows(int(h), np.asarray(boxes, np.int64).reshape(-1, 4))
+
+
+@nb.njit(cache=True, nogil=True)
+def _changed_rows(h, boxes):
     rows = np.empty((h, 2), np.int64)
     rows[:, 0] = np.iinfo(np.int64).max
     rows[:, 1] = -1
-    for u0, v0, u1, v1 in np.asarray(boxes, np.int64).reshape(-1, 4).tolist():
-        sl = slice(max(v0, 0), max(v1 + 1, 0))
-        np.minimum(rows[sl, 0], u0, out=rows[sl, 0])
-        np.maximum(rows[sl, 1], u1, out=rows[sl, 1])
-    rows[rows[:, 1] < 0] = (1, 0)
+    for b in range(boxes.shape[0]):
+        u0, v0, u1, v1 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
+        for v in range(max(v0, 0), min(max(v1 + 1, 0), h)):
+            rows[v, 0] = min(rows[v, 0], u0)
+            rows[v, 1] = max(rows[v, 1], u1)
+    for v in range(h):
+        if rows[v, 1] < 0:
+            rows[v, 0], rows[v, 1] = 1, 0
     return rows
 
 

@@ -213,6 +213,56 @@ def _noise_row(src, noise, dst):
         dst[i] = np.uint8(min(max(x, lo), hi))
 
 
+@nb.njit(cache=True, nogil=True)
+def _frame_boxes(prims, bbox, w, h):
+    """(per-label boxes (L, 4) of the non-empty solids the depth camera sees, in label order;
+    the union of every non-empty box grown by 1 px and clipped, (1, 1, 0, 0) for none; False
+    where a label is not an integer in 0..255)."""
+    lo = np.full((256, 2), np.iinfo(np.int64).max)
+    hi = np.full((256, 2), -1)
+    seen = np.zeros(256, np.bool_)
+    ring = np.array([w, h, -1, -1])
+    for k in range(prims.shape[0]):
+        if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
+            continue
+        ring[0] = min(ring[0], max(bbox[k, 0] - 1, 0))
+        ring[1] = min(ring[1], max(bbox[k, 1] - 1, 0))
+        ring[2] = max(ring[2], min(bbox[k, 2] + 1, w - 1))
+        ring[3] = max(ring[3], min(bbox[k, 3] + 1, h - 1))
+        if (np.int64(prims[k, 13]) & 1) == 0:
+            continue
+        lab = np.int64(prims[k, 14])               # labels are uint8 values (Frame.prim_labels)
+        if not (0 <= lab <= 255 and prims[k, 14] == lab):
+            return np.empty((0, 4), np.int64), ring, False
+        seen[lab] = True
+        lo[lab, 0] = min(lo[lab, 0], bbox[k, 0])
+        lo[lab, 1] = min(lo[lab, 1], bbox[k, 1])
+        hi[lab, 0] = max(hi[lab, 0], bbox[k, 2])
+        hi[lab, 1] = max(hi[lab, 1], bbox[k, 3])
+    out = np.empty((seen.sum(), 4), np.int64)
+    j = 0
+    for lab in range(256):
+        if seen[lab]:
+            out[j, 0], out[j, 1], out[j, 2], out[j, 3] = lo[lab, 0], lo[lab, 1], hi[lab, 0], hi[lab, 1]
+            j += 1
+    if ring[2] < 0:
+        ring[0], ring[1], ring[2], ring[3] = 1, 1, 0, 0
+    return out, ring, True
+
+
+@nb.njit(cache=True, nogil=True)
+def _mark_thin_rows(prims, fx):
+    """`Renderer._mark_thin` on finite rows, row by row (the same operations)."""
+    for k in range(prims.shape[0]):
+        box = prims[k, 0] == raycast.BOX
+        zmin = prims[k, 3] if box else min(prims[k, 3], prims[k, 6])
+        px = fx * prims[k, 7] / max(zmin, 1e-3)
+        flags = np.int64(prims[k, 13])
+        if px < 1.2 and not box:
+            flags |= raycast.F_THIN
+        prims[k, 13] = flags
+
+
 _RENDER_IDS = itertools.count(1)       # Frame.render_id: unique over all renderers of a process
 
 
@@ -398,6 +448,9 @@ class Renderer:
         """Flag solids whose image is under ~1 px in radius: their whole footprint is supersampled."""
         if not len(prims):
             return prims
+        if prims.flags.c_contiguous and prims.dtype == np.float64 and np.isfinite(prims[:, :8]).all():
+            _mark_thin_rows(prims, float(self.camera.fx))         # the same, compiled
+            return prims
         zmin = np.minimum(prims[:, raycast.C_A + 2], np.where(prims[:, 0] == raycast.BOX, np.inf, prims[:, raycast.C_B + 2]))
         px = self.camera.fx * prims[:, raycast.C_R] / np.maximum(zmin, 1e-3)
         thin = (px < 1.2) & (prims[:, 0] != raycast.BOX)
@@ -582,24 +635,15 @@ class Renderer:
                                  rgb, zcol, zdep, pid, base_rgb, base_z,
                                  int(self.options.ss_marker), int(self.options.ss_edge), stats, self.reach,
                                  spans)
-            # depth changes only under solids the depth camera sees: one box per object
-            nonempty = (bbox[:, 2] >= bbox[:, 0]) & (bbox[:, 3] >= bbox[:, 1])
-            ok = nonempty & ((prims[:, raycast.C_FLAGS].astype(np.int64) & raycast.F_DEPTH) != 0)
-            if ok.any():                       # per label, in label order: one reduceat per side
-                lab = prims[ok, raycast.C_LABEL]
-                order = np.argsort(lab, kind="stable")
-                b = bbox[ok][order]
-                starts = np.flatnonzero(np.r_[True, lab[order][1:] != lab[order][:-1]])
-                rects.extend(zip(np.minimum.reduceat(b[:, 0], starts).tolist(),
-                                 np.minimum.reduceat(b[:, 1], starts).tolist(),
-                                 np.maximum.reduceat(b[:, 2], starts).tolist(),
-                                 np.maximum.reduceat(b[:, 3], starts).tolist()))
-            # what the next frame restores: every solid's box, and a 1 px ring (the boundary pass
-            # rewrites pixels beside drawn ones, which lie 2 px inside a box: a safety margin)
-            grown = bbox[nonempty] + np.array([-1, -1, 1, 1])
-            grown[:, [0, 2]] = np.clip(grown[:, [0, 2]], 0, self.w - 1)
-            grown[:, [1, 3]] = np.clip(grown[:, [1, 3]], 0, self.h - 1)
-            drawn.extend(grown.tolist())
+            # depth changes only under solids the depth camera sees: one box per object (label,
+            # in label order); the next frame restores every solid's box and a 1 px ring (the
+            # boundary pass rewrites pixels beside drawn ones, which lie 2 px inside a box)
+            per_label, ring, ok = _frame_boxes(prims, bbox, self.w, self.h)
+            if not ok:
+                raise RenderError("render: primitive labels must be integers in 0..255")
+            rects.extend(map(tuple, per_label.tolist()))
+            if ring[2] >= ring[0]:
+                drawn.append(ring.tolist())
         self._drawn = _union(drawn)
         dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty,
