@@ -92,13 +92,14 @@ class MotorBank:
         at_ns (a controller's control tick handled late) where the history does not yet reach
         past it: the steps already integrated are never rewritten."""
         tgt = np.asarray(target, dtype=float).reshape(-1)
-        if tgt.shape != (self.cfg.n,) or not np.all(np.isfinite(tgt)):
+        if tgt.shape != (self.cfg.n,) or not np.isfinite(tgt).all():
             raise MotorError(f"MotorBank.command: target must be {self.cfg.n} finite values, got {target!r}")
         if max_speed is not None and not (math.isfinite(max_speed) and max_speed > 0):
             raise MotorError(f"MotorBank.command: max_speed must be > 0, got {max_speed!r}")
         with self._lock:
             self.advance_to(self.clock.now_ns() if at_ns is None else at_ns)
-            self._target = np.clip(tgt, self.cfg.min_q, self.cfg.max_q)
+            # np.clip of finite values (checked above), without clip's dispatch (~3 us)
+            self._target = np.minimum(np.maximum(tgt, self.cfg.min_q), self.cfg.max_q)
             self._speed = float(self.cfg.max_speed if max_speed is None else min(max_speed, self.cfg.max_speed))
 
     def stop(self) -> None:

@@ -12,7 +12,6 @@ at their own times, so the data stay exact and only the delivery is bursty, as w
 
 from __future__ import annotations
 
-import dataclasses
 import errno
 import logging
 import os
@@ -135,6 +134,7 @@ class FakeController:
         self._cpm_a = np.asarray(self.cfg.counts_per_m, dtype=np.float64)
         self._zero_a = np.asarray(self.cfg.zero_counts, dtype=np.int64)
         self._sign_a = np.asarray(self.cfg.sign, dtype=np.int64)
+        self._cpm_min = float(np.min(self.cfg.counts_per_m))
         self._wire = np.empty(0, dtype=np.uint8)       # batch path: encoded frames
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
@@ -347,8 +347,8 @@ class FakeController:
                 + np.asarray(self.cfg.sign) * np.round(np.asarray(q_m) * cpm)).astype(np.int64)
 
     def _metres_of(self, counts) -> np.ndarray:
-        c = np.asarray(counts, dtype=float) - np.asarray(self.cfg.zero_counts)
-        return np.asarray(self.cfg.sign) * c / np.asarray(self.cfg.counts_per_m)
+        c = np.asarray(counts, dtype=float) - self._zero_a     # the config's tuples as arrays, once
+        return self._sign_a * c / self._cpm_a
 
     # --- pty -------------------------------------------------------------------------------
     def _open_pty(self) -> None:
@@ -528,7 +528,7 @@ class FakeController:
             target = self._traj_prev[1]
         # at the tick's own time: a late thread (a loaded host, a GC pause) catching up its ticks
         # moves the motors as the firmware would have, not shifted by its lateness
-        self.motors.command(self._metres_of(target), self._max_speed / float(np.min(self.cfg.counts_per_m)),
+        self.motors.command(self._metres_of(target), self._max_speed / self._cpm_min,
                             at_ns=t_ns)
 
     _NOISE_BLOCK = 512
@@ -662,7 +662,7 @@ class FakeController:
         return seq
 
     def _send(self, msg: P.Message) -> None:
-        msg = dataclasses.replace(msg, seq=self._next_seq())
+        msg = P.with_seq(msg, self._next_seq())
         if self._master is not None:
             self._write(P.encode(msg))
 
@@ -744,17 +744,17 @@ class FakeController:
         elif self._estop or self._fault:
             self._ack(msg, "ERR_ESTOP" if self._estop else "ERR_FAULT")
         elif isinstance(msg, P.Move):
-            target = np.array(msg.target)
-            if np.any(target < self._min) or np.any(target > self._max):
+            if any(c < lo or c > hi for c, (lo, hi) in zip(msg.target, self._lim_l)):
                 self._ack(msg, "ERR_LIMIT")
                 return
+            target = np.array(msg.target)
             speed = msg.max_speed or self._max_speed
             code = "OK_CLAMPED" if speed > self._max_speed else "OK"
             speed = min(speed, self._max_speed)
             self._traj.clear()
             self._traj_prev = None
             self._watchdog = False
-            self.motors.command(self._metres_of(target), speed / float(np.min(self.cfg.counts_per_m)))
+            self.motors.command(self._metres_of(target), speed / self._cpm_min)
             self._ack(msg, code)
         elif isinstance(msg, P.Trajectory):
             self._trajectory(msg, mcu_rx)

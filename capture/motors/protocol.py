@@ -296,6 +296,15 @@ class Event(Message):
         return EVENT_CODES.get(self.code, f"0x{self.code:02x}")
 
 
+def with_seq(msg: Message, seq: int) -> Message:
+    """`dataclasses.replace(msg, seq=seq)`, the same frozen instance, without replace's field
+    introspection and __init__ (~6 us; a sender stamps every frame it sends)."""
+    out = object.__new__(type(msg))
+    out.__dict__.update(msg.__dict__)
+    out.__dict__["seq"] = seq
+    return out
+
+
 MESSAGE_TYPES: dict[int, type[Message]] = {
     cls.TYPE: cls for cls in (Hello, Ping, Move, Trajectory, Stop, EStop, Clear, SetRate, SetLimits,
                               Info, Pong, Ack, EncoderReport, Event)

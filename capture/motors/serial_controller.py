@@ -343,7 +343,7 @@ class SerialController:
 
     def _command(self, msg: P.Message) -> int:
         seq = next(self._tx_seq) & 0xFFFF
-        msg = dataclasses.replace(msg, seq=seq)
+        msg = P.with_seq(msg, seq)
         with self._lock:
             self._acks.pop(seq, None)
         try:

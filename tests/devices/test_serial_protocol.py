@@ -272,3 +272,17 @@ def test_parser_matches_the_per_delimiter_reference(pieces, cuts):
             last = max(last, c)
         results.append((out, parser.stats, bytes(parser._buf), parser._overflow))
     assert results[0] == results[1]
+
+
+@pytest.mark.parametrize("msg", EXAMPLES, ids=lambda m: type(m).__name__)
+def test_with_seq_is_dataclasses_replace(msg):
+    """with_seq stamps a frame counter as dataclasses.replace does: an equal, frozen, separate
+    message of the same type whose bytes are the replaced message's; the original untouched."""
+    import dataclasses
+
+    want = dataclasses.replace(msg, seq=0x1234)
+    got = P.with_seq(msg, 0x1234)
+    assert type(got) is type(msg) and got == want and hash(got) == hash(want)
+    assert P.encode(got) == P.encode(want) and msg.seq != 0x1234
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        got.seq = 1
