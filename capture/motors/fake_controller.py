@@ -70,48 +70,6 @@ class FakeControllerConfig:
     truth_log: int = 60_000                # reports kept in .sent for tests (2 min at 500 Hz)
 
 
-class _Waiter:
-    """select() on the emulator's few fds, through epoll where the OS has it: the fds stay
-    registered from one wait to the next, where select() polls and unpolls each of them every
-    time (on a VM, ~13 of the ~45 us of CPU a timed wake-up costs). `gen` names the set of open
-    fds (the pty's generation): a new one re-registers everything, as an fd number may come back
-    for another pty."""
-
-    def __init__(self) -> None:
-        self._ep = select.epoll() if hasattr(select, "epoll") else None
-        self._reg: dict[int, int] = {}
-        self._gen: int | None = None
-
-    def wait(self, fds: list[int], wfds: list[int], timeout: float, gen: int) -> tuple[list[int], list[int]]:
-        if self._ep is None:
-            readable, writable, _ = select.select(fds, wfds, [], timeout)
-            return readable, writable
-        want = dict.fromkeys(fds, select.EPOLLIN)
-        for fd in wfds:
-            want[fd] = want.get(fd, 0) | select.EPOLLOUT
-        if gen != self._gen:
-            self._ep.close()
-            self._ep, self._reg, self._gen = select.epoll(), {}, gen
-        if want != self._reg:
-            for fd in [fd for fd in self._reg if fd not in want]:
-                self._ep.unregister(fd)
-                del self._reg[fd]
-            for fd, mask in want.items():
-                if fd not in self._reg:
-                    self._ep.register(fd, mask)
-                elif self._reg[fd] != mask:
-                    self._ep.modify(fd, mask)
-                self._reg[fd] = mask
-        events = self._ep.poll(timeout)
-        readable = [fd for fd, ev in events if ev & (select.EPOLLIN | select.EPOLLHUP | select.EPOLLERR)]
-        writable = [fd for fd, ev in events if ev & (select.EPOLLOUT | select.EPOLLERR)]
-        return readable, writable
-
-    def close(self) -> None:
-        if self._ep is not None:
-            self._ep.close()
-
-
 class FakeController:
     """Start with `.start()` (returns the port path), stop with `.stop()`; faults via methods."""
 
@@ -148,8 +106,6 @@ class FakeController:
         self._thread: threading.Thread | None = None
         self._running = False
         self._wake_r, self._wake_w = os.pipe()
-        self._waiter = _Waiter()
-        self._pty_gen = 0                # bumped whenever the pty's fds open or close (_Waiter)
         self._boot_ns = 0
         self._mcu_offset_us = int(self.cfg.mcu_offset_us)
         # jittered timestamps kept monotonic per stream: reports are made for their tick times,
@@ -219,7 +175,6 @@ class FakeController:
             self._thread = None
         with self._lock:
             self._close_pty()
-        self._waiter.close()
         for fd in (self._wake_r, self._wake_w):
             try:
                 os.close(fd)
@@ -363,7 +318,6 @@ class FakeController:
         os.replace(tmp, self.port)
         self._out.clear()
         self._parser.reset()
-        self._pty_gen += 1
 
     def _close_pty(self) -> None:
         if os.path.lexists(self.port):
@@ -376,7 +330,6 @@ class FakeController:
                     pass
         self._master = self._slave = None
         self._out.clear()
-        self._pty_gen += 1
 
     def _wake(self) -> None:
         try:
@@ -411,10 +364,9 @@ class FakeController:
                     wait_ns = self._wait_ns(now)
                     fds = [self._wake_r] + ([self._master] if self._master is not None and not stalled else [])
                     wfds = [self._master] if self._out and self._master is not None and not stalled else []
-                    gen = self._pty_gen
                 timeout = max(0.0, wait_ns * 1e-9 / self.clock.factor)
                 try:
-                    readable = self._select(fds, wfds, timeout, now, gen)
+                    readable = self._select(fds, wfds, timeout, now)
                 except (OSError, ValueError):   # the pty was closed under us (unplug): go round
                     continue
                 with self._lock:
@@ -426,14 +378,15 @@ class FakeController:
             log.exception("fake controller thread crashed")
             raise
 
-    def _select(self, fds: list[int], wfds: list[int], timeout: float, now: int, gen: int) -> list[int]:
-        """The loop's wait (_Waiter); one that ends with nothing to read or write and the clock
-        still at `now` (a paced clock held while the simulator renders: in a fast session most
-        wake-ups) is waited again at once instead of a turn of the loop: nothing came due
-        (every deadline is on that clock), and whatever else changes state wakes us (host
-        frames, _wake) or leaves frames to send. Returns the readable fds."""
+    def _select(self, fds: list[int], wfds: list[int], timeout: float, now: int) -> list[int]:
+        """The loop's wait. select(), not epoll/poll: their millisecond timeouts (rounded up)
+        would deliver reports up to a millisecond late. One that ends with nothing to read or
+        write and the clock still at `now` (a paced clock held while the simulator renders: in
+        a fast session most wake-ups) is waited again at once instead of a turn of the loop:
+        nothing came due (every deadline is on that clock), and whatever else changes state
+        wakes us (host frames, _wake) or leaves frames to send. Returns the readable fds."""
         while True:
-            readable, writable = self._waiter.wait(fds, wfds, timeout, gen)
+            readable, writable, _ = select.select(fds, wfds, [], timeout)
             if readable or writable or self._out or self.clock.now_ns() != now:
                 return readable
             self._poll_wall = time.monotonic()       # listening all along (the watchdog's count)
