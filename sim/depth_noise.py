@@ -179,9 +179,21 @@ def static_scan(zf, fB, left):
     return hidden, prev
 
 
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def static_disparity(zf, fB):
+    """f*B / z of a whole (static) map in float32, as `_finish` divides per pixel: read by the rows
+    a frame leaves as they were (one division a pixel less there)."""
+    h, w = zf.shape
+    out = np.empty((h, w), np.float32)
+    fb = np.float32(fB)
+    for v in range(h):
+        _disparity_row(zf[v], fb, out[v])
+    return out
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")   # x/0 = inf, no check: the row loops vectorise
 def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
-            s_hidden, s_prev, rows, hptr, hcol, eptr, ecol):
+            s_hidden, s_prev, rows, hptr, hcol, eptr, ecol, s_disp):
     """Disparity noise, bias, range and quantisation, then occlusion band and edge dropout.
 
     Per row, a branch-free float32 pass (vectorised by LLVM) turns true depth into quantised
@@ -194,7 +206,9 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
     running maximum meets the static one again (exactly equal results).
     Static pixels are visited from per-row lists (CSR: row v's columns are col[ptr[v]:ptr[v+1]])
     of the static map's hidden (hptr, hcol) and edge (eptr, ecol) pixels instead of row scans:
-    only they can be cleared there, and the dropout draw is per pixel, so the result is the same."""
+    only they can be cleared there, and the dropout draw is per pixel, so the result is the same.
+    s_disp (non-empty): `static_disparity` of that static map, whose rows the static rows read
+    instead of dividing (the same float32 values)."""
     h, w = zf.shape
     out = np.empty((h, w), np.uint16)
     disp = np.empty(w, np.float32)
@@ -208,10 +222,23 @@ def _finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, le
     oya, oxa, oyb, oxb = offs[0], offs[1], offs[2], offs[3]
     noisy = subpixel > 0.0
     have_static = s_hidden.shape[0] == h
+    have_disp = have_static and s_disp.shape[0] == h
     for v in range(h):
         zr = zf[v]
         orow = out[v]
-        if noisy:
+        if noisy and have_disp and rows[v, 1] < rows[v, 0]:
+            # a static row: its disparity is the static map's (the scan needs none here)
+            ra = bank[0, v + oya, oxa:oxa + w]
+            rb = bank[1, v + oyb, oxb:oxb + w]
+            sd = s_disp[v]
+            for u in range(w):
+                dp = sd[u]
+                d = dp + ka * f32(ra[u]) + kb * f32(rb[u])
+                zm = fb / d + b32
+                q = zm * inv_unit + f32(0.5)
+                ok = (dp > nothing) & (d > f32(0.0)) & (zm >= lo) & (zm <= hi) & (q >= f32(1.0)) & (q < f32(65535.5))
+                orow[u] = np.uint16(q if ok else f32(0.0))
+        elif noisy:
             ra = bank[0, v + oya, oxa:oxa + w]
             rb = bank[1, v + oyb, oxb:oxb + w]
             for u in range(w):
@@ -322,6 +349,7 @@ def fatten_and_edges(z: np.ndarray, cfg: DepthNoiseConfig) -> tuple[np.ndarray, 
 
 
 _NO_SCAN = (np.zeros((0, 0), np.bool_), np.zeros((0, 0), np.float64))
+_NO_DISP = np.zeros((0, 0), np.float32)
 _NO_LISTS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64))
 
 
@@ -344,13 +372,15 @@ def finish(zf: np.ndarray, edge: np.ndarray, f_px: float, unit_m: float, bias_m:
         s_hidden, s_prev = static[0], static[1]
         # (hidden, prev) from `static_scan`, optionally + `static_lists(hidden, static edge)`
         # (outside the changed columns the current edge mask is the static one; inside, every pixel is checked)
-        lists = static[2:] if len(static) == 6 else static_lists(s_hidden, edge)
+        lists = static[2:6] if len(static) >= 6 else static_lists(s_hidden, edge)
+    # optionally + `static_disparity(static map, f_px * cfg.baseline_m)`: read, not recomputed
+    s_disp = static[6] if static is not None and len(static) >= 7 else _NO_DISP
     rows = changed_rows(zf.shape[0], [rect] if boxes is None and rect is not None else (boxes or ()))
     return _finish(np.ascontiguousarray(zf, np.float32), edge, bank, offs, signs, seed,
                    float(f_px * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
                    float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
                    float(bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(unit_m), s_hidden, s_prev, rows,
-                   *lists)
+                   *lists, s_disp)
 
 
 def changed_rows(h: int, boxes) -> np.ndarray:

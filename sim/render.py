@@ -696,8 +696,9 @@ class Renderer:
         cached = getattr(self, "_sd", None)
         if cached is None or cached[0] != key:
             zf, edge = depth_noise.fatten_and_edges(depth_noise.prepare(self.static_zdep), cfg)
-            scan = depth_noise.static_scan(zf, float(self.camera.fx * cfg.baseline_m), cfg.shadow_side == "left")
-            scan = scan + depth_noise.static_lists(scan[0], edge)
+            fB = float(self.camera.fx * cfg.baseline_m)          # as depth_noise.finish forms it
+            scan = depth_noise.static_scan(zf, fB, cfg.shadow_side == "left")
+            scan = scan + depth_noise.static_lists(scan[0], edge) + (depth_noise.static_disparity(zf, fB),)
             self._sd = cached = (key, zf, edge, scan)
         return cached[1], cached[2], cached[3]
 
