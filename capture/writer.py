@@ -57,7 +57,10 @@ class WriterConfig:
     jpeg_quality: int = 90
     compression: str = "zstd"         # "zstd" | "lz4" | "none"
     zstd_level: int = 1               # 1: ~270 MB/s a core here, 3 (zstd's default): ~140 MB/s, 12 % smaller
-    chunk_bytes: int = 8 * 1024 * 1024  # upper bound of one chunk before compression
+    # upper bound of one chunk before compression. 2 MiB (~3 frames): a chunk is still in the
+    # CPU's caches when mcap checksums and compresses it, which at 8 MiB it no longer was
+    # (writer thread ~14 % less CPU a frame, files 0.25 % bigger; flush_interval_s bounds it too)
+    chunk_bytes: int = 2 * 1024 * 1024
     flush_interval_s: float = 0.5     # close a chunk at least this often (recording time)
 
     def __post_init__(self) -> None:
