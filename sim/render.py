@@ -301,8 +301,8 @@ class Renderer:
         self._lock = threading.RLock()
         self._work: tuple[np.ndarray, ...] | None = None
         self._drawn: tuple[int, int, int, int] | None = None    # the box the last frame drew in
-        # the last board-free frame: (camera-frame prims, stats, dirty, render_id), so the same
-        # scene again (the rig at rest) is that frame's buffers again, not a new render
+        # the last board-free frame: (camera-frame prims, stats, dirty, render_id, supersampling),
+        # so the same scene again (the rig at rest) is that frame's buffers again, not a new render
         self._last: tuple | None = None
         # (static zf, zf, edge, box of the last changes, render_id they were made for, changed boxes)
         self._zwork: tuple | None = None
@@ -600,7 +600,8 @@ class Renderer:
         prims = np.ascontiguousarray(self._mark_thin(prims))
         with self._lock:
             last = self._last
-            if (not boards and last is not None and last[0].shape == prims.shape
+            ss = (int(self.options.ss_marker), int(self.options.ss_edge))
+            if (not boards and last is not None and last[4] == ss and last[0].shape == prims.shape
                     and np.array_equal(last[0], prims) and self._free()):
                 # the same solids as the last frame, whose buffers nobody else holds: they are
                 # this frame already (rendering is a function of the primitives alone)
@@ -614,7 +615,7 @@ class Renderer:
                 self._work = None           # half drawn: start from fresh copies next time
                 raise
             if not boards:
-                self._last = (prims, frame.stats.copy(), frame.dirty, frame.render_id)
+                self._last = (prims, frame.stats.copy(), frame.dirty, frame.render_id, ss)
             return frame
 
     def _render(self, prims: np.ndarray, boards) -> Frame:
