@@ -217,7 +217,9 @@ def test_camera_fast_mode_runs_faster_than_wall_time(opened):
 def test_camera_queue_overflow_counts_and_carries(opened):
     _, fake, cam = opened(CameraConfig(queue_size=4))
     got = frames(cam, 2)
-    time.sleep(0.5)                               # ~15 frames arrive, 4 fit
+    deadline = time.monotonic() + 5.0             # ~15 frames arrive (0.5 s, longer on a busy machine), 4 fit
+    while cam.stats["frames"] < len(got) + 14 and time.monotonic() < deadline:
+        time.sleep(0.02)
     fake.stall(30.0)                              # then nothing more
     while (f := cam.read(0.5)) is not None:
         got.append(f)
