@@ -393,9 +393,8 @@ def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
         v = get(name)
         if v is None:
             continue
-        arr = np.asarray(v).ravel()
-        getattr(msg, name).extend(bool(x) for x in arr) if kind == "bool" else \
-            getattr(msg, name).extend(float(x) for x in arr)
+        arr = np.asarray(v).ravel()       # one list: protobuf converts it in C
+        getattr(msg, name).extend(arr.astype(bool if kind == "bool" else float).tolist())
     return msg
 
 
