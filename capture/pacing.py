@@ -113,6 +113,6 @@ class PacedClock:
                 held = bool(self._holds) and now >= min(self._holds.values())
                 wall = (t_ns - now) * 1e-9 / self._factor
                 if held:                          # standing: every release notifies
-                    self._cond.wait(min(wall, 0.05) if wall > 0 else 0.05)
+                    self._cond.wait(min(wall, 0.005) if wall > 0 else 0.005)
                     continue
             time.sleep(min(wall, 0.05))
