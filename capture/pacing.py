@@ -112,7 +112,8 @@ class PacedClock:
                     return
                 held = bool(self._holds) and now >= min(self._holds.values())
                 wall = (t_ns - now) * 1e-9 / self._factor
-                if held:                          # standing: every release notifies
+                if held:                          # standing: a release notifies; the poll is for
+                    # what no release announces (an encoder report the encoder thread waits for)
                     self._cond.wait(min(wall, 0.005) if wall > 0 else 0.005)
                     continue
             time.sleep(min(wall, 0.05))

@@ -38,6 +38,8 @@ class RGBDFrame:
     frame_number: int                 # colour frame counter from the device
     timestamp_ns: int                 # mid-exposure on the host clock
     camera_time_ns: int               # the same instant on the camera's clock (hardware/global time)
+    # colour and depth may be views of the driver's own frame buffers (RealSenseCamera hands
+    # them out without a copy, the frames kept alive while the arrays are): treat as read-only
     color: np.ndarray                 # HxWx3 uint8, RGB
     depth: np.ndarray                 # HxW uint16 aligned to colour, in depth units (0 = invalid)
     depth_scale: float                # metres per depth unit
