@@ -16,6 +16,7 @@ nearly full, or a device gone longer than its timeout; a device gap is recorded 
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -782,6 +783,11 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     cpu0 = thread_cpu_seconds()
     main_cpu0, proc_cpu0 = time.thread_time(), time.process_time()
     threads: list[threading.Thread] = []
+    # a full garbage collection pauses every thread for as long as it takes to visit the whole
+    # heap (~0.1-0.4 s in a process that has imported torch and run other work): the objects
+    # alive now are not the session's garbage, so they are left out of the session's collections
+    gc.collect()
+    gc.freeze()
     try:
         rig.open()
         t_open = clock.now_ns()
@@ -899,6 +905,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         try:
             rig.close()
         finally:
+            gc.unfreeze()
             for sig, h in old_handlers.items():
                 signal.signal(sig, h)
     if sess.error is not None:

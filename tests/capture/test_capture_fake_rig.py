@@ -121,3 +121,19 @@ def test_commands_are_logged_with_the_controllers_answer(fast):
     assert all(c.acked and not c.error for c in moves), [c for c in moves if not c.acked][:3]
     assert len({c.seq for c in moves}) == len(moves)
     assert cmds[-1].kind == "stop" and cmds[-1].seq and cmds[-1].acked
+
+
+def test_session_leaves_the_heap_it_started_with_out_of_its_collections(tmp_path):
+    """A full collection visits every tracked object with all threads paused (~0.1-0.4 s in a
+    process that has imported torch): the objects alive before the session are frozen while it
+    runs, and given back to the collector after."""
+    import gc
+    cfg = SessionConfig(program="programs/smoke.yaml", out_dir=str(tmp_path), min_free_mb=1.0, status=False,
+                        fast=True, duration_s=1.0)
+    clock = PacedClock(3.0)
+    rig = make_fake_rig(cfg, clock, world=MotorWorld(clock))
+    seen = []
+    rig.on_open.append(lambda: seen.append(gc.get_freeze_count()))
+    record(cfg, rig)
+    assert seen and seen[0] > 10_000
+    assert gc.get_freeze_count() == 0
