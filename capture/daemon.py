@@ -786,7 +786,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     # a full garbage collection pauses every thread for as long as it takes to visit the whole
     # heap (~0.1-0.4 s in a process that has imported torch and run other work): the objects
     # alive now are not the session's garbage, so they are left out of the session's collections
-    gc.collect()
+    # (no collect first: in such a heap it would itself take that long, at the session's start)
     gc.freeze()
     try:
         rig.open()
