@@ -24,6 +24,7 @@ from mcap.writer import CompressionType, Writer
 from tqdm import tqdm
 
 from capture.writer import PART_SUFFIX
+from tdcr.atomic import publish, sync_close
 
 log = logging.getLogger(__name__)
 
@@ -100,11 +101,12 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False,
         out.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".tmp", dir=out.parent)
         try:
-            with os.fdopen(fd, "wb") as ofh:
+            ofh = os.fdopen(fd, "wb")
+            try:
                 res = _copy(reader, counted, ofh, str(src), size)
-                ofh.flush()
-                os.fsync(ofh.fileno())
-            os.replace(tmp, out)
+            finally:
+                sync_close(ofh)
+            publish(tmp, out)
         except BaseException:
             if os.path.exists(tmp):
                 os.unlink(tmp)

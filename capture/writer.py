@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import json
 import logging
-import os
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -38,6 +37,7 @@ from mcap_protobuf.writer import Writer as ProtobufWriter
 
 from capture.cameras.base import Intrinsics
 from tdcr import messages as M
+from tdcr.atomic import publish, sync_close
 from tdcr import zstd_level
 
 log = logging.getLogger(__name__)
@@ -359,14 +359,11 @@ class RecordingWriter:
         self._level()
         try:
             self._w.finish()
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
         finally:
-            self._fh.close()
             self._w = None
+            sync_close(self._fh)
         self.bytes_written = self.part_path.stat().st_size
-        os.replace(self.part_path, self.path)
-        return self.path
+        return publish(self.part_path, self.path)
 
     def abandon(self) -> Path:
         """Close the handle without finishing (tests simulate crashes with this)."""

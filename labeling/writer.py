@@ -28,6 +28,7 @@ from labeling.errors import LabelError
 from labeling.frame import FrameLabel
 from labeling.qc import reasons
 from tdcr import messages as M
+from tdcr.atomic import publish, sync_close
 
 _OK = Color(r=0.1, g=0.9, b=0.2, a=1.0)
 _FLAGGED = Color(r=1.0, g=0.6, b=0.0, a=1.0)
@@ -112,12 +113,9 @@ class SidecarWriter:
     def close(self) -> Path:
         try:
             self._w.finish()
-            self._fh.flush()
-            os.fsync(self._fh.fileno())
         finally:
-            self._fh.close()
-        os.replace(self.tmp, self.path)
-        return self.path
+            sync_close(self._fh)
+        return publish(self.tmp, self.path)
 
     def abort(self) -> None:
         try:

@@ -20,6 +20,8 @@ from typing import Any, Iterable
 
 import numpy as np
 
+from tdcr.atomic import publish, sync_close
+
 FORMAT = "tdcr-dataset"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
@@ -65,12 +67,13 @@ def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
 def write_json_atomic(path: str | Path, obj: Any) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
-    with open(tmp, "w", encoding="utf-8") as fh:
+    fh = open(tmp, "w", encoding="utf-8")
+    try:
         json.dump(obj, fh, indent=2, allow_nan=False)
         fh.write("\n")
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    finally:
+        sync_close(fh)
+    publish(tmp, path)
 
 
 def read_manifest(root: str | Path) -> dict:

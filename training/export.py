@@ -30,6 +30,7 @@ from tqdm import tqdm
 
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
+from tdcr.atomic import fsync_dir
 
 from . import dataset_format as F
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
@@ -404,17 +405,6 @@ def _image_stats(arrays: list[np.ndarray]) -> dict:
     return {"mean": mean.tolist(), "std": std.tolist(), "count": n}
 
 
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def _save(path: Path, arr: np.ndarray) -> None:
     with open(path, "wb") as fh:
         np.save(fh, np.ascontiguousarray(arr), allow_pickle=False)
@@ -663,8 +653,8 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
     manifest = json.loads(json.dumps(manifest))
     F.write_json_atomic(tmp / F.MANIFEST, manifest)
     for name in split.names:
-        _fsync_dir(tmp / name)
-    _fsync_dir(tmp)
+        fsync_dir(tmp / name)
+    fsync_dir(tmp)
     return manifest
 
 
@@ -679,7 +669,7 @@ def _finalise(tmp: Path, out: Path, overwrite: bool) -> None:
         shutil.rmtree(old, ignore_errors=True)
     else:
         os.replace(tmp, out)
-    _fsync_dir(out.parent)
+    fsync_dir(out.parent)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -1,0 +1,43 @@
+"""Finishing an output file so that it is either complete under its name or not there.
+
+Every writer of the toolkit writes to a temporary name beside the target, then: flush, fsync,
+close, rename over the target, fsync the folder. The last step is what makes the rename itself
+survive a power cut (without it the folder entry may still name the old file, or nothing).
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import IO, Any
+
+
+def sync_close(fh: IO[Any]) -> None:
+    """Flush and fsync an open file, then close it (closed even when the sync fails)."""
+    try:
+        fh.flush()
+        os.fsync(fh.fileno())
+    finally:
+        fh.close()
+
+
+def fsync_dir(path: str | Path) -> None:
+    """fsync a folder (its entries); a file system that cannot open folders is left as it is."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def publish(tmp: str | Path, final: str | Path) -> Path:
+    """Rename a finished (synced, closed) temporary file over `final`, durably."""
+    final = Path(final)
+    os.replace(tmp, final)
+    fsync_dir(final.parent)
+    return final

@@ -1,0 +1,31 @@
+"""tdcr.atomic: a finished file appears under its name whole, or not at all."""
+
+import os
+
+import pytest
+
+from tdcr import atomic
+
+
+def test_publish_renames_and_syncs_the_folder(tmp_path, monkeypatch):
+    tmp, final = tmp_path / ".x.tmp", tmp_path / "x.bin"
+    final.write_bytes(b"old")
+    fh = open(tmp, "wb")
+    fh.write(b"new")
+    atomic.sync_close(fh)
+    assert fh.closed
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (synced.append(os.readlink(f"/proc/self/fd/{fd}")),
+                                                       real_fsync(fd)))
+    assert atomic.publish(tmp, final) == final
+    assert final.read_bytes() == b"new" and not tmp.exists()
+    assert str(tmp_path) in synced                    # the rename itself was made durable
+
+
+def test_sync_close_closes_even_when_the_sync_fails(tmp_path, monkeypatch):
+    fh = open(tmp_path / "y", "wb")
+    monkeypatch.setattr(atomic.os, "fsync", lambda fd: (_ for _ in ()).throw(OSError("disk gone")))
+    with pytest.raises(OSError, match="disk gone"):
+        atomic.sync_close(fh)
+    assert fh.closed
