@@ -212,8 +212,10 @@ def test_write_error_ends_the_session_with_a_clear_error(tmp_path, monkeypatch):
 
 def test_losses_at_the_end_of_the_window_are_counted(tmp_path):
     rig = stub_rig(ScaledClock(4.0))
-    s0 = 1.9                                     # drop the last ~0.1 s of a 2 s window
-    rig.camera.drop_frames = set(range(int(s0 * 30), int(s0 * 30) + 12))
+    # drop from 1.9 s after the rig's start to 1 s past it: the 2 s window, which opens once the
+    # session has started (~0.1 s here, more on a loaded machine), ends inside that run
+    s0 = 1.9
+    rig.camera.drop_frames = set(range(int(s0 * 30), int(s0 * 30) + 33))
     s = record(_cfg(tmp_path, duration_s=2.0), rig)
     assert s.dropped_camera >= 1
     assert abs(s.frames + s.dropped_frames - s.duration_s * 30) <= 1.5
