@@ -297,9 +297,7 @@ class FakeController:
 
     def counts_of(self, q_m: np.ndarray) -> np.ndarray:
         """Encoder counts of motor displacement q (noise-free)."""
-        cpm = np.asarray(self.cfg.counts_per_m)
-        return (np.asarray(self.cfg.zero_counts)
-                + np.asarray(self.cfg.sign) * np.round(np.asarray(q_m) * cpm)).astype(np.int64)
+        return (self._zero_a + self._sign_a * np.round(np.asarray(q_m) * self._cpm_a)).astype(np.int64)
 
     def _metres_of(self, counts) -> np.ndarray:
         c = np.asarray(counts, dtype=float) - self._zero_a     # the config's tuples as arrays, once
@@ -525,8 +523,7 @@ class FakeController:
             last = max(last, off + int(((t - boot) * k + jit[i0 + i]) // 1000))
             mcus.append(last)
         base = self._status_base()
-        first = base | (P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0) \
-            | (P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0)
+        first = base | self._error_bits()
         counts = np.empty((n, 4), dtype=np.int64)
         if len(self._wire) < _MAX_REPORT_WIRE * n:
             self._wire = np.empty(_MAX_REPORT_WIRE * max(n, 16), dtype=np.uint8)
@@ -595,9 +592,12 @@ class FakeController:
         s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
         s |= P.STATUS_BITS["AT_LIMIT"] if any(c <= lo or c >= hi for c, (lo, hi) in
                                               zip(counts, self._lim_l)) else 0
-        s |= P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0
-        s |= P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0
-        return s
+        return s | self._error_bits()
+
+    def _error_bits(self) -> int:
+        """The link errors latched since the last report (the next report carries them once)."""
+        return (P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0) \
+            | (P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0)
 
     def _status_base(self) -> int:
         """The status bits that hold for a whole burst of reports (latched states, trajectory)."""

@@ -176,8 +176,6 @@ class SerialController:
         if any(c <= 0 for c in self.cfg.counts_per_m):
             raise ControllerError(f"ControllerConfig.counts_per_m must be > 0, got {self.cfg.counts_per_m}")
         self._cpm = np.asarray(self.cfg.counts_per_m, dtype=float)
-        self._zero = np.asarray(self.cfg.zero_counts, dtype=np.int64)
-        self._sign = np.asarray(self.cfg.sign, dtype=np.int64)
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
