@@ -28,6 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from tdcr.atomic import publish, sync_close
+
 SCHEMA_VERSION = 1
 INTRINSICS_SOURCES = ("factory", "chessboard", "charuco", "sim_truth")
 EXTRINSICS_METHODS = ("board_pnp", "markers_kabsch", "nominal", "sim_truth")
@@ -408,11 +410,12 @@ def save_calibration(cal: Calibration, path: str | os.PathLike) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
-        with os.fdopen(fd, "wb") as f:
+        f = os.fdopen(fd, "wb")
+        try:
             f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
+        finally:
+            sync_close(f)
+        publish(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)

@@ -30,7 +30,7 @@ from tqdm import tqdm
 
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
-from tdcr.atomic import fsync_dir
+from tdcr.atomic import fsync_dir, sync_close
 
 from . import dataset_format as F
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
@@ -406,10 +406,11 @@ def _image_stats(arrays: list[np.ndarray]) -> dict:
 
 
 def _save(path: Path, arr: np.ndarray) -> None:
-    with open(path, "wb") as fh:
+    fh = open(path, "wb")
+    try:
         np.save(fh, np.ascontiguousarray(arr), allow_pickle=False)
-        fh.flush()
-        os.fsync(fh.fileno())
+    finally:
+        sync_close(fh)
 
 
 def _clean_stale(out: Path) -> None:
@@ -592,8 +593,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
                       weight=lambda job, n: n)
     for name in split.names:
         path = F.array_path(tmp, name, "images")
-        with open(path, "rb+") as fh:
-            os.fsync(fh.fileno())
+        sync_close(open(path, "rb+"))          # the memory-mapped images, on disk
 
     train = [n for n in split.names if n.startswith("train")]
     mapped = {n: F.map_arrays(tmp, n) for n in split.names}
