@@ -19,6 +19,7 @@ Drops are gaps in the colour frame counter; a device that stops delivering for
 from __future__ import annotations
 
 import logging
+import os
 import threading
 from collections import deque
 from dataclasses import dataclass
@@ -27,6 +28,7 @@ from typing import Any, Callable
 import numpy as np
 import pyrealsense2 as rs
 
+from capture.cameras.align import DepthAligner, unsupported_reason
 from capture.cameras.base import CameraConfig, CameraError, Intrinsics, RGBDFrame
 from tdcr.clock import Clock
 
@@ -34,6 +36,8 @@ log = logging.getLogger(__name__)
 
 META = rs.frame_metadata_value
 WRAP_US = 1 << 32           # D435 metadata microsecond counters are 32 bit
+# set (to anything but "" or "0") to align with rs.align even where DepthAligner reproduces it
+FORCE_RS_ALIGN_ENV = "TDCR_RS_ALIGN"
 
 
 # ---------------------------------------------------------------- camera clock -> host clock
@@ -274,6 +278,10 @@ class _Stream:
     depth_intrinsics: Intrinsics
     depth_scale: float
     extrinsics_rotation: tuple[float, ...]
+    # depth -> colour without the GIL (capture.cameras.align), None: rs.align (`align`) does it
+    aligner: DepthAligner | None = None
+    extrinsics_translation: tuple[float, ...] = (0.0, 0.0, 0.0)
+    aligned_once: bool = False        # the aligner has seen the stream's first frameset
 
 
 # ---------------------------------------------------------------- the driver
@@ -449,12 +457,25 @@ class RealSenseCamera:
             raise
         scale = float(depth_s.get_option(rs.option.depth_units)) if depth_s.supports(rs.option.depth_units) \
             else float(depth_s.as_depth_sensor().get_depth_scale())
-        stream = _Stream(dev, serial, depth_s, color_s, syncer, rs.align(rs.stream.color), _intrinsics(cprof),
-                         _intrinsics(dprof), scale, tuple(float(r) for r in ext.rotation))
+        cintr, dintr = _intrinsics(cprof), _intrinsics(dprof)
+        rot = tuple(float(r) for r in ext.rotation)
+        trans = tuple(float(t) for t in ext.translation)
+        stream = _Stream(dev, serial, depth_s, color_s, syncer, rs.align(rs.stream.color), cintr,
+                         dintr, scale, rot, extrinsics_translation=trans)
+        if os.environ.get(FORCE_RS_ALIGN_ENV, "") not in ("", "0"):
+            how = f"rs.align ({FORCE_RS_ALIGN_ENV} set)"
+        else:
+            why = unsupported_reason(dintr, cintr, rot, trans, scale)
+            if why is None:
+                stream.aligner = DepthAligner(dintr, cintr, rot, trans, scale)
+                how = "DepthAligner (numba, without the GIL; rs.align's result bit for bit)"
+            else:
+                how = f"rs.align (DepthAligner does not reproduce it here: {why})"
         self._stream = self._info = stream
         self._removed.clear()
-        log.info("camera %s streaming colour %dx%d depth %dx%d at %d fps, depth unit %.6g m", serial,
-                 cfg.width, cfg.height, cfg.depth_width, cfg.depth_height, cfg.fps, scale)
+        log.info("camera %s streaming colour %dx%d depth %dx%d at %d fps, depth unit %.6g m; depth aligned "
+                 "to colour by %s", serial, cfg.width, cfg.height, cfg.depth_width, cfg.depth_height, cfg.fps,
+                 scale, how)
         return True
 
     def _watch_removal(self) -> None:
@@ -523,9 +544,19 @@ class RealSenseCamera:
         if fs.size() < 2:
             self._stats["unpaired"] += 1
             return False
-        aligned = st.align.process(fs)
-        color = aligned.get_color_frame()
-        depth = aligned.get_depth_frame()
+        if st.aligner is not None and not st.aligned_once:
+            d = fs.get_depth_frame()
+            if d:
+                st.aligned_once = True
+                if np.float32(d.get_units()) != st.aligner.scale32:
+                    _rebuild_aligner(st, float(d.get_units()))
+        if st.aligner is None:
+            aligned = st.align.process(fs)
+            color = aligned.get_color_frame()
+            depth = aligned.get_depth_frame()
+        else:
+            color = fs.get_color_frame()
+            depth = fs.get_depth_frame()
         if not color or not depth:
             self._stats["unpaired"] += 1
             return False
@@ -568,7 +599,7 @@ class RealSenseCamera:
         meta["sync_residual_ns"] = int(arrival_ns - delay_ns - self._clock_model.to_host(cam_mid))
         meta["depth_frame_number"] = int(depth.get_frame_number())
         frame = RGBDFrame(frame_number=fn, timestamp_ns=int(host_mid), camera_time_ns=int(cam_mid),
-                          color=_pixels(color, np.uint8), depth=_pixels(depth, np.uint16),
+                          color=_pixels(color, np.uint8), depth=_aligned_depth(st, depth),
                           depth_scale=float(depth.get_units()), dropped_before=dropped, meta=meta)
         self._fps_times.append(int(host_mid))
         with self._cond:
@@ -584,6 +615,27 @@ class RealSenseCamera:
             self._stats["frames"] += 1
             self._cond.notify()
         return True
+
+
+def _aligned_depth(st: _Stream, depth: Any) -> np.ndarray:
+    """The depth on the colour grid: rs.align's frame (zero-copy), or a new array made by
+    DepthAligner from the raw depth frame (its kernel runs without the GIL; a new array per
+    frame, as the daemon's queues hold frames)."""
+    if st.aligner is None:
+        return _pixels(depth, np.uint16)
+    return st.aligner.align(np.asanyarray(depth.get_data()))
+
+
+def _rebuild_aligner(st: _Stream, units: float) -> None:
+    """A first frame in another depth unit than the sensor option said: rs.align (its x86
+    build) keeps the unit of the first frame it aligns for the rest of the stream, so the
+    aligner takes that one too (or gives way to rs.align if it cannot)."""
+    al = st.aligner
+    st.aligner = DepthAligner.create(al.depth, al.color, al.rotation, al.translation, units)
+    if st.aligner is None:
+        log.warning("camera %s: depth unit %r: rs.align aligns depth from here", st.serial, units)
+    else:
+        log.info("camera %s: depth unit now %.6g m; aligner rebuilt", st.serial, units)
 
 
 def _pixels(f: Any, dtype: Any) -> np.ndarray:
