@@ -100,7 +100,9 @@ def _clip(y, lo, hi):
     return y if not (hi < y) else hi
 
 
-@nb.njit(cache=True, nogil=True)
+# keeps the interpreter lock: a call is a few microseconds, and a release lets any thread that
+# waits for the lock take it, which can cost the frame a switch interval (5 ms) to get it back
+@nb.njit(cache=True)
 def _feed(seq, fric, out, radii, weights, backlash, no_friction, last):
     """`TendonHysteresis.update` for each row of seq in order, in place on fric (n, 4), out (4,)
     and last (4,): the same operations as the numpy form (the weighted sum over the n plays

@@ -5,7 +5,9 @@ renderer with full boundary supersampling, and the per-frame solids (backbone, d
 markers, wire, mass) ray cast over their small bounding boxes on top of it (`sim.raycast`).
 Planar textured boards (a ChArUco target for calibration) go between the two, per frame.
 Colour noise and the D435 depth model (`sim.depth_noise`) are applied last, from a caller's
-generator, so a seeded world is reproducible.
+generator, so a seeded world is reproducible. `Renderer.render_and_sense` does both for a frame
+in one compiled call (`_frame_kernel`): what `SimWorld.observe` uses, bit for bit `render` then
+`sensor`, releasing the interpreter lock once a frame instead of once per kernel.
 
 Colours are shaded in linear RGB and written as sRGB; albedos below are linear.
 """
@@ -250,7 +252,9 @@ def _frame_boxes(prims, bbox, w, h):
     return out, ring, True
 
 
-@nb.njit(cache=True, nogil=True)
+# keeps the interpreter lock: a call is a few microseconds, and a release lets any thread that
+# waits for the lock take it, which can cost the frame a switch interval (5 ms) to get it back
+@nb.njit(cache=True)
 def _mark_thin_rows(prims, fx):
     """`Renderer._mark_thin` on finite rows, row by row (the same operations)."""
     for k in range(prims.shape[0]):
@@ -263,7 +267,127 @@ def _mark_thin_rows(prims, fx):
         prims[k, 13] = flags
 
 
+@nb.njit(cache=True, nogil=True)
+def _merge_boxes_nb(boxes, gap):
+    """`_merge_boxes` on an (n, 4) int64 array: the same merges in the same order."""
+    out = boxes.copy()
+    m = out.shape[0]
+    merged = True
+    while merged and m > 1:
+        merged = False
+        for i in range(m):
+            for j in range(i + 1, m):
+                if (out[i, 0] - gap <= out[j, 2] and out[j, 0] - gap <= out[i, 2]
+                        and out[i, 1] - gap <= out[j, 3] and out[j, 1] - gap <= out[i, 3]):
+                    out[i, 0] = min(out[i, 0], out[j, 0])
+                    out[i, 1] = min(out[i, 1], out[j, 1])
+                    out[i, 2] = max(out[i, 2], out[j, 2])
+                    out[i, 3] = max(out[i, 3], out[j, 3])
+                    for r in range(j, m - 1):
+                        out[r] = out[r + 1]
+                    m -= 1
+                    merged = True
+                    break
+            if merged:
+                break
+    return out[:m].copy()
+
+
+@nb.njit(cache=True, nogil=True)
+def _restore_nb(dst, src, box):
+    """`_restore` (box (4,) inclusive; u1 < u0: nothing)."""
+    u0, v0, u1, v1 = box[0], box[1], box[2], box[3]
+    if u1 < u0 or v1 < v0:
+        return
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            dst[v, u] = src[v, u]
+
+
+@nb.njit(cache=True, nogil=True)
+def _restore3_nb(dst, src, box):
+    u0, v0, u1, v1 = box[0], box[1], box[2], box[3]
+    if u1 < u0 or v1 < v0:
+        return
+    for v in range(v0, v1 + 1):
+        for u in range(u0, u1 + 1):
+            for c in range(dst.shape[2]):
+                dst[v, u, c] = src[v, u, c]
+
+
+@nb.njit(cache=True, nogil=True)
+def _frame_kernel(draw, prims, fx, fy, cx, cy, reach_px, xn, yn, lights, ambient, vig,
+                  rgb, zcol, zdep, pid, s_rgb, s_z, s_zdep, s_pid, restore, rbox, ss_hi, ss_lo, reach, stats,
+                  noisy_color, tile, oy, ox,
+                  zf, edge, zf0, edge0, zbox, reuse_rows, fat_px, jump, fat, edges, margin,
+                  bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
+                  s_hidden, s_prev, hptr, hcol, eptr, ecol, s_disp):
+    """One frame in one compiled call (one release of the interpreter lock instead of ~8): with
+    draw, what `Renderer.render` does for a board-free scene (restore the reused buffers, boxes
+    and spans, ray casting, the frame's dirty boxes), then what `Renderer.sensor` does for it
+    (colour noise, the depth model's dirty boxes, `depth_noise.finish`), each by the very kernels
+    those call, in the same order; without draw only the sensor part, on the changed boxes
+    reuse_rows of an earlier call (a frame at rest). Returns (status, per-label boxes, ring,
+    dirty boxes, depth-changed boxes, noisy colour, depth); status 1: some solid needs
+    `Renderer.bboxes` (nothing done), 2: a label is not in 0..255 (drawn, no sensor)."""
+    h, w = zcol.shape
+    none4 = np.empty((0, 4), np.int64)
+    ring = np.array([1, 1, 0, 0])
+    c_out = np.empty((0, 0, 3), np.uint8)
+    d_out = np.empty((0, 0), np.uint16)
+    per_label = none4
+    dirty = none4
+    if draw:
+        sp, bb, ok = raycast.stadium_boxes(prims, fx, fy, cx, cy, 1.0, reach_px, w, h)
+        if not ok.all():
+            return 1, none4, ring, none4, none4, c_out, d_out
+        if restore[0]:
+            _restore3_nb(rgb, s_rgb, rbox)
+        if restore[1]:
+            _restore_nb(zcol, s_z, rbox)
+        if restore[2]:
+            _restore_nb(zdep, s_zdep, rbox)
+        if restore[3]:
+            _restore_nb(pid, s_pid, rbox)
+        raycast.render_prims(prims, bb, xn, yn, lights, ambient, vig, rgb, zcol, zdep, pid, s_rgb, s_z,
+                             ss_hi, ss_lo, stats, reach, sp)
+        per_label, ring, lab_ok = _frame_boxes(prims, bb, w, h)
+        if not lab_ok:
+            return 2, none4, ring, none4, none4, c_out, d_out
+        dirty = _merge_boxes_nb(per_label, 8)
+    if noisy_color:
+        c_out = _add_noise(rgb, tile, oy, ox)
+    if draw:
+        _restore_nb(zf, zf0, zbox)
+        _restore_nb(edge, edge0, zbox)
+        changed = np.empty((dirty.shape[0], 4), np.int64)
+        n = 0
+        for i in range(dirty.shape[0]):
+            # depth_noise.update_region
+            a0 = max(dirty[i, 0] - margin, 0)
+            b0 = max(dirty[i, 1] - margin, 0)
+            a1 = min(dirty[i, 2] + margin, w - 1)
+            b1 = min(dirty[i, 3] + margin, h - 1)
+            if a1 < a0 or b1 < b0:
+                continue
+            depth_noise._fatten_edges_box(zdep, zf, edge, a0, b0, a1, b1, fat_px, jump, fat, edges)
+            changed[n, 0], changed[n, 1], changed[n, 2], changed[n, 3] = a0, b0, a1, b1
+            n += 1
+        changed = changed[:n].copy()
+    else:
+        changed = reuse_rows
+    rows = depth_noise._changed_rows(h, changed)
+    d_out = depth_noise._finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias,
+                                zmin, zmax, unit, s_hidden, s_prev, rows, hptr, hcol, eptr, ecol, s_disp)
+    return 0, per_label, ring, dirty, changed, c_out, d_out
+
+
 _RENDER_IDS = itertools.count(1)       # Frame.render_id: unique over all renderers of a process
+
+_NO_TILE = np.zeros((1, 1, 3), np.int8)
+_NO_RESTORE = np.zeros(4, np.bool_)
+_EMPTY_BOX = np.array([1, 1, 0, 0], np.int64)
+_NO_STATS = np.zeros((0, 5))
 
 
 def _restore(dst: np.ndarray, src: np.ndarray, box) -> None:
@@ -570,7 +694,7 @@ class Renderer:
         """Whether nobody but this renderer holds the reused buffers (see `_frame_buffers`)."""
         return self._work is not None and all(sys.getrefcount(b) <= 3 for b in self._work)
 
-    def _frame_buffers(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _frame_buffers(self, deferred: bool = False):
         """(rgb, zcol, zdep, pid) holding the static layer, for a frame to draw into.
 
         The last frame's buffers are reused when nobody else holds them any more (the fake
@@ -579,6 +703,7 @@ class Renderer:
         Observation or one of its arrays, a view included: a view keeps its base alive) are left
         to the caller and a fresh copy is made, so a frame handed out never changes afterwards."""
         w = self._work
+        restore = np.zeros(4, np.bool_)
         if w is None:
             w = (self.static_rgb.copy(), self.static_z.copy(), self.static_zdep.copy(), self.static_pid.copy())
         else:
@@ -588,11 +713,14 @@ class Renderer:
                 if sys.getrefcount(w[i]) > 2:          # the tuple's reference and getrefcount's
                     fresh.append(statics[i].copy())
                 else:
-                    _restore(w[i], statics[i], self._drawn)
+                    if deferred:                       # (deferred: `_frame_kernel` restores it)
+                        restore[i] = True
+                    else:
+                        _restore(w[i], statics[i], self._drawn)
                     fresh.append(w[i])
             w = tuple(fresh)
         self._work = w
-        return w
+        return (w, restore) if deferred else w
 
     def render(self, prims_world: np.ndarray, boards: tuple[Board, ...] | list[Board] = ()) -> Frame:
         """Noiseless colour and true depth of the dynamic primitives over the static layer."""
@@ -649,6 +777,113 @@ class Renderer:
         dirty = _merge_boxes([r for r in rects if r is not None], gap=8)
         return Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, labels, dirty,
                      next(_RENDER_IDS))
+
+    def render_and_sense(self, prims_world: np.ndarray, boards: tuple[Board, ...] | list[Board],
+                         rng: np.random.Generator) -> tuple[Frame, np.ndarray, np.ndarray]:
+        """`f = render(prims_world, boards)` and `sensor(f, rng)` as (f, colour, depth), the same
+        arrays and state bit for bit. A board-free frame of an undistorted camera (the fake
+        camera's) is drawn and sensed by one compiled call (`_frame_kernel`): it releases and
+        re-takes the interpreter lock once, not once per kernel, which is what a frame waits for
+        when other threads keep the lock busy (a fast capture session). Anything else, or a scene
+        the kernel declines, goes through `render` and `sensor`."""
+        if boards or any(self.camera.dist) or self.h < 2 or self.w < 2:
+            frame = self.render(prims_world, boards)
+            return (frame,) + self.sensor(frame, rng)
+        prims = raycast.transform_prims(np.asarray(prims_world, float).reshape(-1, raycast.NCOL), self.cTw)
+        prims = np.ascontiguousarray(self._mark_thin(prims))
+        if not len(prims):
+            frame = self.render(prims_world, boards)
+            return (frame,) + self.sensor(frame, rng)
+        cfg = self.camera.depth_noise
+        if not self.options.depth_noise:
+            cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})
+        with self._lock:
+            last = self._last
+            ss = (int(self.options.ss_marker), int(self.options.ss_edge))
+            zf0, edge0, scan = self._static_depth(cfg)
+            zw = self._zwork
+            if (last is not None and last[4] == ss and last[0].shape == prims.shape
+                    and np.array_equal(last[0], prims) and self._free()):
+                # at rest: `render` hands out the last frame's buffers again; its sensor reuses
+                # the depth work when it was done for that frame
+                rgb, _, zdep, pid = self._work
+                frame = Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), last[1].copy(),
+                              self.static_labels, last[2], last[3])
+                if zw is None or zw[0] is not zf0 or zw[4] != frame.render_id:
+                    return (frame,) + self.sensor(frame, rng)
+                res = self._kernel(False, prims, None, None, None, zf0, edge0, zw[1], zw[2], None,
+                                   np.asarray(zw[5], np.int64).reshape(-1, 4), scan, cfg, rng)
+                return frame, res[5] if self._tile is not None else frame.color, res[6]
+            state = rng.bit_generator.state
+            self._last = None
+            work, restore = self._frame_buffers(deferred=True)
+            if zw is None or zw[0] is not zf0:
+                zf, edge, zbox = zf0.copy(), edge0.copy(), None
+            else:
+                zf, edge, zbox = zw[1], zw[2], zw[3]
+            self._zwork = None
+            stats = np.zeros((len(prims), 5))
+            try:
+                res = self._kernel(True, prims, work, restore, stats, zf0, edge0, zf, edge, zbox,
+                                   np.empty((0, 4), np.int64), scan, cfg, rng)
+            except BaseException:
+                self._work = None
+                raise
+            status, per_label, ring, dirty, changed, color, depth = res
+            if status == 1:
+                # a solid at or behind the camera: the numpy boxes (nothing was drawn or drawn)
+                rng.bit_generator.state = state
+                frame = self.render(prims_world, boards)
+                return (frame,) + self.sensor(frame, rng)
+            if status == 2:
+                self._work = None
+                raise RenderError("render: primitive labels must be integers in 0..255")
+            rgb, _, zdep, pid = work
+            self._drawn = _union([ring.tolist()] if ring[2] >= ring[0] else [])
+            dirty = tuple(map(tuple, dirty.tolist()))
+            frame = Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, self.static_labels,
+                          dirty, next(_RENDER_IDS))
+            self._last = (prims, stats.copy(), dirty, frame.render_id, ss)
+            changed = list(map(tuple, changed.tolist()))
+            self._zwork = (zf0, zf, edge, _union(changed), frame.render_id, changed)
+            return frame, color if self._tile is not None else rgb, depth
+
+    def _kernel(self, draw, prims, work, restore, stats, zf0, edge0, zf, edge, zbox, reuse_rows, scan, cfg, rng):
+        """`_frame_kernel` with the random draws `sensor` makes, in its order."""
+        cam = self.camera
+        if self._tile is not None:
+            oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
+            tile = self._tile
+        else:
+            oy = ox = 0
+            tile = _NO_TILE
+        on = cfg.enabled
+        seed = np.uint64(rng.integers(0, 2 ** 63))                      # as depth_noise.finish draws
+        if on and cfg.subpixel > 0:
+            bank = depth_noise.noise_bank(tuple(zf.shape), float(cfg.corr_px))
+            offs, signs = depth_noise._bank_draw(zf.shape, rng)
+        else:
+            bank, offs, signs = depth_noise._NO_BANK, np.zeros(4, np.int64), np.ones(2)
+        if draw:
+            rgb, zcol, zdep, pid = work
+            rbox = np.array(self._drawn if self._drawn is not None else (1, 1, 0, 0), np.int64)
+            zb = np.array(zbox if zbox is not None else (1, 1, 0, 0), np.int64)
+        else:
+            rgb, zcol, zdep, pid = self._work
+            restore, rbox, zb, stats = _NO_RESTORE, _EMPTY_BOX, _EMPTY_BOX, _NO_STATS
+        reach_px = float(self.reach * max(cam.fx, cam.fy))
+        return _frame_kernel(
+            draw, prims, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), reach_px,
+            self.xn, self.yn, self.lights, self.ambient, self.vig,
+            rgb, zcol, zdep, pid, self.static_rgb, self.static_z, self.static_zdep, self.static_pid,
+            restore, rbox, int(self.options.ss_marker), int(self.options.ss_edge), self.reach, stats,
+            self._tile is not None, tile, oy, ox,
+            zf, edge, zf0, edge0, zb, reuse_rows, int(cfg.fatten_px), np.float32(cfg.edge_jump_m),
+            bool(on and cfg.fatten_px > 0), bool(on and cfg.edge_dropout > 0), depth_noise.margin(cfg),
+            bank, offs, signs, seed, float(cam.fx * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
+            float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
+            float(cam.depth_bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(cam.depth_unit_m),
+            scan[0], scan[1], scan[2], scan[3], scan[4], scan[5], scan[6])
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model).

@@ -9,8 +9,6 @@ real fishing line, is not seen by the depth camera.
 
 from __future__ import annotations
 
-import copy
-import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -213,7 +211,7 @@ def _load_template(g: LoadGeometry, style: SceneStyle, n_wire: int) -> np.ndarra
 
 
 # --- robot ------------------------------------------------------------------------------------
-class _RobotTemplate:
+class RobotTemplate:
     """What `robot_prims` rebuilds identically every frame, built once per (robot, style): the
     rows with every column but the end points filled, the arc-length queries and the tendon
     offsets. Only the solved points and frames are new per frame."""
@@ -259,34 +257,15 @@ class _RobotTemplate:
         self.marker_rows = i + np.arange(nm)
 
 
-# (id(robot), id(style)) -> (robot fields, style fields, template); a template is only used while
-# both configs still hold the values it was built from (they are plain, editable dataclasses)
-_TEMPLATES: dict[tuple[int, int], tuple[dict, dict, _RobotTemplate]] = {}
-_TEMPLATES_LOCK = threading.Lock()
-
-
-def _robot_template(robot, style: SceneStyle) -> _RobotTemplate:
-    key = (id(robot), id(style))
-    hit = _TEMPLATES.get(key)
-    try:
-        if hit is not None and hit[0] == robot.__dict__ and hit[1] == style.__dict__:
-            return hit[2]
-    except ValueError:                  # a field that does not compare to a bool (an array)
-        return _RobotTemplate(robot, style)
-    tpl = _RobotTemplate(robot, style)
-    with _TEMPLATES_LOCK:
-        while len(_TEMPLATES) >= 64:
-            _TEMPLATES.pop(next(iter(_TEMPLATES)))
-        _TEMPLATES[key] = (copy.deepcopy(robot.__dict__), copy.deepcopy(style.__dict__), tpl)
-    return tpl
-
-
-def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle,
-                extra_s=()) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
+def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle, extra_s=(),
+                template: RobotTemplate | None = None
+                ) -> tuple[np.ndarray, np.ndarray] | tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(world-frame rows of backbone, disks, tendons and markers; row index of each marker).
-    With extra_s, also the world points of the backbone there (one interpolation for all)."""
+    With extra_s, also the world points of the backbone there (one interpolation for all).
+    template: `RobotTemplate(robot, style)` built once by the caller (SimWorld keeps one for the
+    robot and style it was made with); without one it is built for this call."""
     T = world_T_base
-    tpl = _robot_template(robot, style)
+    tpl = RobotTemplate(robot, style) if template is None else template
     nb, nd, nm = tpl.nb, tpl.nd, tpl.nm
     ex = np.asarray(extra_s, float).ravel()
     # every backbone point and frame the rows need, in one interpolation each

@@ -33,7 +33,8 @@ from sim.loads import Load, as_load
 from sim.motors import MotorBank, MotorConfig
 from sim.render import Board, Frame, Renderer, RenderOptions
 from sim.robot import ConfigError, RobotConfig
-from sim.scene import SceneStyle, load_dynamic_prims, load_geometry, load_static_prims, mount_prims, robot_prims
+from sim.scene import (RobotTemplate, SceneStyle, load_dynamic_prims, load_geometry, load_static_prims,
+                       mount_prims, robot_prims)
 from sim.statics import Shape, StaticsModel
 from tdcr import messages as M
 from tdcr.clock import Clock, HostClock
@@ -147,6 +148,9 @@ class SimWorld:
         static = np.vstack([mount_prims(self.robot, self.world_T_base, cfg.scene, table_z),
                             load_static_prims(self._load_geom, self.robot, cfg.scene, table_z)])
         self.renderer = Renderer(self.camera, cfg.render, static, seed=cfg.seed)
+        # the robot's rows but for the solved points, once (the config is read here, as for the
+        # statics and the static layer)
+        self._robot_template = RobotTemplate(self.robot, cfg.scene)
         self.boards: list[Board] = list(cfg.boards)
         self._lock = threading.RLock()
         t0 = self.motors.oldest_ns()
@@ -218,17 +222,17 @@ class SimWorld:
         """World-frame primitive rows of the moving parts, and the row of each marker."""
         cfg = self.config
         if self._load_geom is None:
-            return robot_prims(self.robot, shape, self.world_T_base, cfg.scene)
+            return robot_prims(self.robot, shape, self.world_T_base, cfg.scene, template=self._robot_template)
         prims, marker_rows, att = robot_prims(self.robot, shape, self.world_T_base, cfg.scene,
-                                              extra_s=[self._load_geom.attach_s])
+                                              extra_s=[self._load_geom.attach_s], template=self._robot_template)
         prims = np.vstack([prims, load_dynamic_prims(self._load_geom, att[0], cfg.scene)])
         return prims, marker_rows
 
     def _observe_shape(self, t_ns: int, shape: Shape, q_motor, q_eff) -> Observation:
         prims, marker_rows = self.scene_prims(shape)
-        frame = self.renderer.render(prims, self.boards)
         rng = np.random.default_rng([self.config.seed & 0xFFFFFFFF, t_ns & 0x7FFFFFFFFFFFFFFF])
-        color, depth = self.renderer.sensor(frame, rng)
+        # render + sensor (the rendering does not draw from rng), in one compiled call where it can
+        frame, color, depth = self.renderer.render_and_sense(prims, self.boards, rng)
         truth = self._truth(t_ns, shape, q_motor, q_eff, frame, marker_rows)
         self._frames += 1
         return Observation(t_ns, color, depth, truth, frame, shape)
@@ -283,7 +287,9 @@ def turning_points(q_prev: np.ndarray, seq: np.ndarray) -> np.ndarray:
     return seq[_turning_keep(np.ascontiguousarray(q_prev, float), np.ascontiguousarray(seq))]
 
 
-@nb.njit(cache=True, nogil=True)
+# keeps the interpreter lock: a call is a few microseconds, and a release lets any thread that
+# waits for the lock take it, which can cost the frame a switch interval (5 ms) to get it back
+@nb.njit(cache=True)
 def _turning_keep(q_prev, seq):
     """keep[i]: after sample i some tendon's next move reverses the direction of its last
     non-zero move (the first move counts as the last one until there is one); keep[-1] always.

@@ -4,6 +4,7 @@
     python tests/sim/render_reference.py dump /tmp/world-ref /tmp/ref.npz
     python tests/sim/render_reference.py dump . /tmp/new.npz
     python tests/sim/render_reference.py compare /tmp/ref.npz /tmp/new.npz
+    python tests/sim/render_reference.py dump-long /tmp/world-ref /tmp/ref-long.npz    (and compare)
 
 `dump` runs, from the tree given, 300 frames at 30 fps of `sim.checks.trajectory` (bends to 60
 degrees in turning directions) for each load (free, fe1, fe2, fe3) through the motors and
@@ -96,6 +97,66 @@ def dump(root: str, out: str) -> None:
     print(f"{out}: {sum(k.endswith('/hash') for k in res)} frames")
 
 
+def dump_long(root: str, out: str) -> None:
+    """The fake camera's path over programs/cycles.yaml (879 frames at 30 fps, free and fe1: bends
+    to +-60 deg, dwells at rest where frames repeat the last one), commands at the program's 50 Hz
+    like the fake controller; every 9th observation is kept to the end (held buffers: the next
+    frame must draw into fresh ones), every 97th frame is also asked again late and as a
+    snapshot. Hashes as `dump`, full arrays of every 50th frame."""
+    sys.path.insert(0, root)
+    from capture.program import load_program
+    from sim.world import SimWorld, WorldConfig
+    from tdcr.clock import ManualClock
+    import sim
+
+    if not os.path.abspath(sim.__file__).startswith(os.path.abspath(root)):
+        raise SystemExit(f"sim imported from {sim.__file__}, not from {root}")
+    res: dict[str, np.ndarray] = {}
+    prog = load_program(os.path.join(root, "programs", "cycles.yaml"))
+    kept = []
+    rest = 0
+    for load in ("free", "fe1"):
+        clock = ManualClock(t0=10**18)
+        w = SimWorld(WorldConfig(load=load, seed=11), clock)
+        traj = prog.compile(float(w.robot.tendon_offset))
+        n = int(traj.duration_s * 30)
+        t_cmd = 0.0
+        last_id = None
+        for i in range(n):
+            t = (i + 1) / 30
+            while t_cmd <= t:                       # the program's 50 Hz tendon targets
+                w.motors.command(traj.q_at(t_cmd))
+                t_cmd += 1 / prog.rate_hz
+            clock.sleep(1 / 30)
+            o = w.observe(clock.now_ns())
+            rest += o.frame.render_id == last_id
+            last_id = o.frame.render_id
+            _put(res, f"{load}/{i}", o, i % 50 == 0)
+            if i % 9 == 0:
+                kept.append(o)
+            del o
+            if i % 97 == 96:
+                _put(res, f"{load}/late{i}", w.observe(clock.now_ns() - 40_000_000), True)
+                _put(res, f"{load}/snap{i}", w.snapshot(traj.q_at(t / 2), t_ns=i), True)
+    for j, o in enumerate(kept):
+        res[f"kept/{j}"] = _digest([o.color, o.depth, o.frame.color, o.frame.depth_m, o.frame.pid, o.frame.labels()])
+    np.savez(out, **res)
+    n_frames = sum(k.endswith('/hash') for k in res)
+    print(f"{out}: {n_frames} frames, {rest} of them at rest (the last frame's buffers again)")
+
+
+def _put(res, key, obs, full):
+    tr = obs.truth
+    f = obs.frame
+    msg = tr.to_message().SerializeToString()
+    res[key + "/hash"] = _digest([obs.color, obs.depth, f.color, f.depth_m, f.pid, f.labels(), f.stats]
+                                 + [getattr(tr, n) for n in FIELDS] + [np.frombuffer(msg, np.uint8)])
+    if full:
+        for name, a in (("color", obs.color), ("depth", obs.depth), ("fdepth", f.depth_m), ("labels", f.labels()),
+                        ("stats", f.stats), ("msg", np.frombuffer(msg, np.uint8))):
+            res[f"{key}/{name}"] = a
+
+
 def compare(path_a: str, path_b: str) -> int:
     a, b = np.load(path_a), np.load(path_b)
     if set(a.files) != set(b.files):
@@ -118,6 +179,8 @@ def compare(path_a: str, path_b: str) -> int:
 if __name__ == "__main__":
     if len(sys.argv) == 4 and sys.argv[1] == "dump":
         dump(sys.argv[2], sys.argv[3])
+    elif len(sys.argv) == 4 and sys.argv[1] == "dump-long":
+        dump_long(sys.argv[2], sys.argv[3])
     elif len(sys.argv) == 4 and sys.argv[1] == "compare":
         sys.exit(compare(sys.argv[2], sys.argv[3]))
     else:

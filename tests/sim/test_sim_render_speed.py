@@ -290,3 +290,79 @@ def test_compiled_stadium_boxes_equal_numpy_footprints():
     boxes, spans = ren.boxes_and_spans(prims)
     assert np.array_equal(spans, want) and np.array_equal(boxes[ok], b)
     assert np.array_equal(boxes[~ok], ren.bboxes(prims[~ok]))
+
+
+def _split_path(ren):
+    """render_and_sense as the two calls it stands for."""
+    def split(prims, boards, rng):
+        f = ren.render(prims, boards)
+        return (f,) + ren.sensor(f, rng)
+    return split
+
+
+@pytest.mark.parametrize("load, opts", [("fe1", {}), ("free", {"color_noise": False}),
+                                        ("fe2", {"depth_noise": False, "ss_marker": 3})])
+def test_one_call_frame_equals_render_then_sensor(load, opts):
+    """`Renderer.render_and_sense` (one compiled call a frame: `_frame_kernel`) gives what
+    `render` then `sensor` give, bit for bit, and leaves the same state behind: moving frames,
+    frames at rest (the last frame again, its depth work reused), frames held by the caller
+    (the next one draws into fresh buffers), a board (the two-call path), and a solid behind
+    the camera (the kernel declines it, the rng is handed back untouched)."""
+    def world():
+        clock = ManualClock(t0=10**18)
+        return SimWorld(WorldConfig(load=load, seed=3, render=RenderOptions(**opts)), clock)
+
+    one, two = world(), world()
+    two.renderer.render_and_sense = _split_path(two.renderer)
+    qs = list(trajectory(one.robot, 10))
+    qs = qs[:4] + [qs[3]] * 3 + qs[4:7] + [qs[6]] * 2 + qs[7:]
+    tex = np.random.default_rng(1).integers(40, 220, (24, 32, 3)).astype(np.uint8)
+    cTb = np.eye(4)
+    cTb[:3, 3] = [0.0, 0.02, 0.30]
+    held, ids = [], []
+    behind = rc.sphere(one.camera.world_T_camera[:3, 3] - 0.01 * one.camera.world_T_camera[:3, 2], 0.002,
+                       (0.5, 0.5, 0.5), 20)
+    for i, q in enumerate(qs):
+        if i == 9:
+            for w in (one, two):
+                w.set_boards([Board(tex, (0.05, 0.04), w.camera.world_T_camera @ cTb)])
+        if i == 10:
+            for w in (one, two):
+                w.set_boards([])
+        if i == 12:                                  # a solid behind the camera: numpy boxes
+            for w in (one, two):
+                sp = w.scene_prims
+                w.scene_prims = lambda shape, sp=sp: (np.vstack([sp(shape)[0], behind[None]]), sp(shape)[1])
+        for w in (one, two):
+            w.motors.command(q)
+            w.clock.sleep(1 / 30)
+        a, b = one.observe(one.clock.now_ns()), two.observe(two.clock.now_ns())
+        for x, y in ((a.color, b.color), (a.depth, b.depth), (a.frame.color, b.frame.color),
+                     (a.frame.depth_m, b.frame.depth_m), (a.frame.pid, b.frame.pid),
+                     (a.frame.labels(), b.frame.labels()), (a.frame.stats, b.frame.stats)):
+            assert x.dtype == y.dtype and np.array_equal(x, y), i
+        assert a.frame.dirty == b.frame.dirty, i
+        assert a.truth.to_message().SerializeToString() == b.truth.to_message().SerializeToString()
+        ra, rb = one.renderer, two.renderer
+        assert ra._drawn == rb._drawn and (ra._zwork is None) == (rb._zwork is None), i
+        if ra._zwork is not None:
+            assert ra._zwork[3] == rb._zwork[3] and ra._zwork[5] == rb._zwork[5], i
+            assert np.array_equal(ra._zwork[1], rb._zwork[1]) and np.array_equal(ra._zwork[2], rb._zwork[2])
+        ids.append(a.frame.render_id)
+        if i in (5, 11):
+            held.append((a, a.color.copy(), a.depth.copy(), a.frame.color.copy()))
+        del a, b
+    assert ids[4] == ids[3] and ids[6] != ids[5]          # reused at rest; rendered after a held frame
+    assert sum(x == y for x, y in zip(ids, ids[1:])) >= 3
+    for o, c, d, fc in held:
+        assert np.array_equal(o.color, c) and np.array_equal(o.depth, d) and np.array_equal(o.frame.color, fc)
+
+
+def test_merge_boxes_compiled_equals_python():
+    from sim.render import _merge_boxes, _merge_boxes_nb
+    rng = np.random.default_rng(2)
+    for n in (0, 1, 2, 5, 12, 30):
+        for _ in range(20):
+            lo = rng.integers(0, 600, (n, 2))
+            b = np.column_stack([lo, lo + rng.integers(0, 60, (n, 2))]).astype(np.int64)
+            assert tuple(map(tuple, _merge_boxes_nb(b, 8).tolist())) == _merge_boxes(b, gap=8)
