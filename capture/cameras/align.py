@@ -239,6 +239,21 @@ def unsupported_reason(depth: Intrinsics, color: Intrinsics, rotation: Sequence[
     return None
 
 
+_warmed = False
+
+
+def warm() -> None:
+    """Compile the kernels (or load them from numba's cache: ~0.3 s, a cold compile ~1 s) on a
+    tiny image, so that the first frame a stream aligns does not wait for it."""
+    global _warmed
+    if _warmed:
+        return
+    tiny = Intrinsics(8, 2, 4.0, 4.0, 4.0, 1.0)
+    DepthAligner(tiny, tiny, (1.0, 0, 0, 0, 1.0, 0, 0, 0, 1.0), (0.0, 0.0, 0.0), 1e-3).align(
+        np.ones((2, 8), dtype=np.uint16))
+    _warmed = True
+
+
 @dataclass(frozen=True)
 class DepthAligner:
     """rs.align(rs.stream.color) for z16 depth of one stream pair, without the GIL.

@@ -29,6 +29,7 @@ import numpy as np
 import pyrealsense2 as rs
 
 from capture.cameras.align import DepthAligner, unsupported_reason
+from capture.cameras.align import warm as align_kernels_warm
 from capture.cameras.base import CameraConfig, CameraError, Intrinsics, RGBDFrame
 from tdcr.clock import Clock
 
@@ -423,6 +424,11 @@ class RealSenseCamera:
 
     # ------------------------------------------------------------ connection
     def _connect(self) -> bool:
+        force_rs_align = os.environ.get(FORCE_RS_ALIGN_ENV, "") not in ("", "0")
+        if not force_rs_align:
+            # numba's kernels loaded (or compiled) before the device is asked for: the first
+            # frames must not wait for it, nor a fake D435 see an idle host meanwhile
+            align_kernels_warm()
         dev = self._find(self._serial)
         if dev is None:
             return False
@@ -462,7 +468,7 @@ class RealSenseCamera:
         trans = tuple(float(t) for t in ext.translation)
         stream = _Stream(dev, serial, depth_s, color_s, syncer, rs.align(rs.stream.color), cintr,
                          dintr, scale, rot, extrinsics_translation=trans)
-        if os.environ.get(FORCE_RS_ALIGN_ENV, "") not in ("", "0"):
+        if force_rs_align:
             how = f"rs.align ({FORCE_RS_ALIGN_ENV} set)"
         else:
             why = unsupported_reason(dintr, cintr, rot, trans, scale)

@@ -153,7 +153,7 @@ class SoftRig:
 def scenes(h: int, w: int, seed: int, low: int = 1) -> list[np.ndarray]:
     """Random depths with holes; a near box before a far wall; depths at both ends of 16 bit
     (the low end from `low`: with a translation, a depth of a few units projects to ~1e9 px or
-    beyond int32, where rs.align's corner loop runs from INT32_MIN: minutes a pixel)."""
+    beyond int32, where rs.align's corner loop runs from INT32_MIN: seconds or more a pixel)."""
     rng = np.random.default_rng(seed)
     yy, xx = np.mgrid[0:h, 0:w]
     rand = rng.integers(150, 20000, (h, w)).astype(np.uint16)
@@ -357,3 +357,21 @@ def test_driver_frames_own_their_depth(monkeypatch):
     finally:
         cam.close()
         fake.stop()
+
+
+def test_kernels_are_warm_before_the_device_is_asked_for(monkeypatch):
+    """Loading numba's kernels takes ~0.3-1 s: done before find_device, since a fake D435 whose
+    host shows no interest for 5 s of (fast) simulated time ends its producer thread."""
+    from capture.cameras import align
+
+    monkeypatch.delenv(realsense.FORCE_RS_ALIGN_ENV, raising=False)
+    monkeypatch.setattr(align, "_warmed", False)
+    seen = []
+
+    def finder(serial):
+        seen.append(align._warmed)
+        return None
+    cam = RealSenseCamera(CameraConfig(reconnect_timeout_s=0.05), ScaledClock(1.0), device=finder)
+    with pytest.raises(Exception, match="no RealSense device"):
+        cam.open()
+    assert seen and all(seen)
