@@ -125,3 +125,69 @@ def test_fast_mode_loses_no_frame_when_the_camera_thread_is_not_run():
     assert fake.stats["skipped_late"] == 0, fake.stats
     assert [f.frame_number for f in got] == list(range(got[0].frame_number, got[0].frame_number + 15))
     assert all(f.dropped_before == 0 for f in got[1:])
+
+
+
+class _SlowStampClock(PacedClock):
+    """The driver's reader takes 2 ms of wall before it reads the clock (a loaded machine):
+    at 8x that is 16 ms of simulated time unless the clock stands until it has stamped."""
+
+    def now_ns(self):
+        if threading.current_thread().name == "realsense-reader":
+            time.sleep(0.002)
+        return super().now_ns()
+
+
+def _paced_camera(host_stamps: bool = True):
+    sys.path.insert(0, str(Path(__file__).parents[1] / "devices"))
+    from test_camera_driver import StandInWorld
+    from capture.cameras.base import CameraConfig
+    from capture.cameras.fake_d435 import FakeD435, FakeD435Config
+    from capture.cameras.realsense import RealSenseCamera
+
+    clock = _SlowStampClock(8.0)
+    cfg = CameraConfig(stall_timeout_s=5.0)
+    fake = FakeD435(StandInWorld(), clock, cfg, FakeD435Config(latency_jitter_s=0.0))
+    cam = RealSenseCamera(cfg, clock, device=fake)
+    # wired as capture.rig wires the simulated rig
+    fake.downstream_ready = lambda: fake.stats["sent"] - cam.handled <= 1
+    fake.host_taken = (lambda: cam.received) if host_stamps else (lambda: 0)
+    return clock, fake, cam
+
+
+def _arrival_after_delivery_us(host_stamps: bool = True, n: int = 20) -> list[float]:
+    """Per frame: the driver's arrival stamp minus the fake's modelled delivery instant (its
+    readout plus the fixed readout latency), in us."""
+    clock, fake, cam = _paced_camera(host_stamps)
+    cam.open()
+    try:
+        got = []
+        while len(got) < n:
+            f = cam.read(5.0)
+            assert f is not None, cam.stats
+            got.append(f)
+    finally:
+        cam.close()
+        fake.stop()
+    assert fake.error is None, fake.error
+    out = []
+    for f in got[2:]:
+        ft = fake.frame_truth(f.frame_number)
+        readout_host = fake._inc.host_ns(ft.camera_mid_ns + fake.fake.exposure_s * 1e9 / 2)
+        out.append((f.meta["arrival_ns"] - readout_host) / 1e3 - fake.fake.readout_latency_s * 1e6)
+    return out
+
+
+def test_fast_mode_stamps_each_frame_at_its_modelled_delivery_instant():
+    # the clock stands at a frame's delivery instant until the driver has stamped its arrival,
+    # so the arrival is the modelled one to the rounding of the timestamps, however long the
+    # driver took in wall time (at 8x, 0.1 ms of wall would be 0.8 ms of simulated time)
+    err = _arrival_after_delivery_us()
+    assert max(abs(e) for e in err) < 3.0, err
+
+
+def test_fast_mode_goes_on_when_the_host_never_says_it_stamped():
+    # a host that takes frames but never reports it must not stop the clock: the delivery
+    # hold ends after TAKEN_WAIT_S of wall time and frames keep coming
+    err = _arrival_after_delivery_us(host_stamps=False, n=8)
+    assert len(err) == 6
