@@ -174,10 +174,12 @@ class DriverBoardRenderer(WorldBoardRenderer):
         super().__init__(world_config, spec, host_clock)
         clock = self.world.clock
         # a static scene: the slowest D435 mode, and a renderer allowed to lag (a board view
-        # renders slower than 1/fps on a busy machine; the frames just come late)
+        # renders slower than 1/fps on a busy machine; the frames just come late). Late, not
+        # lost: with the fake's default cut-off (two frame periods) a machine loaded enough to
+        # take over 1/3 s a board frame lost every frame, and the calibration never got a view
         cfg = CameraConfig(fps=6, stall_timeout_s=10.0)
         self.world.snapshot(np.zeros(4))       # compile and warm the world before it streams
-        self.fake = FakeD435(self.world, clock, cfg, FakeD435Config(max_lag_frames=None))
+        self.fake = FakeD435(self.world, clock, cfg, FakeD435Config(max_lag_frames=None, max_late_s=30.0))
         self.camera = RealSenseCamera(cfg, clock, device=self.fake)
         self.camera.open()
         self.clock = clock
