@@ -1,9 +1,11 @@
 """The D435 driver on pyrealsense2, the same code for a real camera and for the fake one.
 
-No rs.pipeline: the driver opens the depth and colour sensors with the chosen profiles, starts
-both into one `rs.syncer` and aligns depth to colour with `rs.align`, because that is what a
-librealsense software_device (the fake D435) supports; so the fake runs exactly the syncer,
-align, intrinsics and metadata code that the real camera runs.
+No rs.pipeline: the driver opens the depth and colour sensors with the chosen profiles and
+starts both into one `rs.syncer`, because that is what a librealsense software_device (the fake
+D435) supports; so the fake runs exactly the syncer, intrinsics and metadata code that the real
+camera runs. Depth is aligned to colour by `capture.cameras.align.DepthAligner` (rs.align's
+result bit for bit, without holding the interpreter lock) where it reproduces rs.align for the
+stream pair, else by `rs.align` itself (`TDCR_RS_ALIGN=1` forces rs.align).
 
 Time. Each frame's mid-exposure is read on the camera's clock from metadata (sensor_timestamp,
 else frame_timestamp - exposure/2, else the frame timestamp) and mapped to the host clock by a
