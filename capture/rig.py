@@ -259,9 +259,10 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     robot = _robot_of(world)
     cam_cfg = cfg.camera_config()
     fake_cam = FakeD435(world, clock, cam_cfg)
-    # fast mode: the emulated firmware packs 4 reports a transfer (8 ms at 500 Hz; each still
+    # fast mode: the emulated firmware packs 16 reports a transfer (32 ms at 500 Hz; each still
     # sampled and stamped at its own time), which wakes the emulator and the driver's reader a
-    # quarter as often: 5-9 % off a 30 s fast session here. Real time: one report a transfer.
+    # sixteenth as often: ~1 CPU-s and ~8 % off a 30 s fast session here against 4 a transfer
+    # (5-9 % for 4 against 1). Real time: one report a transfer.
     fake_ctrl = FakeController(world.motors, clock,
                                FakeControllerConfig(report_batch=FAST_REPORT_BATCH) if cfg.fast else None)
     ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
@@ -298,7 +299,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
 
 
 MAX_AUTO_FACTOR = 8.0
-FAST_REPORT_BATCH = 4
+FAST_REPORT_BATCH = 16
 RENDER_BUDGET = 1.0      # of one core for the simulated camera: the paced clock waits for a late render, so
                          # a whole core is the aim (nothing is lost when it is not there)
 
