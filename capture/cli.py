@@ -35,7 +35,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--fast", nargs="?", type=float, const=0.0, default=None, metavar="FACTOR",
                     help="simulated rig only: run the world and every clock up to FACTOR x faster "
                          "than real time; the clock waits for the renderer and the encoder, so no "
-                         "frame is lost (no FACTOR: from the measured render cost, at most 8)")
+                         "frame is lost (no FACTOR: 8)")
     ap.add_argument("--calibration", default=None,
                     help="calibration.json to embed (default: the rig's; for --rig fake the "
                          "simulator's truth, marked as such)")

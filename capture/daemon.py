@@ -59,7 +59,7 @@ class SessionConfig:
     operator: str = ""
     note: str = ""
     fast: bool = False                      # simulated rig only: run on a capture.pacing.PacedClock
-    fast_factor: float = 0.0                # x real time; 0: as fast as this machine renders (auto)
+    fast_factor: float = 0.0                # x real time; 0: capture.rig.DEFAULT_FAST_FACTOR (8)
     render_process: bool = False            # simulated rig: its camera renders in a child process
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"

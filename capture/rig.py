@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any, Callable
@@ -246,10 +245,13 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
             from sim.loads import as_load
             from sim.world import SimWorld, WorldConfig
             world = SimWorld(_world_config(WorldConfig, as_load(cfg.load), cfg), clock)
-        if paced and not cfg.fast_factor > 0:
-            clock.set_factor(auto_fast_factor(world, cfg.fps) if made else 4.0)
-        elif made:
+        if made:
             world.snapshot(np.zeros(4))     # compile (or load) the render kernels before any frame
+        if paced and not cfg.fast_factor > 0:
+            # the clock waits for a late render (and for the daemon), so nothing is gained by
+            # running slower than this when rendering is slow: the session just takes longer
+            clock.set_factor(DEFAULT_FAST_FACTOR if made else 4.0)
+            log.info("simulated rig: --fast runs at up to %gx real time", clock.factor)
         if made and cfg.render_process:
             from sim.render_worker import ProcessWorld
             world = ProcessWorld(world)
@@ -298,34 +300,12 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     return rig
 
 
-MAX_AUTO_FACTOR = 8.0
+# --fast without a factor. It used to be chosen from a few timed renders (a core for the
+# simulated camera, at most 8x), but the paced clock waits for a late render anyway, and the
+# timing was noisy (4.6-8x for the four loads of one demo run): a load that measured 4.64x took
+# 11.0-13.2 s where 8x took 10.5-11.7 s (two pairs of fe1 sessions).
+DEFAULT_FAST_FACTOR = 8.0
 FAST_REPORT_BATCH = 16
-RENDER_BUDGET = 1.0      # of one core for the simulated camera: the paced clock waits for a late render, so
-                         # a whole core is the aim (nothing is lost when it is not there)
-
-
-def auto_fast_factor(world: Any, fps: float, max_factor: float = MAX_AUTO_FACTOR) -> float:
-    """How much faster than real time the simulated rig can run on this machine without the fake
-    camera falling behind: time a few renders of bent shapes (world.snapshot leaves motors and
-    hysteresis alone; the first one compiles the kernels), keep them within RENDER_BUDGET of one
-    core. May be below 1 (slower than real time, same timeline) on a slow or busy machine."""
-    import time as _time
-
-    world.snapshot(np.zeros(4))                      # compiles the kernels (cached afterwards)
-    r = float(world.robot.tendon_offset)
-    costs = []
-    for k in range(5):
-        q = r * math.radians(45) * np.cos(k * 1.3 - np.deg2rad([0.0, 90.0, 180.0, 270.0]))
-        t0 = _time.perf_counter()                   # CPU cost of a render, not the timeline
-        world.snapshot(q)
-        costs.append(_time.perf_counter() - t0)
-    world.snapshot(np.zeros(4))                      # leave the statics warm start at rest
-    per_frame = float(np.median(costs))
-    factor = RENDER_BUDGET / max(per_frame * fps, 1e-9)
-    factor = float(min(max_factor, max(0.1, round(factor, 2))))
-    log.info("simulated rig: a frame renders in %.1f ms here; --fast runs at %.2fx real time",
-             per_frame * 1e3, factor)
-    return factor
 
 
 def _world_config(WorldConfig: type, load: Any, cfg: Any) -> Any:
