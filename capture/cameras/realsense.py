@@ -260,6 +260,24 @@ def _try_set(sensor: Any, option: Any, value: float) -> bool:
     return False
 
 
+def force_rs_align() -> bool:
+    return os.environ.get(FORCE_RS_ALIGN_ENV, "") not in ("", "0")
+
+
+def choose_aligner(depth: Intrinsics, color: Intrinsics, rotation: tuple[float, ...],
+                   translation: tuple[float, ...], scale: float) -> tuple[DepthAligner | None, str]:
+    """DepthAligner for a depth/colour pair where it reproduces rs.align (None: use rs.align),
+    and what was chosen and why, for the log. The live driver and the replay of librealsense
+    recordings align the same way."""
+    if force_rs_align():
+        return None, f"rs.align ({FORCE_RS_ALIGN_ENV} set)"
+    why = unsupported_reason(depth, color, rotation, translation, scale)
+    if why is not None:
+        return None, f"rs.align (DepthAligner does not reproduce it here: {why})"
+    return (DepthAligner(depth, color, rotation, translation, scale),
+            "DepthAligner (numba, without the GIL; rs.align's result bit for bit)")
+
+
 def _intrinsics(profile: Any) -> Intrinsics:
     i = profile.as_video_stream_profile().get_intrinsics()
     model = getattr(i.model, "name", str(i.model).split(".")[-1])
@@ -426,8 +444,7 @@ class RealSenseCamera:
 
     # ------------------------------------------------------------ connection
     def _connect(self) -> bool:
-        force_rs_align = os.environ.get(FORCE_RS_ALIGN_ENV, "") not in ("", "0")
-        if not force_rs_align:
+        if not force_rs_align():
             # numba's kernels loaded (or compiled) before the device is asked for: the first
             # frames must not wait for it, nor a fake D435 see an idle host meanwhile
             align_kernels_warm()
@@ -470,15 +487,7 @@ class RealSenseCamera:
         trans = tuple(float(t) for t in ext.translation)
         stream = _Stream(dev, serial, depth_s, color_s, syncer, rs.align(rs.stream.color), cintr,
                          dintr, scale, rot, extrinsics_translation=trans)
-        if force_rs_align:
-            how = f"rs.align ({FORCE_RS_ALIGN_ENV} set)"
-        else:
-            why = unsupported_reason(dintr, cintr, rot, trans, scale)
-            if why is None:
-                stream.aligner = DepthAligner(dintr, cintr, rot, trans, scale)
-                how = "DepthAligner (numba, without the GIL; rs.align's result bit for bit)"
-            else:
-                how = f"rs.align (DepthAligner does not reproduce it here: {why})"
+        stream.aligner, how = choose_aligner(dintr, cintr, rot, trans, scale)
         self._stream = self._info = stream
         self._removed.clear()
         log.info("camera %s streaming colour %dx%d depth %dx%d at %d fps, depth unit %.6g m; depth aligned "

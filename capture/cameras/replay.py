@@ -25,7 +25,7 @@ import pyrealsense2 as rs
 from mcap.exceptions import McapError
 
 from capture.cameras.base import CameraError, Intrinsics, RGBDFrame
-from capture.cameras.realsense import frame_camera_time
+from capture.cameras.realsense import _intrinsics, choose_aligner, frame_camera_time
 from tdcr import messages as M
 from tdcr.clock import Clock, HostClock
 
@@ -216,6 +216,7 @@ class RealSenseFileCamera:
         self.realtime = realtime
         self._pipe: Any = None
         self._align = rs.align(rs.stream.color)
+        self._aligner: Any = None             # DepthAligner where it reproduces rs.align
         self._intr: Intrinsics | None = None
         self._scale: float | None = None
         self._prev: dict = {}
@@ -238,10 +239,13 @@ class RealSenseFileCamera:
             raise CameraError(f"{self.path}: cannot play recording (needs depth and colour): {exc}") from exc
         profile.get_device().as_playback().set_real_time(self.realtime)
         cprof = profile.get_stream(rs.stream.color).as_video_stream_profile()
-        i = cprof.get_intrinsics()
-        self._intr = Intrinsics(i.width, i.height, float(i.fx), float(i.fy), float(i.ppx), float(i.ppy),
-                                getattr(i.model, "name", "brown_conrady"), tuple(float(c) for c in i.coeffs))
+        dprof = profile.get_stream(rs.stream.depth).as_video_stream_profile()
+        self._intr = _intrinsics(cprof)
         self._scale = float(profile.get_device().first_depth_sensor().get_depth_scale())
+        ext = dprof.get_extrinsics_to(cprof)
+        self._aligner, how = choose_aligner(_intrinsics(dprof), self._intr, tuple(float(r) for r in ext.rotation),
+                                            tuple(float(t) for t in ext.translation), self._scale)
+        log.info("%s: depth aligned to colour by %s", self.path, how)
 
     def close(self) -> None:
         if self._pipe is not None:
@@ -261,6 +265,18 @@ class RealSenseFileCamera:
             raise CameraError(f"{self.path}: replay not open")
         return self._scale
 
+    def _depth_of(self, depth: Any) -> np.ndarray:
+        """The frame's depth aligned to colour (by rs.align already, or here), a copy of its own."""
+        raw = np.asanyarray(depth.get_data())
+        if self._aligner is None:
+            return np.array(raw, dtype=np.uint16, copy=True)
+        if np.float32(depth.get_units()) != self._aligner.scale32:     # as rs.align: the frame's unit
+            self._aligner, _ = choose_aligner(self._aligner.depth, self._aligner.color, self._aligner.rotation,
+                                              self._aligner.translation, float(depth.get_units()))
+            if self._aligner is None:
+                raise CameraError(f"{self.path}: depth unit {depth.get_units()} cannot be aligned here")
+        return self._aligner.align(raw)
+
     def read(self, timeout_s: float = 1.0) -> RGBDFrame | None:
         if self._pipe is None:
             if self._stats["eof"]:
@@ -274,8 +290,11 @@ class RealSenseFileCamera:
                     self._stats["eof"] = True
                     self.close()
                 return None
-            aligned = self._align.process(fs)
-            color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
+            if self._aligner is None:
+                aligned = self._align.process(fs)
+                color, depth = aligned.get_color_frame(), aligned.get_depth_frame()
+            else:
+                color, depth = fs.get_color_frame(), fs.get_depth_frame()
             if color and depth:
                 break
             self._stats["unpaired"] += 1
@@ -297,7 +316,7 @@ class RealSenseFileCamera:
         self._stats["drops"] += dropped
         return RGBDFrame(frame_number=fn, timestamp_ns=t_ns, camera_time_ns=cam_mid,
                          color=np.array(np.asanyarray(color.get_data()), dtype=np.uint8, copy=True),
-                         depth=np.array(np.asanyarray(depth.get_data()), dtype=np.uint16, copy=True),
+                         depth=self._depth_of(depth),
                          depth_scale=float(depth.get_units()), dropped_before=dropped, meta=meta)
 
     @property

@@ -86,10 +86,24 @@ class _World:
 
     def observe(self, t_ns):
         color = np.full((480, 640, 3), (t_ns // 1_000_000) % 256, np.uint8)
-        return color, np.full((480, 640), 4000, np.uint16), None
+        yy, xx = np.mgrid[0:480, 0:640]
+        depth = (4000 + 3 * xx + 2 * yy).astype(np.uint16)          # a slanted wall ...
+        depth[100:220, 250:400] = 2500                                # ... a box in front of it
+        depth[(xx * 7 + yy * 3) % 97 == 0] = 0                        # ... and holes
+        return color, depth, None
 
 
-def test_camera_replay_librealsense_recording(tmp_path):
+def _replay_all(path):
+    replay = RealSenseFileCamera(path)
+    replay.open()
+    got = []
+    while (f := replay.read()) is not None:
+        got.append(f)
+    replay.close()
+    return replay, got
+
+
+def test_camera_replay_librealsense_recording(tmp_path, monkeypatch):
     """Record the fake through rs.recorder (2.59 writes .db3) while the driver streams, replay it."""
     path = tmp_path / "fake.db3"
     clock = ScaledClock(1.0)
@@ -102,13 +116,9 @@ def test_camera_replay_librealsense_recording(tmp_path):
     fake.stop()
     del rec, cam
     gc.collect()
-    replay = RealSenseFileCamera(path)
-    replay.open()
+    replay, got = _replay_all(path)
     assert replay.intrinsics().fx == pytest.approx(600.0)
-    got = []
-    while (f := replay.read()) is not None:
-        got.append(f)
-    replay.close()
+    assert replay._aligner is not None                     # the live driver's aligner, not rs.align
     by_fn = {f.frame_number: f for f in got}
     common = [f for f in live if f.frame_number in by_fn]
     assert len(common) >= 10
@@ -117,3 +127,13 @@ def test_camera_replay_librealsense_recording(tmp_path):
         assert r.camera_time_ns == f.camera_time_ns           # same metadata, same mid-exposure
         assert np.array_equal(r.color, f.color) and np.array_equal(r.depth, f.depth)
         assert r.depth_scale == pytest.approx(1e-4, rel=1e-6)
+    # the same recording aligned by rs.align gives the same depth
+    monkeypatch.setenv("TDCR_RS_ALIGN", "1")
+    replay_rs, got_rs = _replay_all(path)
+    assert replay_rs._aligner is None
+    rs_by_fn = {f.frame_number: f for f in got_rs}
+    both = [fn for fn in by_fn if fn in rs_by_fn]
+    assert len(both) >= 10
+    for fn in both:
+        assert np.array_equal(by_fn[fn].depth, rs_by_fn[fn].depth)
+    assert (by_fn[both[0]].depth == 0).mean() > 0.01                # holes stayed holes: not trivial
