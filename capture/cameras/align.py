@@ -78,27 +78,30 @@ def _nearest(o: np.uint16, dm: np.int64) -> np.uint16:
     return np.uint16(min((np.int64(o) + 65535) & 65535, dm) + 1)
 
 
+@nb.njit(cache=True, nogil=True, inline="always", error_model="numpy")
+def _colour_plane(z: np.float32, mx: np.float32, my: np.float32, rot: np.ndarray,
+                  tr: np.ndarray) -> tuple[np.float32, np.float32]:
+    """A depth pixel's corner at depth z, in the colour camera's normalised image plane."""
+    px = z * mx
+    py = z * my
+    X = rot[0] * px + (rot[3] * py + (rot[6] * z + tr[0]))
+    Y = rot[1] * px + (rot[4] * py + (rot[7] * z + tr[1]))
+    Z = rot[2] * px + (rot[5] * py + (rot[8] * z + tr[2]))
+    return X / Z, Y / Z
+
+
 @nb.njit(cache=True, nogil=True, error_model="numpy")
 def _corners_row(drow: np.ndarray, mxr: np.ndarray, myr: np.ndarray, uo: np.ndarray, vo: np.ndarray,
                  scale: np.float32, rot: np.ndarray, tr: np.ndarray, cf: np.ndarray,
                  fx: np.float32, fy: np.float32, ppx: np.float32, ppy: np.float32, mbc: bool) -> None:
     """One depth row's corner (mxr, myr) on the colour image, rounded as librealsense does;
-    computed for every pixel (a zero depth's value is never used)."""
-    r0, r1, r2_, r3, r4_, r5_, r6, r7, r8 = (rot[0], rot[1], rot[2], rot[3], rot[4], rot[5],
-                                             rot[6], rot[7], rot[8])
-    t0, t1, t2 = tr[0], tr[1], tr[2]
+    computed for every pixel (a zero depth's value is never used). Two loops, so that the
+    undistorted one has no branch in it and vectorises."""
     k0, k1, k2, k3, k4 = cf[0], cf[1], cf[2], cf[3], cf[4]
     n = drow.shape[0]
     if mbc:
         for i in range(n):
-            z = np.float32(drow[i]) * scale
-            px = z * mxr[i]
-            py = z * myr[i]
-            X = r0 * px + (r3 * py + (r6 * z + t0))
-            Y = r1 * px + (r4_ * py + (r7 * z + t1))
-            Z = r2_ * px + (r5_ * py + (r8 * z + t2))
-            u = X / Z
-            v = Y / Z
+            u, v = _colour_plane(np.float32(drow[i]) * scale, mxr[i], myr[i], rot, tr)
             q2 = u * u + v * v
             q3 = k1 * (q2 * q2) + k4 * (q2 * (q2 * q2))
             f = _ONE + (k0 * q2 + q3)
@@ -113,14 +116,7 @@ def _corners_row(drow: np.ndarray, mxr: np.ndarray, myr: np.ndarray, uo: np.ndar
             vo[i] = _to_i32((v * fy + ppy) + _HALF)
     else:
         for i in range(n):
-            z = np.float32(drow[i]) * scale
-            px = z * mxr[i]
-            py = z * myr[i]
-            X = r0 * px + (r3 * py + (r6 * z + t0))
-            Y = r1 * px + (r4_ * py + (r7 * z + t1))
-            Z = r2_ * px + (r5_ * py + (r8 * z + t2))
-            u = X / Z
-            v = Y / Z
+            u, v = _colour_plane(np.float32(drow[i]) * scale, mxr[i], myr[i], rot, tr)
             uo[i] = _to_i32((u * fx + ppx) + _HALF)
             vo[i] = _to_i32((v * fy + ppy) + _HALF)
 
@@ -301,6 +297,14 @@ class DepthAligner:
     @property
     def scale32(self) -> np.float32:
         return F32(self.depth_scale)
+
+    def for_units(self, units: float) -> "DepthAligner | None":
+        """This aligner for depth in `units` (itself where the float32 unit is the same), None
+        where it would not match rs.align. rs.align's x86 build keeps the unit of the first frame
+        it aligns for the rest of the stream: the callers build for that frame's unit."""
+        if F32(units) == self.scale32:
+            return self
+        return DepthAligner.create(self.depth, self.color, self.rotation, self.translation, units)
 
     def align(self, depth: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """Depth (Hd x Wd uint16) on the colour grid (Hc x Wc uint16, 0 = no depth)."""

@@ -565,8 +565,7 @@ class RealSenseCamera:
             d = fs.get_depth_frame()
             if d:
                 st.aligned_once = True
-                if np.float32(d.get_units()) != st.aligner.scale32:
-                    _rebuild_aligner(st, float(d.get_units()))
+                _aligner_for_units(st, float(d.get_units()))
         if st.aligner is None:
             aligned = st.align.process(fs)
             color = aligned.get_color_frame()
@@ -643,12 +642,14 @@ def _aligned_depth(st: _Stream, depth: Any) -> np.ndarray:
     return st.aligner.align(np.asanyarray(depth.get_data()))
 
 
-def _rebuild_aligner(st: _Stream, units: float) -> None:
-    """A first frame in another depth unit than the sensor option said: rs.align (its x86
-    build) keeps the unit of the first frame it aligns for the rest of the stream, so the
-    aligner takes that one too (or gives way to rs.align if it cannot)."""
+def _aligner_for_units(st: _Stream, units: float) -> None:
+    """The stream's first frame: its depth unit may differ from what the sensor option said;
+    rs.align (its x86 build) keeps that first unit for the rest of the stream, so the aligner
+    takes it too (or gives way to rs.align if it cannot)."""
     al = st.aligner
-    st.aligner = DepthAligner.create(al.depth, al.color, al.rotation, al.translation, units)
+    st.aligner = al.for_units(units)
+    if st.aligner is al:
+        return
     if st.aligner is None:
         log.warning("camera %s: depth unit %r: rs.align aligns depth from here", st.serial, units)
     else:

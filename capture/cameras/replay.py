@@ -270,11 +270,9 @@ class RealSenseFileCamera:
         raw = np.asanyarray(depth.get_data())
         if self._aligner is None:
             return np.array(raw, dtype=np.uint16, copy=True)
-        if np.float32(depth.get_units()) != self._aligner.scale32:     # as rs.align: the frame's unit
-            self._aligner, _ = choose_aligner(self._aligner.depth, self._aligner.color, self._aligner.rotation,
-                                              self._aligner.translation, float(depth.get_units()))
-            if self._aligner is None:
-                raise CameraError(f"{self.path}: depth unit {depth.get_units()} cannot be aligned here")
+        self._aligner = self._aligner.for_units(float(depth.get_units()))    # as rs.align: the frame's unit
+        if self._aligner is None:
+            raise CameraError(f"{self.path}: depth unit {depth.get_units()} cannot be aligned here")
         return self._aligner.align(raw)
 
     def read(self, timeout_s: float = 1.0) -> RGBDFrame | None:
