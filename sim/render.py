@@ -165,22 +165,10 @@ def _breadboard(xw: np.ndarray, yw: np.ndarray, footprint: np.ndarray, rng: np.r
 
 
 def _merge_boxes(boxes, gap: int) -> tuple[tuple[int, int, int, int], ...]:
-    """Inclusive pixel boxes, those less than `gap` px apart merged into their bounding box."""
-    out = [tuple(int(x) for x in b) for b in boxes]
-    merged = True
-    while merged and len(out) > 1:
-        merged = False
-        for i in range(len(out)):
-            for j in range(i + 1, len(out)):
-                a, b = out[i], out[j]
-                if (a[0] - gap <= b[2] and b[0] - gap <= a[2] and a[1] - gap <= b[3] and b[1] - gap <= a[3]):
-                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
-                    del out[j]
-                    merged = True
-                    break
-            if merged:
-                break
-    return tuple(out)
+    """Inclusive pixel boxes, those less than `gap` px apart merged into their bounding box
+    (`_merge_boxes_nb`, the frame kernel's merge, for boxes given as a sequence)."""
+    arr = np.asarray([[int(x) for x in b] for b in boxes], dtype=np.int64).reshape(-1, 4)
+    return tuple(map(tuple, _merge_boxes_nb(arr, int(gap)).tolist()))
 
 
 def _union(boxes) -> tuple[int, int, int, int] | None:
@@ -269,7 +257,8 @@ def _mark_thin_rows(prims, fx):
 
 @nb.njit(cache=True, nogil=True)
 def _merge_boxes_nb(boxes, gap):
-    """`_merge_boxes` on an (n, 4) int64 array: the same merges in the same order."""
+    """(n, 4) int64 inclusive boxes, those less than `gap` px apart merged into their bounding
+    box: repeatedly the first pair found (i < j), j taken out, until none merges."""
     out = boxes.copy()
     m = out.shape[0]
     merged = True
@@ -295,24 +284,11 @@ def _merge_boxes_nb(boxes, gap):
 
 @nb.njit(cache=True, nogil=True)
 def _restore_nb(dst, src, box):
-    """`_restore` (box (4,) inclusive; u1 < u0: nothing)."""
+    """`_restore` (box (4,) inclusive; u1 < u0: nothing), for 2-d and 3-d images."""
     u0, v0, u1, v1 = box[0], box[1], box[2], box[3]
     if u1 < u0 or v1 < v0:
         return
-    for v in range(v0, v1 + 1):
-        for u in range(u0, u1 + 1):
-            dst[v, u] = src[v, u]
-
-
-@nb.njit(cache=True, nogil=True)
-def _restore3_nb(dst, src, box):
-    u0, v0, u1, v1 = box[0], box[1], box[2], box[3]
-    if u1 < u0 or v1 < v0:
-        return
-    for v in range(v0, v1 + 1):
-        for u in range(u0, u1 + 1):
-            for c in range(dst.shape[2]):
-                dst[v, u, c] = src[v, u, c]
+    dst[v0:v1 + 1, u0:u1 + 1] = src[v0:v1 + 1, u0:u1 + 1]
 
 
 @nb.njit(cache=True, nogil=True)
@@ -342,7 +318,7 @@ def _frame_kernel(draw, prims, fx, fy, cx, cy, reach_px, xn, yn, lights, ambient
         if not ok.all():
             return 1, none4, ring, none4, none4, c_out, d_out
         if restore[0]:
-            _restore3_nb(rgb, s_rgb, rbox)
+            _restore_nb(rgb, s_rgb, rbox)
         if restore[1]:
             _restore_nb(zcol, s_z, rbox)
         if restore[2]:

@@ -358,6 +358,26 @@ def test_one_call_frame_equals_render_then_sensor(load, opts):
         assert np.array_equal(o.color, c) and np.array_equal(o.depth, d) and np.array_equal(o.frame.color, fc)
 
 
+def _merge_reference(boxes, gap):
+    """The merge as the renderer did it in Python before it was compiled: the first pair found
+    (i < j) closer than gap merged, j taken out, until none merges."""
+    out = [tuple(int(x) for x in b) for b in boxes]
+    merged = True
+    while merged and len(out) > 1:
+        merged = False
+        for i in range(len(out)):
+            for j in range(i + 1, len(out)):
+                a, b = out[i], out[j]
+                if (a[0] - gap <= b[2] and b[0] - gap <= a[2] and a[1] - gap <= b[3] and b[1] - gap <= a[3]):
+                    out[i] = (min(a[0], b[0]), min(a[1], b[1]), max(a[2], b[2]), max(a[3], b[3]))
+                    del out[j]
+                    merged = True
+                    break
+            if merged:
+                break
+    return tuple(out)
+
+
 def test_merge_boxes_compiled_equals_python():
     from sim.render import _merge_boxes, _merge_boxes_nb
     rng = np.random.default_rng(2)
@@ -365,4 +385,6 @@ def test_merge_boxes_compiled_equals_python():
         for _ in range(20):
             lo = rng.integers(0, 600, (n, 2))
             b = np.column_stack([lo, lo + rng.integers(0, 60, (n, 2))]).astype(np.int64)
-            assert tuple(map(tuple, _merge_boxes_nb(b, 8).tolist())) == _merge_boxes(b, gap=8)
+            want = _merge_reference(b, gap=8)
+            assert tuple(map(tuple, _merge_boxes_nb(b, 8).tolist())) == want
+            assert _merge_boxes([tuple(r) for r in b], gap=8) == want
