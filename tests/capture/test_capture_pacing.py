@@ -109,11 +109,19 @@ def test_fast_mode_loses_no_frame_when_the_camera_thread_is_not_run():
     clock = _DeschedulingClock(8.0)
     cfg = CameraConfig(stall_timeout_s=5.0)
     fake = FakeD435(StandInWorld(), clock, cfg)
-    cam = RealSenseCamera(cfg, clock, device=fake)
+    got = _stream(fake, RealSenseCamera(cfg, clock, device=fake), 15)
+    # the clock waited for the camera between frames too: nothing skipped as late, no gap
+    assert fake.stats["skipped_late"] == 0, fake.stats
+    assert [f.frame_number for f in got] == list(range(got[0].frame_number, got[0].frame_number + 15))
+    assert all(f.dropped_before == 0 for f in got[1:])
+
+
+def _stream(fake, cam, n: int) -> list:
+    """The first n frames the driver gives; the fake camera must not have failed meanwhile."""
     cam.open()
     try:
         got = []
-        while len(got) < 15:
+        while len(got) < n:
             f = cam.read(5.0)
             assert f is not None, cam.stats
             got.append(f)
@@ -121,10 +129,7 @@ def test_fast_mode_loses_no_frame_when_the_camera_thread_is_not_run():
         cam.close()
         fake.stop()
     assert fake.error is None, fake.error
-    # the clock waited for the camera between frames too: nothing skipped as late, no gap
-    assert fake.stats["skipped_late"] == 0, fake.stats
-    assert [f.frame_number for f in got] == list(range(got[0].frame_number, got[0].frame_number + 15))
-    assert all(f.dropped_before == 0 for f in got[1:])
+    return got
 
 
 
@@ -159,17 +164,7 @@ def _arrival_after_delivery_us(host_stamps: bool = True, n: int = 20) -> list[fl
     """Per frame: the driver's arrival stamp minus the fake's modelled delivery instant (its
     readout plus the fixed readout latency), in us."""
     clock, fake, cam = _paced_camera(host_stamps)
-    cam.open()
-    try:
-        got = []
-        while len(got) < n:
-            f = cam.read(5.0)
-            assert f is not None, cam.stats
-            got.append(f)
-    finally:
-        cam.close()
-        fake.stop()
-    assert fake.error is None, fake.error
+    got = _stream(fake, cam, n)
     out = []
     for f in got[2:]:
         ft = fake.frame_truth(f.frame_number)

@@ -47,21 +47,6 @@ def dump(root: str, out: str) -> None:
     if not os.path.abspath(sim.__file__).startswith(os.path.abspath(root)):
         raise SystemExit(f"sim imported from {sim.__file__}, not from {root}")
     res: dict[str, np.ndarray] = {}
-
-    def put(key, obs, full):
-        tr = obs.truth
-        f = obs.frame
-        msg = tr.to_message().SerializeToString()
-        res[key + "/hash"] = _digest([obs.color, obs.depth, f.color, f.depth_m, f.pid, f.labels(), f.stats]
-                                     + [getattr(tr, n) for n in FIELDS] + [np.frombuffer(msg, np.uint8)])
-        if full:
-            for name, a in (("color", obs.color), ("depth", obs.depth), ("fcolor", f.color), ("fdepth", f.depth_m),
-                            ("labels", f.labels()), ("stats", f.stats), ("msg", np.frombuffer(msg, np.uint8)),
-                            ("meta", np.array([tr.timestamp, tr.frame_number]))):
-                res[f"{key}/{name}"] = a
-            for n in FIELDS:
-                res[f"{key}/t_{n}"] = np.asarray(getattr(tr, n))
-
     kept = []
     for load in ("free", "fe1", "fe2", "fe3"):
         clock = ManualClock(t0=10**18)
@@ -71,13 +56,13 @@ def dump(root: str, out: str) -> None:
             w.motors.command(q)
             clock.sleep(1 / 30)
             o = w.observe(clock.now_ns())
-            put(f"{load}/{i}", o, i % 6 == 0)
+            _put(res, f"{load}/{i}", o, i % 6 == 0)
             if i % 6 == 0:
                 kept.append(o)
             del o
             if i == 100:
-                put(f"{load}/late", w.observe(clock.now_ns() - 50_000_000), True)
-                put(f"{load}/snap", w.snapshot(qs[50], t_ns=5), True)
+                _put(res, f"{load}/late", w.observe(clock.now_ns() - 50_000_000), True)
+                _put(res, f"{load}/snap", w.snapshot(qs[50], t_ns=5), True)
         tex = np.random.default_rng(0).integers(40, 220, (32, 48, 3)).astype(np.uint8)
         cTb = np.eye(4)
         cTb[:3, 3] = [0.02, 0.03, 0.30]
@@ -85,14 +70,14 @@ def dump(root: str, out: str) -> None:
         for i in range(3):
             w.motors.command(qs[-1] * (1 - 0.2 * i))
             clock.sleep(1 / 30)
-            put(f"{load}/board{i}", w.observe(clock.now_ns()), True)
+            _put(res, f"{load}/board{i}", w.observe(clock.now_ns()), True)
         w.set_boards([])
         for i in range(3):
             w.motors.command(qs[-1] * 0.3 * i)
             clock.sleep(1 / 30)
-            put(f"{load}/after{i}", w.observe(clock.now_ns()), True)
+            _put(res, f"{load}/after{i}", w.observe(clock.now_ns()), True)
     for j, o in enumerate(kept):
-        res[f"kept/{j}"] = _digest([o.color, o.depth, o.frame.color, o.frame.depth_m, o.frame.pid, o.frame.labels()])
+        res[f"kept/{j}"] = _kept(o)
     np.savez(out, **res)
     print(f"{out}: {sum(k.endswith('/hash') for k in res)} frames")
 
@@ -139,22 +124,31 @@ def dump_long(root: str, out: str) -> None:
                 _put(res, f"{load}/late{i}", w.observe(clock.now_ns() - 40_000_000), True)
                 _put(res, f"{load}/snap{i}", w.snapshot(traj.q_at(t / 2), t_ns=i), True)
     for j, o in enumerate(kept):
-        res[f"kept/{j}"] = _digest([o.color, o.depth, o.frame.color, o.frame.depth_m, o.frame.pid, o.frame.labels()])
+        res[f"kept/{j}"] = _kept(o)
     np.savez(out, **res)
     n_frames = sum(k.endswith('/hash') for k in res)
     print(f"{out}: {n_frames} frames, {rest} of them at rest (the last frame's buffers again)")
 
 
 def _put(res, key, obs, full):
+    """One observation: its hash always, its arrays too when `full`."""
     tr = obs.truth
     f = obs.frame
     msg = tr.to_message().SerializeToString()
     res[key + "/hash"] = _digest([obs.color, obs.depth, f.color, f.depth_m, f.pid, f.labels(), f.stats]
                                  + [getattr(tr, n) for n in FIELDS] + [np.frombuffer(msg, np.uint8)])
     if full:
-        for name, a in (("color", obs.color), ("depth", obs.depth), ("fdepth", f.depth_m), ("labels", f.labels()),
-                        ("stats", f.stats), ("msg", np.frombuffer(msg, np.uint8))):
+        for name, a in (("color", obs.color), ("depth", obs.depth), ("fcolor", f.color), ("fdepth", f.depth_m),
+                        ("labels", f.labels()), ("stats", f.stats), ("msg", np.frombuffer(msg, np.uint8)),
+                        ("meta", np.array([tr.timestamp, tr.frame_number]))):
             res[f"{key}/{name}"] = a
+        for n in FIELDS:
+            res[f"{key}/t_{n}"] = np.asarray(getattr(tr, n))
+
+
+def _kept(o) -> np.ndarray:
+    """A held observation's images, hashed at the end of the run (buffers must not be reused)."""
+    return _digest([o.color, o.depth, o.frame.color, o.frame.depth_m, o.frame.pid, o.frame.labels()])
 
 
 def compare(path_a: str, path_b: str) -> int:
