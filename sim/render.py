@@ -763,13 +763,11 @@ class Renderer:
         when other threads keep the lock busy (a fast capture session). Anything else, or a scene
         the kernel declines, goes through `render` and `sensor`."""
         if boards or any(self.camera.dist) or self.h < 2 or self.w < 2:
-            frame = self.render(prims_world, boards)
-            return (frame,) + self.sensor(frame, rng)
+            return self._render_then_sense(prims_world, boards, rng)
         prims = raycast.transform_prims(np.asarray(prims_world, float).reshape(-1, raycast.NCOL), self.cTw)
         prims = np.ascontiguousarray(self._mark_thin(prims))
         if not len(prims):
-            frame = self.render(prims_world, boards)
-            return (frame,) + self.sensor(frame, rng)
+            return self._render_then_sense(prims_world, boards, rng)
         cfg = self.camera.depth_noise
         if not self.options.depth_noise:
             cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})
@@ -809,8 +807,7 @@ class Renderer:
             if status == 1:
                 # a solid at or behind the camera: the numpy boxes (nothing was drawn or drawn)
                 rng.bit_generator.state = state
-                frame = self.render(prims_world, boards)
-                return (frame,) + self.sensor(frame, rng)
+                return self._render_then_sense(prims_world, boards, rng)
             if status == 2:
                 self._work = None
                 raise RenderError("render: primitive labels must be integers in 0..255")
@@ -823,6 +820,12 @@ class Renderer:
             changed = list(map(tuple, changed.tolist()))
             self._zwork = (zf0, zf, edge, _union(changed), frame.render_id, changed)
             return frame, color if self._tile is not None else rgb, depth
+
+    def _render_then_sense(self, prims_world: np.ndarray, boards, rng: np.random.Generator
+                           ) -> tuple[Frame, np.ndarray, np.ndarray]:
+        """render_and_sense's two-call path (boards, a distorted camera, what the kernel declines)."""
+        frame = self.render(prims_world, boards)
+        return (frame,) + self.sensor(frame, rng)
 
     def _kernel(self, draw, prims, work, restore, stats, zf0, edge0, zf, edge, zbox, reuse_rows, scan, cfg, rng):
         """`_frame_kernel` with the random draws `sensor` makes, in its order."""
