@@ -186,14 +186,23 @@ class LightQueue:
         return len(self._d)
 
 
+_F64, _I64 = np.dtype(np.float64), np.dtype(np.int64)
+_TendonState = M.TendonState
+
+
 def _floats(v: Any) -> list[float]:
-    """A float vector as a list for protobuf; ndarray.tolist() gives the same floats ~3x faster."""
+    """A float vector as a list for protobuf; ndarray.tolist() gives the same floats ~3x faster
+    (the driver's float64 arrays take the first test, the cheapest)."""
+    if type(v) is np.ndarray and (v.dtype is _F64 or v.dtype.kind == "f"):
+        return v.tolist()
     if isinstance(v, np.ndarray) and v.dtype.kind == "f":
         return v.tolist()
     return [float(x) for x in v]
 
 
 def _ints(v: Any) -> list[int]:
+    if type(v) is np.ndarray and (v.dtype is _I64 or v.dtype.kind in "iu"):
+        return v.tolist()
     if isinstance(v, np.ndarray) and v.dtype.kind in "iu":
         return v.tolist()
     return [int(x) for x in v]
@@ -217,6 +226,7 @@ class _Session:
         self.last_event_ns = 0
         self.last_state_ns = 0
         self.reorder_reported = False
+        self._serial_registered = False
         self._pending_cmds: deque = deque()    # (TendonCommand, ack deadline ns), program thread only
         self.stop_reason = ""
         self.reason_lock = threading.Lock()
@@ -299,26 +309,33 @@ class _Session:
 
     # ------------------------------------------------------------ serial
     def on_sample(self, s: EncoderSample) -> None:
-        """Controller reader thread: must not block."""
-        if "serial" not in self.thread_ids:
+        """Controller reader thread: must not block.
+
+        Once per encoder report (500 a second), so its Python is kept short: the sample's
+        count goes to a counter only this thread writes (no lock), and the message is built
+        from the driver's arrays by one tolist() each (the same floats and ints)."""
+        if not self._serial_registered:
+            self._serial_registered = True
             self._register_thread("serial")
         if not self.serial_open:
             return
-        t = int(s.host_ns)
+        t = s.host_ns
+        if type(t) is not int:
+            t = int(t)
         if not self.history.add(s) and not self.reorder_reported:
             self.reorder_reported = True
             self.event("warning", "encoder_time_not_increasing",
                        f"encoder report {s.seq} at {t} ns is not after the previous one; such reports "
                        f"are kept in /tendons/state (time nudged by 1 ns) but not used for frame sync")
         if self.t_start and self.t_start <= t < self.t_end:
-            self.stats.add("encoder_samples")
+            self.stats.add_owned("encoder_samples")
         if t <= self.last_state_ns:                  # the topic's times strictly increase
             t = self.last_state_ns + 1
         self.last_state_ns = t
-        msg = M.TendonState(timestamp=t, seq=int(s.seq), mcu_time_us=int(s.mcu_time_us),
-                            arrival_ns=int(s.arrival_ns), q=_floats(s.q), counts=_ints(s.counts),
-                            current=[] if s.current is None else _floats(s.current),
-                            status=int(s.status))
+        cur = s.current
+        msg = _TendonState(timestamp=t, seq=int(s.seq), mcu_time_us=int(s.mcu_time_us),
+                           arrival_ns=int(s.arrival_ns), q=_floats(s.q), counts=_ints(s.counts),
+                           current=() if cur is None else _floats(cur), status=int(s.status))
         if not self.light_q.offer((M.TOPIC_TENDON_STATE, msg, t)):
             self.stats.add("state_drops")
 

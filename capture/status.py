@@ -51,6 +51,14 @@ class Stats:
         with self._lock:
             setattr(self._c, name, getattr(self._c, name) + n)
 
+    def add_owned(self, name: str, n: int = 1) -> None:
+        """`add` for a counter that only the calling thread ever writes (the serial reader's
+        encoder_samples, 500 a second): without the lock. The update is a read and a write of
+        one attribute, which no other writer can interleave with; snapshots read it as they
+        read the rest."""
+        c = self._c
+        setattr(c, name, getattr(c, name) + n)
+
     def peak(self, name: str, value: int) -> None:
         with self._lock:
             if value > getattr(self._c, name):

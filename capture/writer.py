@@ -15,8 +15,10 @@ as the library's) and every message goes to mcap's add_message on a cached chann
 
 from __future__ import annotations
 
+import io
 import json
 import logging
+import struct
 import threading
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +32,8 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+from mcap.opcode import Opcode
+from mcap.records import MessageIndex
 from mcap.well_known import MessageEncoding
 from mcap.writer import CompressionType
 from mcap_protobuf.schema import register_schema
@@ -43,6 +47,9 @@ from tdcr import zstd_level
 log = logging.getLogger(__name__)
 
 PART_SUFFIX = ".part"
+# an MCAP Message record's opcode, record length and fixed fields (channel, sequence, log and
+# publish time): what mcap's Message.write writes before the data
+_MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR,
               "fatal": Log.FATAL}
 
@@ -97,7 +104,7 @@ def color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Any:
                     encoding="rgb8", step=3 * w, data=np.ascontiguousarray(rgb).tobytes())
 
 
-def encoded_color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Encoded:
+def encoded_color_message(rgb: np.ndarray, t_ns: int, cfg: WriterConfig) -> Pieces:
     """color_message, serialised with the image bytes copied once (the daemon's path)."""
     _check_color(rgb)
     if cfg.color_format == "jpeg":
@@ -153,6 +160,23 @@ class Encoded:
     data: bytes
 
 
+class Pieces:
+    """A serialised protobuf message kept as the buffers it is made of (head, field key and
+    length, the pixels, tail), of class `type`: RecordingWriter copies each straight into the
+    chunk it writes, so a frame's pixels are copied once in all (a joined `Encoded` was copied
+    twice, both times holding the interpreter lock: 614 KB of depth a frame). `data` joins
+    them, for anyone who wants the bytes; the pixels' buffer must not change until written."""
+
+    __slots__ = ("type", "parts", "size")
+
+    def __init__(self, type_: Any, parts: tuple, size: int) -> None:
+        self.type, self.parts, self.size = type_, parts, size
+
+    @property
+    def data(self) -> bytes:
+        return b"".join(self.parts)
+
+
 def _varint(n: int) -> bytes:
     out = bytearray()
     while n > 0x7F:
@@ -162,24 +186,38 @@ def _varint(n: int) -> bytes:
     return bytes(out)
 
 
-def _with_bytes_field(cls: Any, field: str, payload: Any, **fields: Any) -> Encoded:
-    """cls(field=payload, **fields) serialised, the payload (any buffer) copied once.
+# (class, field name) -> (field number, {other field: number}); the descriptors' lookups once
+_FIELD_NUMBERS: dict[tuple[Any, str], tuple[int, dict[str, int]]] = {}
+
+
+def _field_numbers(cls: Any, field: str) -> tuple[int, dict[str, int]]:
+    known = _FIELD_NUMBERS.get((cls, field))
+    if known is None:
+        by_name = cls.DESCRIPTOR.fields_by_name
+        known = _FIELD_NUMBERS[(cls, field)] = (by_name[field].number,
+                                                 {k: f.number for k, f in by_name.items()})
+    return known
+
+
+def _with_bytes_field(cls: Any, field: str, payload: Any, **fields: Any) -> Pieces:
+    """cls(field=payload, **fields) serialised, as pieces: the payload (any buffer) is not
+    copied here but where the writer puts the message into its chunk.
 
     Protobuf writes fields in field-number order; the fields numbered below the payload's are
     serialised by the library before it and those above after it, so the bytes are the
     library's own (tests/capture/test_capture_writer_paths.py checks them)."""
-    number = cls.DESCRIPTOR.fields_by_name[field].number
-    nums = {k: cls.DESCRIPTOR.fields_by_name[k].number for k in fields}
+    number, nums = _field_numbers(cls, field)
     head = cls(**{k: v for k, v in fields.items() if nums[k] < number}).SerializeToString()
     tail = cls(**{k: v for k, v in fields.items() if nums[k] > number}).SerializeToString()
     body = memoryview(payload)
     if not body.nbytes:                      # proto3 leaves an empty bytes field out
-        return Encoded(cls, head + tail)
+        return Pieces(cls, (head, tail), len(head) + len(tail))
     body = body.cast("B")
-    return Encoded(cls, b"".join((head, _varint(number << 3 | 2), _varint(body.nbytes), body, tail)))
+    key = _varint(number << 3 | 2) + _varint(body.nbytes)
+    return Pieces(cls, (head, key, body, tail), len(head) + len(key) + body.nbytes + len(tail))
 
 
-def encoded_depth_message(depth: np.ndarray, t_ns: int) -> Encoded:
+def encoded_depth_message(depth: np.ndarray, t_ns: int) -> Pieces:
     """depth_message, serialised with the pixels copied once (the daemon's per-frame path)."""
     _check_depth(depth)
     h, w = depth.shape
@@ -254,6 +292,8 @@ class RecordingWriter:
         self._w: ProtobufWriter | None = None
         self._seq: dict[str, int] = {}
         self._channels: dict[str, tuple[int, Any]] = {}   # topic -> (channel id, message class)
+        self._fast: tuple | None = None                   # mcap's state for _add_message
+        self._flush_ns = self.cfg.flush_interval_s * 1e9
         self._last_flush_ns: int | None = None
         self._since_flush = 0
         self.bytes_written = 0
@@ -273,6 +313,7 @@ class RecordingWriter:
         self._level()
         self._w = ProtobufWriter(self._fh, chunk_size=self.cfg.chunk_bytes,
                                  compression=comp[self.cfg.compression])
+        self._bind_fast()
         self._hard_flush()
 
     def _level(self) -> None:
@@ -299,26 +340,87 @@ class RecordingWriter:
         self._hard_flush()
 
     def write(self, topic: str, msg: Any, t_ns: int) -> None:
-        """One message: a protobuf message or an `Encoded` one (serialised already)."""
+        """One message: a protobuf message, an `Encoded` one (serialised already) or `Pieces`."""
         if self._w is None:
             raise WriterError(f"{self.path}: writer is not open")
         seq = self._seq.get(topic, 0)
         self._seq[topic] = seq + 1
         self._level()
-        if type(msg) is Encoded:
-            cls, data = msg.type, msg.data
+        tm = type(msg)
+        if tm is Pieces:
+            cls, data = msg.type, msg.parts
+        elif tm is Encoded:
+            cls, data = msg.type, (msg.data,)
         else:
-            cls, data = type(msg), msg.SerializeToString()
+            cls, data = tm, (msg.SerializeToString(),)
         t = int(t_ns)
-        self._w._writer.add_message(channel_id=self._channel(topic, cls), log_time=t, data=data,
-                                    publish_time=t, sequence=seq)
+        cid = self._channel(topic, cls)
+        if self._fast is not None:
+            self._add_message(cid, t, data, seq)
+        else:
+            self._w._writer.add_message(channel_id=cid, log_time=t, data=b"".join(data),
+                                        publish_time=t, sequence=seq)
         self.messages += 1
         self._since_flush += 1
         self.counts[topic] = self.counts.get(topic, 0) + 1
         if self._last_flush_ns is None:
-            self._last_flush_ns = int(t_ns)
-        elif t_ns - self._last_flush_ns >= self.cfg.flush_interval_s * 1e9:
-            self.flush(int(t_ns))
+            self._last_flush_ns = t
+        elif t - self._last_flush_ns >= self._flush_ns:
+            self.flush(t)
+
+    def _bind_fast(self) -> None:
+        """The state mcap's Writer.add_message updates, for `_add_message`; None (the library's
+        own add_message is used) if this mcap keeps it elsewhere than where this was written
+        against (mcap 1.x: name-mangled attributes of Writer, a ChunkBuilder over a BytesIO)."""
+        self._fast = None
+        mw = self._w._writer if self._w is not None else None
+        cb = getattr(mw, "_Writer__chunk_builder", None)
+        st = getattr(mw, "_Writer__statistics", None)
+        fin = getattr(mw, "_Writer__maybe_finalize_chunk", None)
+        size = getattr(mw, "_Writer__chunk_size", None)
+        rw = getattr(cb, "record_writer", None)
+        if cb is None or st is None or fin is None or size is None \
+                or not isinstance(getattr(rw, "_buffer", None), io.BytesIO) \
+                or not all(hasattr(cb, a) for a in ("message_indices", "num_messages",
+                                                    "message_start_time", "message_end_time")):
+            log.debug("mcap writer internals not as expected: messages go through add_message")
+            return
+        self._fast = (mw, cb, st, fin)
+
+    def _add_message(self, cid: int, t: int, parts: tuple, seq: int) -> None:
+        """mcap's Writer.add_message(channel_id=cid, log_time=t, publish_time=t, sequence=seq,
+        data=b"".join(parts)), the same records and statistics, without its per-message
+        dataclass and seven small writes (a third of the writer's Python per message), and
+        with the parts copied straight into the chunk (no joined copy of an image first).
+        tests/capture/test_capture_writer_paths.py checks the files byte for byte."""
+        mw, cb, st, fin = self._fast
+        if st.message_count == 0:
+            st.message_start_time = t
+        elif t < st.message_start_time:
+            st.message_start_time = t
+        if t > st.message_end_time:
+            st.message_end_time = t
+        st.channel_message_counts[cid] += 1
+        st.message_count += 1
+        if cb.num_messages == 0:
+            cb.message_start_time = t
+        elif t < cb.message_start_time:
+            cb.message_start_time = t
+        if t > cb.message_end_time:
+            cb.message_end_time = t
+        buf = cb.record_writer._buffer           # end() replaces it after every chunk
+        idx = cb.message_indices.get(cid)
+        if idx is None:
+            idx = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
+        idx.records.append((t, buf.tell()))
+        cb.num_messages += 1
+        n = 22
+        for p in parts:
+            n += len(p) if type(p) is bytes else memoryview(p).nbytes
+        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, n, cid, seq, t, t))
+        for p in parts:
+            buf.write(p)
+        fin()
 
     def _channel(self, topic: str, cls: Any) -> int:
         """The topic's channel id; its schema and channel are registered on its first message

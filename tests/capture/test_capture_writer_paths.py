@@ -104,3 +104,98 @@ def test_jpeg_of_an_rgb_image_is_bgr_encoded():
     msg = CompressedImage.FromString(W.encoded_color_message(rgb, 1, W.WriterConfig()).data)
     bgr = cv2.imdecode(np.frombuffer(msg.data, np.uint8), cv2.IMREAD_COLOR)
     assert bgr[..., 2].min() > 240 and bgr[..., :2].max() < 15
+
+
+def test_writer_file_is_the_library_file_byte_for_byte(tmp_path):
+    """RecordingWriter's own message records (mcap's add_message written out, images copied
+    straight from their pieces into the chunk) against mcap_protobuf's write_message, one
+    chunk size and no time-based flush: the same file, byte for byte (records, chunk CRCs,
+    message indexes, statistics, summary)."""
+    rng = np.random.default_rng(1)
+    cfg = W.WriterConfig(flush_interval_s=1e6, chunk_bytes=64 * 1024)
+    stream = []
+    for k in range(30):
+        t = 2_000_000_000 + k * 33_333_333
+        depth = rng.integers(0, 4000, (60, 80), dtype=np.uint16)
+        rgb = rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)
+        stream.append((M.TOPIC_COLOR, rgb, t))
+        stream.append((M.TOPIC_DEPTH, depth, t))
+        for j in range(17):
+            tj = t - 40_000_000 + 2_000_000 * j       # log times not in order across topics
+            stream.append((M.TOPIC_TENDON_STATE, M.TendonState(
+                timestamp=tj, seq=17 * k + j, mcu_time_us=7_000_000 + tj // 1000, arrival_ns=tj + 5,
+                q=[1e-3 * j, -2e-3, 0.0, 5e-4], counts=[j, -j, 0, 1], current=[0.15, 0.2, 0.1, 0.12],
+                status=4 * (j % 2)), tj))
+        stream.append((M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k, q=[0.1, 0, 0, 0]), t))
+    stream.append((M.TOPIC_DEPTH, np.zeros((0, 4), np.uint16), stream[-1][2] + 1))   # empty data
+
+    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
+    ours.open()
+    assert ours._fast is not None, "the direct record path is not in use"
+    for topic, msg, t in stream:
+        if topic == M.TOPIC_COLOR:
+            msg = W.encoded_color_message(msg, t, cfg)
+        elif topic == M.TOPIC_DEPTH:
+            msg = W.encoded_depth_message(msg, t)
+        ours.write(topic, msg, t)
+    ours.close()
+
+    ref_path = tmp_path / "ref.mcap"
+    with open(ref_path, "wb") as fh:
+        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes)
+        seq: dict[str, int] = {}
+        for topic, msg, t in stream:
+            if topic == M.TOPIC_COLOR:
+                msg = W.color_message(msg, t, cfg)
+            elif topic == M.TOPIC_DEPTH:
+                msg = W.depth_message(msg, t)
+            n = seq.get(topic, 0)
+            seq[topic] = n + 1
+            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
+        ref.finish()
+    # zstd at level 1 (ours) and 3 (the library's default) compress differently: the messages
+    # here, the bytes in the uncompressed and lz4 files below
+    assert _messages(tmp_path / "ours.mcap") == _messages(ref_path)
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4"])
+def test_writer_file_bytes_equal_the_library_file(tmp_path, compression):
+    """As above, byte for byte, where the chunk compression is level-free (none, lz4)."""
+    from mcap.writer import CompressionType
+    rng = np.random.default_rng(2)
+    cfg = W.WriterConfig(flush_interval_s=1e6, chunk_bytes=32 * 1024, compression=compression)
+    stream = []
+    for k in range(20):
+        t = 3_000_000_000 + k * 33_333_333
+        stream.append((M.TOPIC_DEPTH, rng.integers(0, 4000, (40, 50), dtype=np.uint16), t))
+        for j in range(5):
+            stream.append((M.TOPIC_TENDON_STATE, M.TendonState(timestamp=t + j, seq=5 * k + j,
+                                                               q=[0.1 * j, 0, 0, 0]), t + j - 20_000_000))
+        stream.append((M.TOPIC_EVENTS, W.event_message(t, "info", "x", f"event {k}"), t))
+    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
+    ours.open()
+    assert ours._fast is not None
+    for topic, msg, t in stream:
+        ours.write(topic, W.encoded_depth_message(msg, t) if topic == M.TOPIC_DEPTH else msg, t)
+    ours.close()
+    ref_path = tmp_path / "ref.mcap"
+    comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4}[compression]
+    with open(ref_path, "wb") as fh:
+        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes, compression=comp)
+        seq: dict[str, int] = {}
+        for topic, msg, t in stream:
+            if topic == M.TOPIC_DEPTH:
+                msg = W.depth_message(msg, t)
+            n = seq.get(topic, 0)
+            seq[topic] = n + 1
+            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
+        ref.finish()
+    assert (tmp_path / "ours.mcap").read_bytes() == ref_path.read_bytes()
+
+
+def test_pieces_join_to_the_library_bytes():
+    depth = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    enc = W.encoded_depth_message(depth, 9)
+    assert isinstance(enc, W.Pieces)
+    assert enc.size == len(enc.data)
+    assert enc.data == W.depth_message(depth, 9).SerializeToString()
