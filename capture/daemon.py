@@ -436,7 +436,7 @@ class _Session:
         self._register_thread("program")
         ctrl = self.rig.controller
         step_ns = int(1e9 / self.program.rate_hz)
-        last_q: np.ndarray | None = None
+        last_q: list[float] | None = None       # the last target sent, as Python floats
         last_sent = 0
         max_speed = float(self.program.limits.max_speed_m_s) or None
         failing = False
@@ -454,7 +454,9 @@ class _Session:
                     continue
                 q = self.traj.q_at(rel)
                 now = self.clock.now_ns()
-                if last_q is None or np.max(np.abs(q - last_q)) > 1e-8 or now - last_sent > 5e8:
+                ql = q.tolist()
+                if last_q is None or now - last_sent > 5e8 or \
+                        max(abs(a - b) for a, b in zip(ql, last_q)) > 1e-8:
                     error = ""
                     try:
                         seq = ctrl.move_to(q, max_speed=max_speed)
@@ -467,10 +469,10 @@ class _Session:
                         self.event("warning", "commands_resumed", f"targets reach the controller again (seq {seq})")
                     failing = bool(error)
                     self._command_sent(M.TendonCommand(
-                        timestamp=now, seq=int(seq or 0), kind="position", target=[float(v) for v in q],
+                        timestamp=now, seq=int(seq or 0), kind="position", target=ql,
                         max_speed=max_speed or 0.0, error=error))
                     self.stats.add("commands")
-                    last_q, last_sent = (None if error else q), now
+                    last_q, last_sent = (None if error else ql), now
                 k += 1
         except BaseException as exc:
             self._fail("program thread", exc)

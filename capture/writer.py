@@ -20,6 +20,7 @@ import json
 import logging
 import struct
 import threading
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,10 +33,11 @@ from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
+import mcap.writer as _mcap_writer
 from mcap.opcode import Opcode
-from mcap.records import MessageIndex
+from mcap.records import ChunkIndex, MessageIndex
 from mcap.well_known import MessageEncoding
-from mcap.writer import CompressionType
+from mcap.writer import CompressionType, IndexType
 from mcap_protobuf.schema import register_schema
 from mcap_protobuf.writer import Writer as ProtobufWriter
 
@@ -50,6 +52,10 @@ PART_SUFFIX = ".part"
 # an MCAP Message record's opcode, record length and fixed fields (channel, sequence, log and
 # publish time): what mcap's Message.write writes before the data
 _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
+# a Chunk record up to its compression name: opcode, record length, message start and end time,
+# uncompressed size and CRC, the name's length (then the name and the records' u64 length)
+_CHUNK_HEAD = struct.Struct("<BQQQQII")
+_U64 = struct.Struct("<Q")
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR,
               "fatal": Log.FATAL}
 
@@ -386,6 +392,13 @@ class RecordingWriter:
             log.debug("mcap writer internals not as expected: messages go through add_message")
             return
         self._fast = (mw, cb, st, fin)
+        needed = ("_Writer__compression", "_Writer__enable_crcs", "_Writer__flush", "_Writer__stream",
+                  "_Writer__record_builder", "_Writer__index_types", "_Writer__chunk_indices",
+                  "_Writer__enable_data_crcs", "_Writer__finalize_chunk")
+        if all(hasattr(mw, a) for a in needed) and not mw._Writer__enable_data_crcs:
+            # the instance's attribute is what Writer's own calls (__maybe_finalize_chunk,
+            # flush, finish) look up first
+            mw._Writer__finalize_chunk = self._finalize_chunk
 
     def _add_message(self, cid: int, t: int, parts: tuple, seq: int) -> None:
         """mcap's Writer.add_message(channel_id=cid, log_time=t, publish_time=t, sequence=seq,
@@ -421,6 +434,47 @@ class RecordingWriter:
         for p in parts:
             buf.write(p)
         fin()
+
+    def _finalize_chunk(self) -> None:
+        """mcap's Writer.__finalize_chunk, the same Chunk record, index and statistics, with the
+        compressed chunk handed to the file as it is instead of first copied into the writer's
+        record buffer (~0.4 MB a frame copied holding the interpreter lock)."""
+        mw, cb, st, _ = self._fast
+        if cb.num_messages == 0:
+            return
+        st.chunk_count += 1
+        chunk_data = cb.end()
+        comp = mw._Writer__compression
+        if comp == CompressionType.LZ4:
+            name, data = "lz4", _mcap_writer.lz4.frame.compress(chunk_data)
+        elif comp == CompressionType.ZSTD:
+            name, data = "zstd", _mcap_writer.zstandard.compress(chunk_data)   # tdcr.zstd_level's
+        else:
+            name, data = "", chunk_data
+        crc = zlib.crc32(chunk_data) if mw._Writer__enable_crcs else 0
+        mw._Writer__flush()
+        stream = mw._Writer__stream
+        start = stream.tell()
+        nm = name.encode()
+        head = _CHUNK_HEAD.pack(Opcode.CHUNK, 8 + 8 + 8 + 4 + 4 + len(nm) + 8 + len(data),
+                                cb.message_start_time, cb.message_end_time, len(chunk_data), crc,
+                                len(nm)) + nm + _U64.pack(len(data))
+        stream.write(head)
+        stream.write(data)
+        index = ChunkIndex(message_start_time=cb.message_start_time, message_end_time=cb.message_end_time,
+                           chunk_start_offset=start, chunk_length=len(head) + len(data),
+                           message_index_offsets={}, message_index_length=0, compression=name,
+                           compressed_size=len(data), uncompressed_size=len(chunk_data))
+        rb = mw._Writer__record_builder
+        offset = stream.tell()
+        if mw._Writer__index_types & IndexType.MESSAGE:
+            for cid, mi in cb.message_indices.items():
+                index.message_index_offsets[cid] = offset + rb.count
+                mi.write(rb)
+        index.message_index_length = rb.count
+        mw._Writer__flush()
+        mw._Writer__chunk_indices.append(index)
+        cb.reset()
 
     def _channel(self, topic: str, cls: Any) -> int:
         """The topic's channel id; its schema and channel are registered on its first message

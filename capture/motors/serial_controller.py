@@ -329,7 +329,12 @@ class SerialController:
                                          int(round(max_speed * cpm)), int(round(max_accel * cpm))))
 
     def wait_ack(self, seq: int, timeout_s: float = 1.0) -> P.Ack | None:
-        """The controller's Ack of command `seq` (check `.ok`, `.code_name`), None on timeout."""
+        """The controller's Ack of command `seq` (check `.ok`, `.code_name`), None on timeout.
+
+        timeout_s <= 0 (the daemon's program thread asks so every step) only looks: one dict
+        lookup, atomic under the interpreter lock, without the condition or a clock read."""
+        if timeout_s <= 0:
+            return self._acks.get(seq & 0xFFFF)
         deadline = self.clock.now_ns() + int(timeout_s * 1e9)
         with self._ack_cv:
             while (seq & 0xFFFF) not in self._acks:

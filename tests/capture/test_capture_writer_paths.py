@@ -158,12 +158,14 @@ def test_writer_file_is_the_library_file_byte_for_byte(tmp_path):
     assert _messages(tmp_path / "ours.mcap") == _messages(ref_path)
 
 
-@pytest.mark.parametrize("compression", ["none", "lz4"])
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
 def test_writer_file_bytes_equal_the_library_file(tmp_path, compression):
-    """As above, byte for byte, where the chunk compression is level-free (none, lz4)."""
+    """As above, byte for byte, where both compress alike (no compression, lz4, zstd at the
+    library's level 3), with one time-based flush (a chunk closed early) on the way."""
     from mcap.writer import CompressionType
     rng = np.random.default_rng(2)
-    cfg = W.WriterConfig(flush_interval_s=1e6, chunk_bytes=32 * 1024, compression=compression)
+    cfg = W.WriterConfig(flush_interval_s=1e6, chunk_bytes=32 * 1024, compression=compression,
+                         zstd_level=3)
     stream = []
     for k in range(20):
         t = 3_000_000_000 + k * 33_333_333
@@ -175,20 +177,25 @@ def test_writer_file_bytes_equal_the_library_file(tmp_path, compression):
     ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
     ours.open()
     assert ours._fast is not None
-    for topic, msg, t in stream:
+    assert ours._w._writer._Writer__finalize_chunk == ours._finalize_chunk, "own chunk records not in use"
+    for i, (topic, msg, t) in enumerate(stream):
         ours.write(topic, W.encoded_depth_message(msg, t) if topic == M.TOPIC_DEPTH else msg, t)
+        if i == 50:
+            ours.flush(t)
     ours.close()
     ref_path = tmp_path / "ref.mcap"
-    comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4}[compression]
+    comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
     with open(ref_path, "wb") as fh:
         ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes, compression=comp)
         seq: dict[str, int] = {}
-        for topic, msg, t in stream:
+        for i, (topic, msg, t) in enumerate(stream):
             if topic == M.TOPIC_DEPTH:
                 msg = W.depth_message(msg, t)
             n = seq.get(topic, 0)
             seq[topic] = n + 1
             ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
+            if i == 50:
+                ref._writer.flush()
         ref.finish()
     assert (tmp_path / "ours.mcap").read_bytes() == ref_path.read_bytes()
 
