@@ -474,6 +474,18 @@ def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter
     info[2] = nshoot
 
 
+# the same solve entered without releasing the interpreter lock (a compiled call of `_newton`
+# keeps it: nogil only acts where Python calls in). The world's frame path solves between Python
+# steps of one frame: a release there hands the lock to whichever thread waits for it, and under
+# contention getting it back costs up to a switch interval (5 ms) for a ~0.3 ms solve.
+@njit(cache=True)
+def _newton_held(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
+                 smooth_out, store):
+    """`_newton`, keeping the interpreter lock."""
+    _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
+            smooth_out, store)
+
+
 # ---------------------------------------------------------------------------------------------
 # results
 
@@ -558,9 +570,14 @@ class Shape:
 
     def points_at(self, s_query) -> np.ndarray:
         """(K, 3) backbone points; cubic Hermite between nodes using the exact tangents R e3."""
-        _, k, _, (h, c0, c1, c2, c3) = self._lookup(s_query)
-        p0, p1 = self.p[k], self.p[k + 1]
-        m0, m1 = self.R[k, :, 2] * h, self.R[k + 1, :, 2] * h
+        _, k, _, basis = self._lookup(s_query)
+        p, R = self.p, self.R
+        if type(p) is np.ndarray and type(R) is np.ndarray and p.dtype == np.float64 \
+                and R.dtype == np.float64 and p.ndim == 2 and R.ndim == 3:
+            return _hermite(p, R, k, *basis)              # the same operations, compiled
+        h, c0, c1, c2, c3 = basis
+        p0, p1 = p[k], p[k + 1]
+        m0, m1 = R[k, :, 2] * h, R[k + 1, :, 2] * h
         return c0 * p0 + c1 * m0 + c2 * p1 + c3 * m1
 
     def frames_at(self, s_query) -> np.ndarray:
@@ -569,6 +586,24 @@ class Shape:
         R0 = self.R[k]
         rel = np.einsum("kji,kjl->kil", R0, self.R[k + 1])
         return R0 @ _so3_exp(_so3_log(rel) * t[:, None])
+
+
+# keeps the interpreter lock (a call is a few microseconds): one call instead of ~13 small numpy
+# ones, each of which may hand the lock to a waiting thread
+@njit(cache=True)
+def _hermite(p, R, k, h, c0, c1, c2, c3):
+    """`Shape.points_at`'s numpy expression element by element, in its order and rounding:
+    c0 p0 + c1 (R0 e3 h) + c2 p1 + c3 (R1 e3 h), summed left to right (no contraction)."""
+    n = k.shape[0]
+    out = np.empty((n, 3))
+    for i in range(n):
+        a = k[i]
+        hi = h[i, 0]
+        for d in range(3):
+            m0 = R[a, d, 2] * hi
+            m1 = R[a + 1, d, 2] * hi
+            out[i, d] = c0[i, 0] * p[a, d] + c1[i, 0] * m0 + c2[i, 0] * p[a + 1, d] + c3[i, 0] * m1
+    return out
 
 
 # memo of Shape._lookup: (node grid bytes, query bytes) -> read-only arrays; a handful of query
@@ -617,7 +652,8 @@ class StaticsModel:
     def __init__(self, robot: RobotConfig | None = None, load: Load | str | None = None,
                  world_T_base: np.ndarray | None = None, gravity: float = STANDARD_GRAVITY,
                  n_segments: int = DEFAULT_SEGMENTS, tol: float = 1e-10, max_iter: int = 40,
-                 exact_tendon_direction: bool = True, shear_extension: bool = False) -> None:
+                 exact_tendon_direction: bool = True, shear_extension: bool = False,
+                 keep_gil: bool = False) -> None:
         self.robot = (robot or RobotConfig()).validate()
         self.load = as_load(load).validate(length=self.robot.length)
         T = np.eye(4) if world_T_base is None else np.asarray(world_T_base, dtype=float)
@@ -635,6 +671,10 @@ class StaticsModel:
         self.tol = float(tol)
         self.max_iter = int(max_iter)
         self.shear_extension = bool(shear_extension)
+        # keep_gil: solve without releasing the interpreter lock (`_newton_held`), for a caller
+        # whose solve sits inside a Python-heavy step (SimWorld's frames); the default releases
+        # it so that models in several threads solve in parallel
+        self.keep_gil = bool(keep_gil)
         rb = self.robot
         L = rb.length
         self.s = np.linspace(0.0, L, n_segments + 1)
@@ -678,6 +718,7 @@ class StaticsModel:
         return state
 
     def __setstate__(self, state: dict) -> None:
+        self.keep_gil = False                    # (a state pickled before the option)
         self.__dict__.update(state)
         self._lock = threading.Lock()
 
@@ -717,9 +758,10 @@ class StaticsModel:
         """One Newton solve from x (in place); stores nodes into self._out_* on the way out."""
         info = np.zeros(3)
         self._ipar[_I_MODE] = mode
-        _newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
-                self._ipar, self._par, self.tol, self.max_iter, self._out_p, self._out_r, info,
-                self._out_smooth, True)
+        newton = _newton_held if self.keep_gil else _newton
+        newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
+               self._ipar, self._par, self.tol, self.max_iter, self._out_p, self._out_r, info,
+               self._out_smooth, True)
         return info
 
     def _solve(self, mode: int, q: np.ndarray, tau: np.ndarray) -> Shape:

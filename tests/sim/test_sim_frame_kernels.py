@@ -1,0 +1,69 @@
+"""The compiled twins of SimWorld.observe's numpy steps: the same bits as the numpy expressions
+they replace (tests/sim/render_reference.py checks whole worlds against an older tree)."""
+
+import numpy as np
+
+from sim.statics import Shape, StaticsModel
+from sim.world import _truth_parts, _truth_parts_np
+
+
+def _bits(a) -> np.ndarray:
+    return np.ascontiguousarray(a, np.float64).view(np.int64)
+
+
+def test_points_at_kernel_is_the_numpy_hermite_bit_for_bit():
+    rng = np.random.default_rng(3)
+    for _ in range(300):
+        n = int(rng.integers(3, 40))
+        s = np.linspace(0.0, rng.uniform(0.05, 1.0), n)
+        p = rng.standard_normal((n, 3)) * 10.0 ** int(rng.integers(-6, 3))
+        R = rng.standard_normal((n, 3, 3))
+        shape = Shape(s=s, p=p, R=R, tension=np.zeros(4))
+        q = rng.uniform(0.0, s[-1], int(rng.integers(1, 60)))
+        q[0] = s[-1]                                   # the last node (k clipped to n - 2)
+        _, k, _, (h, c0, c1, c2, c3) = shape._lookup(q)
+        ref = c0 * p[k] + c1 * (R[k, :, 2] * h) + c2 * p[k + 1] + c3 * (R[k + 1, :, 2] * h)
+        np.testing.assert_array_equal(_bits(shape.points_at(q)), _bits(ref))
+    # non-float arrays take the numpy path, with the same result as float ones
+    si = Shape(s=s, p=np.round(p * 1e3).astype(np.int64), R=R, tension=np.zeros(4))
+    sf = Shape(s=s, p=np.round(p * 1e3), R=R, tension=np.zeros(4))
+    np.testing.assert_array_equal(si.points_at(q), sf.points_at(q))
+
+
+def test_truth_parts_kernel_is_the_numpy_expression_bit_for_bit():
+    rng = np.random.default_rng(5)
+    for t in range(500):
+        n = int(rng.integers(1, 9))
+        c = rng.standard_normal((n, 3)) * 10.0 ** int(rng.integers(-4, 2))
+        c[:, 2] += rng.uniform(0.0, 1.0)
+        st = rng.uniform(0.0, 500.0, (n + 10, 5))
+        st[:, 1:3] *= 300.0
+        m = rng.random((n + 10, 5))
+        st[m < 0.15] = 0.0                             # nothing visible / no footprint
+        st[m > 0.97] = rng.uniform(0.0, 1e-9)          # below np.maximum's floor
+        if t % 7 == 0:
+            st[0, 3] = np.nan
+        if t % 11 == 0:
+            st[1, 0] = np.nan
+        rows = rng.permutation(n + 10)[:n].astype(np.int64)
+        if t % 5 == 0:
+            rows[0] = 0
+        if t % 17 == 0:
+            c[0] = 0.0                                 # 0 / 0: NaN surface point
+        got = _truth_parts(c, 0.003, st, rows)
+        with np.errstate(all="ignore"):
+            ref = _truth_parts_np(c, 0.003, st[rows])
+        for a, b in zip(got, ref):
+            np.testing.assert_array_equal(_bits(a), _bits(b))
+
+
+def test_statics_keeping_the_lock_solves_the_same_bits():
+    rng = np.random.default_rng(1)
+    free, held = StaticsModel(load="fe1"), StaticsModel(load="fe1", keep_gil=True)
+    assert held.keep_gil and not free.keep_gil
+    for _ in range(5):
+        q = rng.uniform(-0.004, 0.004, 4)
+        a, b = free.solve_displacements(q), held.solve_displacements(q)
+        for name in ("p", "R", "tension", "tendon_stretch", "load_force"):
+            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+        assert (a.iterations, a.residual) == (b.iterations, b.residual)
