@@ -142,7 +142,9 @@ class SimWorld:
         self.motors = MotorBank(cfg.motors, self.clock)
         self.hysteresis = TendonHysteresis(cfg.hysteresis)
         kw = {} if cfg.n_segments is None else {"n_segments": int(cfg.n_segments)}
-        self.statics = StaticsModel(self.robot, self.load, self.world_T_base, **kw)
+        # keep_gil: a frame's solve sits between its Python steps; releasing the interpreter
+        # lock there costs the frame a wait to get it back when other threads keep it busy
+        self.statics = StaticsModel(self.robot, self.load, self.world_T_base, keep_gil=True, **kw)
         table_z = cfg.render.table_z_m
         self._load_geom = load_geometry(self.load, self.robot, self.world_T_base, cfg.scene, table_z)
         static = np.vstack([mount_prims(self.robot, self.world_T_base, cfg.scene, table_z),
@@ -245,15 +247,14 @@ class SimWorld:
         cTb = self.camera_T_base
         centres_c = transform(cTb, centres_b)
         # the marker surface point an RGB-D sensor measures: on the sphere, facing the camera
-        view = centres_c / np.linalg.norm(centres_c, axis=1, keepdims=True)
-        surf_c = centres_c - rb.marker_radius * view
+        stats = frame.stats
+        if centres_c.dtype == np.float64 and stats.dtype == np.float64 and stats.ndim == 2 \
+                and stats.shape[1] >= 4 and marker_rows.dtype == np.int64:
+            # the numpy expressions below in one compiled call (no lock hand-over)
+            surf_c, frac, cent = _truth_parts(centres_c, float(rb.marker_radius), stats, marker_rows)
+        else:
+            surf_c, frac, cent = _truth_parts_np(centres_c, rb.marker_radius, stats[marker_rows])
         surf_b = transform(self.base_T_camera, surf_c)
-        st = frame.stats[marker_rows]
-        full = st[:, 3]
-        vis_area = st[:, 0]
-        with np.errstate(invalid="ignore", divide="ignore"):
-            frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
-            cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
         dense_s = self._dense_s.copy()
         return Truth(
             timestamp=t_ns, frame_number=self._frames,
@@ -308,6 +309,51 @@ def _turning_keep(q_prev, seq):
             if d != 0.0:
                 last[j] = d
     return keep
+
+
+def _truth_parts_np(centres_c: np.ndarray, radius: float, st: np.ndarray
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(marker surface points, camera frame; visible fraction; visible centroid) from the marker
+    centres and their rows of the frame's coverage stats: `_truth_parts`, in numpy."""
+    view = centres_c / np.linalg.norm(centres_c, axis=1, keepdims=True)
+    surf_c = centres_c - radius * view
+    full = st[:, 3]
+    vis_area = st[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
+        cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
+    return surf_c, frac, cent
+
+
+# keeps the interpreter lock: a call is a few microseconds, and ~15 small numpy calls it replaces
+# could each hand the lock to a waiting thread
+@nb.njit(cache=True, error_model="numpy")
+def _truth_parts(centres_c, radius, stats, rows):
+    """`_truth_parts_np` element by element, in its order and rounding: |c| as numpy's norm sums
+    the squares, ((x^2 + y^2) + z^2); np.maximum and np.clip by their float rules."""
+    n = centres_c.shape[0]
+    surf = np.empty((n, 3))
+    frac = np.empty(n)
+    cent = np.empty((n, 2))
+    for i in range(n):
+        x, y, z = centres_c[i, 0], centres_c[i, 1], centres_c[i, 2]
+        nrm = np.sqrt(x * x + y * y + z * z)
+        for d in range(3):
+            c = centres_c[i, d]
+            surf[i, d] = c - radius * (c / nrm)
+        r = rows[i]
+        vis, full = stats[r, 0], stats[r, 3]
+        if full > 0:
+            f = vis / (full if full >= 1e-9 else 1e-9)                  # np.maximum(full, 1e-9)
+            if f == f:                                                   # np.clip keeps NaN
+                f = f if f > 0.0 else 0.0                                # (numpy's max, then min)
+                f = f if f < 1.0 else 1.0
+            frac[i] = f
+        else:
+            frac[i] = 0.0
+        for d in range(2):
+            cent[i, d] = stats[r, 1 + d] / vis if vis > 0 else np.nan
+    return surf, frac, cent
 
 
 def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:
