@@ -28,7 +28,7 @@ import numba as nb
 import numpy as np
 
 from sim.camera import SimCamera, invert, transform
-from sim.hysteresis import HysteresisConfig, TendonHysteresis
+from sim.hysteresis import HysteresisConfig, TendonHysteresis, _feed
 from sim.loads import Load, as_load
 from sim.motors import MotorBank, MotorConfig
 from sim.render import Board, Frame, Renderer, RenderOptions
@@ -167,8 +167,22 @@ class SimWorld:
         self._truth_s = np.concatenate([self._marker_s, self._dense_s])
 
     # --- tendon state -----------------------------------------------------------------------
-    def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int, q_to: np.ndarray | None = None) -> None:
-        """Feed hyst the motor steps in (t_from, t_to], then the position at t_to (q_to if known)."""
+    def _integrate(self, hyst: TendonHysteresis, t_from: int, t_to: int, q_to: np.ndarray | None = None,
+                   compiled: bool = True) -> None:
+        """Feed hyst the motor steps in (t_from, t_to], then the position at t_to (q_to if known);
+        compiled=False: by the numpy steps `_integrate_ring` equals (for tests)."""
+        if compiled and q_to is not None and type(q_to) is np.ndarray and q_to.shape == (4,) and q_to.dtype == np.float64:
+            m = self.motors
+            with m.lock:                  # the ring is read in place: nothing integrates meanwhile
+                ring, k0, k1, t0, step = m.history_ring(t_from, t_to)
+                if ring.shape[1] == 4:
+                    fric, out, last = hyst._fric.copy(), hyst._out.copy(), np.empty(4)
+                    if _integrate_ring(ring, k0, k1, t0, step, int(t_from), int(t_to), q_to, hyst._last_motor,
+                                       fric, out, last, hyst._radii, hyst._weights, hyst._backlash,
+                                       hyst._no_friction):
+                        hyst._fric, hyst._out, hyst._last_motor = fric, out, last
+                        return
+        # the numpy steps the kernel does in one call (also what raises for non-finite samples)
         times, qs = self.motors.history_between(t_from, t_to)
         q_to = self.motors.position_at(t_to) if q_to is None else q_to
         seq = np.vstack([qs[(times > t_from) & (times <= t_to)], q_to[None]])
@@ -354,6 +368,45 @@ def _truth_parts(centres_c, radius, stats, rows):
         for d in range(2):
             cent[i, d] = stats[r, 1 + d] / vis if vis > 0 else np.nan
     return surf, frac, cent
+
+
+# keeps the interpreter lock (a few microseconds a frame), like the two kernels it calls
+@nb.njit(cache=True)
+def _integrate_ring(ring, k0, k1, t0, step, t_from, t_to, q_to, q_prev, fric, out, last, radii, weights,
+                    backlash, no_friction):
+    """`SimWorld._integrate`'s numpy steps in one call: the steps k0..k1 of the motor ring whose
+    times t0 + k step lie in (t_from, t_to], then q_to, thinned by `_turning_keep` against q_prev
+    and fed through `sim.hysteresis._feed` into fric, out, last (in place). False, with nothing
+    fed, if a sample is not finite (the numpy path raises for it)."""
+    cap = ring.shape[0]
+    seq = np.empty((k1 - k0 + 2, 4))
+    n = 0
+    for k in range(k0, k1 + 1):
+        t = t0 + k * step
+        if t > t_from and t <= t_to:
+            r = k % cap
+            for j in range(4):
+                seq[n, j] = ring[r, j]
+            n += 1
+    for j in range(4):
+        seq[n, j] = q_to[j]
+    n += 1
+    for i in range(n):
+        for j in range(4):
+            if not np.isfinite(seq[i, j]):
+                return False
+    seq = seq[:n]
+    if n > 1:
+        keep = _turning_keep(q_prev, seq)
+        m = 0
+        for i in range(n):
+            if keep[i]:
+                for j in range(4):
+                    seq[m, j] = seq[i, j]
+                m += 1
+        seq = seq[:m]
+    _feed(seq, fric, out, radii, weights, backlash, no_friction, last)
+    return True
 
 
 def with_load(config: WorldConfig, load: str | Load) -> WorldConfig:

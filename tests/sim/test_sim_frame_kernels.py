@@ -67,3 +67,28 @@ def test_statics_keeping_the_lock_solves_the_same_bits():
         for name in ("p", "R", "tension", "tendon_stretch", "load_force"):
             np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
         assert (a.iterations, a.residual) == (b.iterations, b.residual)
+
+
+def test_integrate_kernel_feeds_the_same_hysteresis_as_the_numpy_steps():
+    from sim.hysteresis import HysteresisConfig
+    from sim.world import SimWorld, WorldConfig
+    from tdcr.clock import ManualClock
+
+    clock = ManualClock(t0=10**18)
+    hyst = HysteresisConfig(backlash_m=(4e-4, 2e-4, 0.0, 1e-4), friction_m=(6e-4, 0.0, 3e-4, 2e-4))
+    w = SimWorld(WorldConfig(load="free", hysteresis=hyst), clock)
+    rng = np.random.default_rng(2)
+    fast, slow = w.hysteresis.copy(), w.hysteresis.copy()
+    t = clock.now_ns()
+    for i in range(60):
+        w.motors.command(rng.uniform(-0.01, 0.01, 4), max_speed=float(rng.uniform(0.005, 0.02)))
+        clock.sleep(float(rng.uniform(0.001, 0.05)))
+        t_to = clock.now_ns() - int(rng.integers(0, 2_000_000))   # between steps, or on one
+        t_to = max(t_to, t)
+        q_to = w.motors.position_at(t_to)
+        w._integrate(fast, t, t_to, q_to)                 # the compiled path
+        w._integrate(slow, t, t_to, q_to, compiled=False)
+        for name in ("_fric", "_out", "_last_motor"):
+            np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
+        t = t_to
+    assert np.any(fast._out != 0.0)
