@@ -34,6 +34,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from google.protobuf.timestamp_pb2 import Timestamp
 import mcap.writer as _mcap_writer
+from mcap.data_stream import RecordBuilder
 from mcap.opcode import Opcode
 from mcap.records import ChunkIndex, MessageIndex
 from mcap.well_known import MessageEncoding
@@ -56,6 +57,7 @@ _MESSAGE_HEAD = struct.Struct("<BQHIQQ")
 # uncompressed size and CRC, the name's length (then the name and the records' u64 length)
 _CHUNK_HEAD = struct.Struct("<BQQQQII")
 _U64 = struct.Struct("<Q")
+_RECORD_START = struct.Struct("<BQ")
 LOG_LEVELS = {"debug": Log.DEBUG, "info": Log.INFO, "warning": Log.WARNING, "error": Log.ERROR,
               "fatal": Log.FATAL}
 
@@ -283,6 +285,64 @@ def event_message(t_ns: int, level: str, name: str, text: str) -> Log:
     return Log(timestamp=_stamp(t_ns), level=LOG_LEVELS.get(level, Log.INFO), message=text, name=name)
 
 
+class _ChunkRecords(RecordBuilder):
+    """The records of the chunk being built, in one buffer kept for the whole session: mcap's
+    RecordBuilder over a fresh BytesIO per chunk grew it by reallocation (the kernel zeroing
+    every new page: ~2 MB a chunk) and copied each image into it holding the interpreter
+    lock; here a write goes into the same bytearray every chunk, an image's through numpy
+    (which copies large arrays without the lock). `end()` hands out a view of the records that
+    stays valid until the next write (the chunk is compressed and checksummed at once)."""
+
+    _BIG = 1 << 15                      # bytes from which numpy copies (off the lock)
+
+    def __init__(self, capacity: int) -> None:
+        self._pos = 0
+        self._record_start_offset = 0
+        self._buf = bytearray(max(1024, int(capacity)))
+        self._arr = np.frombuffer(self._buf, np.uint8)
+
+    def _grow(self, need: int) -> None:
+        buf = bytearray(max(need, 2 * len(self._buf)))
+        buf[:self._pos] = memoryview(self._buf)[:self._pos]
+        self._buf, self._arr = buf, np.frombuffer(buf, np.uint8)
+
+    @property
+    def count(self) -> int:
+        return self._pos
+
+    def write(self, data: Any) -> None:
+        pos = self._pos
+        if type(data) is bytes and len(data) < self._BIG:     # most writes: headers, small messages
+            end = pos + len(data)
+            if end > len(self._buf):
+                self._grow(end)
+            self._buf[pos:end] = data
+            self._pos = end
+            return
+        mv = memoryview(data)
+        n = mv.nbytes
+        end = pos + n
+        if end > len(self._buf):
+            self._grow(end)
+        if n >= self._BIG:
+            np.copyto(self._arr[pos:end], np.frombuffer(mv if mv.c_contiguous else mv.tobytes(), np.uint8))
+        else:
+            self._buf[pos:end] = mv.cast("B") if mv.format != "B" or mv.ndim != 1 else mv
+        self._pos = end
+
+    def start_record(self, opcode: int) -> None:
+        self._record_start_offset = self._pos
+        self.write(_RECORD_START.pack(opcode, 0))
+
+    def finish_record(self) -> None:
+        _U64.pack_into(self._buf, self._record_start_offset + 1, self._pos - self._record_start_offset - 9)
+
+    def end(self) -> memoryview:
+        view = memoryview(self._buf)[:self._pos]
+        self._pos = 0
+        return view
+
+
 # ---------------------------------------------------------------- the file
 
 class RecordingWriter:
@@ -386,11 +446,13 @@ class RecordingWriter:
         size = getattr(mw, "_Writer__chunk_size", None)
         rw = getattr(cb, "record_writer", None)
         if cb is None or st is None or fin is None or size is None \
-                or not isinstance(getattr(rw, "_buffer", None), io.BytesIO) \
+                or not isinstance(getattr(rw, "_buffer", None), io.BytesIO) or rw.count \
                 or not all(hasattr(cb, a) for a in ("message_indices", "num_messages",
                                                     "message_start_time", "message_end_time")):
             log.debug("mcap writer internals not as expected: messages go through add_message")
             return
+        if type(rw) is RecordBuilder and rw.count == 0:
+            cb.record_writer = _ChunkRecords(self.cfg.chunk_bytes + self.cfg.chunk_bytes // 2)
         self._fast = (mw, cb, st, fin)
         needed = ("_Writer__compression", "_Writer__enable_crcs", "_Writer__flush", "_Writer__stream",
                   "_Writer__record_builder", "_Writer__index_types", "_Writer__chunk_indices",
@@ -421,18 +483,18 @@ class RecordingWriter:
             cb.message_start_time = t
         if t > cb.message_end_time:
             cb.message_end_time = t
-        buf = cb.record_writer._buffer           # end() replaces it after every chunk
+        rw = cb.record_writer
         idx = cb.message_indices.get(cid)
         if idx is None:
             idx = cb.message_indices[cid] = MessageIndex(channel_id=cid, records=[])
-        idx.records.append((t, buf.tell()))
+        idx.records.append((t, rw.count))
         cb.num_messages += 1
         n = 22
         for p in parts:
             n += len(p) if type(p) is bytes else memoryview(p).nbytes
-        buf.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, n, cid, seq, t, t))
+        rw.write(_MESSAGE_HEAD.pack(Opcode.MESSAGE, n, cid, seq, t, t))
         for p in parts:
-            buf.write(p)
+            rw.write(p)
         fin()
 
     def _finalize_chunk(self) -> None:

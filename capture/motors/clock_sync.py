@@ -124,7 +124,9 @@ class ClockSync:
         resid = y[keep] - (a * x[keep] + c)
         # host = host_ref + c + a * (mcu_ns - mcu_ref) = a * mcu_ns + b
         b = float(host_ref - mcu_ref) + (c + (1.0 - a) * mcu_ref)
-        return ClockModel(a=float(a), b=float(b), residual_ns=float(np.sqrt(np.mean(resid ** 2))),
+        # np.mean's own reduction and division (its Python wrapper cost more than the sum)
+        return ClockModel(a=float(a), b=float(b),
+                          residual_ns=float(np.sqrt(np.add.reduce(resid * resid) / len(resid))),
                           n_samples=int(len(keep)))
 
     @staticmethod
@@ -153,15 +155,23 @@ class ClockSync:
         time, as indices in time order; ties in rtt go to the earlier exchange. One sort by
         (bin, rtt) instead of a sort per bin."""
         bins = self.cfg.bins
-        edges = np.linspace(x[0], x[-1], bins + 1)
-        which = np.clip(np.searchsorted(edges, x, side="right") - 1, 0, bins - 1)
+        # np.linspace(x[0], x[-1], bins + 1) and np.clip written out as their ufuncs (the same
+        # edges: arange * step + start, the last set to stop), a fifth of a fit's time less
+        first, last = x[0], x[-1]
+        edges = np.arange(bins + 1, dtype=np.float64) * ((last - first) / bins) + first
+        edges[-1] = last
+        which = np.searchsorted(edges, x, side="right") - 1
+        np.maximum(which, 0, out=which)
+        np.minimum(which, bins - 1, out=which)
         order = np.lexsort((rtt, which))                   # stable: by bin, then rtt, then index
         count = np.bincount(which, minlength=bins)
-        start = np.cumsum(count) - count                   # first position of each bin in `order`
+        start = count.cumsum() - count                   # first position of each bin in `order`
         take = np.maximum(1, np.rint(count * self.cfg.keep_fraction).astype(np.int64))
         b = which[order]
         rank = np.arange(len(order)) - start[b]
-        return np.sort(order[rank < take[b]])
+        kept = order[rank < take[b]]
+        kept.sort()
+        return kept
 
 
 def _median(v: np.ndarray) -> float:
