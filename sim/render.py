@@ -812,13 +812,18 @@ class Renderer:
                 self._work = None
                 raise RenderError("render: primitive labels must be integers in 0..255")
             rgb, _, zdep, pid = work
-            self._drawn = _union([ring.tolist()] if ring[2] >= ring[0] else [])
+            # `_union` of the ring alone, and below of the changed boxes, on Python ints (the
+            # same tuples without ~10 small numpy calls)
+            ring = ring.tolist()
+            self._drawn = tuple(ring) if ring[2] >= ring[0] else None
             dirty = tuple(map(tuple, dirty.tolist()))
             frame = Frame(rgb, zdep, pid, prims[:, raycast.C_LABEL].astype(np.uint8), stats, self.static_labels,
                           dirty, next(_RENDER_IDS))
             self._last = (prims, stats.copy(), dirty, frame.render_id, ss)
             changed = list(map(tuple, changed.tolist()))
-            self._zwork = (zf0, zf, edge, _union(changed), frame.render_id, changed)
+            zunion = (min(c[0] for c in changed), min(c[1] for c in changed), max(c[2] for c in changed),
+                      max(c[3] for c in changed)) if changed else None
+            self._zwork = (zf0, zf, edge, zunion, frame.render_id, changed)
             return frame, color if self._tile is not None else rgb, depth
 
     def _render_then_sense(self, prims_world: np.ndarray, boards, rng: np.random.Generator

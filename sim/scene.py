@@ -255,6 +255,20 @@ class RobotTemplate:
         out.setflags(write=False)
         self.rows = out
         self.marker_rows = i + np.arange(nm)
+        self._extra: dict[bytes, np.ndarray] = {}
+
+    def with_extra(self, ex: np.ndarray) -> np.ndarray:
+        """`queries` followed by the arc lengths ex, built once per ex (a world asks for the same
+        load attachment every frame)."""
+        key = ex.tobytes()
+        q = self._extra.get(key)
+        if q is None:
+            if len(self._extra) >= 16:
+                self._extra.clear()
+            q = np.concatenate([self.queries, ex])
+            q.setflags(write=False)
+            self._extra[key] = q
+        return q
 
 
 def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle, extra_s=(),
@@ -269,7 +283,7 @@ def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle, extra
     nb, nd, nm = tpl.nb, tpl.nd, tpl.nm
     ex = np.asarray(extra_s, float).ravel()
     # every backbone point and frame the rows need, in one interpolation each
-    pts = shape.points_at(np.concatenate([tpl.queries, ex]) if len(ex) else tpl.queries)
+    pts = shape.points_at(tpl.with_extra(ex) if len(ex) else tpl.queries)
     pb, pd, pm_b, pe = pts[:nb], pts[nb:nb + nd], pts[nb + nd:nb + nd + nm], pts[nb + nd + nm:]
     RR = shape.frames_at(tpl.frame_queries) if tpl.need_frames else np.zeros((0, 3, 3))
     Rd = RR[1:]
@@ -279,10 +293,10 @@ def robot_prims(robot, shape, world_T_base: np.ndarray, style: SceneStyle, extra
     out[:nb - 1, A] = pbw[:-1]
     out[:nb - 1, B] = pbw[1:]
     if nd:
-        tng = Rd[:, :, 2]
+        half = Rd[:, :, 2] * tpl.half                # (one product for both faces)
         i = tpl.disk0
-        out[i:i + nd, A] = _tf(T, pd - tng * tpl.half)
-        out[i:i + nd, B] = _tf(T, pd + tng * tpl.half)
+        out[i:i + nd, A] = _tf(T, pd - half)
+        out[i:i + nd, B] = _tf(T, pd + half)
     if tpl.tendons:
         # hole positions on the base plate (s = 0) and every disk
         P = np.concatenate([pb[:1], pd])                              # (n+1, 3)
