@@ -474,18 +474,6 @@ def _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter
     info[2] = nshoot
 
 
-# the same solve entered without releasing the interpreter lock (a compiled call of `_newton`
-# keeps it: nogil only acts where Python calls in). The world's frame path solves between Python
-# steps of one frame: a release there hands the lock to whichever thread waits for it, and under
-# contention getting it back costs up to a switch interval (5 ms) for a ~0.3 ms solve.
-@njit(cache=True)
-def _newton_held(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
-                 smooth_out, store):
-    """`_newton`, keeping the interpreter lock."""
-    _newton(x, q, tau_in, Fw_in, r, cinv, loads, fcoef, ipar, par, tol, max_iter, P, RR, info,
-            smooth_out, store)
-
-
 # ---------------------------------------------------------------------------------------------
 # results
 
@@ -589,7 +577,7 @@ class Shape:
 
 
 # keeps the interpreter lock (a call is a few microseconds): one call instead of ~13 small numpy
-# ones, each of which may hand the lock to a waiting thread
+# ones, twice a frame (the rows and the truth)
 @njit(cache=True)
 def _hermite(p, R, k, h, c0, c1, c2, c3):
     """`Shape.points_at`'s numpy expression element by element, in its order and rounding:
@@ -652,8 +640,7 @@ class StaticsModel:
     def __init__(self, robot: RobotConfig | None = None, load: Load | str | None = None,
                  world_T_base: np.ndarray | None = None, gravity: float = STANDARD_GRAVITY,
                  n_segments: int = DEFAULT_SEGMENTS, tol: float = 1e-10, max_iter: int = 40,
-                 exact_tendon_direction: bool = True, shear_extension: bool = False,
-                 keep_gil: bool = False) -> None:
+                 exact_tendon_direction: bool = True, shear_extension: bool = False) -> None:
         self.robot = (robot or RobotConfig()).validate()
         self.load = as_load(load).validate(length=self.robot.length)
         T = np.eye(4) if world_T_base is None else np.asarray(world_T_base, dtype=float)
@@ -671,10 +658,6 @@ class StaticsModel:
         self.tol = float(tol)
         self.max_iter = int(max_iter)
         self.shear_extension = bool(shear_extension)
-        # keep_gil: solve without releasing the interpreter lock (`_newton_held`), for a caller
-        # whose solve sits inside a Python-heavy step (SimWorld's frames); the default releases
-        # it so that models in several threads solve in parallel
-        self.keep_gil = bool(keep_gil)
         rb = self.robot
         L = rb.length
         self.s = np.linspace(0.0, L, n_segments + 1)
@@ -718,7 +701,6 @@ class StaticsModel:
         return state
 
     def __setstate__(self, state: dict) -> None:
-        self.keep_gil = False                    # (a state pickled before the option)
         self.__dict__.update(state)
         self._lock = threading.Lock()
 
@@ -758,10 +740,9 @@ class StaticsModel:
         """One Newton solve from x (in place); stores nodes into self._out_* on the way out."""
         info = np.zeros(3)
         self._ipar[_I_MODE] = mode
-        newton = _newton_held if self.keep_gil else _newton
-        newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
-               self._ipar, self._par, self.tol, self.max_iter, self._out_p, self._out_r, info,
-               self._out_smooth, True)
+        _newton(x, q, tau, self._f_fixed, self._r, self._cinv, self._loads, self._fcoef,
+                self._ipar, self._par, self.tol, self.max_iter, self._out_p, self._out_r, info,
+                self._out_smooth, True)
         return info
 
     def _solve(self, mode: int, q: np.ndarray, tau: np.ndarray) -> Shape:

@@ -142,9 +142,7 @@ class SimWorld:
         self.motors = MotorBank(cfg.motors, self.clock)
         self.hysteresis = TendonHysteresis(cfg.hysteresis)
         kw = {} if cfg.n_segments is None else {"n_segments": int(cfg.n_segments)}
-        # keep_gil: a frame's solve sits between its Python steps; releasing the interpreter
-        # lock there costs the frame a wait to get it back when other threads keep it busy
-        self.statics = StaticsModel(self.robot, self.load, self.world_T_base, keep_gil=True, **kw)
+        self.statics = StaticsModel(self.robot, self.load, self.world_T_base, **kw)
         table_z = cfg.render.table_z_m
         self._load_geom = load_geometry(self.load, self.robot, self.world_T_base, cfg.scene, table_z)
         static = np.vstack([mount_prims(self.robot, self.world_T_base, cfg.scene, table_z),
@@ -339,8 +337,7 @@ def _truth_parts_np(centres_c: np.ndarray, radius: float, st: np.ndarray
     return surf_c, frac, cent
 
 
-# keeps the interpreter lock: a call is a few microseconds, and ~15 small numpy calls it replaces
-# could each hand the lock to a waiting thread
+# keeps the interpreter lock: a call is a few microseconds, in place of ~15 small numpy calls
 @nb.njit(cache=True, error_model="numpy")
 def _truth_parts(centres_c, radius, stats, rows):
     """`_truth_parts_np` element by element, in its order and rounding: |c| as numpy's norm sums

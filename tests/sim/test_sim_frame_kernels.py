@@ -3,7 +3,7 @@ they replace (tests/sim/render_reference.py checks whole worlds against an older
 
 import numpy as np
 
-from sim.statics import Shape, StaticsModel
+from sim.statics import Shape
 from sim.world import _truth_parts, _truth_parts_np
 
 
@@ -55,18 +55,6 @@ def test_truth_parts_kernel_is_the_numpy_expression_bit_for_bit():
             ref = _truth_parts_np(c, 0.003, st[rows])
         for a, b in zip(got, ref):
             np.testing.assert_array_equal(_bits(a), _bits(b))
-
-
-def test_statics_keeping_the_lock_solves_the_same_bits():
-    rng = np.random.default_rng(1)
-    free, held = StaticsModel(load="fe1"), StaticsModel(load="fe1", keep_gil=True)
-    assert held.keep_gil and not free.keep_gil
-    for _ in range(5):
-        q = rng.uniform(-0.004, 0.004, 4)
-        a, b = free.solve_displacements(q), held.solve_displacements(q)
-        for name in ("p", "R", "tension", "tendon_stretch", "load_force"):
-            np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-        assert (a.iterations, a.residual) == (b.iterations, b.residual)
 
 
 def test_integrate_kernel_feeds_the_same_hysteresis_as_the_numpy_steps():
