@@ -646,7 +646,10 @@ class FakeController:
 
     # --- command handling ------------------------------------------------------------------
     def _ack(self, msg: P.Message, code: str) -> None:
-        self._send(P.Ack(0, msg.TYPE, msg.seq, P.ACK_CODE[code]))
+        """`_send(P.Ack(...))`, encoded straight from the values (one a host command)."""
+        seq = self._next_seq()
+        if self._master is not None:
+            self._write(P.encode_ack(seq, msg.TYPE, msg.seq, P.ACK_CODE[code]))
 
     def _handle(self, msg: P.Message, now: int) -> None:
         mcu_rx = max(self._last_rx_us, self.mcu_time_us(now, jitter=True))

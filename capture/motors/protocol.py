@@ -409,6 +409,38 @@ def encode_report(seq: int, sample: int, mcu_time_us: int, counts, current_ma, s
     return b"\x00" + cobs_encode(raw + _CRC.pack(zlib.crc32(raw))) + b"\x00"
 
 
+_MOVE = struct.Struct("<BH" + Move.FORMAT)
+_ACK = struct.Struct("<BH" + Ack.FORMAT)
+
+
+def _frame_of(raw: bytes) -> bytes:
+    return b"\x00" + cobs_encode(raw + _CRC.pack(zlib.crc32(raw))) + b"\x00"
+
+
+def encode_move(seq: int, target, max_speed: int) -> bytes:
+    """`encode(Move(seq, target, max_speed))`, the same bytes (and errors), without building
+    the message: the host's position targets, 50 a second."""
+    if not 0 <= seq <= 0xFFFF:
+        raise ProtocolError(f"seq {seq} outside u16")
+    try:
+        raw = _MOVE.pack(Move.TYPE, seq, *_pack4(target), int(max_speed))
+    except struct.error as exc:
+        raise ProtocolError(f"Move: {exc}") from exc
+    return _frame_of(raw)
+
+
+def encode_ack(seq: int, acked_type: int, acked_seq: int, code: int) -> bytes:
+    """`encode(Ack(seq, acked_type, acked_seq, code))`, the same bytes (and errors), without
+    building the message: the emulated firmware's answer to every command."""
+    if not 0 <= seq <= 0xFFFF:
+        raise ProtocolError(f"seq {seq} outside u16")
+    try:
+        raw = _ACK.pack(Ack.TYPE, seq, acked_type, acked_seq, code)
+    except struct.error as exc:
+        raise ProtocolError(f"Ack: {exc}") from exc
+    return _frame_of(raw)
+
+
 def decode_frame(raw: bytes) -> Message | str:
     """A decoded (un-COBSed) frame -> message, or the name of the counter its failure goes to."""
     n = len(raw)

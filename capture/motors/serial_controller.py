@@ -177,6 +177,7 @@ class SerialController:
             raise ControllerError(f"ControllerConfig.counts_per_m must be > 0, got {self.cfg.counts_per_m}")
         self._cpm = np.asarray(self.cfg.counts_per_m, dtype=float)
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
+        self._cpm_min = float(self._cpm.min())
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
         # (zero, sign, counts_per_m) of motor 0, 1, 2, 3 in one flat tuple (_on_report unpacks it)
@@ -280,10 +281,25 @@ class SerialController:
             return 0
         if not max_speed > 0:
             raise ValueError(f"max_speed must be > 0 m/s, got {max_speed!r}")
-        return max(1, int(round(max_speed * float(self._cpm.min()))))
+        return max(1, int(round(max_speed * self._cpm_min)))
 
     def move_to(self, q: np.ndarray, max_speed: float | None = None) -> int:
-        return self._command(P.Move(0, self.counts_of(q), self._speed_cps(max_speed)))
+        """`_command(P.Move(...))` with the frame encoded straight from the values (the program
+        thread's 50 Hz path: no message built, copied and taken apart again)."""
+        counts, speed = self.counts_of(q), self._speed_cps(max_speed)
+        seq = next(self._tx_seq) & 0xFFFF
+        data = P.encode_move(seq, counts, speed)
+        with self._lock:
+            self._acks.pop(seq, None)
+        ser = self._ser
+        try:
+            if ser is None:
+                raise serial.SerialException("port not open (controller disconnected)")
+            with self._wlock:
+                _write_all(ser, data)
+        except (serial.SerialException, OSError) as exc:
+            raise ControllerError(f"motor controller at {self.cfg.port!r}: command not sent ({exc})") from exc
+        return seq
 
     def move_trajectory(self, times_s, q, start_ns: int | None = None) -> list[int]:
         """Waypoints q (N, 4) in metres at times_s (N,) after start_ns (host clock; None = now).
