@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from sim import raycast as rc
@@ -170,12 +171,21 @@ def load_static_prims(g: LoadGeometry | None, robot, style: SceneStyle, table_z:
     return np.vstack([wheel, hub, post, arm])
 
 
-def load_dynamic_prims(g: LoadGeometry | None, attach_world: np.ndarray, style: SceneStyle) -> np.ndarray:
-    """Wire from the (moving) attach point over the wheel to the mass; the mass rises and falls."""
+def load_dynamic_prims(g: LoadGeometry | None, attach_world: np.ndarray, style: SceneStyle,
+                       compiled: bool = True) -> np.ndarray:
+    """Wire from the (moving) attach point over the wheel to the mass; the mass rises and falls.
+    compiled=False: the numpy steps `_load_rows` equals (for tests)."""
     if g is None:
         return np.zeros((0, rc.NCOL))
     span = float(np.linalg.norm(g.t1 - attach_world))
     hang = max(g.hang_rest + (g.rest_span - span), 0.005) if g.has_pulley else g.hang_rest
+    att = attach_world
+    if compiled and type(att) is np.ndarray and att.dtype == np.float64 and att.shape == (3,):
+        # the numpy steps below in one compiled call (the same operations, element by element)
+        n_wire = len(g.arc) + 1 if g.has_pulley else 1
+        return _load_rows(_load_template(g, style, n_wire), att, np.asarray(g.arc, float),
+                          bool(g.has_pulley), np.asarray(g.t2, float), np.asarray(g.down, float),
+                          float(hang), float(style.mass_height_m))
     top = g.t2 + g.down * hang
     pts = np.vstack([attach_world[None], g.arc, top[None]]) if g.has_pulley else \
         np.vstack([attach_world[None], top[None]])
@@ -188,6 +198,38 @@ def load_dynamic_prims(g: LoadGeometry | None, attach_world: np.ndarray, style: 
     m0 = top + g.down * 0.004
     out[n + 1, rc.C_A:rc.C_A + 3] = m0
     out[n + 1, rc.C_B:rc.C_B + 3] = m0 + g.down * style.mass_height_m
+    return out
+
+
+# keeps the interpreter lock: a call is a microsecond or two, in place of ~15 small numpy calls
+@nb.njit(cache=True)
+def _load_rows(template, att, arc, has_pulley, t2, down, hang, mass_h):
+    """`load_dynamic_prims`'s numpy steps from `top = t2 + down * hang` on: the template's copy
+    with the wire through att (, the arc) and top, the hook below top and the mass below it."""
+    out = template.copy()
+    top = np.empty(3)
+    for d in range(3):
+        top[d] = t2[d] + down[d] * hang
+    n = arc.shape[0] + 1 if has_pulley else 1
+    a, b = rc.C_A, rc.C_B
+    for i in range(n):                          # wire segments pts[i] -> pts[i + 1]
+        for d in range(3):
+            if i == 0:
+                p0 = att[d]
+            else:
+                p0 = arc[i - 1, d]
+            if i + 1 < n:
+                p1 = arc[i, d]
+            else:
+                p1 = top[d]
+            out[i, a + d] = p0
+            out[i, b + d] = p1
+    for d in range(3):
+        m0 = top[d] + down[d] * 0.004
+        out[n, a + d] = top[d]
+        out[n, b + d] = m0
+        out[n + 1, a + d] = m0
+        out[n + 1, b + d] = m0 + down[d] * mass_h
     return out
 
 

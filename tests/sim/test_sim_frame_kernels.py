@@ -80,3 +80,24 @@ def test_integrate_kernel_feeds_the_same_hysteresis_as_the_numpy_steps():
             np.testing.assert_array_equal(getattr(fast, name), getattr(slow, name))
         t = t_to
     assert np.any(fast._out != 0.0)
+
+
+def test_load_rows_kernel_is_the_numpy_steps_bit_for_bit():
+    from sim.loads import LOAD_PRESETS, Load
+    from sim.robot import RobotConfig
+    from sim.scene import SceneStyle, load_dynamic_prims, load_geometry
+
+    rb, style = RobotConfig(), SceneStyle()
+    rng = np.random.default_rng(4)
+    loads = [LOAD_PRESETS[n] for n in ("fe1", "fe2", "fe3")] + [Load("down", 0.01, (0.0, 0.0, -1.0))]
+    pulleys = set()
+    for load in loads:
+        g = load_geometry(load, rb, np.eye(4), style, -0.02)
+        pulleys.add(g.has_pulley)
+        for _ in range(50):
+            att = g.attach_rest + rng.normal(0.0, 0.02, 3)
+            got = load_dynamic_prims(g, att, style)
+            ref = load_dynamic_prims(g, att, style, compiled=False)
+            assert got.flags.writeable
+            np.testing.assert_array_equal(_bits(got), _bits(ref))
+    assert pulleys == {True, False}
