@@ -273,7 +273,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
         # a held clock (fast mode) waits until the driver has taken the frames delivered so far
         fake_cam.downstream_ready = lambda: (fake_cam.stats["sent"] - camera.handled <= 1
                                              and camera.queue_depth <= 4)
-        fake_cam.host_taken = lambda: camera.received
+        fake_cam.host_taken = lambda: camera.stamped_frame
     rig = Rig(rig_id="sim", kind="fake", clock=clock, camera=camera,
               controller=SerialController(ctrl_cfg, clock), robot=robot,
               tendon_radius_m=_tendon_radius(robot, "simulated robot"))

@@ -49,7 +49,7 @@ DEPTH_WIDTHS = (640, 848)
 WRAP_US = 1 << 32
 PACE_WAIT_S = 2.0           # fast mode: longest wall wait for the host to take earlier frames
 DELIVERY_YIELD_S = 0.0003   # wall time the producer sleeps after a delivery (releases the GIL)
-TAKEN_WAIT_S = 0.02         # fast mode: longest wall wait for the host to stamp a delivered frame
+TAKEN_WAIT_S = 0.1          # fast mode: longest wall wait for the host to stamp a delivered frame
 
 
 @dataclass(frozen=True)
@@ -247,8 +247,9 @@ class FakeD435:
         # fast mode only: a callable saying whether the host has taken what was delivered (the
         # simulated rig wires the driver's counters here), so the held clock waits for the host
         self.downstream_ready: Any = None
-        # fast mode: () -> int, how many framesets the host has taken (and stamped) so far; the
-        # clock stands at the delivery instant until it grows, so the arrival time is exact
+        # fast mode: () -> int, the frame number of the last frameset the host has taken and
+        # stamped; the clock stands at a frame's delivery instant until it reaches that frame's
+        # number, so the arrival time is exact
         self.host_taken: Any = None
         self._warmed = False
         self._ahead: int | None = None          # fast mode: the hold kept between two frames
@@ -608,13 +609,14 @@ class FakeD435:
         if fast and self.downstream_ready is not None:
             # fast mode: the clock stands here; let the host take the previous frames first
             self._wait_wall(self.downstream_ready, PACE_WAIT_S, 0.0005)
-        taken = self.host_taken() if fast and self.host_taken is not None else None
         for sensor, frame in d.pushes:
             self._push(sensor, frame, d.k, d.meta)
-        if taken is None:
+        if not fast or self.host_taken is None:
             time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
         else:
-            self._wait_wall(lambda: self.host_taken() > taken, TAKEN_WAIT_S, 0.00005)
+            # by frame number, not by a count: a frameset the host took just before this one
+            # but stamps after the push must not end the wait
+            self._wait_wall(lambda: self.host_taken() >= d.k, TAKEN_WAIT_S, 0.00005)
         self.stats["sent"] += 1
 
     def _wait_wall(self, done: Any, timeout_s: float, poll_s: float) -> None:

@@ -341,6 +341,10 @@ class RealSenseCamera:
         self._ctx: Any = None
         self.handled = 0                  # framesets taken from the syncer (paired or not)
         self.received = 0                 # ... of which the arrival time has been taken
+        # frame number of the last frameset whose arrival time has been taken (-1: none since
+        # the device was opened): the simulated camera in fast mode waits for its frame's number
+        # here, which a count cannot tell apart from the frameset before it
+        self.stamped_frame = -1
         self._latency_ns = int(round(self.cfg.latency_s * 1e9))
         for name, v in (("fps", self.cfg.fps), ("width", self.cfg.width), ("height", self.cfg.height)):
             if v <= 0:
@@ -528,6 +532,7 @@ class RealSenseCamera:
                 if st is None:
                     try:
                         if self._connect():
+                            self.stamped_frame = -1   # a replugged device counts from 0 again
                             self._stats["reconnects"] += 1
                             self._after_reconnect = True
                             last_ns = self.clock.now_ns()
@@ -544,6 +549,10 @@ class RealSenseCamera:
                         log.warning("camera %s: no frames for %.2f s; reopening", st.serial, (now - last_ns) / 1e9)
                         self._teardown()
                     continue
+                try:
+                    self.stamped_frame = int(fs.get_frame_number())
+                except RuntimeError:
+                    self.stamped_frame = -1
                 self.received += 1
                 try:
                     if self._handle(st, fs, now):

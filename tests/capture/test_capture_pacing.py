@@ -137,13 +137,15 @@ class _SlowStampClock(PacedClock):
     """The driver's reader takes 2 ms of wall before it reads the clock (a loaded machine):
     at 8x that is 16 ms of simulated time unless the clock stands until it has stamped."""
 
+    delay_s = 0.002
+
     def now_ns(self):
         if threading.current_thread().name == "realsense-reader":
-            time.sleep(0.002)
+            time.sleep(self.delay_s)
         return super().now_ns()
 
 
-def _paced_camera(host_stamps: bool = True):
+def _paced_camera(host_stamps: bool = True, stamp_delay_s: float = 0.002):
     sys.path.insert(0, str(Path(__file__).parents[1] / "devices"))
     from test_camera_driver import StandInWorld
     from capture.cameras.base import CameraConfig
@@ -151,12 +153,13 @@ def _paced_camera(host_stamps: bool = True):
     from capture.cameras.realsense import RealSenseCamera
 
     clock = _SlowStampClock(8.0)
+    clock.delay_s = stamp_delay_s
     cfg = CameraConfig(stall_timeout_s=5.0)
     fake = FakeD435(StandInWorld(), clock, cfg, FakeD435Config(latency_jitter_s=0.0))
     cam = RealSenseCamera(cfg, clock, device=fake)
     # wired as capture.rig wires the simulated rig
     fake.downstream_ready = lambda: fake.stats["sent"] - cam.handled <= 1
-    fake.host_taken = (lambda: cam.received) if host_stamps else (lambda: 0)
+    fake.host_taken = (lambda: cam.stamped_frame) if host_stamps else (lambda: -1)
     return clock, fake, cam
 
 
@@ -191,8 +194,9 @@ def test_fast_mode_goes_on_when_the_host_never_says_it_stamped():
 def test_fast_mode_renders_the_next_frame_while_the_last_waits_for_the_host():
     # frame k+1's mid-exposure comes before frame k's delivery (the transfer latency is longer
     # than a frame), so in fast mode it is rendered while frame k waits for a host that is slow
-    # to take it, not after: count, at each render, the frames rendered but not yet delivered
-    clock, fake, cam = _paced_camera()
+    # to take it (10 ms of wall a frame), not after: count, at each render, the frames rendered
+    # but not yet delivered
+    clock, fake, cam = _paced_camera(stamp_delay_s=0.010)
     observe = fake.world.observe
     pending = []
 
