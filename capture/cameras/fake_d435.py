@@ -29,7 +29,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import math
-import queue
 import threading
 import time
 from collections import OrderedDict
@@ -124,17 +123,6 @@ def _unpack(obs: Any) -> tuple[np.ndarray, np.ndarray, Any]:
     else:
         color, depth, truth = obs.color, obs.depth, getattr(obs, "truth", None)
     return color, depth, truth
-
-
-@dataclass
-class _Delivery:
-    """A rendered frame waiting for its delivery instant."""
-
-    inc: "_Incarnation"
-    k: int
-    push_host: int
-    pushes: list
-    meta: dict
 
 
 class _Incarnation:
@@ -253,9 +241,6 @@ class FakeD435:
         self.host_taken: Any = None
         self._warmed = False
         self._ahead: int | None = None          # fast mode: the hold kept between two frames
-        self._tx_q: queue.Queue = queue.Queue(maxsize=1)   # fast mode: rendered, not yet delivered
-        self._tx_thread: threading.Thread | None = None
-        self._tx_wake = threading.Event()       # faults wake the delivery thread's waits too
 
     # ------------------------------------------------------------ what the driver calls
     @property
@@ -301,12 +286,10 @@ class FakeD435:
     def stop(self) -> None:
         self._stop.set()
         self._wake.set()
-        self._tx_wake.set()
-        for t in (self._thread, self._tx_thread):
-            if t is not None:
-                t.join(timeout=5.0)
-        self._thread = self._tx_thread = None
-        self._drain_tx()
+        t = self._thread
+        if t is not None:
+            t.join(timeout=5.0)
+        self._thread = None
 
     # ------------------------------------------------------------ faults
     def drop_frames(self, n: int = 1, stream: str = "both") -> None:
@@ -338,7 +321,6 @@ class FakeD435:
                 log.info("fake D435 %s plugged in", self.fake.serial)
             self._replug_at_ns = None
         self._wake.set()
-        self._tx_wake.set()
 
     def disappear(self, seconds: float) -> None:
         """Unplug now and plug back in after `seconds` of host time."""
@@ -368,15 +350,14 @@ class FakeD435:
         if at is not None and self.clock.now_ns() >= at:
             self.replug()
 
-    def _sleep_until(self, t_ns: int, wake: threading.Event | None = None) -> bool:
+    def _sleep_until(self, t_ns: int) -> bool:
         """Wait on the injected clock; False if stopped or woken by a fault."""
-        wake = self._wake if wake is None else wake
         while not self._stop.is_set():
             dt = t_ns - self.clock.now_ns()
             if dt <= 0:
                 return True
-            if wake.wait(min(dt * 1e-9 / self.clock.factor, 0.05)):
-                wake.clear()
+            if self._wake.wait(min(dt * 1e-9 / self.clock.factor, 0.05)):
+                self._wake.clear()
                 return False
         return False
 
@@ -418,18 +399,10 @@ class FakeD435:
         clock stands at the frame's delivery time until it is rendered and delivered, so no
         frame is lost to a slow renderer: simulated time waits for the world. Between frames
         a hold at the next frame's readout stays, so a producer thread the OS does not run for
-        a while (a loaded machine) cannot let the clock run past frames it has not rendered.
-
-        Fast mode hands the rendered frame, with its hold, to a delivery thread and goes on to
-        the next one: frame k+1's mid-exposure comes before frame k's delivery instant (the
-        transfer latency is longer than a frame), so it can be rendered while frame k waits for
-        its delivery time and for the host to take it, as a camera exposes the next frame while
-        the last one is on the wire."""
+        a while (a loaded machine) cannot let the clock run past frames it has not rendered."""
         hold = getattr(self.clock, "hold_at", None)
         if hold is None:
-            d = self._prepare(inc, dprof, cprof, None)
-            if d is not None:
-                self._deliver(d, False)
+            self._frame(inc, dprof, cprof, None)
             return
         tokens: list[int] = []
 
@@ -438,59 +411,9 @@ class FakeD435:
             self._release_ahead()               # this frame's own hold takes over
 
         try:
-            d = self._prepare(inc, dprof, cprof, hold_here)
-            if d is not None and self._hand_over(d, tokens):
-                tokens = []                     # the delivery thread releases them
+            self._frame(inc, dprof, cprof, hold_here)
         finally:
             self._hold_ahead(inc)
-            for tok in tokens:
-                self.clock.release(tok)
-
-    def _hand_over(self, d: "_Delivery", tokens: list[int]) -> bool:
-        """Queue a rendered frame for the delivery thread (started on first use); False when
-        stopping (the caller keeps and releases the holds)."""
-        with self._lock:
-            if self._tx_thread is None or not self._tx_thread.is_alive():
-                self._tx_thread = threading.Thread(target=self._tx_run, name="fake-d435-tx", daemon=True)
-                self._tx_thread.start()
-        while not self._stop.is_set():
-            try:
-                self._tx_q.put((d, list(tokens)), timeout=0.05)
-                return True
-            except queue.Full:
-                continue
-        return False
-
-    def _tx_run(self) -> None:
-        """Delivery thread (fast mode): frames in the order rendered, each hold released once the
-        frame is delivered (or given up)."""
-        try:
-            while not self._stop.is_set():
-                try:
-                    d, tokens = self._tx_q.get(timeout=0.05)
-                except queue.Empty:
-                    producer = self._thread
-                    if producer is None or not producer.is_alive():
-                        return                  # no producer: nothing more will come
-                    continue
-                try:
-                    self._deliver(d, True)
-                finally:
-                    for tok in tokens:
-                        self.clock.release(tok)
-        except BaseException as exc:
-            self.error = exc
-            log.exception("fake D435 delivery failed")
-        finally:
-            self._drain_tx()
-
-    def _drain_tx(self) -> None:
-        """Release the holds of frames nobody will deliver."""
-        while True:
-            try:
-                _, tokens = self._tx_q.get_nowait()
-            except queue.Empty:
-                return
             for tok in tokens:
                 self.clock.release(tok)
 
@@ -508,9 +431,7 @@ class FakeD435:
         if tok is not None:
             self.clock.release(tok)
 
-    def _prepare(self, inc: _Incarnation, dprof: Any, cprof: Any, hold: Any) -> "_Delivery | None":
-        """Plan the next frame, wait for its mid-exposure, render it and build its software
-        frames; None when it is lost (a fault, a drop, too late) or the plan changed."""
+    def _frame(self, inc: _Incarnation, dprof: Any, cprof: Any, hold: Any) -> None:
         f = self.fake
         fps = (cprof or dprof).fps()
         if fps != inc.fps:
@@ -531,18 +452,18 @@ class FakeD435:
             skip = int(lag)
             self.stats["skipped_late"] += skip
             inc.next_k = k + skip
-            return None
+            return
         if hold is not None:
             hold(push_host)
         if not self._sleep_until(mid_host):       # the world can show an instant once it has passed
-            return None                            # a fault or stop: re-plan this frame
+            return                                 # a fault or stop: re-plan this frame
         inc.next_k = k + 1
         with self._lock:
             if self._inc is not inc:
-                return None
+                return
             if self.clock.now_ns() < self._stall_until_ns:
                 self.stats["stalled"] += 1
-                return None
+                return
             drop_both = self._drop["both"] > 0
             if drop_both:
                 self._drop["both"] -= 1
@@ -554,10 +475,10 @@ class FakeD435:
                 self._drop["depth"] -= 1
         if drop_both or (drop_c and drop_d):
             self.stats["dropped_injected"] += 1
-            return None
+            return
         if f.drop_probability > 0 and self._rng.random() < f.drop_probability:
             self.stats["dropped_random"] += 1
-            return None
+            return
         unit = float(inc.depth.get_option(rs.option.depth_units))
         try:
             color, depth = self._render(mid_host, k, mid_cam, unit)
@@ -570,11 +491,11 @@ class FakeD435:
             if self._render_failures >= self.MAX_RENDER_FAILURES:
                 raise
             log.exception("fake D435: world.observe failed for frame %d; frame lost", k)
-            return None
+            return
         if self.clock.now_ns() - push_host > max(2 * period_cam, f.max_late_s * 1e9):
             # rendered far too late: a camera loses such a frame rather than send it this late
             self.stats["skipped_late"] += 1
-            return None
+            return
         meta = {rs.frame_metadata_value.sensor_timestamp: int(mid_cam // 1000) % f.wrap_us,
                 rs.frame_metadata_value.frame_timestamp: int(readout_cam // 1000) % f.wrap_us,
                 rs.frame_metadata_value.actual_exposure: int(round(f.exposure_s * 1e6)),
@@ -593,30 +514,23 @@ class FakeD435:
             pushes.append((inc.depth, _software_frame(dprof, d, 2, k, ts_ms, unit)))
         if cprof is not None and not drop_c:
             pushes.append((inc.color, _software_frame(cprof, color, 3, k, ts_ms, None)))
-        return _Delivery(inc, k, push_host, pushes, meta)
-
-    def _deliver(self, d: "_Delivery", fast: bool) -> None:
-        """Send a prepared frame at its delivery instant; fast mode (the clock stands there)
-        waits first for the host to have taken the earlier frames and then for it to take this
-        one, so that the host's arrival stamp is the modelled instant."""
-        wake = self._tx_wake if fast else self._wake
-        if not self._sleep_until(d.push_host, wake):
+        if not self._sleep_until(push_host):
             if self._stop.is_set():
                 return
         with self._lock:
-            if self._inc is not d.inc:
+            if self._inc is not inc:
                 return
-        if fast and self.downstream_ready is not None:
+        if hold is not None and self.downstream_ready is not None:
             # fast mode: the clock stands here; let the host take the previous frames first
             self._wait_wall(self.downstream_ready, PACE_WAIT_S, 0.0005)
-        for sensor, frame in d.pushes:
-            self._push(sensor, frame, d.k, d.meta)
-        if not fast or self.host_taken is None:
+        for sensor, frame in pushes:
+            self._push(sensor, frame, k, meta)
+        if hold is None or self.host_taken is None:
             time.sleep(DELIVERY_YIELD_S)   # a device is not the host: let the driver take the frame now
         else:
             # by frame number, not by a count: a frameset the host took just before this one
             # but stamps after the push must not end the wait
-            self._wait_wall(lambda: self.host_taken() >= d.k, TAKEN_WAIT_S, 0.00005)
+            self._wait_wall(lambda: self.host_taken() >= k, TAKEN_WAIT_S, 0.00005)
         self.stats["sent"] += 1
 
     def _wait_wall(self, done: Any, timeout_s: float, poll_s: float) -> None:

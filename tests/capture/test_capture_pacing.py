@@ -163,10 +163,10 @@ def _paced_camera(host_stamps: bool = True, stamp_delay_s: float = 0.002):
     return clock, fake, cam
 
 
-def _arrival_after_delivery_us(host_stamps: bool = True, n: int = 20) -> list[float]:
+def _arrival_after_delivery_us(host_stamps: bool = True, n: int = 20, stamp_delay_s: float = 0.002) -> list[float]:
     """Per frame: the driver's arrival stamp minus the fake's modelled delivery instant (its
     readout plus the fixed readout latency), in us."""
-    clock, fake, cam = _paced_camera(host_stamps)
+    clock, fake, cam = _paced_camera(host_stamps, stamp_delay_s)
     got = _stream(fake, cam, n)
     out = []
     for f in got[2:]:
@@ -191,27 +191,9 @@ def test_fast_mode_goes_on_when_the_host_never_says_it_stamped():
     assert len(err) == 6
 
 
-def test_fast_mode_renders_the_next_frame_while_the_last_waits_for_the_host():
-    # frame k+1's mid-exposure comes before frame k's delivery (the transfer latency is longer
-    # than a frame), so in fast mode it is rendered while frame k waits for a host that is slow
-    # to take it (10 ms of wall a frame), not after: count, at each render, the frames rendered
-    # but not yet delivered
-    clock, fake, cam = _paced_camera(stamp_delay_s=0.010)
-    observe = fake.world.observe
-    pending = []
-
-    def counting_observe(t_ns):
-        pending.append(fake.stats["rendered"] - fake.stats["sent"])
-        return observe(t_ns)
-
-    fake.world.observe = counting_observe
-    got = _stream(fake, cam, 20)
-    assert [f.frame_number for f in got] == list(range(got[0].frame_number, got[0].frame_number + 20))
-    overlapped = sum(1 for p in pending[3:] if p >= 1)
-    assert overlapped >= len(pending[3:]) // 2, pending
-    # and the stamps are still the modelled delivery instants
-    for f in got[2:]:
-        ft = fake.frame_truth(f.frame_number)
-        readout_host = fake._inc.host_ns(ft.camera_mid_ns + fake.fake.exposure_s * 1e9 / 2)
-        err_us = (f.meta["arrival_ns"] - readout_host) / 1e3 - fake.fake.readout_latency_s * 1e6
-        assert abs(err_us) < 3.0, err_us
+def test_fast_mode_stamps_at_the_delivery_instant_with_a_host_a_frame_behind():
+    # a host 10 ms of wall slow to stamp takes frame k-1 from the syncer before frame k is pushed
+    # and stamps it after: a wait for the host's frameset count to grow ended there and let the
+    # clock run on, stamping frame k up to a frame late (33 ms); the wait is for frame k's number
+    err = _arrival_after_delivery_us(stamp_delay_s=0.010)
+    assert max(abs(e) for e in err) < 3.0, err
