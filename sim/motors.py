@@ -196,30 +196,22 @@ class MotorBank:
 
         Times before the bank existed are clipped to its first step (it was at rest there).
         """
-        if t1_ns < t0_ns:
-            raise MotorError(f"MotorBank.history_between: t1 {t1_ns} < t0 {t0_ns}")
         with self._lock:
-            self.advance_to(t1_ns)
-            if t0_ns < self.oldest_ns() and self._k >= self._cap:
-                raise MotorHistoryError(
-                    f"MotorBank.history_between: t0={t0_ns} ns is before the kept history "
-                    f"(oldest {self.oldest_ns()} ns)")
-            k0 = max(0, (int(t0_ns) - self._t0) // self._step_ns)
-            k1 = max(k0, -(-(int(t1_ns) - self._t0) // self._step_ns))
+            ring, k0, k1, t0, step = self.history_ring(t0_ns, t1_ns)
             ks = np.arange(k0, k1 + 1)
-            return self._t0 + ks * self._step_ns, self._q_hist[ks % self._cap].copy()
+            return t0 + ks * step, ring[ks % self._cap].copy()
 
     def history_ring(self, t0_ns: int, t1_ns: int) -> tuple[np.ndarray, int, int, int, int]:
         """`history_between`'s steps without the copy: (ring, k0, k1, t0 of step 0, step ns),
         the steps k0..k1 being ring[k % len(ring)] at t0 + k * step. The ring changes as the
         bank integrates: hold `self.lock` while reading it (SimWorld's frames read a few steps)."""
         if t1_ns < t0_ns:
-            raise MotorError(f"MotorBank.history_between: t1 {t1_ns} < t0 {t0_ns}")
+            raise MotorError(f"MotorBank history: t1 {t1_ns} < t0 {t0_ns}")
         with self._lock:
             self.advance_to(t1_ns)
             if t0_ns < self.oldest_ns() and self._k >= self._cap:
                 raise MotorHistoryError(
-                    f"MotorBank.history_between: t0={t0_ns} ns is before the kept history "
+                    f"MotorBank history: t0={t0_ns} ns is before the kept history "
                     f"(oldest {self.oldest_ns()} ns)")
             k0 = max(0, (int(t0_ns) - self._t0) // self._step_ns)
             k1 = max(k0, -(-(int(t1_ns) - self._t0) // self._step_ns))
