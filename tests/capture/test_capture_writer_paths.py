@@ -40,6 +40,39 @@ def _messages(path):
                 for s, c, m, p in r.iter_decoded_messages(log_time_order=False)]
 
 
+def _write_ours(path, stream, cfg, flush_at=None):
+    """The stream through RecordingWriter, images as the daemon's encoder hands them over."""
+    ours = W.RecordingWriter(path, cfg)
+    ours.open()
+    for i, (topic, msg, t) in enumerate(stream):
+        if topic == M.TOPIC_COLOR:
+            msg = W.encoded_color_message(msg, t, cfg)
+        elif topic == M.TOPIC_DEPTH:
+            msg = W.encoded_depth_message(msg, t)
+        ours.write(topic, msg, t)
+        if i == flush_at:
+            ours.flush(t)
+    return ours
+
+
+def _write_reference(path, stream, cfg, flush_at=None, **kw):
+    """The stream through mcap_protobuf's write_message, images as protobuf messages."""
+    with open(path, "wb") as fh:
+        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes, **kw)
+        seq: dict[str, int] = {}
+        for i, (topic, msg, t) in enumerate(stream):
+            if topic == M.TOPIC_COLOR:
+                msg = W.color_message(msg, t, cfg)
+            elif topic == M.TOPIC_DEPTH:
+                msg = W.depth_message(msg, t)
+            n = seq.get(topic, 0)
+            seq[topic] = n + 1
+            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
+            if i == flush_at:
+                ref._writer.flush()
+        ref.finish()
+
+
 def test_writer_file_equals_mcap_protobuf_write_message(tmp_path):
     """Same messages through RecordingWriter (direct add_message, Encoded depth) and through
     mcap_protobuf's write_message: the same schemas, channels, records, byte for byte."""
@@ -54,24 +87,9 @@ def test_writer_file_equals_mcap_protobuf_write_message(tmp_path):
         stream.append((M.TOPIC_DEPTH, depth, t))
         stream.append((M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k), t))
     cfg = W.WriterConfig(flush_interval_s=0.2)
-    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
-    ours.open()
-    for topic, msg, t in stream:
-        ours.write(topic, W.encoded_depth_message(msg, t) if topic == M.TOPIC_DEPTH else msg, t)
-    ours.close()
-
-    ref_path = tmp_path / "ref.mcap"
-    with open(ref_path, "wb") as fh:
-        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes)
-        seq: dict[str, int] = {}
-        for topic, msg, t in stream:
-            if topic == M.TOPIC_DEPTH:
-                msg = W.depth_message(msg, t)
-            n = seq.get(topic, 0)
-            seq[topic] = n + 1
-            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
-        ref.finish()
-    assert _messages(tmp_path / "ours.mcap") == _messages(ref_path)
+    _write_ours(tmp_path / "ours.mcap", stream, cfg).close()
+    _write_reference(tmp_path / "ref.mcap", stream, cfg)
+    assert _messages(tmp_path / "ours.mcap") == _messages(tmp_path / "ref.mcap")
 
 
 def test_writer_refuses_a_second_type_on_a_topic(tmp_path):
@@ -129,33 +147,13 @@ def test_writer_file_is_the_library_file_byte_for_byte(tmp_path):
         stream.append((M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k, q=[0.1, 0, 0, 0]), t))
     stream.append((M.TOPIC_DEPTH, np.zeros((0, 4), np.uint16), stream[-1][2] + 1))   # empty data
 
-    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
-    ours.open()
+    ours = _write_ours(tmp_path / "ours.mcap", stream, cfg)
     assert ours._fast is not None, "the direct record path is not in use"
-    for topic, msg, t in stream:
-        if topic == M.TOPIC_COLOR:
-            msg = W.encoded_color_message(msg, t, cfg)
-        elif topic == M.TOPIC_DEPTH:
-            msg = W.encoded_depth_message(msg, t)
-        ours.write(topic, msg, t)
     ours.close()
-
-    ref_path = tmp_path / "ref.mcap"
-    with open(ref_path, "wb") as fh:
-        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes)
-        seq: dict[str, int] = {}
-        for topic, msg, t in stream:
-            if topic == M.TOPIC_COLOR:
-                msg = W.color_message(msg, t, cfg)
-            elif topic == M.TOPIC_DEPTH:
-                msg = W.depth_message(msg, t)
-            n = seq.get(topic, 0)
-            seq[topic] = n + 1
-            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
-        ref.finish()
+    _write_reference(tmp_path / "ref.mcap", stream, cfg)
     # zstd at level 1 (ours) and 3 (the library's default) compress differently: the messages
     # here, the bytes in the uncompressed and lz4 files below
-    assert _messages(tmp_path / "ours.mcap") == _messages(ref_path)
+    assert _messages(tmp_path / "ours.mcap") == _messages(tmp_path / "ref.mcap")
 
 
 @pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
@@ -174,29 +172,13 @@ def test_writer_file_bytes_equal_the_library_file(tmp_path, compression):
             stream.append((M.TOPIC_TENDON_STATE, M.TendonState(timestamp=t + j, seq=5 * k + j,
                                                                q=[0.1 * j, 0, 0, 0]), t + j - 20_000_000))
         stream.append((M.TOPIC_EVENTS, W.event_message(t, "info", "x", f"event {k}"), t))
-    ours = W.RecordingWriter(tmp_path / "ours.mcap", cfg)
-    ours.open()
+    ours = _write_ours(tmp_path / "ours.mcap", stream, cfg, flush_at=50)
     assert ours._fast is not None
     assert ours._w._writer._Writer__finalize_chunk == ours._finalize_chunk, "own chunk records not in use"
-    for i, (topic, msg, t) in enumerate(stream):
-        ours.write(topic, W.encoded_depth_message(msg, t) if topic == M.TOPIC_DEPTH else msg, t)
-        if i == 50:
-            ours.flush(t)
     ours.close()
-    ref_path = tmp_path / "ref.mcap"
     comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
-    with open(ref_path, "wb") as fh:
-        ref = ProtobufWriter(fh, chunk_size=cfg.chunk_bytes, compression=comp)
-        seq: dict[str, int] = {}
-        for i, (topic, msg, t) in enumerate(stream):
-            if topic == M.TOPIC_DEPTH:
-                msg = W.depth_message(msg, t)
-            n = seq.get(topic, 0)
-            seq[topic] = n + 1
-            ref.write_message(topic, msg, log_time=t, publish_time=t, sequence=n)
-            if i == 50:
-                ref._writer.flush()
-        ref.finish()
+    ref_path = tmp_path / "ref.mcap"
+    _write_reference(ref_path, stream, cfg, flush_at=50, compression=comp)
     assert (tmp_path / "ours.mcap").read_bytes() == ref_path.read_bytes()
 
 
