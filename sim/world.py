@@ -224,6 +224,19 @@ class SimWorld:
             shape = self.statics.solve_displacements(q_eff)
             return self._observe_shape(int(t_ns), shape, q_motor, q_eff)
 
+    def warm(self) -> None:
+        """Compile what a frame runs before the session starts: numba compiles a kernel on its
+        first call (seconds on a cold cache), and the motor-ring kernel runs under the motor
+        bank's lock, which the fake controller needs to answer the host. Compiled inside the
+        first observe, it held the controller past the driver's 1 s handshake timeout
+        ("SetRate was not acknowledged", a session that failed to start on a cold cache).
+        Motors and hysteresis stay as they are (the ring kernel feeds a copy over an empty
+        interval); the snapshot is the one the fake camera's warm-up rendered before."""
+        with self._lock:
+            t = self._t_fed
+            self._integrate(self.hysteresis.copy(), t, t, self.motors.position_at(t))
+            self.snapshot(np.zeros(4))
+
     def snapshot(self, q_motor, q_eff=None, t_ns: int = 0) -> Observation:
         """An observation of a given tendon state, leaving motors and hysteresis alone."""
         with self._lock:

@@ -82,6 +82,45 @@ def test_integrate_kernel_feeds_the_same_hysteresis_as_the_numpy_steps():
     assert np.any(fast._out != 0.0)
 
 
+def test_warm_runs_the_ring_kernel_with_a_frames_types_and_leaves_the_world_alone(monkeypatch):
+    # the ring kernel runs under the motor bank's lock: compiled there on a session's first
+    # frame, it kept the fake controller from answering the driver's handshake
+    import numba
+
+    import sim.world as world
+    from tdcr.clock import ManualClock
+
+    calls = []
+    kernel = world._integrate_ring
+
+    def spy(*args):
+        calls.append(tuple(numba.typeof(a) for a in args))
+        return kernel(*args)
+
+    def run(warm):
+        clock = ManualClock(t0=10**18)
+        w = world.SimWorld(world.WorldConfig(load="fe1", seed=5), clock)
+        if warm:
+            monkeypatch.setattr(world, "_integrate_ring", spy)
+            w.warm()
+            monkeypatch.setattr(world, "_integrate_ring", kernel)
+        else:
+            w.snapshot(np.zeros(4))                      # the fake camera's warm-up before warm()
+        w.motors.command(np.array([0.004, -0.004, 0.002, -0.002]), max_speed=0.01)
+        clock.sleep(0.2)
+        if warm:
+            monkeypatch.setattr(world, "_integrate_ring", spy)
+        obs = w.observe(clock.now_ns())
+        monkeypatch.setattr(world, "_integrate_ring", kernel)
+        return obs
+
+    warmed, cold = run(True), run(False)
+    assert len(calls) == 2 and calls[0] == calls[1], calls   # warm(), then the frame: one signature
+    np.testing.assert_array_equal(warmed.color, cold.color)
+    np.testing.assert_array_equal(warmed.depth, cold.depth)
+    assert warmed.truth.to_message().SerializeToString() == cold.truth.to_message().SerializeToString()
+
+
 def test_load_rows_kernel_is_the_numpy_steps_bit_for_bit():
     from sim.loads import LOAD_PRESETS, Load
     from sim.robot import RobotConfig
