@@ -771,8 +771,32 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     """Record one session; returns when it has ended and the file is complete.
 
     `rig`: an unopened rig (capture.rig.Rig); default: capture.rig.make_rig(cfg). The program is
-    validated against the rig's robot before any device opens.
+    validated against the rig's robot before any device opens. handle_signals: SIGINT and
+    SIGTERM end the session cleanly from the first line on, not only once it records (building
+    the simulated rig on a cold numba cache compiles for a minute): a signal before the session
+    exists stops it as soon as it does, with the signal as its stop reason.
     """
+    stop = stop or threading.Event()
+    if not (handle_signals and threading.current_thread() is threading.main_thread()):
+        return _record(cfg, rig, stop, [])
+    stopper: list[Any] = []            # the session's request_stop once it exists, else the reasons
+
+    def _on_signal(signum: int, _frame: Any) -> None:
+        reason = f"signal {signal.Signals(signum).name}"
+        if stopper and callable(stopper[0]):
+            stopper[0](reason)
+        else:
+            stopper.append(reason)
+        stop.set()                     # the waits before the session's threads start end too
+    old_handlers = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        return _record(cfg, rig, stop, stopper)
+    finally:
+        for sig, h in old_handlers.items():
+            signal.signal(sig, h)
+
+
+def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any]) -> SessionSummary:
     program = load_program(cfg.program)
     cfg.writer_config()                              # bad writer settings fail before any device opens
     if rig is None:
@@ -788,16 +812,12 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
     if free < cfg.min_free_mb * 1e6:
         raise CaptureError(f"{out}: only {free / 1e6:.0f} MB free, need at least {cfg.min_free_mb:.0f} MB "
                            f"(--min-free-mb)")
-    stop = stop or threading.Event()
     clock = rig.clock
     sess = _Session(cfg, rig, program, traj, stop)
     sess._register_thread("main")
-    old_handlers: dict[int, Any] = {}
-    if handle_signals and threading.current_thread() is threading.main_thread():
-        def _on_signal(signum: int, _frame: Any) -> None:
-            sess.request_stop(f"signal {signal.Signals(signum).name}")
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            old_handlers[sig] = signal.signal(sig, _on_signal)
+    for reason in stopper:             # signalled while the rig was being built
+        sess.request_stop(reason)
+    stopper[:] = [sess.request_stop]
     wall0 = time.monotonic()
     cpu0 = thread_cpu_seconds()
     main_cpu0, proc_cpu0 = time.thread_time(), time.process_time()
@@ -822,7 +842,7 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         deadline = clock.now_ns() + int(cfg.device_timeout_s * 1e9)
         while sess.history.latest_ns() is None and clock.now_ns() < deadline and not stop.is_set():
             clock.sleep(0.01)
-        if sess.history.latest_ns() is None:
+        if sess.history.latest_ns() is None and not stop.is_set():
             raise CaptureError(f"no encoder report from the controller within {cfg.device_timeout_s} s")
         # both clock fits settle before the program starts (the camera's converges over its
         # first frames); the simulated rig measures its camera latency meanwhile
@@ -925,8 +945,6 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
             rig.close()
         finally:
             gc.unfreeze()
-            for sig, h in old_handlers.items():
-                signal.signal(sig, h)
     if sess.error is not None:
         raise CaptureError(f"session {name} ended on an error ({sess.stop_reason}); "
                            f"what was recorded is in {final}") from sess.error

@@ -49,8 +49,10 @@ def test_sigterm_ends_a_simulated_session_cleanly(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             cwd=Path(__file__).parents[2])
     try:
-        deadline = time.time() + 90
-        while time.time() < deadline and proc.poll() is None:   # until a few frames are on disk
+        # until a few frames are on disk: on a cold numba cache, with another test process
+        # compiling the same kernels beside it, building the rig took over 90 s here
+        deadline = time.time() + 200
+        while time.time() < deadline and proc.poll() is None:
             parts = list(tmp_path.glob("*.mcap.part"))
             if parts and parts[0].stat().st_size > 4_000_000:
                 break

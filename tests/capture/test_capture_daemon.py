@@ -188,6 +188,25 @@ def test_refuses_to_start_without_space_or_with_a_bad_program(tmp_path, monkeypa
         record(_cfg(tmp_path, min_free_mb=100.0), rig)
 
 
+@pytest.mark.parametrize("signame", ["SIGTERM", "SIGINT"])
+def test_a_signal_while_the_rig_is_built_ends_the_session_cleanly(tmp_path, monkeypatch, signame):
+    # building the simulated rig on a cold numba cache compiles for a minute: a Ctrl-C or a
+    # SIGTERM then must not kill the process (it used to: no handler was installed yet)
+    import signal
+    real_load = daemon.load_program
+
+    def load_and_signal(path):
+        signal.raise_signal(getattr(signal, signame))
+        return real_load(path)
+    monkeypatch.setattr(daemon, "load_program", load_and_signal)
+    before = signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)
+    s = record(_cfg(tmp_path, duration_s=30.0), stub_rig(ScaledClock(4.0)), handle_signals=True)
+    assert (signal.getsignal(signal.SIGTERM), signal.getsignal(signal.SIGINT)) == before
+    assert s.stop_reason == f"signal {signame}" and s.frames == 0
+    info = read_info(s.path)
+    assert not info.truncated and info.metadata["session_end"]["stop_reason"] == f"signal {signame}"
+
+
 def test_write_error_ends_the_session_with_a_clear_error(tmp_path, monkeypatch):
     import errno
 
