@@ -96,26 +96,23 @@ def test_warm_runs_the_ring_kernel_with_a_frames_types_and_leaves_the_world_alon
     def spy(*args):
         calls.append(tuple(numba.typeof(a) for a in args))
         return kernel(*args)
+    monkeypatch.setattr(world, "_integrate_ring", spy)
 
     def run(warm):
+        calls.clear()
         clock = ManualClock(t0=10**18)
         w = world.SimWorld(world.WorldConfig(load="fe1", seed=5), clock)
         if warm:
-            monkeypatch.setattr(world, "_integrate_ring", spy)
             w.warm()
-            monkeypatch.setattr(world, "_integrate_ring", kernel)
         else:
             w.snapshot(np.zeros(4))                      # the fake camera's warm-up before warm()
         w.motors.command(np.array([0.004, -0.004, 0.002, -0.002]), max_speed=0.01)
         clock.sleep(0.2)
-        if warm:
-            monkeypatch.setattr(world, "_integrate_ring", spy)
-        obs = w.observe(clock.now_ns())
-        monkeypatch.setattr(world, "_integrate_ring", kernel)
-        return obs
+        return w.observe(clock.now_ns()), list(calls)
 
-    warmed, cold = run(True), run(False)
-    assert len(calls) == 2 and calls[0] == calls[1], calls   # warm(), then the frame: one signature
+    (warmed, warm_calls), (cold, _) = run(True), run(False)
+    # warm(), then the frame: one signature
+    assert len(warm_calls) == 2 and warm_calls[0] == warm_calls[1], warm_calls
     np.testing.assert_array_equal(warmed.color, cold.color)
     np.testing.assert_array_equal(warmed.depth, cold.depth)
     assert warmed.truth.to_message().SerializeToString() == cold.truth.to_message().SerializeToString()
