@@ -41,3 +41,31 @@ def publish(tmp: str | Path, final: str | Path) -> Path:
     os.replace(tmp, final)
     fsync_dir(final.parent)
     return final
+
+
+def write_bytes_atomic(final: str | Path, data: bytes) -> Path:
+    """Write `data` to `final` through a temporary file beside it (see the module docstring).
+
+    The finished file gets the mode the user's umask gives a new file, not mkstemp's 0600, so
+    that colleagues sharing a folder can read it.
+    """
+    import tempfile
+
+    final = Path(final)
+    fd, tmp = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp", dir=final.parent)
+    try:
+        umask = os.umask(0)
+        os.umask(umask)
+        os.fchmod(fd, 0o666 & ~umask)
+        fh = os.fdopen(fd, "wb")
+        try:
+            fh.write(data)
+        finally:
+            sync_close(fh)
+        return publish(tmp, final)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
