@@ -14,7 +14,7 @@ from typing import Iterable, Sequence
 
 import cv2
 import numpy as np
-from tqdm import tqdm
+from tdcr.progress import bar as progress_bar
 
 from calibration.boards import BoardSpec, Detection
 from calibration.model import CalibrationError, IntrinsicsCal
@@ -48,7 +48,7 @@ def detect_views(images: Iterable[tuple[str, np.ndarray]], spec: BoardSpec,
     missed: list[str] = []
     size: tuple[int, int] | None = None
     first_name = None
-    for name, img in tqdm(images, desc="detecting board", unit="img", disable=not progress):
+    for name, img in progress_bar(images, desc="detecting board", unit="img", enabled=progress):
         h, w = img.shape[:2]
         if size is None:
             size, first_name = (w, h), name

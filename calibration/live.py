@@ -11,7 +11,7 @@ import logging
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
+from tdcr.progress import bar as progress_bar
 
 from calibration.boards import BoardSpec, Detection
 from calibration.model import CalibrationError
@@ -44,7 +44,7 @@ def collect_frames(camera: Any, n: int, spec: BoardSpec | None = None, static: b
     last: Detection | None = None
     seen = 0
     t_end = clock.now_ns() + int(timeout_s * 1e9)
-    bar = tqdm(total=n, desc="frames", unit="view", disable=not progress)
+    bar = progress_bar(total=n, desc="frames", unit="view", enabled=progress)
     try:
         while len(kept) < n:
             if clock.now_ns() > t_end:

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-from tqdm import tqdm
+from tdcr.progress import bar as progress_bar
 
 from calibration.boards import BoardSpec
 from calibration.depth import DepthConfig, calibrate_depth
@@ -290,7 +290,7 @@ def _calibrate(rend: Any, camera: Any, world_T_base: np.ndarray, robot: Any,
     views: list[View] = []
     depth_views: list[tuple[np.ndarray, int]] = []
     poses = _held_views(spec, config, rng, camera, world_T_base, rend)
-    for i, cTb in enumerate(tqdm(poses, desc="board views", unit="view", disable=not config.progress)):
+    for i, cTb in enumerate(progress_bar(poses, desc="board views", unit="view", enabled=config.progress)):
         rgb, depth = rend.render(wTc @ cTb)
         det = detector.detect(rgb)
         if det is not None:

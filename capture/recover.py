@@ -21,7 +21,7 @@ from pathlib import Path
 from mcap import records as R
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
-from tqdm import tqdm
+from tdcr.progress import bar as progress_bar
 
 from capture.writer import PART_SUFFIX
 from tdcr.atomic import publish, sync_close
@@ -95,7 +95,7 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False,
         if fh.read(8)[:5] != b"\x89MCAP":
             raise RecoverError(f"{src}: not an MCAP file (bad magic at byte 0)")
         fh.seek(0)
-        bar = tqdm(total=size, unit="B", unit_scale=True, desc="recover", disable=not progress)
+        bar = progress_bar(total=size, unit="B", unit_scale=True, desc="recover", enabled=progress)
         counted = _Counting(fh, bar)
         reader = StreamReader(counted, emit_chunks=True, validate_crcs=False)  # type: ignore[arg-type]
         out.parent.mkdir(parents=True, exist_ok=True)

@@ -304,7 +304,7 @@ def label_sessions(paths: Sequence[str | Path], jobs: int | None = None,
                    params: LabelParams | None = None, calibration: str | Path | None = None,
                    robot: str | Path | None = None, progress: bool = True) -> LabelSummary:
     """Label several sessions in parallel processes; errors are reported per session."""
-    from tqdm import tqdm
+    from tdcr.progress import bar as progress_bar
 
     params = params or LabelParams()
     paths = [str(p) for p in paths]
@@ -312,7 +312,7 @@ def label_sessions(paths: Sequence[str | Path], jobs: int | None = None,
         return LabelSummary([])
     import os
     jobs = max(1, min(jobs or (os.cpu_count() or 1), len(paths)))
-    bar = tqdm(total=None, unit="frame", desc="labelling", disable=not progress, leave=False)
+    bar = progress_bar(total=None, unit="frame", desc="labelling", enabled=progress, leave=False)
     results: dict[str, SessionResult] = {}
     try:
         if jobs == 1:

@@ -21,12 +21,12 @@ LOADS = ("free", "fe1", "fe2", "fe3")
 
 def step_previews(ctx: dict, args) -> list[str]:
     """One preview per load condition, the robot bent 40 degrees."""
-    from tqdm import tqdm
+    from tdcr.progress import bar as progress_bar
 
     from sim.preview import render_preview, save_png
 
     lines = []
-    for load in tqdm(args.loads, desc="previews", unit="load", disable=args.quiet):
+    for load in progress_bar(args.loads, desc="previews", unit="load", enabled=not args.quiet):
         img, obs, _ = render_preview(load, bend_deg=40.0, direction_deg=args.direction)
         lines.append(str(save_png(ctx["out"] / f"preview_{load}.png", img)))
     return lines

@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from tqdm import tqdm
+from tdcr.progress import bar as progress_bar
 
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
@@ -339,7 +339,7 @@ def _jobs(opts: "ExportOptions", n_tasks: int) -> int:
 def _run_parallel(fn, tasks: list, jobs: int, desc: str, unit: str, total: int, progress: bool,
                   weight=lambda task, result: 1) -> list:
     """fn over tasks in `jobs` spawned processes (inline when 1), results in task order."""
-    with tqdm(total=total, desc=desc, unit=unit, disable=not progress) as bar:
+    with progress_bar(total=total, desc=desc, unit=unit, enabled=progress) as bar:
         if jobs == 1:
             out = []
             for task in tasks:
@@ -585,7 +585,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
     total = sum(len(j.rows) for j in jobs)
     n_jobs = _jobs(opts, len(jobs))
     if n_jobs == 1:
-        with tqdm(total=total, desc="images", unit="frame", disable=not opts.progress) as bar:
+        with progress_bar(total=total, desc="images", unit="frame", enabled=opts.progress) as bar:
             for job in jobs:
                 _write_images(job, bar.update)
     else:
