@@ -24,7 +24,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="tdcr view",
         description="Inspect rig sessions in the Rerun viewer: colour with 2D labels, depth, the robot in 3D "
-        "(labels, and on the simulated rig the true backbone), tendon curves, sync residual, events. "
+        "(labels, and on the simulated rig the true backbone), tendon curves, tendon sync quality, camera clock residual, events. "
         "The labels sidecar (<session>.labels.mcap) is picked up automatically.",
     )
     p.add_argument("sessions", nargs="+", type=Path, help="raw session .mcap files")

@@ -9,7 +9,10 @@ Entity tree (what the default blueprint in `viewer.blueprint` lays out):
   world/labels/...       labelled marker points and the polyline through them
   world/truth/...        simulated rig only: true markers and true backbone
   plots/tendons/...      measured (and commanded) tendon displacements, mm
-  plots/sync/...         frame-sync residual, µs
+  plots/sync/...         tendon sync quality: the encoder bracket each frame's q is interpolated
+                         in (ms), and on the simulated rig |q - true encoder q| (µm)
+  plots/clock/...        camera clock model: a frame's arrival residual above the fitted line (µs);
+                         latency jitter of the USB arrival, not an error of the frame time
   plots/label_error/...  per-marker 3D label error against the truth, mm
   events                 drops, reconnects, faults as log lines
   session                session metadata
@@ -100,6 +103,8 @@ class _Converter:
         self.depth_scale: float | None = None
         self.truth: dict[int, np.ndarray] = {}        # frame -> true backbone at markers [K,3]
         self.frame_at_time: dict[int, int] = {}       # frame timestamp -> frame number
+        self.q_sync: dict[int, np.ndarray] = {}       # frame -> interpolated q [4], until its truth comes
+        self.q_true: dict[int, np.ndarray] = {}       # frame -> true encoder q [4], until its sync comes
         self.tendon_t: list[int] = []
         self.tendon_q: list[list[float]] = []
         self.cmd_t: list[int] = []
@@ -154,7 +159,10 @@ class _Converter:
         if topic == M.TOPIC_FRAME_SYNC:
             self.frame_at_time[int(pb.timestamp)] = int(pb.frame_number)
             _set_time(pb.timestamp, pb.frame_number)
-            rr.log(self.p("plots/sync/residual_us"), rr.Scalars(pb.sync_residual_ns / 1e3))
+            rr.log(self.p("plots/clock/arrival_residual_us"), rr.Scalars(pb.sync_residual_ns / 1e3))
+            if pb.after_ns > pb.before_ns:
+                rr.log(self.p("plots/sync/encoder_bracket_ms"), rr.Scalars((pb.after_ns - pb.before_ns) / 1e6))
+            self._sync_error(int(pb.frame_number), sync=np.array(pb.q, float))
             if pb.flags:
                 rr.log(self.p("plots/sync/flags"), rr.Scalars(float(pb.flags)))
             return
@@ -168,6 +176,8 @@ class _Converter:
             _set_time(pb.timestamp, pb.frame_number)
             markers = np.array(pb.backbone_at_markers_base, float).reshape(-1, 3)
             self.truth[int(pb.frame_number)] = markers
+            if len(pb.q_motor):
+                self._sync_error(int(pb.frame_number), true=np.array(pb.q_motor, float))
             rr.log(self.p("world/truth/markers"), rr.Points3D(markers, radii=0.0015, colors=_TRUTH))
             if len(pb.backbone_base):
                 rr.log(self.p("world/truth/backbone"),
@@ -178,6 +188,21 @@ class _Converter:
             return
         if topic == M.TOPIC_LABELS_QC:
             return  # per-marker flags come with /labels/markers_3d (a curve, not an event per frame)
+
+    def _sync_error(self, frame: int, sync: np.ndarray | None = None, true: np.ndarray | None = None) -> None:
+        """The frame's interpolated q against the simulator's true encoder q, once both have come."""
+        if sync is not None:
+            true = self.q_true.pop(frame, None)
+            if true is None:
+                self.q_sync[frame] = sync
+                return
+        else:
+            sync = self.q_sync.pop(frame, None)
+            if sync is None:
+                self.q_true[frame] = true
+                return
+        if sync.shape == true.shape and sync.size:
+            rr.log(self.p("plots/sync/q_error_vs_truth_um"), rr.Scalars(float(np.max(np.abs(sync - true))) * 1e6))
 
     def _labels(self, pb) -> None:
         _set_time(pb.timestamp, pb.frame_number)

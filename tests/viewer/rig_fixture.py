@@ -47,12 +47,14 @@ def write_session(path: Path, frames: int = 6, labels: bool = True) -> Path:
             depth = np.full((48, 64), 3500, np.uint16)
             w.write_message(M.TOPIC_DEPTH, RawImage(frame_id=M.FRAME_CAMERA, width=64, height=48, encoding="16UC1",
                                                    step=128, data=depth.tobytes()), log_time=t, publish_time=t)
-            w.write_message(M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=100 + f, q=[0, 0, 0, 0],
+            w.write_message(M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=100 + f, q=[1e-6 * f, 0, 0, 0],
+                                                            before_ns=t - 1_000_000, after_ns=t + 1_000_000,
                                                             sync_residual_ns=1000 * f), log_time=t, publish_time=t)
             truth = np.column_stack([np.zeros(5), np.zeros(5), np.linspace(0, 0.1, 5)])
             w.write_message(M.TOPIC_SIM_TRUTH, M.SimTruth(timestamp=t, frame_number=100 + f,
                                                           backbone_at_markers_base=truth.ravel().tolist(),
-                                                          backbone_base=truth.ravel().tolist()),
+                                                          backbone_base=truth.ravel().tolist(),
+                                                          q_motor=[0.0, 0.0, 0.0, 0.0]),
                             log_time=t, publish_time=t)
         w.write_message(M.TOPIC_EVENTS, Log(level=3, message="camera frame dropped", name="camera"),
                         log_time=T0 + FRAME_NS, publish_time=T0 + FRAME_NS)

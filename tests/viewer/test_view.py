@@ -39,6 +39,11 @@ def test_saved_rrd_verifies_and_has_the_session(tmp_path):
     assert rows[("/world/camera", "Pinhole")] == 1
     assert rows[("/world/camera", "Transform3D")] == 1
     assert rows[("/events", "TextLog")] >= 1
+    # the sync quality a user should read, and the camera clock residual under its own name
+    assert rows[("/plots/sync/encoder_bracket_ms", "Scalars")] == 6
+    assert rows[("/plots/sync/q_error_vs_truth_um", "Scalars")] == 6
+    assert rows[("/plots/clock/arrival_residual_us", "Scalars")] == 6
+    assert ("/plots/sync/residual_us", "Scalars") not in rows
 
 
 def test_label_error_is_measured_against_truth(tmp_path):
@@ -140,3 +145,24 @@ def test_tendon_curves_are_on_the_frame_timeline_too(tmp_path):
     q1 = [b for b in blocks if " - /plots/tendons/q1 - " in b and "Scalars:scalars" in b]
     assert q1, "no tendon curve chunk"
     assert all("index_name: frame" in b and "index_name: host_time" in b for b in q1)
+
+
+def test_sync_error_is_the_interpolated_q_against_the_true_encoder_q(monkeypatch):
+    """Whichever of /rig/frame_sync and /sim/truth comes first, the frame's error is logged once, in um."""
+    import numpy as np
+
+    from viewer import convert
+
+    logged = []
+    monkeypatch.setattr(convert.rr, "Scalars", lambda v: v)
+    monkeypatch.setattr(convert.rr, "log", lambda path, value, **kw: logged.append((path, value)))
+    conv = convert._Converter.__new__(convert._Converter)
+    conv.prefix, conv.q_sync, conv.q_true = "", {}, {}
+    conv._sync_error(7, sync=np.array([1e-3, 2e-3, 0, 0]))
+    assert logged == []
+    conv._sync_error(7, true=np.array([1e-3 + 3e-6, 2e-3, 0, 0]))
+    conv._sync_error(8, true=np.zeros(4))
+    conv._sync_error(8, sync=np.array([0, -5e-6, 0, 0]))
+    assert [p for p, _ in logged] == ["plots/sync/q_error_vs_truth_um"] * 2
+    assert np.allclose([v for _, v in logged], [3.0, 5.0])
+    assert not conv.q_sync and not conv.q_true
