@@ -64,7 +64,7 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     maps frame numbers to extra SYNC_FLAGS; no encoder report is written between the two times
     (s from the start) of `encoder_gap_s`. `labels_provenance`: the sidecar names its source file.
     """
-    from capture.cameras.base import Intrinsics
+    from tdcr.camera import Intrinsics
     from capture.writer import (RecordingWriter, WriterConfig, calibration_message, color_message,
                                 tf_message)
     from mcap_protobuf.writer import Writer

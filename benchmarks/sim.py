@@ -39,11 +39,11 @@ import cv2
 import numpy as np
 
 from sim import checks
-from sim.camera import look_at
+from tdcr.transforms import look_at
 from sim.checks import trajectory
 from sim.depth_noise import decode, depth_rms
 from sim.render import Board
-from sim.robot import RobotConfig
+from tdcr.robot import RobotConfig
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
 from tdcr.clock import ManualClock

@@ -86,7 +86,7 @@ class IntrinsicsCal:
 
     def to_intrinsics(self):
         """As the camera interface's Intrinsics (what the daemon publishes on /camera/calibration)."""
-        from capture.cameras.base import Intrinsics
+        from tdcr.camera import Intrinsics
 
         return Intrinsics(width=self.width, height=self.height, fx=self.fx, fy=self.fy,
                           cx=self.cx, cy=self.cy, model=self.model, coeffs=tuple(self.coeffs))

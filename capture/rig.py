@@ -11,7 +11,7 @@ rig.yaml (paths relative to the file):
     camera: {serial: "123456789012", fps: 30, width: 640, height: 480, depth_unit_m: 0.0001}
     controller: {port: /dev/ttyACM0, baudrate: 1000000}
     calibration: calib/lab-rig-1.json
-    robot: robot.json            # or an inline mapping of sim.robot.RobotConfig fields
+    robot: robot.json            # or an inline mapping of tdcr.robot.RobotConfig fields
 """
 
 from __future__ import annotations
@@ -25,7 +25,8 @@ from typing import Any, Callable
 import numpy as np
 import yaml
 
-from capture.cameras.base import CameraConfig, Intrinsics, RGBDFrame
+from capture.cameras.base import CameraConfig, RGBDFrame
+from tdcr.camera import Intrinsics
 from capture.motors.base import ControllerConfig
 from tdcr import messages as M
 from capture.pacing import PacedClock
@@ -194,7 +195,7 @@ def _dataclass_from(cls: type, doc: Any, where: str, base: Any = None) -> Any:
 
 
 def _robot_from(value: Any, rig_path: Path) -> dict:
-    from sim.robot import RobotConfig
+    from tdcr.robot import RobotConfig
     where = f"{rig_path}: robot"
     if value is None:
         return RobotConfig().to_dict()
@@ -321,7 +322,7 @@ def _world_config(WorldConfig: type, load: Any, cfg: Any) -> Any:
 def _robot_of(world: Any) -> dict:
     robot = getattr(getattr(world, "config", None), "robot", None) or getattr(world, "robot", None)
     if robot is None:
-        from sim.robot import RobotConfig
+        from tdcr.robot import RobotConfig
         robot = RobotConfig()
     return robot.to_dict() if hasattr(robot, "to_dict") else dict(robot)
 

@@ -1,7 +1,7 @@
 """What the labeller takes from a recording's calibration and robot description.
 
 The calibration file is the calibration engineer's `calibration.model.Calibration` (attachment
-`calibration.json`); the robot description is `sim.robot.RobotConfig.to_dict()` (attachment
+`calibration.json`); the robot description is `tdcr.robot.RobotConfig.to_dict()` (attachment
 `robot.json`). Missing sections fail here with the section named, before any frame is read.
 """
 

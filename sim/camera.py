@@ -12,27 +12,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from capture.cameras.base import Intrinsics
 from sim.depth_noise import DepthNoiseConfig
+from tdcr.camera import Intrinsics
+from tdcr.transforms import invert, look_at, rotvec_to_matrix
 
 
 class CameraConfigError(ValueError):
     """Bad simulated-camera configuration; the message names the field."""
-
-
-def look_at(eye, target, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """world_T_camera of an optical frame (x right, y down, z forward) at eye looking at target."""
-    eye = np.asarray(eye, float)
-    z = np.asarray(target, float) - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, np.asarray(up, float))
-    if np.linalg.norm(x) < 1e-9:
-        raise CameraConfigError("look_at: view direction is parallel to 'up'")
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = x, y, z, eye
-    return T
 
 
 # ~0.33 m from the robot's mid-height on the +y side (no load preset pulls towards it), 10 deg
@@ -44,16 +30,6 @@ DEFAULT_TARGET = (0.0, 0.0, 0.050)
 
 def default_pose() -> np.ndarray:
     return look_at(DEFAULT_EYE, DEFAULT_TARGET)
-
-
-def rotvec_to_matrix(rv) -> np.ndarray:
-    rv = np.asarray(rv, float)
-    th = float(np.linalg.norm(rv))
-    if th < 1e-15:
-        return np.eye(3)
-    k = rv / th
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(th) * K + (1 - np.cos(th)) * K @ K
 
 
 @dataclass(eq=False)          # numpy fields: compare by identity
@@ -100,7 +76,7 @@ class SimCamera:
                           "brown_conrady", tuple(self.dist))
 
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1.0]])
+        return self.intrinsics().K()
 
     def camera_T_world(self) -> np.ndarray:
         return invert(self.world_T_camera)
@@ -118,41 +94,17 @@ class SimCamera:
             "depth_bias_m": self.depth_bias_m,
         }
 
-    # --- projection ----------------------------------------------------------------------------
+    # --- projection (the camera model's) -------------------------------------------------------
     def distort(self, xn: np.ndarray, yn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        k1, k2, p1, p2, k3 = self.dist
-        r2 = xn * xn + yn * yn
-        radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-        xd = xn * radial + 2 * p1 * xn * yn + p2 * (r2 + 2 * xn * xn)
-        yd = yn * radial + p1 * (r2 + 2 * yn * yn) + 2 * p2 * xn * yn
-        return xd, yd
+        return self.intrinsics().distort(xn, yn)
 
     def project(self, points_cam: np.ndarray) -> np.ndarray:
         """(N,3) camera_color points -> (N,2) pixel coordinates (u, v), distortion applied."""
-        P = np.asarray(points_cam, float).reshape(-1, 3)
-        z = P[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            xd, yd = self.distort(P[:, 0] / z, P[:, 1] / z)
-        return np.stack([self.fx * xd + self.cx, self.fy * yd + self.cy], axis=1)
+        return self.intrinsics().project(points_cam)
 
     def ray_grid(self) -> tuple[np.ndarray, np.ndarray]:
         """Undistorted normalised coordinates (xn, yn) of every pixel centre, float64 (H, W)."""
-        u, v = np.meshgrid(np.arange(self.width, dtype=float), np.arange(self.height, dtype=float))
-        xd = (u - self.cx) / self.fx
-        yd = (v - self.cy) / self.fy
-        if not any(self.dist):
-            return xd, yd
-        # fixed-point inversion of the Brown-Conrady model (converges for lens-like coefficients)
-        k1, k2, p1, p2, k3 = self.dist
-        x, y = xd.copy(), yd.copy()
-        for _ in range(30):
-            r2 = x * x + y * y
-            radial = 1 + r2 * (k1 + r2 * (k2 + r2 * k3))
-            dx = 2 * p1 * x * y + p2 * (r2 + 2 * x * x)
-            dy = p1 * (r2 + 2 * y * y) + 2 * p2 * x * y
-            x = (xd - dx) / radial
-            y = (yd - dy) / radial
-        return x, y
+        return self.intrinsics().ray_grid()
 
     def perturbed(self, rng: np.random.Generator, *, focal_rel: float = 0.01, principal_px: float = 3.0,
                   rot_rad: float = 0.01, trans_m: float = 0.005, depth_bias_m: float = 0.002,
@@ -173,17 +125,3 @@ class SimCamera:
             world_T_camera=T,
             depth_bias_m=self.depth_bias_m + rng.normal(0, depth_bias_m),
         )
-
-
-def invert(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, float)
-    out = np.eye(4)
-    R = T[:3, :3]
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ T[:3, 3]
-    return out
-
-
-def transform(T: np.ndarray, points: np.ndarray) -> np.ndarray:
-    P = np.asarray(points, float)
-    return P @ T[:3, :3].T + T[:3, 3]

@@ -17,7 +17,7 @@ from numba import njit
 
 from sim.hysteresis import HysteresisConfig, TendonHysteresis
 from sim.loads import LOAD_PRESETS, Load
-from sim.robot import RobotConfig
+from tdcr.robot import RobotConfig
 from sim.statics import DEFAULT_SEGMENTS, StaticsModel
 
 

@@ -37,7 +37,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    from sim.robot import ConfigError
+    from tdcr.robot import ConfigError
     try:
         if args.cmd == "preview":
             return _preview(args)
@@ -71,7 +71,7 @@ def _preview(args) -> int:
 
 def _solve(args) -> int:
     from sim.checks import bend_to_q
-    from sim.robot import RobotConfig
+    from tdcr.robot import RobotConfig
     from sim.statics import StaticsModel
 
     rb = RobotConfig()

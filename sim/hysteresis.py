@@ -24,7 +24,7 @@ from typing import Any, Mapping
 import numba as nb
 import numpy as np
 
-from sim.robot import ConfigError
+from tdcr.robot import ConfigError
 
 
 @dataclass(frozen=True)

@@ -23,7 +23,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from sim.robot import ConfigError
+from tdcr.robot import ConfigError
 
 STANDARD_GRAVITY = 9.81  # m/s^2
 

@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from sim.camera import transform
+from tdcr.transforms import transform
 from sim.checks import bend_to_q
 from sim.world import Observation, SimWorld, WorldConfig, with_load
 

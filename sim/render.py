@@ -24,7 +24,8 @@ import numba as nb
 import numpy as np
 
 from sim import depth_noise, raycast
-from sim.camera import SimCamera, transform
+from sim.camera import SimCamera
+from tdcr.transforms import transform
 
 # object labels of the label image (`Frame.labels()`)
 LABEL_NONE, LABEL_WALL, LABEL_TABLE, LABEL_MOUNT = 0, 1, 2, 3

@@ -35,7 +35,7 @@ import numpy as np
 from numba import njit
 
 from sim.loads import Load, STANDARD_GRAVITY, as_load
-from sim.robot import ConfigError, RobotConfig
+from tdcr.robot import ConfigError, RobotConfig
 
 log = logging.getLogger(__name__)
 

@@ -27,12 +27,13 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
-from sim.camera import SimCamera, invert, transform
+from sim.camera import SimCamera
+from tdcr.transforms import invert, transform
 from sim.hysteresis import HysteresisConfig, TendonHysteresis, _feed
 from sim.loads import Load, as_load
 from sim.motors import MotorBank, MotorConfig
 from sim.render import Board, Frame, Renderer, RenderOptions
-from sim.robot import ConfigError, RobotConfig
+from tdcr.robot import ConfigError, RobotConfig
 from sim.scene import (RobotTemplate, SceneStyle, load_dynamic_prims, load_geometry, load_static_prims,
                        mount_prims, robot_prims)
 from sim.statics import Shape, StaticsModel

@@ -42,7 +42,7 @@ from typing import Sequence
 import numba as nb
 import numpy as np
 
-from capture.cameras.base import Intrinsics
+from tdcr.camera import Intrinsics
 
 F32 = np.float32
 _HALF = np.float32(0.5)

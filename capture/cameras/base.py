@@ -11,24 +11,11 @@ from typing import Protocol
 
 import numpy as np
 
+from tdcr.camera import Intrinsics
+
 
 class CameraError(RuntimeError):
     """A camera that cannot be used: no such device, no such profile, bad recording (names it)."""
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    model: str = "brown_conrady"          # librealsense distortion model name
-    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3 (OpenCV order)
-
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
 
 
 @dataclass

@@ -18,7 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from capture.cameras.base import CameraConfig, Intrinsics
+from capture.cameras.base import CameraConfig
+from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
 from tdcr.clock import HostClock, ScaledClock

@@ -38,7 +38,8 @@ from typing import Any
 import numpy as np
 import pyrealsense2 as rs
 
-from capture.cameras.base import CameraConfig, CameraError, Intrinsics
+from capture.cameras.base import CameraConfig, CameraError
+from tdcr.camera import Intrinsics
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)

@@ -32,7 +32,8 @@ import pyrealsense2 as rs
 
 from capture.cameras.align import DepthAligner, unsupported_reason
 from capture.cameras.align import warm as align_kernels_warm
-from capture.cameras.base import CameraConfig, CameraError, Intrinsics, RGBDFrame
+from capture.cameras.base import CameraConfig, CameraError, RGBDFrame
+from tdcr.camera import Intrinsics
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)

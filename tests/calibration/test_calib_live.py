@@ -8,7 +8,8 @@ from calibration.intrinsics import factory_intrinsics
 from calibration.live import collect_frames
 from calibration.model import CalibrationError
 from calibration.synth import look_at_pose, render_board
-from capture.cameras.base import Intrinsics, RGBDFrame
+from capture.cameras.base import RGBDFrame
+from tdcr.camera import Intrinsics
 
 
 class StandInCamera:

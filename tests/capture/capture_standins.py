@@ -9,7 +9,8 @@ from typing import Callable
 
 import numpy as np
 
-from capture.cameras.base import Intrinsics, RGBDFrame
+from capture.cameras.base import RGBDFrame
+from tdcr.camera import Intrinsics
 from capture.motors.base import ClockModel, EncoderSample
 from capture.rig import Rig
 from tdcr import messages as M
@@ -167,7 +168,7 @@ class MotorWorld:
     def __init__(self, clock: Clock) -> None:
         from sim.camera import SimCamera
         from sim.motors import MotorBank
-        from sim.robot import RobotConfig
+        from tdcr.robot import RobotConfig
 
         self.clock = clock
         self.motors = MotorBank(clock=clock)

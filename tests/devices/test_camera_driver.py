@@ -9,7 +9,8 @@ import types
 import numpy as np
 import pytest
 
-from capture.cameras.base import CameraConfig, CameraError, Intrinsics
+from capture.cameras.base import CameraConfig, CameraError
+from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
 from tdcr.clock import ScaledClock

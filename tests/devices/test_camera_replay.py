@@ -9,7 +9,8 @@ import pyrealsense2 as rs
 import pytest
 
 from capture import writer as W
-from capture.cameras.base import CameraConfig, CameraError, Intrinsics
+from capture.cameras.base import CameraConfig, CameraError
+from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
 from capture.cameras.replay import McapReplayCamera, RealSenseFileCamera, open_replay

@@ -6,7 +6,7 @@ import pytest
 
 from sim.hysteresis import HysteresisConfig
 from sim.loads import LOAD_PRESETS, Load, load_preset
-from sim.robot import ConfigError, RobotConfig
+from tdcr.robot import ConfigError, RobotConfig
 
 
 def test_defaults_validate_and_round_trip_through_json():

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from sim import raycast as rc
-from sim.camera import SimCamera, look_at, transform
+from sim.camera import SimCamera
+from tdcr.transforms import look_at, transform
 from sim.render import (LABEL_BOARD, LABEL_MARKER0, Board, Renderer, RenderError, RenderOptions)
 
 

@@ -9,7 +9,8 @@ import pytest
 
 from sim import depth_noise as dn
 from sim import raycast as rc
-from sim.camera import SimCamera, look_at
+from sim.camera import SimCamera
+from tdcr.transforms import look_at
 from sim.checks import trajectory
 from sim.render import LABEL_BOARD, Board, Renderer, RenderOptions
 from sim.world import SimWorld, WorldConfig

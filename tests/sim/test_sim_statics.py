@@ -7,7 +7,7 @@ import pytest
 
 from sim import checks
 from sim.loads import Load
-from sim.robot import ConfigError, RobotConfig
+from tdcr.robot import ConfigError, RobotConfig
 from sim.statics import StaticsModel
 
 N = 16   # small discretisation keeps the suite fast; the benchmark reports the default

@@ -5,10 +5,11 @@ import threading
 import numpy as np
 import pytest
 
-from sim.camera import CameraConfigError, SimCamera, invert, transform
+from sim.camera import CameraConfigError, SimCamera
+from tdcr.transforms import invert, transform
 from sim.checks import bend_to_q
 from sim.hysteresis import HysteresisConfig
-from sim.robot import ConfigError, RobotConfig
+from tdcr.robot import ConfigError, RobotConfig
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
 from sim.render import LABEL_MARKER0

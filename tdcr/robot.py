@@ -1,4 +1,4 @@
-"""Robot description of the simulated TDCR: geometry, material, tendons, markers.
+"""Robot description of a TDCR: geometry, material, tendons, markers (the real rig's and the simulator's).
 
 `RobotConfig.to_dict()` is the "robot description" attached to recordings and read by the
 labeller, so it is plain JSON (SI units, angles in radians). Every bad value raises `ConfigError`
