@@ -38,7 +38,7 @@ from pathlib import Path
 import numpy as np
 
 from capture.daemon import SessionConfig, record
-from capture.rig import make_fake_rig
+from capture.sim_rig import make_fake_rig
 from tdcr import messages as M
 from tdcr.clock import HostClock
 from tdcr.recording import scan
@@ -56,8 +56,8 @@ def sync_errors(path: str, rig) -> dict:
     bracketing encoder reports, interpolated), both against the fakes' truth logs. It is the
     0.5 ms-of-motion quantity, free of encoder quantisation. sync_q_error_rms_us: |q - true q| /
     |dq/dt| on the fastest tendon (moving frames), quantisation and encoder noise included."""
-    world, fake_cam = rig.fake_world, rig.fake_camera
-    true_t = {mcu: t for (_, mcu, _, t) in rig.fake_controller.sent_reports()}
+    world, fake_cam = rig.sim.world, rig.sim.camera
+    true_t = {mcu: t for (_, mcu, _, t) in rig.sim.controller.sent_reports()}
     _, msgs = scan(path, topics=[M.TOPIC_FRAME_SYNC, M.TOPIC_TENDON_STATE])
     stamp_err = {}                                      # recorded host time -> its error
     for m in msgs:
@@ -131,7 +131,7 @@ def run_one(fps: int, duration: float, out: Path, color_format: str, world_kind:
     wall0 = time.monotonic()
     world = None
     if world_kind == "replay":
-        from sim.loads import as_load
+        from tdcr.loads import as_load
         from sim.world import SimWorld, WorldConfig
         world = PrerenderedWorld(SimWorld(WorldConfig(load=as_load("free")), clock))
     rig = make_fake_rig(cfg, clock, world=world)

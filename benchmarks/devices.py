@@ -120,12 +120,16 @@ def encoder_figures(duration_s: float = 5.0, report_hz: float = 500.0, factor: f
     }
 
 
-def camera_part(duration_s: float, factor: float) -> dict:
+def camera_part(duration_s: float, factor: float, world: str = "pattern") -> dict:
     try:
         from capture.cameras.bench import camera_figures
     except ImportError as exc:
         return {"camera_fps": None, "camera_drops": None,
                 "camera_note": f"capture.cameras.bench.camera_figures not available: {exc}"}
+    if world == "sim":           # the fake D435 streaming the simulated world's renders
+        from sim.world import SimWorld, WorldConfig
+        clock = HostClock() if factor == 1.0 else ScaledClock(factor)
+        return camera_figures(duration_s, world=SimWorld(WorldConfig(), clock), factor=factor, clock=clock)
     return camera_figures(duration_s, factor=factor)
 
 
@@ -136,6 +140,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--factor", type=float, default=1.0, help="ScaledClock factor, the fast capture mode")
     ap.add_argument("--drift-ppm", type=float, default=45.0, help="injected MCU clock drift")
     ap.add_argument("--no-camera", action="store_true", help="skip the camera figures")
+    ap.add_argument("--camera-world", choices=("pattern", "sim"), default="pattern",
+                    help="what the fake camera shows: a cheap pattern, measuring the driver (default), "
+                         "or the SimWorld's renders")
     ap.add_argument("--json", action="store_true", help="print one JSON object (the output anyway)")
     args = ap.parse_args(argv)
     if args.duration <= 0 or args.report_hz <= 0 or args.factor <= 0:
@@ -145,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_camera:
         figs.update(camera_fps=None, camera_drops=None, camera_note="skipped (--no-camera)")
     else:
-        figs.update(camera_part(args.duration, args.factor))
+        figs.update(camera_part(args.duration, args.factor, args.camera_world))
     print(json.dumps(figs, sort_keys=True))
     return 0
 

@@ -86,7 +86,7 @@ def _recorded_program(path: Path) -> str | None:
 
 
 def record_sessions(loads, out_dir: Path, program: str, reuse: bool) -> dict[str, Path]:
-    from calibration.model import save_calibration
+    from tdcr.calibration_file import save_calibration
     from capture.daemon import record_fake
     from sim.world import SimWorld, WorldConfig
 

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from calibration.model import CalibrationError
+from tdcr.calibration_file import CalibrationError
 
 ARUCO_DICTS = {n[len("DICT_"):]: getattr(cv2.aruco, n) for n in dir(cv2.aruco) if n.startswith("DICT_")}
 

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from calibration.model import (
+from tdcr.calibration_file import (
     Calibration, CalibrationError, load_calibration, new_calibration, save_calibration,
 )
 

@@ -13,7 +13,7 @@ from typing import Sequence
 
 import numpy as np
 
-from calibration.model import CalibrationError, ClockCal
+from tdcr.calibration_file import CalibrationError, ClockCal
 
 
 def fit_clock(exchanges: Sequence[tuple[int, int, int]], max_rtt_s: float = 0.05,

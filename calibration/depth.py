@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import BoardSpec
-from calibration.model import CalibrationError, DepthCal, IntrinsicsCal
+from tdcr.calibration_file import CalibrationError, DepthCal, IntrinsicsCal
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ from typing import Sequence
 
 import numpy as np
 
-from calibration.model import CalibrationError, EncoderCal
+from tdcr.calibration_file import CalibrationError, EncoderCal
 
 
 def from_mechanism(counts_per_turn: float, gear_ratio: float, spool_radius_m: float,

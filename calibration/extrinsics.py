@@ -20,7 +20,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from calibration.boards import Detection
-from calibration.model import CalibrationError, ExtrinsicsCal, IntrinsicsCal, invert_transform
+from tdcr.calibration_file import CalibrationError, ExtrinsicsCal, IntrinsicsCal
+from tdcr.transforms import invert
 
 log = logging.getLogger(__name__)
 
@@ -133,7 +134,7 @@ def extrinsics_from_board(detections: Detection | Sequence[Detection], intr: Int
             f"extrinsics refused: the board pose is ambiguous (the mirror solution fits only "
             f"{pose.ambiguity_ratio:.2f}x worse, need {config.min_ambiguity_ratio}x); tilt the board "
             "relative to the camera or move the camera closer")
-    base_T_camera = np.asarray(base_T_board, dtype=float) @ invert_transform(pose.camera_T_board)
+    base_T_camera = np.asarray(base_T_board, dtype=float) @ invert(pose.camera_T_board)
     n_views = 1 if isinstance(detections, Detection) else len(detections)
     return ExtrinsicsCal.from_matrix(
         base_T_camera, method="board_pnp", residual_px=pose.rms_px, n_views=n_views,
@@ -180,6 +181,6 @@ def extrinsics_from_markers(points_camera: np.ndarray, points_base: np.ndarray,
 
 def pose_difference(T_a: np.ndarray, T_b: np.ndarray) -> tuple[float, float]:
     """(translation distance m, rotation angle deg) between two poses."""
-    d = invert_transform(T_a) @ T_b
+    d = invert(T_a) @ T_b
     ang = Rotation.from_matrix(d[:3, :3]).magnitude()
     return float(np.linalg.norm(T_a[:3, 3] - T_b[:3, 3])), float(np.degrees(ang))

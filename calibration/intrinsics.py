@@ -17,7 +17,7 @@ import numpy as np
 from tqdm import tqdm
 
 from calibration.boards import BoardSpec, Detection
-from calibration.model import CalibrationError, IntrinsicsCal
+from tdcr.calibration_file import CalibrationError, IntrinsicsCal
 
 log = logging.getLogger(__name__)
 

@@ -14,7 +14,7 @@ import numpy as np
 from tqdm import tqdm
 
 from calibration.boards import BoardSpec, Detection
-from calibration.model import CalibrationError
+from tdcr.calibration_file import CalibrationError
 
 log = logging.getLogger(__name__)
 

@@ -17,7 +17,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
-from calibration.model import CalibrationError, IntrinsicsCal, MarkerColourModel
+from tdcr.calibration_file import CalibrationError, IntrinsicsCal, MarkerColourModel
 
 log = logging.getLogger(__name__)
 

@@ -25,11 +25,11 @@ from calibration.extrinsics import (
 )
 from calibration.intrinsics import IntrinsicsConfig, View, calibrate_views
 from calibration.markers import MarkerConfig, fit_marker_colours
-from calibration.model import (
-    Calibration, CalibrationError, IntrinsicsCal, invert_transform, new_calibration,
-    save_calibration,
-)
 from calibration.synth import random_views
+from tdcr.calibration_file import (
+    Calibration, CalibrationError, IntrinsicsCal, new_calibration, save_calibration,
+)
+from tdcr.transforms import invert
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +56,7 @@ def mount_pose(spec: BoardSpec = DEFAULT_BOARD, facing_deg: float = 90.0, behind
 
 def camera_side_deg(camera: Any, world_T_base: np.ndarray) -> float:
     """Azimuth of the camera's position seen from the base (only its quadrant is used)."""
-    p = (invert_transform(world_T_base) @ np.asarray(camera.world_T_camera, float))[:3, 3]
+    p = (invert(world_T_base) @ np.asarray(camera.world_T_camera, float))[:3, 3]
     return float(np.degrees(np.arctan2(p[1], p[0])))
 
 
@@ -205,7 +205,7 @@ def _held_views(spec: BoardSpec, config: SimCalibrationConfig, rng: np.random.Ge
     """Board poses (camera_T_board) a person could hold: the sheet above the table and wholly
     between the camera and the robot, so nothing of the rig cuts through it."""
     wTc = np.asarray(camera.world_T_camera, float)
-    cam_in_base = (invert_transform(world_T_base) @ wTc)[:3, 3]
+    cam_in_base = (invert(world_T_base) @ wTc)[:3, 3]
     robot_dist = float(np.linalg.norm(cam_in_base[:2]))     # camera to the backbone axis
     table_z = float(rend.table_z_m) if hasattr(rend, "table_z_m") else -np.inf
     w, h = spec.size_m
@@ -266,7 +266,7 @@ def calibration_errors(cal: Calibration, world_config: Any) -> dict:
     out["intrinsics_error_rel"] = float(max(rel))
     out["focal_error_rel"] = float(max(rel[:2]))
     out["principal_point_error_px"] = float(np.hypot(intr.cx - camera.cx, intr.cy - camera.cy))
-    true_bTc = invert_transform(world_T_base) @ np.asarray(camera.world_T_camera, float)
+    true_bTc = invert(world_T_base) @ np.asarray(camera.world_T_camera, float)
     dt, dr = pose_difference(cal.require("extrinsics").matrix(), true_bTc)
     out["extrinsic_trans_mm"] = dt * 1e3
     out["extrinsic_rot_deg"] = dr

@@ -19,7 +19,7 @@ import numpy as np
 
 from calibration.clock import from_controller
 from calibration.encoders import fit_encoders
-from calibration.model import CalibrationError, ClockCal, EncoderCal
+from tdcr.calibration_file import CalibrationError, ClockCal, EncoderCal
 
 log = logging.getLogger(__name__)
 

@@ -52,14 +52,14 @@ class CaptureError(RuntimeError):
 class SessionConfig:
     rig: str = "fake"                       # "fake" or a rig.yaml path
     program: str = "programs/cycles.yaml"
-    load: str = "free"                      # free | fe1 | fe2 | fe3 (sim.loads presets)
+    load: str = "free"                      # free | fe1 | fe2 | fe3 (tdcr.loads presets)
     out_dir: str = "recordings"
     duration_s: float | None = None         # None: the program's duration + tail_s
     tail_s: float = 0.5                     # recorded after the program ends (robot at rest)
     operator: str = ""
     note: str = ""
     fast: bool = False                      # simulated rig only: run on a capture.pacing.PacedClock
-    fast_factor: float = 0.0                # x real time; 0: capture.rig.DEFAULT_FAST_FACTOR (8)
+    fast_factor: float = 0.0                # x real time; 0: capture.sim_rig.DEFAULT_FAST_FACTOR (8)
     render_process: bool = False            # simulated rig: its camera renders in a child process
     calibration: str | None = None          # calibration.json (else the rig's / sim truth)
     color_format: str = "jpeg"

@@ -1,6 +1,6 @@
 """What the labeller takes from a recording's calibration and robot description.
 
-The calibration file is the calibration engineer's `calibration.model.Calibration` (attachment
+The calibration file is the calibration engineer's `tdcr.calibration_file.Calibration` (attachment
 `calibration.json`); the robot description is `tdcr.robot.RobotConfig.to_dict()` (attachment
 `robot.json`). Missing sections fail here with the section named, before any frame is read.
 """
@@ -60,8 +60,8 @@ def _lut_for(model: Any) -> np.ndarray:
 
 
 def label_calibration(cal: Any, source: str) -> LabelCalibration:
-    """From a calibration.model.Calibration (or anything with the same sections)."""
-    from calibration.model import CalibrationError
+    """From a tdcr.calibration_file.Calibration (or anything with the same sections)."""
+    from tdcr.calibration_file import CalibrationError
 
     try:
         intr = cal.require("intrinsics")
@@ -79,7 +79,7 @@ def label_calibration(cal: Any, source: str) -> LabelCalibration:
 
 
 def calibration_from_bytes(data: bytes, source: str) -> LabelCalibration:
-    from calibration.model import Calibration, CalibrationError
+    from tdcr.calibration_file import Calibration, CalibrationError
 
     try:
         cal = Calibration.from_json(data, source=source)

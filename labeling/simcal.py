@@ -14,7 +14,7 @@ import numpy as np
 
 
 def _hsv_box_from_pixels(rgb_pixels: np.ndarray):
-    from calibration.model import MarkerColourModel
+    from tdcr.calibration_file import MarkerColourModel
 
     hsv = cv2.cvtColor(rgb_pixels.reshape(-1, 1, 3).astype(np.float32) / 255.0,
                        cv2.COLOR_RGB2HSV).reshape(-1, 3)
@@ -35,7 +35,7 @@ def jpeg(rgb: np.ndarray, quality: int = 90) -> np.ndarray:
 
 def sim_calibration(world):
     """Truth calibration of a SimWorld plus a colour model fitted on truth-labelled marker pixels."""
-    from calibration.model import Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal
+    from tdcr.calibration_file import Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal
     from sim.render import LABEL_MARKER0
 
     tc = world.truth_calibration()

@@ -16,7 +16,7 @@ import numpy as np
 from numba import njit
 
 from sim.hysteresis import HysteresisConfig, TendonHysteresis
-from sim.loads import LOAD_PRESETS, Load
+from tdcr.loads import LOAD_PRESETS, Load
 from tdcr.robot import RobotConfig
 from sim.statics import DEFAULT_SEGMENTS, StaticsModel
 
@@ -288,7 +288,7 @@ def energy_reference(robot: RobotConfig, load: Load | str, q: np.ndarray, n_segm
     the node nearest attach_s; choose n_segments a multiple of n_disks for exact disk places."""
     from scipy.optimize import minimize
 
-    from sim.loads import as_load
+    from tdcr.loads import as_load
 
     ld = as_load(load)
     L, n = robot.length, n_segments

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numba import njit
 
-from sim.loads import Load, STANDARD_GRAVITY, as_load
+from tdcr.loads import Load, STANDARD_GRAVITY, as_load
 from tdcr.robot import ConfigError, RobotConfig
 
 log = logging.getLogger(__name__)

@@ -30,7 +30,7 @@ import numpy as np
 from sim.camera import SimCamera
 from tdcr.transforms import invert, transform
 from sim.hysteresis import HysteresisConfig, TendonHysteresis, _feed
-from sim.loads import Load, as_load
+from tdcr.loads import Load, as_load
 from sim.motors import MotorBank, MotorConfig
 from sim.render import Board, Frame, Renderer, RenderOptions
 from tdcr.robot import ConfigError, RobotConfig

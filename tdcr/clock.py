@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
+from dataclasses import dataclass
 from typing import Protocol
 
 
@@ -103,3 +104,21 @@ class ManualClock:
     def advance(self, seconds: float) -> int:
         self.sleep(seconds)
         return self.t
+
+
+@dataclass(frozen=True)
+class ClockModel:
+    """A device clock on the host timeline: host_ns = a * mcu_us * 1000 + b (the motor
+    controller's, fitted from low-round-trip ping/pong exchanges; stored in calibration files)."""
+
+    a: float = 1.0
+    b: float = 0.0
+    residual_ns: float = float("nan")
+    n_samples: int = 0
+
+    def to_host_ns(self, mcu_time_us: int) -> int:
+        return int(round(self.a * mcu_time_us * 1000.0 + self.b))
+
+    @property
+    def drift_ppm(self) -> float:
+        return (self.a - 1.0) * 1e6

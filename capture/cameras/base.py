@@ -61,3 +61,21 @@ class Camera(Protocol):
         """Next frame, or None on timeout; reconnects behind the caller's back if unplugged."""
     @property
     def stats(self) -> dict: ...      # frames, drops, reconnects, ...
+
+
+class SceneOptics(Protocol):
+    """The simulated camera's figures a fake camera streams with."""
+
+    depth_unit_m: float                   # metres per unit of the depth images it renders
+    def intrinsics(self) -> Intrinsics: ...
+
+
+class Scene(Protocol):
+    """What a fake camera sees of the simulated world (sim.world.SimWorld), seen from the
+    devices layer, which never imports the simulator. `observe(t_ns)` renders the instant t_ns
+    on the host clock: colour (HxWx3 uint8 RGB), depth (HxW uint16 in `camera.depth_unit_m`,
+    aligned to colour) and the frame's truth, as attributes, keys or a tuple. `warm()` (compile
+    the renderer before streaming) is optional."""
+
+    camera: SceneOptics
+    def observe(self, t_ns: int) -> object: ...

@@ -3,7 +3,8 @@
 `camera_figures()` is what `tdcr bench devices` reports for the camera: delivered frame rate,
 drops, and how well the mid-exposure host times match the fake's truth. By default the fake
 shows a cheap synthetic pattern (world="pattern") so that the driver and the device path, not
-the renderer, are measured; world="sim" renders the SimWorld instead ("auto": sim if present). `python -m capture.cameras.bench --json`.
+the renderer, are measured; any other `capture.cameras.base.Scene` can be passed instead (`tdcr
+bench devices --camera-world sim` passes the SimWorld). `python -m capture.cameras.bench --json`.
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ from typing import Any
 
 import numpy as np
 
-from capture.cameras.base import CameraConfig
-from tdcr.camera import Intrinsics
+from capture.cameras.base import CameraConfig, Scene
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
+from tdcr.camera import Intrinsics
 from tdcr.clock import HostClock, ScaledClock
 
 log = logging.getLogger(__name__)
@@ -44,22 +45,21 @@ class PatternWorld:
         return types.SimpleNamespace(color=color, depth=self._depth, truth={"t_ns": int(t_ns)})
 
 
-def _make_world(kind: str, clock: Any) -> tuple[Any, str]:
-    if kind in ("auto", "sim"):
-        try:
-            from sim.world import SimWorld, WorldConfig
-            return SimWorld(WorldConfig(), clock), "sim"
-        except ImportError:
-            if kind == "sim":
-                raise
-    return PatternWorld(), "pattern"
+def _make_world(world: "str | Scene") -> tuple[Any, str]:
+    if isinstance(world, str):
+        if world != "pattern":
+            raise ValueError(f"camera_figures: world must be 'pattern' or a Scene, got {world!r}")
+        return PatternWorld(), "pattern"
+    return world, type(world).__name__
 
 
-def camera_figures(duration_s: float = 5.0, fps: int = 30, world: str = "pattern", factor: float = 1.0,
-                   drift_ppm: float = 40.0, drops: int = 0, warmup_s: float = 1.0) -> dict:
-    """Stream for `duration_s` of host time; figures as a flat dict (SI units, ms where named)."""
-    clock = HostClock() if factor == 1.0 else ScaledClock(factor)
-    w, world_kind = _make_world(world, clock)
+def camera_figures(duration_s: float = 5.0, fps: int = 30, world: "str | Scene" = "pattern", factor: float = 1.0,
+                   drift_ppm: float = 40.0, drops: int = 0, warmup_s: float = 1.0,
+                   clock: Any = None) -> dict:
+    """Stream for `duration_s` of host time; figures as a flat dict (SI units, ms where named).
+    `clock`: the clock a given Scene runs on (default: host time, scaled by `factor`)."""
+    clock = clock or (HostClock() if factor == 1.0 else ScaledClock(factor))
+    w, world_kind = _make_world(world)
     w.observe(clock.now_ns())          # compile/warm the renderer before anything is timed
     fake_cfg = FakeD435Config(drift_ppm=drift_ppm)
     cfg = CameraConfig(fps=fps, latency_s=fake_cfg.readout_latency_s)
@@ -125,15 +125,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m capture.cameras.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--duration", type=float, default=5.0, help="host seconds to stream (default 5)")
     ap.add_argument("--fps", type=int, default=30, choices=(6, 15, 30, 60))
-    ap.add_argument("--world", choices=("auto", "sim", "pattern"), default="pattern",
-                    help="pattern: cheap images, measures the driver (default); sim: the SimWorld renderer")
     ap.add_argument("--factor", type=float, default=1.0, help="ScaledClock factor (fast mode)")
     ap.add_argument("--drift-ppm", type=float, default=40.0)
     ap.add_argument("--drops", type=int, default=0, help="frames to drop half-way (checks counting)")
     ap.add_argument("--json", action="store_true", help="print one JSON object (the default output anyway)")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
-    figs = camera_figures(args.duration, args.fps, args.world, args.factor, args.drift_ppm, args.drops)
+    figs = camera_figures(args.duration, args.fps, "pattern", args.factor, args.drift_ppm, args.drops)
     print(json.dumps(figs, sort_keys=True))
     return 0
 

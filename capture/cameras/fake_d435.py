@@ -19,9 +19,8 @@ the fake models is what the driver has to cope with on the rig:
   is a new software_device whose clock and frame counter restart from 0).
 
 The truth of every rendered frame is kept by frame number (`truth(frame_number)`) for /sim/truth.
-The world is anything with `camera` (a sim.camera.SimCamera or an object with `intrinsics()` and
-`depth_unit_m`) and `observe(t_ns)` returning colour (HxWx3 uint8 RGB), depth (HxW uint16 in the
-camera's depth unit, aligned to colour) and truth, as attributes, keys or a tuple.
+The world is a `capture.cameras.base.Scene` (on the simulated rig a sim.world.SimWorld, wired in
+by capture.sim_rig): `camera` (intrinsics and depth unit) and `observe(t_ns)`.
 """
 
 from __future__ import annotations
@@ -38,7 +37,7 @@ from typing import Any
 import numpy as np
 import pyrealsense2 as rs
 
-from capture.cameras.base import CameraConfig, CameraError
+from capture.cameras.base import CameraConfig, CameraError, Scene
 from tdcr.camera import Intrinsics
 from tdcr.clock import Clock
 
@@ -207,7 +206,7 @@ class FakeD435:
     IDLE_EXIT_S = 5.0
     MAX_RENDER_FAILURES = 30          # consecutive world.observe failures before the fake gives up
 
-    def __init__(self, world: Any, clock: Clock, cfg: CameraConfig | None = None,
+    def __init__(self, world: Scene, clock: Clock, cfg: CameraConfig | None = None,
                  fake: FakeD435Config | None = None, *, keep_images: bool = False) -> None:
         self.world = world
         self.clock = clock

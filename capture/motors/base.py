@@ -12,6 +12,8 @@ from typing import Callable, Protocol
 
 import numpy as np
 
+from tdcr.clock import ClockModel
+
 
 @dataclass(frozen=True)
 class EncoderSample:
@@ -23,23 +25,6 @@ class EncoderSample:
     q: np.ndarray           # float [4], tendon displacement in metres (zeroed, signed)
     current: np.ndarray | None = None
     status: int = 0
-
-
-@dataclass(frozen=True)
-class ClockModel:
-    """host_ns = a * mcu_us * 1000 + b, fitted from low-round-trip ping/pong exchanges."""
-
-    a: float = 1.0
-    b: float = 0.0
-    residual_ns: float = float("nan")
-    n_samples: int = 0
-
-    def to_host_ns(self, mcu_time_us: int) -> int:
-        return int(round(self.a * mcu_time_us * 1000.0 + self.b))
-
-    @property
-    def drift_ppm(self) -> float:
-        return (self.a - 1.0) * 1e6
 
 
 @dataclass(frozen=True)
@@ -73,3 +58,15 @@ class MotorController(Protocol):
     def latest(self) -> EncoderSample | None: ...
     @property
     def stats(self) -> dict: ...      # reports, crc_errors, gaps, reconnects, ...
+
+
+class MotorPlant(Protocol):
+    """The motors a fake controller drives: the simulated world's motor bank (sim.motors.MotorBank)
+    seen from the devices layer, which never imports the simulator. `sample_at(ts_ns) -> (q [N, 4],
+    moving [N])` is optional: a plant with it is sampled in one call per report burst."""
+
+    def command(self, target: np.ndarray, max_speed: float | None = None, at_ns: int | None = None) -> None: ...
+    def stop(self) -> None: ...         # decelerate to rest
+    def halt(self) -> None: ...         # hold where the motors are now (estop, watchdog)
+    def moving(self) -> bool: ...
+    def position_at(self, t_ns: int) -> np.ndarray: ...   # tendon displacement [4], metres

@@ -28,8 +28,7 @@ import numba as nb
 import numpy as np
 
 from capture.motors import protocol as P
-from capture.motors.base import ClockModel
-from sim.motors import MotorBank
+from capture.motors.base import ClockModel, MotorPlant
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)
@@ -75,7 +74,7 @@ class FakeController:
 
     CONTROL_PERIOD_NS = 2_000_000       # trajectory interpolation runs at 500 Hz
 
-    def __init__(self, motors: MotorBank, clock: Clock, cfg: FakeControllerConfig | None = None) -> None:
+    def __init__(self, motors: MotorPlant, clock: Clock, cfg: FakeControllerConfig | None = None) -> None:
         self.motors = motors
         self.clock = clock
         self.cfg = cfg or FakeControllerConfig()

@@ -9,7 +9,7 @@ import pytest
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.cli import main
 from calibration.extrinsics import pose_difference
-from calibration.model import load_calibration
+from tdcr.calibration_file import load_calibration
 from calibration.synth import look_at_pose, render_board
 
 
@@ -119,7 +119,7 @@ def test_encoders_clock_and_markers_steps(tmp_path):
 
     # marker colours from frames of the straight simulated robot, seen with a known calibration
     world_mod = pytest.importorskip("sim.world")
-    from calibration.model import ExtrinsicsCal, IntrinsicsCal, save_calibration
+    from tdcr.calibration_file import ExtrinsicsCal, IntrinsicsCal, save_calibration
 
     world = world_mod.SimWorld(world_mod.WorldConfig())
     frames = tmp_path / "straight"

@@ -6,7 +6,7 @@ import pytest
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.depth import calibrate_depth
 from calibration.extrinsics import board_pose
-from calibration.model import CalibrationError, IntrinsicsCal
+from tdcr.calibration_file import CalibrationError, IntrinsicsCal
 from calibration.synth import look_at_pose, render_board
 
 INTR = IntrinsicsCal(SIZE[0], SIZE[1], TRUE_K[0, 0], TRUE_K[1, 1], TRUE_K[0, 2], TRUE_K[1, 2],

@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from calibration.clock import fit_clock
 from calibration.encoders import fit_encoders, from_mechanism
 from calibration.extrinsics import extrinsics_from_markers, kabsch, pose_difference
-from calibration.model import CalibrationError
+from tdcr.calibration_file import CalibrationError
 
 
 def test_encoder_zero_sign_and_counts_per_metre():

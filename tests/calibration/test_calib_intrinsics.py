@@ -9,7 +9,7 @@ from calibration.boards import BoardSpec, Detection
 from calibration.intrinsics import (
     IntrinsicsConfig, View, calibrate_views, detect_views, intrinsics_from_folder, intrinsics_from_frames,
 )
-from calibration.model import CalibrationError
+from tdcr.calibration_file import CalibrationError
 from calibration.synth import random_views, render_board
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 

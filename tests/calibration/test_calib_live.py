@@ -6,9 +6,9 @@ import pytest
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.intrinsics import factory_intrinsics
 from calibration.live import collect_frames
-from calibration.model import CalibrationError
 from calibration.synth import look_at_pose, render_board
 from capture.cameras.base import RGBDFrame
+from tdcr.calibration_file import CalibrationError
 from tdcr.camera import Intrinsics
 
 

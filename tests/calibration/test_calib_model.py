@@ -6,7 +6,7 @@ import os
 import numpy as np
 import pytest
 
-from calibration.model import (
+from tdcr.calibration_file import (
     SCHEMA_VERSION, Calibration, CalibrationError, ClockCal, DepthCal, EncoderCal, ExtrinsicsCal,
     IntrinsicsCal, MarkerColourModel, load_calibration, new_calibration, save_calibration,
 )
@@ -60,7 +60,9 @@ def test_sections_convert_to_the_device_contracts():
     cal = full_cal()
     intr = cal.intrinsics.to_intrinsics()
     assert intr.fx == 615.2 and intr.coeffs == (0.1, -0.2, 0.0, 0.0, 0.05)
-    cfg = cal.encoders.controller_config()
+    from capture.motors.base import ControllerConfig
+
+    cfg = cal.encoders.controller_config(ControllerConfig())
     assert cfg.sign == (1, -1, 1, 1) and cfg.zero_counts == (10, -5, 0, 3)
     q = cal.encoders.to_q(np.array([10 + 1000, -5 + 1000, 0, 3]))
     np.testing.assert_allclose(q, [0.01, -0.01, 0, 0])
@@ -132,3 +134,13 @@ def test_marker_mask_hue_wraps():
     red = MarkerColourModel(hue_center_deg=0, hue_halfwidth_deg=20, sat_min=0.5, val_min=0.2)
     img = np.array([[[255, 10, 30], [255, 40, 0], [30, 255, 30], [200, 190, 190]]], dtype=np.uint8)
     np.testing.assert_array_equal(red.mask(img)[0], [True, True, False, False])
+
+
+def test_saved_file_gets_the_umask_mode(tmp_path):
+    old = os.umask(0o027)
+    try:
+        path = save_calibration(full_cal(), tmp_path / "sub" / "cal.json")
+    finally:
+        os.umask(old)
+    assert path.stat().st_mode & 0o777 == 0o640
+    assert load_calibration(path) == full_cal()

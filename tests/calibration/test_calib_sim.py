@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calibration.model import load_calibration
+from tdcr.calibration_file import load_calibration
 from calibration.sim import SimCalibrationConfig, calibrate_simulated_rig, calibration_errors
 
 sim_camera = pytest.importorskip("sim.camera")

@@ -10,10 +10,10 @@ from typing import Callable
 import numpy as np
 
 from capture.cameras.base import RGBDFrame
-from tdcr.camera import Intrinsics
 from capture.motors.base import ClockModel, EncoderSample
-from capture.rig import Rig
+from capture.rig import Rig, SimHooks
 from tdcr import messages as M
+from tdcr.camera import Intrinsics
 from tdcr.clock import Clock
 
 CPM = 200_000.0
@@ -156,7 +156,7 @@ def stub_rig(clock: Clock) -> Rig:
         return M.SimTruth(timestamp=frame.timestamp_ns, frame_number=frame.frame_number,
                           q_motor=list(q_true(frame.timestamp_ns, t0)), load="free")
 
-    rig.truth = truth
+    rig.sim = SimHooks(truth=truth)
     rig.t0 = t0  # type: ignore[attr-defined]
     return rig
 

@@ -17,9 +17,9 @@ import pytest
 from capture.cameras import realsense
 from capture.cameras.align import DepthAligner, unsupported_reason
 from capture.cameras.base import CameraConfig
-from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera, _intrinsics
+from tdcr.camera import Intrinsics
 from tdcr.clock import ScaledClock
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from capture.daemon import SessionConfig, record
-from capture.rig import make_fake_rig
+from capture.sim_rig import make_fake_rig
 from tdcr import messages as M
 from capture.pacing import PacedClock
 from tdcr.clock import HostClock
@@ -65,7 +65,7 @@ def _sync_errors(fast, at_true_mid: bool):
     quantisation and noise). q_true: the motors at the frame's true mid-exposure (the fake
     camera's truth), or at the frame's timestamp as the camera driver estimated it."""
     s, world, rec, msgs = fast
-    fake_cam = s.rig.fake_camera
+    fake_cam = s.rig.sim.camera
     errs, bounds, moving = [], [], 0
     for m in msgs:
         if m.topic != M.TOPIC_FRAME_SYNC:
@@ -108,7 +108,7 @@ def test_interpolated_state_matches_true_motor_state_at_true_mid_exposure(fast):
 def test_real_time_30fps_drops_no_frame(tmp_path):
     s, _ = _session(tmp_path, HostClock())
     assert s.dropped_frames == 0 and s.frame_gaps == 0, (s.dropped_camera, s.dropped_queue,
-                                                         s.rig.fake_camera.stats, s.rig.camera.stats)
+                                                         s.rig.sim.camera.stats, s.rig.camera.stats)
     assert abs(s.frames - s.duration_s * 30) <= 4
 
 

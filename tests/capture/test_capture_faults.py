@@ -5,7 +5,7 @@ import threading
 from pathlib import Path
 
 from capture.daemon import SessionConfig, record
-from capture.rig import make_fake_rig
+from capture.sim_rig import make_fake_rig
 from tdcr import messages as M
 from tdcr.clock import ScaledClock
 from tdcr.recording import scan
@@ -23,9 +23,9 @@ def test_camera_and_controller_unplugged_and_back(tmp_path):
 
     def faults():
         clock.sleep(1.2)
-        rig.fake_camera.disappear(0.8)
+        rig.sim.camera.disappear(0.8)
         clock.sleep(1.6)
-        rig.fake_controller.unplug(0.6)
+        rig.sim.controller.unplug(0.6)
     t = threading.Thread(target=faults, daemon=True)
     rig.on_open.append(t.start)
     s = record(cfg, rig)

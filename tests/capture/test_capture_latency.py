@@ -2,7 +2,7 @@
 
 import numpy as np
 
-from calibration.model import Calibration, LatencyCal
+from tdcr.calibration_file import Calibration, LatencyCal
 from capture.rig import Rig, apply_calibration
 
 
@@ -46,7 +46,7 @@ def test_rig_applies_calibrated_latency_on_open():
 def test_latency_out_of_range_is_refused():
     import pytest
 
-    from calibration.model import CalibrationError
+    from tdcr.calibration_file import CalibrationError
     doc = Calibration(rig_id="r", created_ns=1, latency=LatencyCal()).to_dict()
     doc.pop("id")
     doc["latency"]["camera_latency_s"] = 2.0

@@ -3,7 +3,7 @@ import json
 import numpy as np
 import pytest
 
-from calibration.model import Calibration, EncoderCal, ExtrinsicsCal, save_calibration
+from tdcr.calibration_file import Calibration, EncoderCal, ExtrinsicsCal, save_calibration
 from capture.daemon import SessionConfig
 from capture.rig import RigError, load_rig_yaml, make_rig
 
@@ -60,7 +60,7 @@ def test_fast_clock_stands_while_the_world_is_built(monkeypatch):
     import time
 
     import sim.world
-    from capture.rig import make_fake_rig
+    from capture.sim_rig import make_fake_rig
 
     built = {}
     real_init = sim.world.SimWorld.__init__

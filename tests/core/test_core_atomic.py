@@ -29,3 +29,15 @@ def test_sync_close_closes_even_when_the_sync_fails(tmp_path, monkeypatch):
     with pytest.raises(OSError, match="disk gone"):
         atomic.sync_close(fh)
     assert fh.closed
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077, 0o002])
+def test_finished_file_gets_the_umask_mode_not_mkstemps(tmp_path, umask):
+    old = os.umask(umask)
+    try:
+        out = atomic.write_bytes_atomic(tmp_path / "f.json", b"{}")
+    finally:
+        os.umask(old)
+    assert out.read_bytes() == b"{}"
+    assert out.stat().st_mode & 0o777 == 0o666 & ~umask
+    assert [p.name for p in tmp_path.iterdir()] == ["f.json"]      # no temporary left beside it

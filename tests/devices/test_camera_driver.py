@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from capture.cameras.base import CameraConfig, CameraError
-from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
+from tdcr.camera import Intrinsics
 from tdcr.clock import ScaledClock
 
 INTR = Intrinsics(640, 480, 612.5, 611.0, 314.25, 238.75, "brown_conrady", (0.01, -0.02, 0.0, 0.0, 0.003))

@@ -10,11 +10,11 @@ import pytest
 
 from capture import writer as W
 from capture.cameras.base import CameraConfig, CameraError
-from tdcr.camera import Intrinsics
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
 from capture.cameras.replay import McapReplayCamera, RealSenseFileCamera, open_replay
 from tdcr import messages as M
+from tdcr.camera import Intrinsics
 from tdcr.clock import ScaledClock
 
 INTR = Intrinsics(64, 48, 60.0, 61.0, 31.5, 23.5, "brown_conrady", (0.1, 0.0, 0.0, 0.0, 0.0))

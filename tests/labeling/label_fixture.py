@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 
-from calibration.model import (Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal,
+from tdcr.calibration_file import (Calibration, DepthCal, ExtrinsicsCal, IntrinsicsCal,
                                MarkerColourModel)
 from capture.writer import RecordingWriter, WriterConfig, color_message, depth_message
 from labeling.synthetic import HsvBox, Scene

@@ -5,7 +5,7 @@ import json
 import pytest
 
 from sim.hysteresis import HysteresisConfig
-from sim.loads import LOAD_PRESETS, Load, load_preset
+from tdcr.loads import LOAD_PRESETS, Load, load_preset
 from tdcr.robot import ConfigError, RobotConfig
 
 

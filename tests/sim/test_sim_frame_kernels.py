@@ -119,7 +119,7 @@ def test_warm_runs_the_ring_kernel_with_a_frames_types_and_leaves_the_world_alon
 
 
 def test_load_rows_kernel_is_the_numpy_steps_bit_for_bit():
-    from sim.loads import LOAD_PRESETS, Load
+    from tdcr.loads import LOAD_PRESETS, Load
     from tdcr.robot import RobotConfig
     from sim.scene import SceneStyle, load_dynamic_prims, load_geometry
 

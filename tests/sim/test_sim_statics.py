@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sim import checks
-from sim.loads import Load
+from tdcr.loads import Load
 from tdcr.robot import ConfigError, RobotConfig
 from sim.statics import StaticsModel
 
@@ -174,7 +174,7 @@ def test_stationary_pulley_wire_points_at_the_pulley():
     the fixed-direction solver given that force finds the same shape."""
     import dataclasses
 
-    from sim.loads import load_preset
+    from tdcr.loads import load_preset
 
     rb = RobotConfig()
     load = dataclasses.replace(load_preset("fe1"), follow_pulley=True, pulley_distance=0.08)
@@ -194,7 +194,7 @@ def test_stationary_pulley_agrees_with_energy_minimisation():
     """The hanging mass's potential m g |pulley - p_att| in the energy reference."""
     import dataclasses
 
-    from sim.loads import load_preset
+    from tdcr.loads import load_preset
 
     load = dataclasses.replace(load_preset("fe2"), follow_pulley=True, pulley_distance=0.06)
     assert checks.energy_error_mm(n_segments=N, ref_segments=20, cases=((load, 45.0, 100.0),)) < 0.02

@@ -20,7 +20,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 from dataclasses import MISSING as _MISSING
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
@@ -28,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from tdcr.atomic import publish, sync_close
+from tdcr.atomic import write_bytes_atomic
+from tdcr.camera import Intrinsics
+from tdcr.clock import ClockModel, HostClock
+from tdcr.transforms import invert
 
 SCHEMA_VERSION = 1
 INTRINSICS_SOURCES = ("factory", "chessboard", "charuco", "sim_truth")
@@ -61,7 +63,7 @@ def _normalised(cls):
 @dataclass(frozen=True)
 @_normalised
 class IntrinsicsCal:
-    """Colour-camera intrinsics (the fields of capture.cameras.base.Intrinsics) and their error."""
+    """Colour-camera intrinsics (the fields of tdcr.camera.Intrinsics) and their error."""
 
     width: int
     height: int
@@ -137,7 +139,7 @@ class ExtrinsicsCal:
         return np.asarray(self.base_T_camera, dtype=float).reshape(4, 4)
 
     def camera_T_base(self) -> np.ndarray:
-        return invert_transform(self.matrix())
+        return invert(self.matrix())
 
     @classmethod
     def from_matrix(cls, base_T_camera: np.ndarray, **kw) -> "ExtrinsicsCal":
@@ -161,11 +163,9 @@ class EncoderCal:
         return (np.asarray(self.sign) * (c - np.asarray(self.zero_counts))
                 / np.asarray(self.counts_per_m))
 
-    def controller_config(self, base=None):
-        """A capture.motors.base.ControllerConfig carrying these encoder figures."""
-        from capture.motors.base import ControllerConfig
-
-        base = ControllerConfig() if base is None else base
+    def controller_config(self, base: Any) -> Any:
+        """A copy of a motor-controller config (capture.motors.base.ControllerConfig) carrying
+        these encoder figures."""
         return replace(base, counts_per_m=tuple(self.counts_per_m),
                        zero_counts=tuple(self.zero_counts), sign=tuple(self.sign))
 
@@ -173,7 +173,7 @@ class EncoderCal:
 @dataclass(frozen=True)
 @_normalised
 class ClockCal:
-    """MCU-to-host clock: host_ns = a * mcu_us * 1000 + b (as capture.motors.base.ClockModel).
+    """MCU-to-host clock: host_ns = a * mcu_us * 1000 + b (as tdcr.clock.ClockModel).
 
     The daemon refits this online; the stored value is the check made at calibration time and a
     starting point before enough ping/pongs arrive.
@@ -189,9 +189,7 @@ class ClockCal:
     def drift_ppm(self) -> float:
         return (self.a - 1.0) * 1e6
 
-    def to_clock_model(self):
-        from capture.motors.base import ClockModel
-
+    def to_clock_model(self) -> ClockModel:
         res = float("nan") if self.residual_ns is None else float(self.residual_ns)
         return ClockModel(a=self.a, b=self.b, residual_ns=res, n_samples=self.n_samples)
 
@@ -403,24 +401,12 @@ def content_id(content: dict) -> str:
 
 
 def save_calibration(cal: Calibration, path: str | os.PathLike) -> Path:
-    """Write atomically (tmp file in the same folder + os.replace)."""
+    """Write atomically (tdcr.atomic); the file gets the umask's mode."""
     path = Path(path)
     _validate(cal, str(path))
     data = cal.to_json()
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        f = os.fdopen(fd, "wb")
-        try:
-            f.write(data)
-        finally:
-            sync_close(f)
-        publish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return write_bytes_atomic(path, data)
 
 
 def load_calibration(path: str | os.PathLike) -> Calibration:
@@ -434,15 +420,6 @@ def load_calibration(path: str | os.PathLike) -> Calibration:
 
 # --------------------------------------------------------------------------------------------
 # helpers
-
-
-def invert_transform(T: np.ndarray) -> np.ndarray:
-    T = np.asarray(T, dtype=float)
-    R, t = T[:3, :3], T[:3, 3]
-    out = np.eye(4)
-    out[:3, :3] = R.T
-    out[:3, 3] = -R.T @ t
-    return out
 
 
 def _clean(v: Any) -> Any:
@@ -603,7 +580,5 @@ def _validate(cal: Calibration, source: str) -> None:
 def new_calibration(rig_id: str, host_clock=None, **sections) -> Calibration:
     """A calibration stamped now on the (injectable) host clock."""
     if host_clock is None:
-        from tdcr.clock import HostClock
-
         host_clock = HostClock()
     return Calibration(rig_id=rig_id, created_ns=int(host_clock.now_ns()), **sections)
