@@ -45,7 +45,7 @@ def _q_path(world, n: int) -> list[np.ndarray]:
 
 def run_world(loads, frames: int) -> dict:
     from labeling.calib import RobotGeometry, label_calibration
-    from labeling.camera import transform
+    from tdcr.transforms import transform
     from labeling.frame import FrameLabeller
     from labeling.pipeline import Accuracy
     from sim.world import SimWorld, WorldConfig
@@ -157,7 +157,7 @@ def run_synthetic(frames: int) -> dict:
     from labeling.calib import LabelCalibration, RobotGeometry, _Swapped
     from labeling.colour import build_lut
     from labeling.frame import FrameLabeller
-    from labeling.camera import transform
+    from tdcr.transforms import transform
     from labeling.pipeline import Accuracy
     from labeling.synthetic import HsvBox, Scene
 

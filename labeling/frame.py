@@ -8,10 +8,10 @@ import numpy as np
 
 from labeling.backproject import DepthParams, naive_point, sphere_centre
 from labeling.calib import LabelCalibration, RobotGeometry
-from labeling.camera import transform
 from labeling.detect import DetectParams, detect
 from labeling.identity import IdentityParams, IdentityTracker
 from labeling import qc
+from tdcr.transforms import transform
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,6 @@ import numpy as np
 from labeling._version import __version__
 from labeling.calib import (CALIBRATION_ATTACHMENT, ROBOT_ATTACHMENT, LabelCalibration,
                             RobotGeometry, calibration_from_bytes)
-from labeling.camera import transform
 from labeling.errors import LabelError
 from labeling.frame import FrameLabel, FrameLabeller, LabelParams
 from labeling.qc import reasons
@@ -29,6 +28,7 @@ from labeling.reader import Recording, iter_frames, open_recording
 from labeling.smooth import smooth_points
 from labeling.writer import SidecarWriter, sidecar_path
 from tdcr.messages import LABEL_FLAGS, TOPIC_COLOR, TOPIC_DEPTH
+from tdcr.transforms import transform
 
 log = logging.getLogger(__name__)
 

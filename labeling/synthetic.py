@@ -13,7 +13,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from labeling.camera import CameraModel, transform
+from labeling.camera import CameraModel
+from tdcr.transforms import transform
 
 
 @dataclass(frozen=True)

@@ -81,10 +81,10 @@ class IntrinsicsCal:
     std_fx_fy_cx_cy: tuple[float, ...] = ()  # 1-sigma of fx fy cx cy from the solver, px
 
     def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
+        return self.to_intrinsics().K()
 
     def dist(self) -> np.ndarray:
-        return np.asarray(self.coeffs, dtype=float)
+        return self.to_intrinsics().dist()
 
     def to_intrinsics(self):
         """As the camera interface's Intrinsics (what the daemon publishes on /camera/calibration)."""

@@ -2,7 +2,8 @@
 
 One model for every package: the camera drivers report it, the calibration file stores it, the
 simulator renders through it, the labeller casts rays through it and the exporter crops with it.
-Distortion coefficients are in OpenCV order (k1 k2 p1 p2 k3); a four-coefficient set has k3 = 0.
+Distortion coefficients are in OpenCV order (k1 k2 p1 p2 k3); missing ones are 0 (none: no
+distortion); OpenCV's rational and prism terms are refused.
 Projection and back-projection are plain numpy over arrays of points (any leading shape).
 """
 
@@ -55,11 +56,10 @@ class Intrinsics:
 
     def _brown_conrady(self) -> tuple[float, float, float, float, float]:
         c = [float(v) for v in self.coeffs]
-        if len(c) == 4:
-            c.append(0.0)
-        if len(c) == 5:
-            return c[0], c[1], c[2], c[3], c[4]
         if len(c) > 5 and not any(c[5:]):
+            c = c[:5]
+        if len(c) <= 5:
+            c += [0.0] * (5 - len(c))
             return c[0], c[1], c[2], c[3], c[4]
         raise CameraModelError(f"camera model: distortion needs 4 or 5 coefficients (k1 k2 p1 p2 [k3]), "
                                f"got {len(c)} with rational/prism terms set")

@@ -19,6 +19,9 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from tdcr.camera import CameraModelError, Intrinsics
+from tdcr.transforms import transform
+
 
 class CropError(ValueError):
     """The workspace cannot be projected into a sensible crop (camera inside it, behind it...)."""
@@ -26,11 +29,17 @@ class CropError(ValueError):
 
 @dataclass(frozen=True)
 class CameraModel:
+    """The recording's camera (tdcr.camera.Intrinsics) and where it looks from."""
+
     width: int
     height: int
     K: np.ndarray                 # 3x3
     D: np.ndarray                 # OpenCV distortion (k1 k2 p1 p2 k3), may be empty
     camera_T_base: np.ndarray     # 4x4: robot_base points -> camera_color
+
+    @property
+    def intrinsics(self) -> Intrinsics:
+        return Intrinsics.from_K(self.width, self.height, self.K, self.D)
 
 
 @dataclass(frozen=True)
@@ -68,15 +77,14 @@ def workspace_points(ws: Workspace, n: int = 24) -> np.ndarray:
 
 def project(cam: CameraModel, points_base: np.ndarray) -> np.ndarray:
     """robot_base points -> pixels [M, 2]; refuses points at or behind the camera."""
-    p = np.asarray(points_base, dtype=np.float64)
-    pc = p @ cam.camera_T_base[:3, :3].T + cam.camera_T_base[:3, 3]
+    pc = transform(cam.camera_T_base, points_base)
     if np.any(pc[:, 2] <= 1e-3):
         raise CropError(f"part of the robot workspace is behind or at the camera (min z = {pc[:, 2].min():.4f} m); "
                         f"check /tf (camera_color -> robot_base) or give --crop")
-    D = np.asarray(cam.D, dtype=np.float64).ravel()
-    uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3),
-                              np.asarray(cam.K, dtype=np.float64), D if D.size else None)
-    return uv.reshape(-1, 2)
+    try:
+        return cam.intrinsics.project(pc)
+    except CameraModelError as exc:
+        raise CropError(str(exc)) from None
 
 
 def _slide(lo: float, hi: float, size: int, limit: int) -> int:

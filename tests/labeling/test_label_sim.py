@@ -15,7 +15,7 @@ def world():
 def test_sim_frames_accurate_and_no_swaps(world):
     from labeling.simcal import sim_calibration
     from labeling.calib import RobotGeometry, label_calibration
-    from labeling.camera import transform
+    from tdcr.transforms import transform
     from labeling.frame import FrameLabeller
     from labeling.pipeline import Accuracy
 
