@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from tdcr.demo import main
+from tdcr_cli.demo import main
 
 
 def test_short_demo_end_to_end(tmp_path, capsys):

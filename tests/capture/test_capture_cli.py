@@ -15,7 +15,7 @@ def test_help_and_defaults():
     cfg = config_from_args(build_parser().parse_args(["--compression", "lz4", "--zstd-level", "5"]))
     assert (cfg.compression, cfg.zstd_level) == ("lz4", 5)
     assert config_from_args(build_parser().parse_args([])).zstd_level == 1
-    out = subprocess.run([sys.executable, "-m", "tdcr.cli", "capture", "--help"], capture_output=True, text=True)
+    out = subprocess.run([sys.executable, "-m", "tdcr_cli", "capture", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "--program" in out.stdout and "--fast" in out.stdout
 
 
@@ -43,7 +43,7 @@ def test_sigterm_ends_a_simulated_session_cleanly(tmp_path):
     import time
 
     from tdcr.recording import read_info
-    proc = subprocess.Popen([sys.executable, "-m", "tdcr.cli", "capture", "--rig", "fake", "--load", "fe2",
+    proc = subprocess.Popen([sys.executable, "-m", "tdcr_cli", "capture", "--rig", "fake", "--load", "fe2",
                              "--program", "programs/cycles.yaml", "--out", str(tmp_path), "--no-status",
                              "--min-free-mb", "10", "--operator", "ci"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

@@ -3,7 +3,7 @@ import sys
 
 import pytest
 
-from tdcr.cli import COMMANDS, _available, main
+from tdcr_cli.main import COMMANDS, _available, main
 
 
 def test_usage_lists_every_command(capsys):
@@ -20,7 +20,7 @@ def test_unknown_command_is_an_error(capsys):
 
 @pytest.mark.parametrize("name", [n for n, (m, _) in COMMANDS.items() if _available(m)])
 def test_every_available_command_has_help(name):
-    res = subprocess.run([sys.executable, "-m", "tdcr.cli", name, "--help"], capture_output=True, text=True,
+    res = subprocess.run([sys.executable, "-m", "tdcr_cli", name, "--help"], capture_output=True, text=True,
                          timeout=120)
     assert res.returncode == 0, res.stderr[-2000:]
     assert "usage" in res.stdout.lower()

@@ -111,7 +111,7 @@ def test_web_viewer_serves_on_localhost(tmp_path):
 
     session = write_session(tmp_path / "s.mcap", frames=3)
     web, grpc = _free_port(), _free_port()
-    proc = subprocess.Popen([sys.executable, "-m", "tdcr.cli", "view", str(session), "--web", "--web-port", str(web),
+    proc = subprocess.Popen([sys.executable, "-m", "tdcr_cli", "view", str(session), "--web", "--web-port", str(web),
                              "--grpc-port", str(grpc)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         line = proc.stdout.readline()
