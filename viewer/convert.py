@@ -28,6 +28,7 @@ import rerun as rr
 
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
+from tdcr.transforms import pose_matrix, quaternion_to_rotation
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +50,10 @@ class ViewStats:
 
 
 def _pose_matrix(tf) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
+    """A foxglove.FrameTransform as a 4x4 matrix (an all-zero quaternion: no rotation)."""
     q = tf.rotation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix() if (q.x or q.y or q.z or q.w) else np.eye(3)
-    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-    return T
+    R = quaternion_to_rotation(q.x, q.y, q.z, q.w) if (q.x or q.y or q.z or q.w) else np.eye(3)
+    return pose_matrix(R, [tf.translation.x, tf.translation.y, tf.translation.z])
 
 
 def _depth_scale(rec: Recording) -> float:
