@@ -16,8 +16,12 @@ from typing import Any, Callable
 
 import numpy as np
 
-from capture.cameras.base import CameraConfig, RGBDFrame
+from capture.cameras.base import RGBDFrame
+from capture.cameras.fake_d435 import FakeD435
+from capture.cameras.realsense import RealSenseCamera
 from capture.motors.base import ControllerConfig
+from capture.motors.fake_controller import FakeController, FakeControllerConfig
+from capture.motors.serial_controller import SerialController
 from capture.pacing import PacedClock
 from capture.rig import Rig, SimHooks, apply_calibration, set_load, tendon_radius
 from tdcr import messages as M
@@ -35,12 +39,8 @@ SIM_TRUTH = "simulator truth"
 def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Rig:
     """The simulated rig: one SimWorld, the fake D435 and the fake controller on one clock.
 
-    `world`: anything with `motors` (sim.motors.MotorBank), `camera` and `observe(t_ns)` on
-    `clock` (default: a sim.world.SimWorld for cfg.load)."""
-    from capture.cameras.fake_d435 import FakeD435
-    from capture.motors.fake_controller import FakeController, FakeControllerConfig
-    from capture.motors.serial_controller import SerialController
-
+    `world`: a Scene with `motors` (a MotorPlant) on `clock` (default: a sim.world.SimWorld for
+    cfg.load)."""
     paced = clock is None and cfg.fast
     if clock is None:
         clock = PacedClock(cfg.fast_factor if cfg.fast_factor > 0 else 1.0) if cfg.fast else HostClock()
@@ -76,12 +76,12 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     fake_ctrl = FakeController(world.motors, clock,
                                FakeControllerConfig(report_batch=FAST_REPORT_BATCH) if cfg.fast else None)
     ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
-    camera = _camera_of(fake_cam, cam_cfg, clock)
-    if hasattr(camera, "handled"):
-        # a held clock (fast mode) waits until the driver has taken the frames delivered so far
-        fake_cam.downstream_ready = lambda: (fake_cam.stats["sent"] - camera.handled <= 1
-                                             and camera.queue_depth <= 4)
-        fake_cam.host_taken = lambda: camera.stamped_frame
+    # the RealSense driver over the fake's software device: the real camera's code path
+    camera = RealSenseCamera(cam_cfg, clock, device=fake_cam)
+    # a held clock (fast mode) waits until the driver has taken the frames delivered so far
+    fake_cam.downstream_ready = lambda: (fake_cam.stats["sent"] - camera.handled <= 1
+                                         and camera.queue_depth <= 4)
+    fake_cam.host_taken = lambda: camera.stamped_frame
     rig = Rig(rig_id="sim", kind="fake", clock=clock, camera=camera,
               controller=SerialController(ctrl_cfg, clock), robot=robot,
               tendon_radius_m=tendon_radius(robot, "simulated robot"))
@@ -129,23 +129,14 @@ def _robot_of(world: Any) -> dict:
     return robot.to_dict() if hasattr(robot, "to_dict") else dict(robot)
 
 
-def _camera_of(fake_cam: Any, cam_cfg: CameraConfig, clock: Clock) -> Any:
-    """The Camera the daemon reads: the fake itself if it implements the interface, else the
-    RealSense driver over its software device (the same code path as the real camera)."""
-    if all(hasattr(fake_cam, m) for m in ("open", "read", "intrinsics", "depth_scale", "close")):
-        return fake_cam
-    from capture.cameras.realsense import RealSenseCamera
-    return RealSenseCamera(cam_cfg, clock, device=fake_cam)
-
-
-def _sim_calibration(world: Any, fake_cam: Any) -> Calibration | None:
+def _sim_calibration(world: Any, fake_cam: FakeD435) -> Calibration | None:
     """A Calibration holding the simulated camera's true figures, every section marked
     `sim_truth` (a measured one comes from `tdcr calibrate` on the simulated rig, --calibration)."""
     camera = getattr(world, "camera", None)
     if camera is None or not hasattr(camera, "truth"):
         return None
     truth = camera.truth(getattr(world, "world_T_base", None))
-    intr = fake_cam.intrinsics if hasattr(fake_cam, "intrinsics") else camera.intrinsics()
+    intr = fake_cam.intrinsics
     return Calibration(
         rig_id="sim", created_ns=0,
         intrinsics=IntrinsicsCal.from_intrinsics(intr, source="sim_truth"),
@@ -155,9 +146,9 @@ def _sim_calibration(world: Any, fake_cam: Any) -> Calibration | None:
         notes={"source": SIM_TRUTH, "by": "capture.rig (no --calibration given)"})
 
 
-def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
+def truth_message(fake_cam: FakeD435, frame: RGBDFrame, load: str) -> Any:
     """tdcr.SimTruth of one frame, from the fake camera's per-frame truth."""
-    truth = fake_cam.truth(frame.frame_number) if hasattr(fake_cam, "truth") else frame.meta.get("truth")
+    truth = fake_cam.truth(frame.frame_number)
     if truth is None:
         return None
     if hasattr(truth, "to_message"):
@@ -183,7 +174,7 @@ def truth_message(fake_cam: Any, frame: RGBDFrame, load: str) -> Any:
 LATENCY_PROBE_MIN_FRAMES = 8
 
 
-def settle_fake_camera(rig: Rig, fake_cam: Any, done: Callable[[], bool]) -> dict:
+def settle_fake_camera(rig: Rig, fake_cam: FakeD435, done: Callable[[], bool]) -> dict:
     """Before the session: read the simulated camera until `done()` and, unless the
     calibration carries a camera latency, measure it against the fake's truth.
 
