@@ -114,9 +114,7 @@ def depth_view(depth_raw: np.ndarray, depth_scale_m: float, spec: BoardSpec, int
     if len(u) < config.min_pixels:
         raise CalibrationError(
             f"depth: only {len(u)} valid depth pixels on the board, need {config.min_pixels}")
-    pix = np.stack([u, v], axis=1).astype(np.float64).reshape(-1, 1, 2)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    xy = cv2.undistortPoints(pix, intr.K(), intr.dist(), None, None, None, crit).reshape(-1, 2)
+    xy = intr.to_intrinsics().pixel_to_xy(np.stack([u, v], axis=1))
     rays = np.concatenate([xy, np.ones((len(xy), 1))], axis=1)
     n = camera_T_board[:3, 2]
     d = float(n @ camera_T_board[:3, 3])

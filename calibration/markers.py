@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 
 from tdcr.calibration_file import CalibrationError, IntrinsicsCal, MarkerColourModel
+from tdcr.transforms import transform
 
 log = logging.getLogger(__name__)
 
@@ -42,12 +43,11 @@ def straight_marker_points(marker_s: Sequence[float]) -> np.ndarray:
 def project_markers(points_base: np.ndarray, marker_radius_m: float, intr: IntrinsicsCal,
                     camera_T_base: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pixel centres [K, 2] and apparent radii [K] (px) of spherical markers."""
-    P = points_base @ camera_T_base[:3, :3].T + camera_T_base[:3, 3]
+    P = transform(camera_T_base, points_base)
     if np.any(P[:, 2] <= marker_radius_m):
         raise CalibrationError("markers: a marker is behind or at the camera; check base_T_camera")
-    uv, _ = cv2.projectPoints(P, np.zeros(3), np.zeros(3), intr.K(), intr.dist())
     r_px = 0.5 * (intr.fx + intr.fy) * marker_radius_m / P[:, 2]
-    return uv.reshape(-1, 2), r_px
+    return intr.to_intrinsics().project(P), r_px
 
 
 def label_masks(shape: tuple[int, int], uv: np.ndarray, r_px: np.ndarray,

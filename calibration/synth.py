@@ -2,7 +2,7 @@
 
 Used by the tests and the benchmark where no photographs exist offline, and as a fallback
 renderer when the simulated rig's renderer is not available. Each pixel's ray (through the lens
-distortion, via cv2.undistortPoints) is intersected with the board plane and the texture is
+distortion, tdcr.camera's back-projection) is intersected with the board plane and the texture is
 sampled there with supersampling, then the image gets a realistic photograph's defects:
 lighting gradient, vignetting, defocus blur, sensor noise and 8-bit quantisation.
 """
@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from calibration.boards import BoardSpec
+from tdcr.camera import Intrinsics
 
 
 @dataclass(frozen=True)
@@ -35,10 +36,8 @@ def pixel_rays(K: np.ndarray, dist: np.ndarray, width: int, height: int, ss: int
     u = (np.arange(width)[:, None] + offs[None, :]).ravel()
     v = (np.arange(height)[:, None] + offs[None, :]).ravel()
     uu, vv = np.meshgrid(u, v)
-    pts = np.stack([uu.ravel(), vv.ravel()], axis=1).astype(np.float64).reshape(-1, 1, 2)
-    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 40, 1e-10)
-    und = cv2.undistortPoints(pts, K, dist, None, None, None, crit).reshape(len(v), len(u), 2)
-    return np.concatenate([und, np.ones(und.shape[:2] + (1,))], axis=2)
+    x, y = Intrinsics.from_K(width, height, K, dist).undistort(uu, vv)
+    return np.stack([x, y, np.ones_like(x)], axis=2)
 
 
 def render_board(spec: BoardSpec, K: np.ndarray, dist: np.ndarray, size: tuple[int, int],
