@@ -39,14 +39,14 @@ import cv2
 import numpy as np
 
 from sim import checks
-from tdcr.transforms import look_at
 from sim.checks import trajectory
 from sim.depth_noise import decode, depth_rms
 from sim.render import Board
-from tdcr.robot import RobotConfig
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
 from tdcr.clock import ManualClock
+from tdcr.robot import RobotConfig
+from tdcr.transforms import look_at
 
 log = logging.getLogger(__name__)
 

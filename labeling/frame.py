@@ -6,11 +6,11 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from labeling import qc
 from labeling.backproject import DepthParams, naive_point, sphere_centre
 from labeling.calib import LabelCalibration, RobotGeometry
 from labeling.detect import DetectParams, detect
 from labeling.identity import IdentityParams, IdentityTracker
-from labeling import qc
 from tdcr.transforms import transform
 
 

@@ -16,9 +16,9 @@ import numpy as np
 from numba import njit
 
 from sim.hysteresis import HysteresisConfig, TendonHysteresis
+from sim.statics import DEFAULT_SEGMENTS, StaticsModel
 from tdcr.loads import LOAD_PRESETS, Load
 from tdcr.robot import RobotConfig
-from sim.statics import DEFAULT_SEGMENTS, StaticsModel
 
 
 def bend_to_q(robot: RobotConfig, theta: float, phi: float) -> np.ndarray:

@@ -13,9 +13,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from tdcr.transforms import transform
 from sim.checks import bend_to_q
 from sim.world import Observation, SimWorld, WorldConfig, with_load
+from tdcr.transforms import transform
 
 
 def _text(img: np.ndarray, s: str, org, scale=0.45, color=(255, 255, 255)) -> None:

@@ -28,17 +28,17 @@ import numba as nb
 import numpy as np
 
 from sim.camera import SimCamera
-from tdcr.transforms import invert, transform
 from sim.hysteresis import HysteresisConfig, TendonHysteresis, _feed
-from tdcr.loads import Load, as_load
 from sim.motors import MotorBank, MotorConfig
 from sim.render import Board, Frame, Renderer, RenderOptions
-from tdcr.robot import ConfigError, RobotConfig
 from sim.scene import (RobotTemplate, SceneStyle, load_dynamic_prims, load_geometry, load_static_prims,
                        mount_prims, robot_prims)
 from sim.statics import Shape, StaticsModel
 from tdcr import messages as M
 from tdcr.clock import Clock, HostClock
+from tdcr.loads import Load, as_load
+from tdcr.robot import ConfigError, RobotConfig
+from tdcr.transforms import invert, transform
 
 log = logging.getLogger(__name__)
 

@@ -9,8 +9,8 @@ import pytest
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.cli import main
 from calibration.extrinsics import pose_difference
-from tdcr.calibration_file import load_calibration
 from calibration.synth import look_at_pose, render_board
+from tdcr.calibration_file import load_calibration
 
 
 def test_intrinsics_then_extrinsics_and_depth(chessboard_folder, tmp_path, rays, charuco, capsys):

@@ -6,8 +6,8 @@ import pytest
 from calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.depth import calibrate_depth
 from calibration.extrinsics import board_pose
-from tdcr.calibration_file import CalibrationError, IntrinsicsCal
 from calibration.synth import look_at_pose, render_board
+from tdcr.calibration_file import CalibrationError, IntrinsicsCal
 
 INTR = IntrinsicsCal(SIZE[0], SIZE[1], TRUE_K[0, 0], TRUE_K[1, 1], TRUE_K[0, 2], TRUE_K[1, 2],
                      coeffs=tuple(TRUE_DIST))

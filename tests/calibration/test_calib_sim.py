@@ -8,8 +8,8 @@ import cv2
 import numpy as np
 import pytest
 
-from tdcr.calibration_file import load_calibration
 from calibration.sim import SimCalibrationConfig, calibrate_simulated_rig, calibration_errors
+from tdcr.calibration_file import load_calibration
 
 sim_camera = pytest.importorskip("sim.camera")
 pytest.importorskip("sim.render")

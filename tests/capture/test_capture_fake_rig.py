@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from capture.daemon import SessionConfig, record
+from capture.pacing import PacedClock
 from capture.sim_rig import make_fake_rig
 from tdcr import messages as M
-from capture.pacing import PacedClock
 from tdcr.clock import HostClock
 from tdcr.recording import scan
 

@@ -2,8 +2,8 @@
 
 import numpy as np
 
-from tdcr.calibration_file import Calibration, LatencyCal
 from capture.rig import Rig, apply_calibration
+from tdcr.calibration_file import Calibration, LatencyCal
 
 
 class _Cam:

@@ -3,9 +3,9 @@ import json
 import numpy as np
 import pytest
 
-from tdcr.calibration_file import Calibration, EncoderCal, ExtrinsicsCal, save_calibration
 from capture.daemon import SessionConfig
 from capture.rig import RigError, load_rig_yaml, make_rig
+from tdcr.calibration_file import Calibration, EncoderCal, ExtrinsicsCal, save_calibration
 
 
 def _cal(tmp_path):

@@ -6,8 +6,8 @@ import pytest
 
 from sim import raycast as rc
 from sim.camera import SimCamera
-from tdcr.transforms import look_at, transform
 from sim.render import (LABEL_BOARD, LABEL_MARKER0, Board, Renderer, RenderError, RenderOptions)
+from tdcr.transforms import look_at, transform
 
 
 def _quiet_camera(**kw) -> SimCamera:

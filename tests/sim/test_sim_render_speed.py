@@ -10,11 +10,11 @@ import pytest
 from sim import depth_noise as dn
 from sim import raycast as rc
 from sim.camera import SimCamera
-from tdcr.transforms import look_at
 from sim.checks import trajectory
 from sim.render import LABEL_BOARD, Board, Renderer, RenderOptions
 from sim.world import SimWorld, WorldConfig
 from tdcr.clock import ManualClock
+from tdcr.transforms import look_at
 
 
 @pytest.mark.parametrize("load, side", [("fe1", "left"), ("fe3", "right")])

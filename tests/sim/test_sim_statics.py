@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from sim import checks
+from sim.statics import StaticsModel
 from tdcr.loads import Load
 from tdcr.robot import ConfigError, RobotConfig
-from sim.statics import StaticsModel
 
 N = 16   # small discretisation keeps the suite fast; the benchmark reports the default
 

@@ -6,15 +6,15 @@ import numpy as np
 import pytest
 
 from sim.camera import CameraConfigError, SimCamera
-from tdcr.transforms import invert, transform
 from sim.checks import bend_to_q
 from sim.hysteresis import HysteresisConfig
-from tdcr.robot import ConfigError, RobotConfig
+from sim.render import LABEL_MARKER0
 from sim.scene import SceneStyle
 from sim.world import SimWorld, WorldConfig
-from sim.render import LABEL_MARKER0
 from tdcr import messages as M
 from tdcr.clock import ManualClock
+from tdcr.robot import ConfigError, RobotConfig
+from tdcr.transforms import invert, transform
 
 
 @pytest.fixture(scope="module")
