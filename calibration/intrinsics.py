@@ -17,7 +17,7 @@ import numpy as np
 from tdcr.progress import bar as progress_bar
 
 from calibration.boards import BoardSpec, Detection
-from calibration.model import CalibrationError, IntrinsicsCal
+from tdcr.calibration_file import CalibrationError, IntrinsicsCal
 
 log = logging.getLogger(__name__)
 

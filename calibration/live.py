@@ -14,7 +14,7 @@ import numpy as np
 from tdcr.progress import bar as progress_bar
 
 from calibration.boards import BoardSpec, Detection
-from calibration.model import CalibrationError
+from tdcr.calibration_file import CalibrationError
 
 log = logging.getLogger(__name__)
 

@@ -11,24 +11,11 @@ from typing import Protocol
 
 import numpy as np
 
+from tdcr.camera import Intrinsics
+
 
 class CameraError(RuntimeError):
     """A camera that cannot be used: no such device, no such profile, bad recording (names it)."""
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    width: int
-    height: int
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    model: str = "brown_conrady"          # librealsense distortion model name
-    coeffs: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0)  # k1 k2 p1 p2 k3 (OpenCV order)
-
-    def K(self) -> np.ndarray:
-        return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=float)
 
 
 @dataclass
@@ -74,3 +61,21 @@ class Camera(Protocol):
         """Next frame, or None on timeout; reconnects behind the caller's back if unplugged."""
     @property
     def stats(self) -> dict: ...      # frames, drops, reconnects, ...
+
+
+class SceneOptics(Protocol):
+    """The simulated camera's figures a fake camera streams with."""
+
+    depth_unit_m: float                   # metres per unit of the depth images it renders
+    def intrinsics(self) -> Intrinsics: ...
+
+
+class Scene(Protocol):
+    """What a fake camera sees of the simulated world (sim.world.SimWorld), seen from the
+    devices layer, which never imports the simulator. `observe(t_ns)` renders the instant t_ns
+    on the host clock: colour (HxWx3 uint8 RGB), depth (HxW uint16 in `camera.depth_unit_m`,
+    aligned to colour) and the frame's truth, as attributes, keys or a tuple. `warm()` (compile
+    the renderer before streaming) is optional."""
+
+    camera: SceneOptics
+    def observe(self, t_ns: int) -> object: ...

@@ -9,10 +9,11 @@ from typing import Callable
 
 import numpy as np
 
-from capture.cameras.base import Intrinsics, RGBDFrame
+from capture.cameras.base import RGBDFrame
 from capture.motors.base import ClockModel, EncoderSample
-from capture.rig import Rig
+from capture.rig import Rig, SimHooks
 from tdcr import messages as M
+from tdcr.camera import Intrinsics
 from tdcr.clock import Clock
 
 CPM = 200_000.0
@@ -155,7 +156,7 @@ def stub_rig(clock: Clock) -> Rig:
         return M.SimTruth(timestamp=frame.timestamp_ns, frame_number=frame.frame_number,
                           q_motor=list(q_true(frame.timestamp_ns, t0)), load="free")
 
-    rig.truth = truth
+    rig.sim = SimHooks(truth=truth)
     rig.t0 = t0  # type: ignore[attr-defined]
     return rig
 
@@ -167,7 +168,7 @@ class MotorWorld:
     def __init__(self, clock: Clock) -> None:
         from sim.camera import SimCamera
         from sim.motors import MotorBank
-        from sim.robot import RobotConfig
+        from tdcr.robot import RobotConfig
 
         self.clock = clock
         self.motors = MotorBank(clock=clock)

@@ -5,8 +5,8 @@ import json
 import pytest
 
 from sim.hysteresis import HysteresisConfig
-from sim.loads import LOAD_PRESETS, Load, load_preset
-from sim.robot import ConfigError, RobotConfig
+from tdcr.loads import LOAD_PRESETS, Load, load_preset
+from tdcr.robot import ConfigError, RobotConfig
 
 
 def test_defaults_validate_and_round_trip_through_json():
