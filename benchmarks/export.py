@@ -54,7 +54,7 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
                             labels: bool = True, color_format: str = "jpeg",
                             theta_max: float = math.radians(60), sync_flags: dict[int, int] | None = None,
                             encoder_gap_s: tuple[float, float] | None = None,
-                            labels_provenance: bool = True) -> Path:
+                            labels_provenance: bool = True, truth: bool = False) -> Path:
     """Write a synthetic labelled session (raw MCAP + `.labels.mcap` sidecar); returns the raw path.
 
     The program: `lead_s` at rest (cycle 0), then `cycles` cycles of `cycle_s` each, cycle c bending
@@ -63,6 +63,8 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     numbers to the LABEL_FLAGS written on their last marker (and marks it invalid); `sync_flags`
     maps frame numbers to extra SYNC_FLAGS; no encoder report is written between the two times
     (s from the start) of `encoder_gap_s`. `labels_provenance`: the sidecar names its source file.
+    `truth`: also /sim/truth per frame (the arc's backbone at the markers, 30 dense backbone
+    points, and marker surface points 3 mm towards the camera), as the simulated rig writes it.
     """
     from capture.cameras.base import Intrinsics
     from capture.writer import (RecordingWriter, WriterConfig, calibration_message, color_message,
@@ -164,6 +166,12 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
             before_seq=b, after_seq=b + 1, before_ns=int(enc_t[b]), after_ns=int(enc_t[b + 1]),
             flags=flags, cycle=cycle), t)
         label_rows.append((t, k, markers))
+        if truth:
+            dense = arc_points(theta, phi, s_dense)
+            w.write(M.TOPIC_SIM_TRUTH, M.SimTruth(
+                timestamp=t, frame_number=k, markers_base=(markers + np.array([0.003, 0.0, 0.0])).ravel().tolist(),
+                backbone_at_markers_base=markers.ravel().tolist(), backbone_base=dense.ravel().tolist(),
+                backbone_s=s_dense.tolist(), load=load), t)
     while e < n_enc:
         w.write(M.TOPIC_TENDON_STATE, M.TendonState(timestamp=int(enc_t[e]), seq=e,
                                                     mcu_time_us=int(enc_t[e] // 1000), q=enc_q[e].tolist()),

@@ -43,6 +43,15 @@ ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
     "block": ("int32", ()),                        # split block id (see manifest["split"])
 }
 
+# simulated rig only (training/export_truth.py): the truth the shapes are judged against, never
+# trained on; M = dense backbone points. NaN rows: a sample whose frame had no /sim/truth.
+TRUTH_ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "truth_backbone_at_markers": ("float32", ("K", "3")),  # true backbone at the target markers, m
+    "truth_markers": ("float32", ("K", "3")),              # true marker surface points, m
+    "truth_backbone": ("float32", ("M", "3")),             # dense true backbone, m
+    "truth_backbone_s": ("float32", ("M",)),               # its arc lengths, m
+}
+
 
 class DatasetError(Exception):
     """A dataset directory that does not match its manifest; the message names the file."""
@@ -53,7 +62,8 @@ def array_path(root: str | Path, split: str, name: str) -> Path:
 
 
 def array_shape(name: str, n: int, dims: dict[str, int]) -> tuple[int, ...]:
-    return (n,) + tuple(int(d) if d.isdigit() else int(dims[d]) for d in ARRAYS[name][1])
+    spec = ARRAYS[name] if name in ARRAYS else TRUTH_ARRAYS[name]
+    return (n,) + tuple(int(d) if d.isdigit() else int(dims[d]) for d in spec[1])
 
 
 def sha256_file(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -165,7 +175,8 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
                 problems.append(f"{path}: is {arr.dtype}{list(arr.shape)}, manifest says "
                                 f"{spec['dtype']}{spec['shape']}")
                 continue
-            if name in ARRAYS and tuple(arr.shape) != array_shape(name, n if n is not None else -1, dims):
+            if (name in ARRAYS or (name in TRUTH_ARRAYS and "M" in dims)) and \
+                    tuple(arr.shape) != array_shape(name, n if n is not None else -1, dims):
                 problems.append(f"{path}: shape {list(arr.shape)} does not match dims {dims} and count {n}")
                 continue
             if verify_hashes and sha256_file(path) != spec.get("sha256"):
@@ -199,8 +210,37 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
                 break
             seen[(s, ti)] = split
         windows.append((split, session, ht[:, 0] if ht.size else t, t))
+        problems += _check_truth(root, manifest, split, specs)
     if manifest.get("split", {}).get("kind") != "random":
         problems += _window_overlaps(root, windows)
+    return problems
+
+
+def _check_truth(root: Path, manifest: dict, split: str, specs: dict) -> list[str]:
+    """Truth arrays: all of them or none, in every split, dims M given, rows finite or all NaN."""
+    have = sorted(set(specs) & set(TRUTH_ARRAYS))
+    want = bool(manifest.get("truth"))
+    if not have and not want:
+        return []
+    if set(have) != set(TRUTH_ARRAYS) or not want or "M" not in manifest["dims"]:
+        return [f"{root / MANIFEST}: split {split!r} has truth arrays {have}, the manifest's 'truth' is "
+                f"{manifest.get('truth')!r} and dims {manifest['dims']} (expected all of "
+                f"{sorted(TRUTH_ARRAYS)}, a 'truth' entry and dims M)"]
+    problems = []
+    for name in have:
+        path = array_path(root, split, name)
+        try:
+            a = np.asarray(np.load(path, mmap_mode="r", allow_pickle=False))
+        except (OSError, ValueError):
+            continue                                  # reported by the generic checks
+        flat = a.reshape(len(a), -1)
+        partly = np.isnan(flat).any(1) & ~np.isnan(flat).all(1)
+        if partly.any() or np.isinf(flat).any():
+            problems.append(f"{path}: rows neither finite nor all NaN (first row {int(np.flatnonzero(partly)[0]) if partly.any() else -1})")
+        if name == "truth_backbone_s" and a.size:
+            ok = ~np.isnan(a).any(1)
+            if not np.all(np.diff(a[ok], axis=1) > 0):
+                problems.append(f"{path}: arc lengths not increasing along the backbone")
     return problems
 
 

@@ -33,6 +33,7 @@ from tdcr.recording import Recording, RecordingError, iter_messages
 from tdcr.atomic import fsync_dir, sync_close
 
 from . import dataset_format as F
+from . import export_truth
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
 from .export_session import (SPILL_COMPRESSED, History, SessionData, SessionError, encoder_history,
                              encoder_period_ns, frame_history, read_session, resolve_inputs, stamp_ns)
@@ -111,6 +112,7 @@ class ExportOptions:
     overwrite: bool = False
     progress: bool = True
     jobs: int = 0                             # processes (one session each); 0: one per core
+    with_truth: bool = True                   # /sim/truth of simulated sessions into truth_* arrays
 
     def validate(self) -> None:
         if self.history < 1:
@@ -144,7 +146,7 @@ class ExportOptions:
     def record(self) -> dict:
         """The options as written into the manifest (not the run-time switches)."""
         d = asdict(self)
-        for k in ("overwrite", "progress", "jobs"):
+        for k in ("overwrite", "progress", "jobs", "with_truth"):
             d.pop(k)
         return json.loads(json.dumps(d))
 
@@ -469,6 +471,7 @@ def _export_into(tmp: Path, inputs: list[tuple[Path, Path]], out: Path, opts: Ex
         raise ExportError(str(exc)) from exc
     loads = sorted(set(loads_of))
 
+    truths = _read_truths(data, opts)
     picked = [_pick(i, s, opts, mk) for i, s in enumerate(data)]
     for p, s in zip(picked, data):
         if len(p.frames) == 0:
@@ -487,7 +490,7 @@ def _export_into(tmp: Path, inputs: list[tuple[Path, Path]], out: Path, opts: Ex
     except SplitError as exc:
         raise ExportError(str(exc)) from exc
 
-    manifest = _write(tmp, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled)
+    manifest = _write(tmp, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled, truths)
     shutil.rmtree(spill_dir, ignore_errors=True)
     _finalise(tmp, out, opts.overwrite)
     return manifest, data, markers, unlabelled
@@ -528,10 +531,33 @@ def export_dataset(sessions: Iterable[str | Path], out: str | Path,
     }
 
 
-def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled) -> dict:
+def _read_truths(data: list[SessionData], opts: ExportOptions) -> list:
+    """Each session's /sim/truth (None where it has none), in a pass of its own over the recording."""
+    if not opts.with_truth:
+        return [None] * len(data)
+    try:
+        return _run_parallel(export_truth.read_truth, [s.raw for s in data], _jobs(opts, len(data)),
+                             "reading truth", "session", len(data), opts.progress)
+    except export_truth.TruthError as exc:
+        raise ExportError(str(exc)) from exc
+
+
+def _robot_doc(s: SessionData) -> dict:
+    try:
+        return s.robot()
+    except SessionError:
+        return {}
+
+
+def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, opts, unlabelled,
+           truths=None) -> dict:
     W, H = opts.image_size
     T, K = opts.history, len(markers)
     dims = {"T": T, "H": H, "W": W, "K": K}
+    m_truth = export_truth.dense_points(truths or [])
+    truth_found: dict[str, int] = {}
+    if m_truth is not None:
+        dims["M"] = m_truth
     offsets = np.cumsum([0] + [len(p.frames) for p in picked])
     arrays_meta: dict[str, dict] = {}
     counts: dict[str, dict] = {}
@@ -566,6 +592,14 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
             arr = arr.reshape(F.array_shape(key, n, dims))
             _save(F.array_path(tmp, name, key), arr)
             arrays[key] = arr
+        if m_truth is not None:
+            try:
+                tarr, truth_found[name] = export_truth.split_truth(
+                    truths, arrays["session"], arrays["frame_time_ns"], arrays["frame_number"], mk, m_truth)
+            except export_truth.TruthError as exc:
+                raise ExportError(str(exc)) from exc
+            for key, arr in tarr.items():
+                _save(F.array_path(tmp, name, key), arr)
         img_path = F.array_path(tmp, name, "images")
         if n:
             mm = np.lib.format.open_memmap(img_path, mode="w+", dtype=np.uint8, shape=(n, H, W, 3))
@@ -605,9 +639,9 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
     }
     for name in split.names:
         arrays_meta[name] = {}
-        for key in F.ARRAYS:
+        for key in (*F.ARRAYS, *(F.TRUTH_ARRAYS if m_truth is not None else ())):
             path = F.array_path(tmp, name, key)
-            arr = mapped[name][key]
+            arr = mapped[name][key] if key in F.ARRAYS else np.load(path, mmap_mode="r")
             arrays_meta[name][key] = {"dtype": str(arr.dtype), "shape": list(arr.shape),
                                       "sha256": F.sha256_file(path), "bytes": path.stat().st_size}
     del mapped
@@ -650,6 +684,13 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
         "arrays": arrays_meta,
         "normalisation": normalisation,
     }
+    robot = export_truth.robot_entry([_robot_doc(s) for s in data], tuple(markers), [str(s.raw) for s in data])
+    if robot is not None:
+        manifest["robot"] = robot
+    if m_truth is not None:
+        manifest["truth"] = {"source": M.TOPIC_SIM_TRUTH, "arrays": list(F.TRUTH_ARRAYS), "frame": M.FRAME_BASE,
+                             "samples": truth_found, "samples_without": {
+                                 n: int(counts[n]["total"]) - truth_found[n] for n in split.names}}
     manifest = json.loads(json.dumps(manifest))
     F.write_json_atomic(tmp / F.MANIFEST, manifest)
     for name in split.names:
