@@ -56,7 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--program", default="programs/cycles.yaml", help="motion program of every session")
     ap.add_argument("--duration", type=float, default=None, help="seconds per session (default: the program's)")
     ap.add_argument("--calibration", choices=("measured", "truth"), default="measured",
-                    help="calibrate the simulated rig from rendered board views, or use its true camera")
+                    help="calibrate the simulated rig from rendered board views, or use its true camera "
+                    "model (marker colours fitted on truth-labelled pixels, as tdcr bench label)")
     ap.add_argument("--models", type=lambda s: tuple(v for v in s.split(",") if v), default=MODELS)
     ap.add_argument("--profile", default="cpu", help="training profile (tdcr train --profile)")
     ap.add_argument("--epochs", type=int, default=None, help="maximum epochs per model (default: the profile's)")
@@ -111,17 +112,23 @@ class Stages:
 # stages
 
 
-def stage_calibrate(work: Path, args, st: Stages) -> str | None:
-    if args.calibration == "truth":
-        return None
+def stage_calibrate(work: Path, args, st: Stages) -> str:
+    """calibration.json of the simulated rig: measured from board views, or its truth + marker colours."""
     path = work / "calibration.json"
-    key = {"calibration": "measured"}
+    key = {"calibration": args.calibration}
     if path.is_file() and not st.fresh("calibrate", key):
         return str(path)
-    from calibration.sim import calibrate_simulated_rig
-    from sim.world import WorldConfig
+    from sim.world import SimWorld, WorldConfig
 
-    calibrate_simulated_rig(WorldConfig(), out_path=path)
+    if args.calibration == "truth":
+        from calibration.model import save_calibration
+        from labeling.simcal import sim_calibration
+
+        save_calibration(sim_calibration(SimWorld(WorldConfig())), path)
+    else:
+        from calibration.sim import calibrate_simulated_rig
+
+        calibrate_simulated_rig(WorldConfig(), out_path=path)
     st.mark("calibrate", key, path=str(path))
     return str(path)
 
@@ -129,13 +136,17 @@ def stage_calibrate(work: Path, args, st: Stages) -> str | None:
 def stage_record(work: Path, args, calibration: str | None, st: Stages) -> list[Path]:
     from capture.daemon import record_fake
 
+    from training.runs import sha256_file
+
     out = work / "recordings"
     out.mkdir(parents=True, exist_ok=True)
+    cal_sha = sha256_file(calibration) if calibration else None
+    prog_sha = sha256_file(args.program)
     paths = []
     for load in args.loads:
         for k in range(args.sessions_per_load):
             name = f"{load}_{k}"
-            key = {"program": args.program, "duration": args.duration, "calibration": calibration, "seed": k,
+            key = {"program": args.program, "program_sha256": prog_sha, "duration": args.duration, "calibration_sha256": cal_sha, "seed": k,
                    "load": load}
             prev = st.done.get(f"record/{name}", {})
             if not st.fresh(f"record/{name}", key) and Path(prev.get("path", "")).is_file():

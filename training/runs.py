@@ -66,6 +66,9 @@ class Predictor(Protocol):
     metres (not normalised), `image` uint8 [B, H, W, 3] (the dataset's crop), `session` int [B]
     (stateful models restart their state when it changes). Output: points [B, K, 3] in metres,
     robot_base, for `markers`.
+
+    Optional: `attention(history, image) -> [B, h, w]` (ST-Net: the FF module's spatial attention
+    map M for these inputs); `tdcr evaluate` draws it over the image when a predictor has it.
     """
 
     markers: list[int]

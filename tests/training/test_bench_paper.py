@@ -1,15 +1,14 @@
 """tdcr bench paper's plumbing: export -> train (a stand-in trainer) -> evaluate -> JSON, and reuse.
 
-Recording and labelling fake-rig sessions take minutes, so these tests hand the bench synthetic
-labelled sessions with /sim/truth in their place; the trainer is a stand-in that writes a run
-folder whose predictions are the test labels plus a known error per model.
+Calibrating, recording and labelling fake-rig sessions take minutes, so these tests hand the
+bench synthetic labelled sessions with /sim/truth in their place; the trainer is a stand-in that
+writes a run folder whose predictions are the test labels plus a known error per model.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
-import math
 from pathlib import Path
 
 import numpy as np
@@ -49,6 +48,7 @@ def bench(tmp_path, monkeypatch):
         (run / "run.json").write_text(json.dumps({**info, "ended": "now"}))
         return 0, ""
 
+    monkeypatch.setattr(paper, "stage_calibrate", lambda work, args, st: None)
     monkeypatch.setattr(paper, "stage_record", lambda work, args, cal, st: sessions)
     monkeypatch.setattr(paper, "stage_label", lambda paths, args, st: {"rmse_m": 0.0})
     monkeypatch.setattr(paper, "train_model", fake_train)

@@ -77,6 +77,18 @@ def test_fake_rig_session_exports(recorded, tmp_path):
                                           np.asarray(truth[t].backbone_at_markers_base, np.float32))
             # the daemon's synchronised state is the simulator's motor state at mid-exposure
             np.testing.assert_allclose(arr["tendon_history"][k][-1], truth[t].q_motor, atol=5e-5)
+            # the simulator's truth beside it (training/export_truth.py)
+            np.testing.assert_array_equal(arr["truth_backbone"][k].ravel(),
+                                          np.asarray(truth[t].backbone_base, np.float32))
+            np.testing.assert_array_equal(arr["truth_markers"][k].ravel(),
+                                          np.asarray(truth[t].markers_base, np.float32))
             n += 1
     assert n == summary["samples"] > 0
     assert np.any(np.load(F.array_path(root, "train", "images")) > 0)
+    # the Bezier fit's fixed base point: the true backbone starts at the robot_base origin, and the
+    # manifest's robot description gives the arc lengths the truth was sampled at
+    bb = np.load(F.array_path(root, "train", "truth_backbone"))
+    np.testing.assert_allclose(bb[:, 0], 0.0, atol=1e-6)
+    s = np.load(F.array_path(root, "train", "truth_backbone_s"))
+    assert s[0, 0] == 0.0 and s[0, -1] == pytest.approx(m["robot"]["length"], rel=1e-6)
+    assert len(m["robot"]["marker_s"]) == len(arr["targets"][0])
