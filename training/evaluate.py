@@ -466,7 +466,8 @@ def render_markdown(report: dict) -> str:
             L.append("")
         lt = [e for e in report["main"] if e.get("labels_vs_truth")]
         if lt:
-            L += ["The labels' own error against the truth (the floor of any 'labels' figure): " + "; ".join(
+            L += ["The labels' own error against the truth, all test frames (what a model predicting the truth "
+                  "exactly would score against the labels): " + "; ".join(
                 f"{e['name']}: RMSE {e['labels_vs_truth']['overall']['rmse_mm']:.3f}, max "
                 f"{e['labels_vs_truth']['overall']['max_mm']:.3f}" for e in lt[:1]), ""]
     if report["unseen_load"]:

@@ -68,7 +68,7 @@ def test_fake_rig_session_exports(recorded, tmp_path):
     q = np.array([s.proto.q for s in sync])
     n = 0
     for name in m["splits"]:
-        arr = {k: np.load(F.array_path(root, name, k)) for k in F.ARRAYS}
+        arr = {k: np.load(F.array_path(root, name, k)) for k in (*F.ARRAYS, *F.TRUTH_ARRAYS)}
         for k in range(len(arr["frame_time_ns"])):
             t = int(arr["frame_time_ns"][k])
             j = times.index(t)
