@@ -102,6 +102,16 @@ def _splits_of(run: RunFolder, cfg: EvalConfig) -> list[str]:
     return tests
 
 
+def _robot(manifest: dict) -> dict:
+    """The robot description (length, marker_s): the manifest's, else the one every source shares."""
+    if manifest.get("robot"):
+        return manifest["robot"]
+    per_source = [json.dumps(s.get("robot"), sort_keys=True) for s in manifest.get("sources", [])]
+    if per_source and len(set(per_source)) == 1 and manifest["sources"][0].get("robot"):
+        return manifest["sources"][0]["robot"]
+    return {}
+
+
 def load_run(path: str | Path, cfg: EvalConfig) -> dict:
     """A run's predictions of the chosen splits with the matching dataset rows, pooled."""
     try:
@@ -151,7 +161,7 @@ def load_run(path: str | Path, cfg: EvalConfig) -> dict:
         parts["index"].append(idx)
         parts["split"].append(np.full(len(idx), splits.index(split)))
     data = {k: np.concatenate(v) if v else np.zeros(0) for k, v in parts.items()}
-    robot = manifest.get("robot") or {}
+    robot = _robot(manifest)
     marker_s = None
     if robot.get("marker_s") and max(markers) <= len(robot["marker_s"]):
         marker_s = [float(robot["marker_s"][m - 1]) for m in markers]

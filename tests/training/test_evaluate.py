@@ -183,3 +183,20 @@ def test_bad_runs_give_one_clear_error_and_no_report(ds, tmp_path, capsys):
     assert EV.main([str(run2), "--out", str(tmp_path / "rep3"), "--split", "val"]) == 1
     assert "no predictions for split" in capsys.readouterr().err
     assert not (tmp_path / "rep3").exists() and not list(tmp_path.glob(".rep3.tmp-*"))
+
+
+def test_robot_description_from_the_sources_when_the_manifest_has_none(tmp_path):
+    ds = write_tiny_dataset(tmp_path / "ds")
+    m = json.loads((ds / F.MANIFEST).read_text())
+    robot = m.pop("robot")
+    for src in m["sources"]:
+        src["robot"] = {"length": robot["length"], "marker_s": robot["marker_s"]}
+    (ds / F.MANIFEST).write_text(json.dumps(m))
+    run = write_run(tmp_path / "runs" / "x", ds, "tfe", np.zeros((16, 5, 3)), base="truth_backbone_at_markers")
+    e = EV.evaluate([run], tmp_path / "rep", _cfg())["main"][0]
+    assert e["backbone"]["max_mm"] < 1e-3
+    m["sources"][1]["robot"]["length"] = 0.2                       # sources that disagree: no shape errors
+    (ds / F.MANIFEST).write_text(json.dumps(m))
+    run = write_run(tmp_path / "runs" / "y", ds, "tfe", np.zeros((16, 5, 3)), base="truth_backbone_at_markers")
+    e = EV.evaluate([run], tmp_path / "rep2", _cfg())["main"][0]
+    assert e["backbone"] is None and any("marker_s" in n for n in e["notes"])
