@@ -211,11 +211,8 @@ def train_model(argv: list[str], quiet: bool) -> tuple[int, str]:
     from training import train
 
     buf = io.StringIO()
-    try:
-        if quiet:
-            with contextlib.redirect_stdout(buf):
-                rc = train.main(argv)
-        else:
+    try:                                      # stdout is the bench's JSON: train's lines go to stderr
+        with contextlib.redirect_stdout(buf if quiet else sys.stderr):
             rc = train.main(argv)
     except SystemExit as exc:                 # argparse: a flag this build does not know
         rc = int(exc.code) if isinstance(exc.code, int) else 2
