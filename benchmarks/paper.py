@@ -206,13 +206,28 @@ def _importable(module: str) -> str | None:
     return None
 
 
+class _Tee(io.TextIOBase):
+    """Writes to a stream and keeps a copy (the tail of a failed training names its reason)."""
+
+    def __init__(self, stream, copy: io.StringIO) -> None:
+        self.stream, self.copy = stream, copy
+
+    def write(self, text: str) -> int:
+        self.copy.write(text)
+        return self.stream.write(text)
+
+    def flush(self) -> None:
+        self.stream.flush()
+
+
 def train_model(argv: list[str], quiet: bool) -> tuple[int, str]:
     """training.train.main(argv) -> (exit status, the tail of what it printed)."""
     from training import train
 
     buf = io.StringIO()
+    out = buf if quiet else _Tee(sys.stderr, buf)
     try:                                      # stdout is the bench's JSON: train's lines go to stderr
-        with contextlib.redirect_stdout(buf if quiet else sys.stderr):
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(out):
             rc = train.main(argv)
     except SystemExit as exc:                 # argparse: a flag this build does not know
         rc = int(exc.code) if isinstance(exc.code, int) else 2
