@@ -175,6 +175,16 @@ def load_run(path: str | Path, cfg: EvalConfig) -> dict:
 # metrics of one run
 
 
+def _unseen_loads(r: dict) -> list[str]:
+    """Loads in the evaluated frames that no training frame had (leave-one-load-out, or a run.json
+    `train_splits` naming per-load training splits)."""
+    manifest = r["manifest"]
+    train = r["info"].get("train_splits") or [s for s in manifest["splits"] if s.startswith("train")]
+    seen = {l for s in train for l, n in manifest["counts"].get(s, {}).get("by_load", {}).items() if n}
+    present = {manifest["loads"][int(i)] for i in np.unique(r["data"]["load"])}
+    return sorted(present - seen)
+
+
 def _free_subset(r: dict) -> tuple[np.ndarray, str]:
     loads = r["manifest"]["loads"]
     load = r["data"]["load"]
@@ -204,8 +214,7 @@ def evaluate_run(r: dict, cfg: EvalConfig) -> dict:
         "labels_vs_truth": MX.point_errors(lab, truth, mk) if truth is not None else None,
         "backbone": None, "notes": [],
     }
-    if r["split_kind"] == "leave-one-load-out":
-        entry["test_load"] = r["manifest"]["split"].get("test_load")
+    entry["unseen_loads"] = _unseen_loads(r)
     if truth is None:
         entry["notes"].append("dataset has no simulator truth: errors against the labels only")
     elif r["marker_s"] is None or not r["length"]:
@@ -230,15 +239,14 @@ def evaluate_run(r: dict, cfg: EvalConfig) -> dict:
 def _unseen(entries: list[dict], main: list[dict]) -> list[dict]:
     rows = []
     for e in entries:
-        if e["split_kind"] != "leave-one-load-out":
-            continue
-        load = e.get("test_load")
-        seen = next((m for m in main if m["model"] == e["model"] and load in m["table2"]["label"]), None)
-        rows.append({"model": e["model"], "name": e["name"], "load": load,
-                     "rmse_label_mm": e["all"]["label"]["overall"]["rmse_mm"],
-                     "rmse_truth_mm": (e["all"]["truth"] or {}).get("overall", {}).get("rmse_mm"),
-                     "seen_rmse_label_mm": seen["table2"]["label"][load]["rmse_mm"] if seen else None,
-                     "seen_run": seen["name"] if seen else None})
+        for load in e.get("unseen_loads", []):
+            seen = next((m for m in main if m["model"] == e["model"] and load in m["table2"]["label"]
+                         and load not in m.get("unseen_loads", [])), None)
+            rows.append({"model": e["model"], "name": e["name"], "load": load,
+                         "rmse_label_mm": e["table2"]["label"][load]["rmse_mm"],
+                         "rmse_truth_mm": ((e["table2"]["truth"] or {}).get(load) or {}).get("rmse_mm"),
+                         "seen_rmse_label_mm": seen["table2"]["label"][load]["rmse_mm"] if seen else None,
+                         "seen_run": seen["name"] if seen else None})
     return rows
 
 

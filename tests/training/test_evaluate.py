@@ -200,3 +200,17 @@ def test_robot_description_from_the_sources_when_the_manifest_has_none(tmp_path)
     run = write_run(tmp_path / "runs" / "y", ds, "tfe", np.zeros((16, 5, 3)), base="truth_backbone_at_markers")
     e = EV.evaluate([run], tmp_path / "rep2", _cfg())["main"][0]
     assert e["backbone"] is None and any("marker_s" in n for n in e["notes"])
+
+
+def test_a_run_trained_on_one_load_of_a_per_load_dataset_is_unseen_on_the_others(tmp_path):
+    ds = write_tiny_dataset(tmp_path / "pl", loads=("free", "fe1"), split_kind="per-load",
+                            per_split={"train_free": 4, "train_fe1": 4, "test_free": 6, "test_fe1": 4})
+    run = R.RunFolder(write_run(tmp_path / "runs" / "p", ds, "tfe", alternating(A), split="test_fe1"))
+    run.update_info(train_splits=["train_free"])
+    both = R.RunFolder(write_run(tmp_path / "runs" / "q", ds, "tfe", alternating(2 * A), split="test_fe1"))
+    rep = EV.evaluate([run.path, both.path], tmp_path / "rep", _cfg())
+    overall = math.sqrt(np.mean(A ** 2)) * 1000
+    (u,) = rep["unseen_load"]
+    assert (u["name"], u["load"]) == ("p", "fe1")
+    assert u["rmse_label_mm"] == pytest.approx(overall, rel=1e-4)
+    assert u["seen_run"] == "q" and u["seen_rmse_label_mm"] == pytest.approx(2 * overall, rel=1e-4)
