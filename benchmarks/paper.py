@@ -322,6 +322,7 @@ def _extract(report: dict) -> dict:
         out["backbone_error_mean_mm"][m] = b.get("mean_mm")
         out["tip_error_mm"][m] = b.get("tip_mean_mm")
     out["orderings"] = report.get("orderings", {})
+    out["orderings_truth"] = report.get("orderings_truth", {})
     out["unseen_load"] = report.get("unseen_load", [])
     out["split_comparison"] = report.get("split_comparison", [])
     out["labels_vs_truth_rmse_mm"] = next(((e.get("labels_vs_truth") or {}).get("overall", {}).get("rmse_mm")

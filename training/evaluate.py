@@ -266,23 +266,23 @@ def _split_comparison(entries: list[dict], main: list[dict]) -> list[dict]:
     return rows
 
 
-def _orderings(main: list[dict]) -> dict:
-    """Whether the paper's findings hold here (free-space RMSE against the labels)."""
+def _orderings(main: list[dict], ref: str = "label") -> dict:
+    """Whether the paper's findings hold here (free-space RMSE against the labels, or the truth)."""
     by = {}
     for e in main:
-        by.setdefault(e["model"], e)
-    rm = lambda m: by[m]["table1"]["label"]["overall"]["rmse_mm"] if m in by else None
+        if e["table1"].get(ref) and e["table1"][ref].get("n"):
+            by.setdefault(e["model"], e)
+    rm = lambda m: by[m]["table1"][ref]["overall"]["rmse_mm"] if m in by else None
     out = {}
     for a, b in (("stnet", "ff"), ("ff", "tfe"), ("ff", "sfe")):
         if rm(a) is not None and rm(b) is not None:
             out[f"{a}_lt_{b}"] = bool(rm(a) < rm(b))
     for other in ("esn", "mossnet"):
         if "stnet" in by and other in by:
-            ls = set(by["stnet"]["table2"]["label"]) & set(by[other]["table2"]["label"])
+            a, b = by["stnet"]["table2"][ref], by[other]["table2"][ref]
+            ls = set(a) & set(b)
             if ls:
-                out[f"stnet_lt_{other}_all_loads"] = bool(all(
-                    by["stnet"]["table2"]["label"][l]["rmse_mm"] < by[other]["table2"]["label"][l]["rmse_mm"]
-                    for l in ls))
+                out[f"stnet_lt_{other}_all_loads"] = bool(all(a[l]["rmse_mm"] < b[l]["rmse_mm"] for l in ls))
     return out
 
 
@@ -449,7 +449,7 @@ def build_report(run_dirs: list[str | Path], cfg: EvalConfig) -> tuple[dict, dic
                    "frames_per_load": cfg.frames_per_load},
         "runs": entries, "main": main,
         "unseen_load": _unseen(entries, main), "split_comparison": _split_comparison(entries, main),
-        "orderings": _orderings(main), "notes": notes,
+        "orderings": _orderings(main), "orderings_truth": _orderings(main, "truth"), "notes": notes,
         "paper": {"table1": {c: {m: list(v) for m, v in row.items()} for c, row in TB.PAPER_TABLE1.items()},
                   "table2": TB.PAPER_TABLE2},
     }
@@ -494,7 +494,9 @@ def render_markdown(report: dict) -> str:
         L += ["## Random vs blocked split (RMSE against the labels, all test frames)", "",
               TB.markdown(*TB.split_rows(report)), ""]
     if report["orderings"]:
-        L += ["## The paper's orderings here", ""] + [f"- `{k}`: {v}" for k, v in report["orderings"].items()] + [""]
+        truth = report.get("orderings_truth") or {}
+        L += ["## The paper's orderings here (free-space RMSE)", "", "| ordering | against the labels | against the truth |",
+              "|---|---|---|"] + [f"| `{k}` | {v} | {truth.get(k, '-')} |" for k, v in report["orderings"].items()] + [""]
     if report["plots"]:
         L += ["## Plots", ""] + [f"![{p}]({p})" for p in report["plots"]] + [""]
     notes = report["notes"] + [f"{e['name']}: {n}" for e in report["runs"] for n in e["notes"]]

@@ -76,6 +76,7 @@ def test_bench_json_has_the_issue_keys_and_the_known_figures(bench, capsys):
     assert out["orderings"]["stnet_lt_ff"] and out["orderings"]["ff_lt_tfe"] and out["orderings"]["ff_lt_sfe"]
     assert out["orderings"]["stnet_lt_esn_all_loads"]
     assert "stnet_lt_mossnet_all_loads" not in out["orderings"]      # mossnet did not train
+    assert out["orderings_truth"]["stnet_lt_ff"] is True
     assert out["dataset"]["markers"] == [3, 4, 5]
     # the SFE is pretrained once and handed to the image models
     pre = [c for c in calls if "--pretrain-sfe" in c]

@@ -94,6 +94,7 @@ def test_report_files_and_terminal_tables(ds, tmp_path, capsys):
     assert rep["format"] == "tdcr-report" and [e["model"] for e in rep["main"]] == ["stnet", "ff", "esn"]
     assert rep["orderings"]["stnet_lt_ff"] is True
     assert rep["orderings"]["stnet_lt_esn_all_loads"] is True
+    assert rep["orderings_truth"] == {"stnet_lt_ff": True, "stnet_lt_esn_all_loads": True}
     md = (out / "report.md").read_text()
     assert "Table II" in md and "![backbone_error.png](backbone_error.png)" in md
     for name in ("backbone_error.png", "shapes_free.png"):
