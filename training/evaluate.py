@@ -227,7 +227,7 @@ def evaluate_run(r: dict, cfg: EvalConfig) -> dict:
         lc, lerr = MX.shape_errors(lab, r["marker_s"], r["length"], s, bb, cfg.reparameterise)
         r["label_control"] = lc
         entry["backbone_from_labels"] = MX.backbone_summary(lerr, s)
-        tc, terr = MX.shape_errors(truth, r["marker_s"], r["length"], s, bb, cfg.reparameterise)
+        _, terr = MX.shape_errors(truth, r["marker_s"], r["length"], s, bb, cfg.reparameterise)
         entry["backbone_from_truth_points"] = MX.backbone_summary(terr, s)
     return entry
 
