@@ -79,3 +79,20 @@ def test_fast_clock_stands_while_the_world_is_built(monkeypatch):
     finally:
         for fn in rig.on_close:
             fn()
+
+
+def test_the_real_rig_never_loads_the_simulator(tmp_path):
+    """capture.rig builds a real rig without importing sim/ (a lab machine needs no renderer),
+    and the rig has none of the simulated rig's extras."""
+    import subprocess
+    import sys
+
+    rig_yaml = tmp_path / "rig.yaml"
+    rig_yaml.write_text("rig_id: lab\ncontroller: {port: /dev/ttyNOPE0}\nrobot: {tendon_offset: 0.005}\n")
+    code = ("import sys\nfrom capture.daemon import SessionConfig\nfrom capture.rig import load_rig_yaml\n"
+            f"rig = load_rig_yaml({str(rig_yaml)!r}, SessionConfig(rig={str(rig_yaml)!r}, load='fe1'))\n"
+            "assert rig.sim is None and rig.truth is None and rig.settle is None\n"
+            "print(sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"
