@@ -143,7 +143,17 @@ def _sim_calibration(world: Any, fake_cam: FakeD435) -> Calibration | None:
         depth=DepthCal(depth_scale_m=float(truth["depth_scale_m"]),
                        depth_bias_m=float(truth.get("depth_bias_m", 0.0)), method="sim_truth"),
         extrinsics=ExtrinsicsCal.from_matrix(np.asarray(truth["base_T_camera"], float), method="sim_truth"),
-        notes={"source": SIM_TRUTH, "by": "capture.rig (no --calibration given)"})
+        markers=_marker_colours(world),
+        notes={"source": SIM_TRUTH, "by": "capture.sim_rig (no --calibration given)",
+               "markers": "fitted on the renderer's marker pixels"})
+
+
+def _marker_colours(world: Any) -> Any:
+    """The simulator's marker colour model (sim.marker_colours), for a SimWorld; None for a stand-in."""
+    if not hasattr(world, "snapshot") or not hasattr(getattr(world, "config", None), "scene"):
+        return None
+    from sim.marker_colours import marker_colour_model
+    return marker_colour_model(world)
 
 
 def truth_message(fake_cam: FakeD435, frame: RGBDFrame, load: str) -> Any:
