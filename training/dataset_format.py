@@ -201,6 +201,8 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
         windows.append((split, session, ht[:, 0] if ht.size else t, t))
     if manifest.get("split", {}).get("kind") != "random":
         problems += _window_overlaps(root, windows)
+    from .export_stream import check_streams
+    problems += check_streams(root, manifest, verify_hashes)
     return problems
 
 

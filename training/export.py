@@ -34,6 +34,7 @@ from tdcr.atomic import fsync_dir, sync_close
 
 from . import dataset_format as F
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
+from .export_stream import robot_entry, write_streams
 from .export_session import (SPILL_COMPRESSED, History, SessionData, SessionError, encoder_history,
                              encoder_period_ns, frame_history, read_session, resolve_inputs, stamp_ns)
 from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_splits
@@ -111,6 +112,7 @@ class ExportOptions:
     overwrite: bool = False
     progress: bool = True
     jobs: int = 0                             # processes (one session each); 0: one per core
+    encoder_stream: bool = False              # also export each session's encoder-rate stream
 
     def validate(self) -> None:
         if self.history < 1:
@@ -650,6 +652,9 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
         "arrays": arrays_meta,
         "normalisation": normalisation,
     }
+    manifest["streams"] = write_streams(tmp, data, opts.encoder_stream, _save, F.sha256_file)
+    for src, s in zip(sources, data):
+        src["robot"] = robot_entry(s)
     manifest = json.loads(json.dumps(manifest))
     F.write_json_atomic(tmp / F.MANIFEST, manifest)
     for name in split.names:
@@ -756,6 +761,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="encoder spacing: interpolating across a longer gap between reports (s) "
                    "makes the window a gap")
     g = ap.add_argument_group("inputs and output")
+    g.add_argument("--encoder-stream", action="store_true",
+                   help="also write each session's encoder-rate tendon stream (streams/<session>/)")
     g.add_argument("--allow-mixed-calibrations", action="store_true")
     g.add_argument("--allow-mixed-rigs", action="store_true")
     g.add_argument("--skip-unlabelled", action="store_true", help="skip sessions without labels instead of failing")
@@ -790,7 +797,7 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
                     max_encoder_gap_s=args.max_encoder_gap),
         allow_mixed_calibrations=args.allow_mixed_calibrations, allow_mixed_rigs=args.allow_mixed_rigs,
         skip_unlabelled=args.skip_unlabelled, overwrite=args.overwrite, progress=not args.no_progress,
-        jobs=args.jobs,
+        jobs=args.jobs, encoder_stream=args.encoder_stream,
     )
 
 
