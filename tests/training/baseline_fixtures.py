@@ -95,14 +95,18 @@ def write_dataset(root: str | Path, *, sessions: int = 2, frames: int = 300, T: 
                   hw: tuple[int, int] = (32, 32), markers: tuple[int, ...] = (3, 4, 5), seed: int = 0,
                   test_fraction: float = 0.25, val_fraction: float = 0.0, images: bool = True,
                   crop: tuple[int, int, int, int] = (160, 60, 320, 320), delay: int = 4,
-                  backlash: float = 0.0015) -> Path:
-    """Write the dataset; each session's last `test_fraction` of frames is its test block."""
+                  backlash: float = 0.0015, test_names: tuple[str, ...] | None = None) -> Path:
+    """Write the dataset; each session's last `test_fraction` of frames is its test block.
+
+    `test_names`: the test split of each session (default all "test").
+    """
     root = Path(root)
     rng = np.random.default_rng(seed)
     H, W = hw
     K = len(markers)
     s_m = np.asarray([MARKER_S[m - 1] for m in markers])
-    names = ["train", "test"] + (["val"] if val_fraction > 0 else [])
+    test_names = tuple(test_names or ("test",) * sessions)
+    names = ["train"] + sorted(set(test_names)) + (["val"] if val_fraction > 0 else [])
     cols: dict[str, dict[str, list]] = {n: {k: [] for k in F.ARRAYS} for n in names}
     streams = {}
     sources = []
@@ -121,7 +125,9 @@ def write_dataset(root: str | Path, *, sessions: int = 2, frames: int = 300, T: 
                   "test": (frames - n_test, frames)}
         img = render(pts, hw) if images else np.zeros((frames, H, W, 3), np.uint8)
         for name in names:
-            a, b = bounds[name]
+            if name.startswith("test") and name != test_names[i]:
+                continue
+            a, b = bounds["test" if name.startswith("test") else name]
             rows = np.arange(a, b)
             win = rows[:, None] - np.arange(T - 1, -1, -1)[None, :]
             c = cols[name]
@@ -137,7 +143,7 @@ def write_dataset(root: str | Path, *, sessions: int = 2, frames: int = 300, T: 
             c["frame_time_ns"].append(t[rows])
             c["frame_number"].append(rows.astype(np.int64))
             c["cycle"].append(np.zeros(len(rows), np.int32))
-            c["block"].append(np.full(len(rows), 10 * i + names.index(name), np.int32)
+            c["block"].append(np.full(len(rows), 10 * i + (1 if name.startswith("test") else 2), np.int32)
                               if name != "train" else (10 * i + 3 + rows * 4 // max(1, b)).astype(np.int32))
         sources.append({"index": i, "path": f"recordings/s{i}.mcap", "name": f"s{i}.mcap", "sha256": "0" * 64,
                         "labels_path": f"recordings/s{i}.labels.mcap", "labels_sha256": "0" * 64,
