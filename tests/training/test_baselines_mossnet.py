@@ -154,3 +154,30 @@ def test_network_shapes_and_profiles():
     n_paper = sum(q.numel() for q in MoSSNet().parameters())
     n_cpu = sum(q.numel() for q in MoSSNet(mossnet.PROFILES["cpu"]).parameters())
     assert n_cpu < n_paper / 10
+
+
+def test_mossnet_resume_continues_from_last(tmp_path, monkeypatch):
+    torch.set_num_threads(1)
+    root = write_dataset(tmp_path / "ds", sessions=1, frames=8, T=1, hw=(16, 16))
+    full = RunFolder.create(tmp_path / "full")
+    mossnet.train_run(_args(root, epochs=4), full)
+
+    part = RunFolder.create(tmp_path / "part")
+    save = RunFolder.save_checkpoint
+
+    def killed_after_epoch_2(self, name, state):
+        out = save(self, name, state)
+        if name == "last" and state["epoch"] == 2:
+            raise KeyboardInterrupt
+        return out
+
+    monkeypatch.setattr(RunFolder, "save_checkpoint", killed_after_epoch_2)
+    with pytest.raises(KeyboardInterrupt):
+        mossnet.train_run(_args(root, epochs=4), part)
+    monkeypatch.setattr(RunFolder, "save_checkpoint", save)
+    assert [r["epoch"] for r in part.metrics()] == [1, 2]
+    mossnet.train_run(_args(root, epochs=4, resume=True), RunFolder.create(part.path, resume=True))
+    loss = {n: [r["train_loss"] for r in run.metrics() if r["kind"] == "epoch"] for n, run in
+            (("full", full), ("part", part))}
+    assert len(loss["part"]) == 4
+    np.testing.assert_allclose(loss["part"], loss["full"], rtol=1e-4)

@@ -249,6 +249,8 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     if len(fit.index) == 0:
         raise F.DatasetError(f"{root}: no training sample after the {warmup}-frame warm-up (--esn-warmup)")
     prime = manifest.get("options", {}).get("spacing") == "frame"
+    if arg(args, "resume", False):          # a search takes minutes: a resumed run starts it again
+        run.truncate_metrics(lambda r: False)
     base = dict(model="esn", profile=profile, manifest=manifest, seed=seed, device="cpu", started=started)
     run_info(args, run, config={"search": {**space.__dict__, "trials": int(arg(args, "esn_trials", space.trials)),
                                            "seeds": int(arg(args, "esn_seeds", space.seeds)),

@@ -198,9 +198,19 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
                                                 div_factor=cfg.max_lr / cfg.lr)
     gen = torch.Generator().manual_seed(seed)
     jitter = (lambda rgb: colour_jitter(rgb, cfg.jitter_strength, gen)) if cfg.jitter else None
-    best = math.inf
+    best, start = math.inf, 0
+    if arg(args, "resume", False) and run.checkpoint("last").is_file():
+        state = run.load_checkpoint("last", str(device))
+        model.load_state_dict(state["model"])
+        opt.load_state_dict(state["optimizer"])
+        sched.load_state_dict(state["scheduler"])
+        start = int(state["epoch"])
+        run.truncate_metrics(lambda r: r.get("kind") == "epoch" and r["epoch"] <= start)
+        scores = [r.get("val_rmse_mm", r["train_rmse_mm"]) for r in run.metrics()]
+        best = min(scores) if scores else math.inf
+        log.info("mossnet: resuming after epoch %d", start)
     from tqdm import tqdm
-    bar = tqdm(range(cfg.epochs), desc="mossnet", unit="epoch", disable=not arg(args, "progress", True))
+    bar = tqdm(range(start, cfg.epochs), desc="mossnet", unit="epoch", disable=not arg(args, "progress", True))
     for epoch in bar:
         model.train()
         t0, total, n = time.perf_counter(), 0.0, 0
