@@ -168,7 +168,8 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     manifest = F.read_manifest(root)
     cfg = _config(args, manifest)
     seed = int(arg(args, "seed", 0))
-    device = torch.device(str(arg(args, "device", "cpu")))
+    name = str(arg(args, "device", "cpu"))
+    device = torch.device(("cuda" if torch.cuda.is_available() else "cpu") if name == "auto" else name)
     torch.manual_seed(seed)
     s_markers, L = arc_lengths(manifest, root)
     s_eval = torch.tensor(np.concatenate([s_markers, [1.0]]), dtype=torch.float32, device=device)
@@ -180,6 +181,7 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     fields = ("image", "target", "session")
     train = ShapeDataset(root, "train", fields=fields)
     val = ShapeDataset(root, "val", fields=fields) if "val" in manifest["splits"] else None
+    val_targets = np.asarray(F.open_split(root, "val", manifest, ("targets",))["targets"]) if val else None
     if len(train) == 0:
         raise F.DatasetError(f"{root}: the training split is empty")
     profile = str(arg(args, "profile", "cpu"))
@@ -229,7 +231,7 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
         score = row["train_rmse_mm"]
         if val is not None and len(val):
             vp = _predict(model, val, coords, s_eval, cfg, device, L)[:, :K]
-            row["val_rmse_mm"] = rmse_mm(vp, np.asarray(val._arrays()[0]["targets"]))
+            row["val_rmse_mm"] = rmse_mm(vp, val_targets)
             score = row["val_rmse_mm"]
         run.append_metrics(row)
         bar.set_postfix(rmse_mm=f"{score:.2f}")
