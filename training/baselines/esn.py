@@ -33,7 +33,7 @@ from .deep_esn import DeepESN, ReservoirConfig
 
 log = logging.getLogger(__name__)
 
-RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-8, 2))    # tried for every reservoir draw
+RIDGE_GRID = tuple(float(v) for v in 10.0 ** np.arange(-8, 4))    # tried for every reservoir draw
 
 
 @dataclass(frozen=True)
@@ -48,9 +48,9 @@ class SearchSpace:
 
 PROFILES = {
     "cpu": SearchSpace(trials=12, seeds=2, units=(50, 300), sr=(0.5, 1.2), leak=(0.05, 1.0),
-                       input_scaling=(0.05, 2.0)),
+                       input_scaling=(0.01, 2.0)),
     "paper": SearchSpace(trials=40, seeds=3, units=(100, 1000), sr=(0.5, 1.2), leak=(0.05, 1.0),
-                         input_scaling=(0.05, 2.0)),
+                         input_scaling=(0.01, 2.0)),
 }
 
 
