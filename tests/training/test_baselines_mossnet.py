@@ -181,3 +181,17 @@ def test_mossnet_resume_continues_from_last(tmp_path, monkeypatch):
             (("full", full), ("part", part))}
     assert len(loss["part"]) == 4
     np.testing.assert_allclose(loss["part"], loss["full"], rtol=1e-4)
+
+
+def test_colour_jitter_only_on_real_rig_data(tmp_path):
+    root = write_dataset(tmp_path / "ds", sessions=2, frames=20, T=1, hw=(16, 16), images=False)
+    m = F.read_manifest(root)
+    assert mossnet._config(_args(root), m).jitter is False                  # simulated sessions
+    m["sources"][1]["metadata"]["rig_kind"] = "real"
+    assert mossnet._config(_args(root), m).jitter is True
+    assert mossnet._config(_args(root, mossnet_jitter="off"), m).jitter is False
+    g = torch.Generator().manual_seed(0)
+    rgb = torch.rand(4, 3, 8, 8, generator=g)
+    out = mossnet.colour_jitter(rgb, 0.2, g)
+    assert out.shape == rgb.shape and 0 <= float(out.min()) and float(out.max()) <= 1
+    assert not torch.allclose(out, rgb)

@@ -66,3 +66,10 @@ def test_a_dataset_without_streams_is_named(dataset, tmp_path):
     manifest.pop("streams")
     with pytest.raises(F.DatasetError, match="no field 'streams'"):
         S.load_stream(dataset, manifest, 0)
+
+
+def test_the_cli_flag_asks_for_the_encoder_stream():
+    args = E.build_parser().parse_args(["x.mcap", "--out", "d", "--encoder-stream"])
+    assert E.options_from_args(args).encoder_stream is True
+    args = E.build_parser().parse_args(["x.mcap", "--out", "d"])
+    assert E.options_from_args(args).encoder_stream is False
