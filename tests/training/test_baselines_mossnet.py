@@ -148,7 +148,8 @@ def test_esn_writes_a_prediction_file_per_test_split(tmp_path):
 
 def test_network_shapes_and_profiles():
     net = MoSSNet((4, 4, 8, 8, 8))
-    p, s, w = net(torch.zeros(2, 5, 32, 48))
+    with torch.no_grad():
+        p, s, w = net(torch.zeros(2, 5, 32, 48))
     assert p.shape == (2, 3, 32, 48) and s.shape == w.shape == (2, 1, 32, 48)
     assert float(s.min()) > 0 and float(w.max()) < 1
     n_paper = sum(q.numel() for q in MoSSNet().parameters())
