@@ -144,3 +144,17 @@ def test_search_uses_the_val_split_and_never_test_labels(tmp_path):
     assert a == b and runs[0].info()["config"]["validation"] == "val split"
     pa, pb = (r.load_predictions("test")["points"] for r in runs)
     np.testing.assert_array_equal(pa, pb)
+
+
+def test_model_flags_coexist_on_one_parser():
+    from training.baselines import mossnet
+    ap = argparse.ArgumentParser()
+    for flag in ("--model", "--dataset", "--out", "--profile", "--epochs", "--batch-size", "--lr", "--device"):
+        ap.add_argument(flag)
+    esn.add_args(ap)
+    mossnet.add_args(ap)
+    args = ap.parse_args(["--esn-trials", "5", "--esn-units", "40:80", "--mossnet-widths", "8,8,16,16,16"])
+    assert args.esn_trials == 5 and esn._units(args, esn.PROFILES["cpu"]) == (40, 80)
+    assert args.mossnet_jitter == "auto" and args.esn_warmup == 30
+    with pytest.raises(ValueError, match="--esn-units"):
+        esn._units(argparse.Namespace(esn_units="80:40"), esn.PROFILES["cpu"])
