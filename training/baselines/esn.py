@@ -193,7 +193,7 @@ def _evaluate(cfg: ReservoirConfig, seeds: list[int], streams, fit: _Split, val:
 def search(args: argparse.Namespace, run: RunFolder | None, streams, fit: _Split, val: _Split,
            space: SearchSpace, seed: int) -> tuple[ReservoirConfig, float, list[dict]]:
     """Seeded random search; returns the best configuration, its mean validation RMSE and all rows."""
-    from tqdm import tqdm
+    from tdcr.progress import bar
 
     trials = int(arg(args, "esn_trials", space.trials))
     n_seeds = max(1, int(arg(args, "esn_seeds", space.seeds)))
@@ -205,8 +205,7 @@ def search(args: argparse.Namespace, run: RunFolder | None, streams, fit: _Split
     if trials == 0:
         candidates = candidates[:1]
     rows, best, best_score = [], candidates[0], np.inf
-    for t, cfg in enumerate(tqdm(candidates, desc="esn search", unit="trial",
-                                 disable=not arg(args, "progress", True))):
+    for t, cfg in enumerate(bar(candidates, desc="esn search", unit="trial", enabled=arg(args, "progress", True))):
         t0 = time.perf_counter()
         score = _evaluate(cfg, seeds, streams, fit, val, RIDGE_GRID if trials else (cfg.ridge,))
         mean = score.mean(axis=0)
@@ -220,6 +219,7 @@ def search(args: argparse.Namespace, run: RunFolder | None, streams, fit: _Split
         rows.append(row)
         if run is not None:
             run.append_metrics(row)
+        log.debug("esn: trial %d %s: validation RMSE %.3f mm", t, trial_cfg, mean[k])
         if mean[k] < best_score:
             best, best_score = trial_cfg, float(mean[k])
     return best, best_score, rows

@@ -211,8 +211,8 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
         scores = [r.get("val_rmse_mm", r["train_rmse_mm"]) for r in run.metrics()]
         best = min(scores) if scores else math.inf
         log.info("mossnet: resuming after epoch %d", start)
-    from tqdm import tqdm
-    bar = tqdm(range(start, cfg.epochs), desc="mossnet", unit="epoch", disable=not arg(args, "progress", True))
+    from tdcr.progress import bar as progress_bar
+    bar = progress_bar(range(start, cfg.epochs), desc="mossnet", unit="epoch", enabled=arg(args, "progress", True))
     for epoch in bar:
         model.train()
         t0, total, n = time.perf_counter(), 0.0, 0
@@ -235,6 +235,8 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
             score = row["val_rmse_mm"]
         run.append_metrics(row)
         bar.set_postfix(rmse_mm=f"{score:.2f}")
+        log.info("mossnet: epoch %d/%d, %s %.3f mm, %.1f s", epoch + 1, cfg.epochs,
+                 "validation RMSE" if "val_rmse_mm" in row else "training RMSE", score, row["seconds"])
         state = {"kind": "mossnet", "model": model.state_dict(), "config": asdict(cfg), "epoch": epoch + 1,
                  "optimizer": opt.state_dict(), "scheduler": sched.state_dict()}
         if score < best:
