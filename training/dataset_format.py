@@ -213,6 +213,8 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
         problems += _check_truth(root, manifest, split, specs)
     if manifest.get("split", {}).get("kind") != "random":
         problems += _window_overlaps(root, windows)
+    from .export_stream import check_streams
+    problems += check_streams(root, manifest, verify_hashes)
     return problems
 
 

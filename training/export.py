@@ -35,6 +35,7 @@ from tdcr.atomic import fsync_dir, sync_close
 from . import dataset_format as F
 from . import export_truth
 from .export_crop import CropError, Workspace, crop_resize, workspace_crop
+from .export_stream import robot_entry, write_streams
 from .export_session import (SPILL_COMPRESSED, History, SessionData, SessionError, encoder_history,
                              encoder_period_ns, frame_history, read_session, resolve_inputs, stamp_ns)
 from .splits import POLICIES, SampleTable, SplitError, SplitPolicy, assign_splits
@@ -113,6 +114,7 @@ class ExportOptions:
     progress: bool = True
     jobs: int = 0                             # processes (one session each); 0: one per core
     with_truth: bool = True                   # /sim/truth of simulated sessions into truth_* arrays
+    encoder_stream: bool = False              # also export each session's encoder-rate stream
 
     def validate(self) -> None:
         if self.history < 1:
@@ -691,6 +693,9 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
         manifest["truth"] = {"source": M.TOPIC_SIM_TRUTH, "arrays": list(F.TRUTH_ARRAYS), "frame": M.FRAME_BASE,
                              "samples": truth_found, "samples_without": {
                                  n: int(counts[n]["total"]) - truth_found[n] for n in split.names}}
+    manifest["streams"] = write_streams(tmp, data, opts.encoder_stream, _save, F.sha256_file)
+    for src, s in zip(sources, data):
+        src["robot"] = robot_entry(s)
     manifest = json.loads(json.dumps(manifest))
     F.write_json_atomic(tmp / F.MANIFEST, manifest)
     for name in split.names:
@@ -797,6 +802,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="encoder spacing: interpolating across a longer gap between reports (s) "
                    "makes the window a gap")
     g = ap.add_argument_group("inputs and output")
+    g.add_argument("--encoder-stream", action="store_true",
+                   help="also write each session's encoder-rate tendon stream (streams/<session>/)")
     g.add_argument("--allow-mixed-calibrations", action="store_true")
     g.add_argument("--allow-mixed-rigs", action="store_true")
     g.add_argument("--skip-unlabelled", action="store_true", help="skip sessions without labels instead of failing")
@@ -831,7 +838,7 @@ def options_from_args(args: argparse.Namespace) -> ExportOptions:
                     max_encoder_gap_s=args.max_encoder_gap),
         allow_mixed_calibrations=args.allow_mixed_calibrations, allow_mixed_rigs=args.allow_mixed_rigs,
         skip_unlabelled=args.skip_unlabelled, overwrite=args.overwrite, progress=not args.no_progress,
-        jobs=args.jobs,
+        jobs=args.jobs, encoder_stream=args.encoder_stream,
     )
 
 
