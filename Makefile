@@ -5,7 +5,7 @@ VPY     := $(VENV)/bin/python
 STAMP   := $(VENV)/.installed
 PYTEST_ARGS ?= -n 2 --dist loadfile
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test bench firmware clean
 
 setup: $(STAMP)
 
@@ -28,6 +28,11 @@ demo: setup
 
 test: setup
 	$(VPY) -m pytest $(PYTEST_ARGS)
+
+# the reference firmware built for the PC (software in the loop) and its codec check; `make test`
+# builds them too (tests/devices/conftest.py), skipping their tests where no C++ compiler exists
+firmware:
+	sh firmware/host/build.sh build/firmware
 
 bench: setup
 	$(VENV)/bin/tdcr bench all --json

@@ -2,8 +2,9 @@
 //
 // Target: Teensy 4.x (USB serial, IntervalTimer), four DC gear motors with quadrature encoders
 // through H-bridges (PWM + DIR), an e-stop input. Libraries: Teensyduino core, Encoder (PJRC).
-// Not compiled in CI. The host-side emulator capture/motors/fake_controller.py is the behavioural
-// reference; firmware/host_test.cpp checks the codec against the document on a PC.
+// The tests build it for the PC against firmware/host/ (software in the loop) and run the host
+// driver's tests against it, as against the emulator capture/motors/fake_controller.py;
+// firmware/host_test.cpp checks the codec against the document's byte dumps.
 //
 // Timing: a 1 kHz control interrupt latches the encoders, runs the trapezoidal profile and the
 // position PD loop, and takes a report sample every 1/report_hz (timestamp = latch time). The
@@ -22,12 +23,13 @@ static const uint8_t PWM_PIN[N_MOTORS] = {2, 3, 4, 5};
 static const uint8_t DIR_PIN[N_MOTORS] = {6, 7, 8, 9};
 static const uint8_t ESTOP_PIN = 22;              // active low, pull-up
 static Encoder enc[N_MOTORS] = {Encoder(10, 11), Encoder(12, 14), Encoder(15, 16), Encoder(17, 18)};
-static const uint32_t FIRMWARE = (0u << 16) | (1u << 8) | 0u;
+static const uint32_t FIRMWARE = (0u << 16) | (2u << 8) | 0u;
 static const char DEVICE_ID[8] = {'T', 'D', 'C', 'R', '0', '0', '0', '1'};
 static const uint16_t MAX_REPORT_HZ = 1000;
 static const uint32_t CONTROL_HZ = 1000;
 static const float KP = 0.02f, KD = 0.0005f;      // PWM fraction per count, per count/s
 static const uint32_t WATCHDOG_US = 1000000;
+static const float FOLLOWING_ERROR_COUNTS = 400.0f;  // setpoint - encoder beyond this latches FAULT
 
 // ------------------------------------------------------------------ state
 struct Sample { uint32_t sample; uint64_t t_us; int32_t counts[N_MOTORS]; uint16_t status; };
@@ -39,6 +41,8 @@ static Sample ring[256];
 static volatile uint8_t ring_head = 0, ring_tail = 0;
 static volatile bool tx_overflow = false, rx_error = false;
 static volatile bool estop = false, fault = false, watchdog = false, ready = false;
+static volatile int8_t fault_motor = -1;          // set by the interrupt, reported by the loop
+static volatile int32_t fault_error = 0;
 
 static int32_t lim_min[N_MOTORS], lim_max[N_MOTORS];
 static float max_speed = 4000.0f, max_accel = 100000.0f;     // counts/s, counts/s^2
@@ -140,8 +144,18 @@ static void control_isr() {
   uint64_t now = micros64();
   int32_t counts[N_MOTORS];
   for (size_t i = 0; i < N_MOTORS; ++i) counts[i] = enc[i].read();
-  run_trajectory(now);
-  for (size_t i = 0; i < N_MOTORS; ++i) {
+  if (estop || fault) {
+    // drivers off; the profile follows the shaft, so a CLEAR holds wherever it came to rest
+    for (size_t i = 0; i < N_MOTORS; ++i) {
+      target[i] = setpoint[i] = counts[i];
+      velocity[i] = 0;
+      last_counts[i] = counts[i];
+      drive(i, 0);
+    }
+  } else {
+    run_trajectory(now);
+  }
+  for (size_t i = 0; i < N_MOTORS && !estop && !fault; ++i) {
     // trapezoidal profile: velocity towards the target, bounded by speed and braking distance
     float e = target[i] - setpoint[i];
     float v_des = copysignf(fminf(speed_cap, sqrtf(2.0f * max_accel * fabsf(e))), e);
@@ -154,7 +168,17 @@ static void control_isr() {
     }
     float meas_v = (counts[i] - last_counts[i]) / dt;
     last_counts[i] = counts[i];
-    drive(i, KP * (setpoint[i] - counts[i]) + KD * (velocity[i] - meas_v));
+    float err = setpoint[i] - counts[i];
+    if (fabsf(err) > FOLLOWING_ERROR_COUNTS) {    // stalled or jammed: latch FAULT, drivers off
+      fault = true;
+      fault_motor = int8_t(i);
+      fault_error = int32_t(err);
+      traj_len = 0;
+      traj_have_prev = false;
+      for (size_t k = 0; k < N_MOTORS; ++k) drive(k, 0);
+      break;
+    }
+    drive(i, KP * err + KD * (velocity[i] - meas_v));
   }
   uint16_t hz = report_hz;
   if (!hz) { ticks_to_report = 0; return; }
@@ -329,9 +353,12 @@ void loop() {
     parser.feed(byte, [&](const Frame& f) { last_rx_us = rx_us; handle(f, rx_us); });
     if (parser.errors != before) rx_error = true;
   }
+  if (fault_motor >= 0) {
+    event(EV_FOLLOWING_ERROR, uint8_t(fault_motor), fault_error);
+    fault_motor = -1;
+  }
   if (!estop && digitalReadFast(ESTOP_PIN) == LOW) {
-    estop = true;
-    traj_len = 0;
+    noInterrupts(); estop = true; traj_len = 0; traj_have_prev = false; interrupts();
     hold_here();
     event(EV_ESTOP_INPUT, 0xFF, 0);
   }

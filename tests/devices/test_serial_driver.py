@@ -1,4 +1,8 @@
-"""The real serial driver against the firmware emulator behind a pty (the same code as on the rig)."""
+"""The real serial driver against a controller behind a pty (the same code as on the rig).
+
+Tests taking `make_controller` (tests/devices/conftest.py) run against both the firmware emulator
+and the reference firmware built for the PC; `make_rig` ones use the emulator's own fault
+injection or truth log."""
 
 from __future__ import annotations
 
@@ -54,23 +58,32 @@ def _check_against_sent(fake, samples):
         assert s.mcu_time_us == mcu and tuple(s.counts) == counts, s
 
 
-def test_commands_move_the_simulated_motors(make_rig):
-    clock, bank, fake, drv = make_rig()
+MOVING = 1 << 2
+
+
+def test_commands_move_the_motors(make_controller):
+    clock, c, drv = make_controller()
     target = np.array([0.006, -0.004, 0.0015, 0.0])
+    drv.drain()
     seq = drv.move_to(target, max_speed=0.015)
     ack = drv.wait_ack(seq, 1.0)
     assert ack is not None and ack.ok and ack.code_name == "OK"
-    assert _wait(clock, lambda: not bank.moving(), 3.0)
-    np.testing.assert_allclose(bank.position_at(clock.now_ns()), target, atol=1e-9)
-    clock.sleep(0.05)
-    np.testing.assert_allclose(drv.latest().q, target, atol=2.5 / CPM)  # noise + quantisation
-    # the speed cap was honoured by the motors (counts/s -> m/s through the encoder resolution)
-    t, q = bank.history_between(clock.now_ns() - 2_000_000_000, clock.now_ns())
-    assert np.abs(np.diff(q, axis=0) / 1e-3).max() <= 0.015 + 1e-9
+    clock.sleep(0.1)
+    assert _wait(clock, lambda: not drv.latest().status & MOVING, 3.0)
+    clock.sleep(0.1)
+    np.testing.assert_allclose(c.positions_m(), target, atol=c.pos_tol_m)
+    np.testing.assert_allclose(drv.latest().q, target, atol=3.0 / CPM)  # noise + quantisation
+    # the speed cap was honoured (counts/s -> m/s through the encoder resolution): the reported
+    # positions over 40 ms windows, so a count of quantisation is 0.1 mm/s
+    samples = drv.drain()
+    q, t = np.array([s.q for s in samples]), np.array([s.mcu_time_us for s in samples]) * 1e-6
+    k = 20
+    speed = np.abs(q[k:] - q[:-k]).max(axis=1) / (t[k:] - t[:-k])
+    assert 0.014 < speed.max() <= 0.015 * 1.02 + 2.0 / CPM / 0.04, speed.max()
 
 
-def test_reports_arrive_without_loss_at_500_hz(make_rig):
-    clock, bank, fake, drv = make_rig()
+def test_reports_arrive_without_loss_at_500_hz(make_controller):
+    clock, c, drv = make_controller()
     drv.drain()
     t0 = clock.now_ns()
     drv.move_to([0.004, 0.002, -0.003, 0.001])
@@ -82,6 +95,16 @@ def test_reports_arrive_without_loss_at_500_hz(make_rig):
     d = np.diff(seqs)
     assert np.all(d == 1), (d[d != 1], np.flatnonzero(d != 1), drv.stats, drv.events())
     assert drv.stats["lost_reports"] == 0 and drv.stats["crc_errors"] == 0
+    assert len(samples) > 0.95 * 2.0 * 500
+    # sampled at 500 Hz of the controller's clock, and the mapped times are the sampling's:
+    # a report arrives after it was sampled, within the link's few milliseconds
+    mcu = np.array([s.mcu_time_us for s in samples])
+    assert abs((len(samples) - 1) / ((mcu[-1] - mcu[0]) * 1e-6) - 500.0) < 0.5
+    late = np.array([s.arrival_ns - s.host_ns for s in samples])
+    assert -1_000_000 < np.median(late) < 3_000_000, np.median(late)
+    if c.fake is None:
+        return
+    fake, bank = c.fake, c.fake.motors
     _check_against_sent(fake, samples)
     when = {s: t for s, _, _, t in fake.sent_reports()}
     true_t = np.array([when[s.seq] for s in samples])
@@ -96,12 +119,14 @@ def test_reports_arrive_without_loss_at_500_hz(make_rig):
     assert np.median(t_err) < 1_000_000                # early samples use the offset-only fit
 
 
-def test_fitted_clock_matches_injected_offset_and_drift(make_rig):
+def test_fitted_clock_matches_injected_offset_and_drift(make_controller):
+    """The emulator's clock has an injected offset and drift; the firmware's (on the PC's own
+    clock, no drift) starts 2.5 s before its 32-bit micros() wraps, so the fit spans the wrap."""
     fake_cfg = FakeControllerConfig(mcu_offset_us=123_456_789, mcu_drift_ppm=-60.0, mcu_jitter_us=3.0)
-    clock, bank, fake, drv = make_rig(fake_cfg=fake_cfg, ping_hz=50.0)
+    clock, c, drv = make_controller(fake_cfg=fake_cfg, ping_hz=50.0)
     clock.sleep(4.0)
-    model, truth = drv.clock_model(), fake.true_clock_model()
-    now_mcu = fake.mcu_time_us(clock.now_ns())
+    model, truth = drv.clock_model(), c.true_clock_model()
+    now_mcu = int((clock.now_ns() - truth.b) / truth.a / 1000)
     for mcu in (now_mcu - 3_500_000, now_mcu, now_mcu + 1_000_000):
         assert abs(model.to_host_ns(mcu) - truth.to_host_ns(mcu)) < 200_000      # 0.2 ms
     assert abs(model.drift_ppm - truth.drift_ppm) < 20.0
@@ -132,11 +157,11 @@ def test_garbage_corruption_and_drops_are_counted_never_misread(make_rig):
     assert "report_gap" in kinds
 
 
-def test_unplug_replug_is_survived_and_the_gap_reported(make_rig):
-    clock, bank, fake, drv = make_rig()
+def test_unplug_replug_is_survived_and_the_gap_reported(make_controller):
+    clock, c, drv = make_controller()
     clock.sleep(0.2)
     before = drv.latest().seq
-    fake.unplug(0.4)
+    c.unplug(0.4)
     assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 5.0)
     clock.sleep(0.2)
     events = drv.events()
@@ -163,46 +188,62 @@ def test_stall_gap_and_recovery(make_rig):
     assert _wait(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
 
 
-def test_limits_estop_and_refusals(make_rig):
-    clock, bank, fake, drv = make_rig()
+def test_limits_estop_and_refusals(make_controller):
+    clock, c, drv = make_controller()
     seq = drv.move_to([0.1, 0.0, 0.0, 0.0])            # 20000 counts, beyond the 5000 soft limit
     ack = drv.wait_ack(seq, 1.0)
     assert ack is not None and not ack.ok and ack.code_name == "ERR_LIMIT"
-    drv.move_to([0.02, 0.0, 0.0, 0.0])
+    assert drv.wait_ack(drv.move_to([0.02, 0.0, 0.0, 0.0]), 1.0).ok
     clock.sleep(0.3)
     drv.estop()
-    clock.sleep(0.05)
-    here = bank.position_at(clock.now_ns())
+    clock.sleep(0.1)                                    # drivers off: the motor comes to rest
+    here = c.positions_m()
+    assert 0.003 < here[0] < 0.02                       # it was stopped on its way
     clock.sleep(0.2)
-    np.testing.assert_allclose(bank.position_at(clock.now_ns()), here, atol=1e-9)
+    np.testing.assert_allclose(c.positions_m(), here, atol=c.pos_tol_m)
     assert drv.latest().status & 1                      # ESTOP bit
     ack = drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0)
     assert ack.code_name == "ERR_ESTOP"
     assert drv.wait_ack(drv.clear(), 1.0).ok
     assert drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0).ok
-    fake.inject_fault(2, "OVERCURRENT", 2500)
-    clock.sleep(0.05)
+    assert _wait(clock, lambda: not drv.latest().status & MOVING, 3.0)
+    drv.events()
+    code = c.inject_fault(2, drv)
+    assert _wait(clock, lambda: drv.latest().status & 2, 1.0)       # FAULT bit
     events = drv.events()
-    assert ("nack" in [e[0] for e in events])
-    assert any(e[0] == "controller_event" and e[2] == "OVERCURRENT" and e[3] == 2 for e in events)
+    assert any(e[0] == "controller_event" and e[2] == code and e[3] == 2 for e in events), events
+    ack = drv.wait_ack(drv.move_to([0.001, 0.0, 0.0, 0.0]), 1.0)
+    assert ack.code_name == "ERR_FAULT"
+    assert ("nack", ack.acked_seq, "position", "ERR_FAULT") in [e[:1] + e[2:] for e in drv.events()]
+    c.end_fault(2)
     assert drv.wait_ack(drv.set_report_rate(5000), 1.0).code_name == "ERR_RATE"
     assert drv.wait_ack(drv.clear(), 1.0).ok
-    fake.press_estop()
+    assert drv.wait_ack(drv.move_to([0.001, 0.0, 0.0, 0.0]), 1.0).ok
+    c.press_estop()
     clock.sleep(0.05)
     assert any(e[0] == "controller_event" and e[2] == "ESTOP_INPUT" for e in drv.events())
     assert drv.latest().status & 1
+    assert drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0).code_name == "ERR_ESTOP"
 
 
-def test_trajectory_lands_on_the_host_timeline(make_rig):
-    clock, bank, fake, drv = make_rig()
+def test_trajectory_lands_on_the_host_timeline(make_controller):
+    clock, c, drv = make_controller()
     clock.sleep(0.3)                                   # a few pings into the clock fit
     start = clock.now_ns() + 200_000_000
     times = np.array([0.0, 0.2, 0.4])
     pts = np.array([[0, 0, 0, 0], [0.002, 0, 0, 0], [0.002, 0.001, 0, 0]], float)
+    drv.drain()
     for seq in drv.move_trajectory(times, pts, start_ns=start):
         assert drv.wait_ack(seq, 1.0).ok
     clock.sleep_until_ns(start + 700_000_000)
-    np.testing.assert_allclose(bank.position_at(clock.now_ns()), pts[-1], atol=1e-6)
+    tol = max(1e-6, c.pos_tol_m)
+    np.testing.assert_allclose(c.positions_m(), pts[-1], atol=tol)
+    # motor 0 follows the 10 mm/s ramp of the first segment: halfway at start + 0.1 s, where the
+    # reports (on the host timeline through the clock model) show it (lag < 20 ms)
+    samples = drv.drain()
+    t, q = np.array([s.host_ns for s in samples]), np.array([s.q for s in samples])
+    t_half = t[np.argmax(q[:, 0] >= 0.001)]
+    assert 0.1e9 <= t_half - start < 0.12e9, (t_half - start) * 1e-9
     # 25 waypoints go out as three frames (10 + 10 + 5), the later ones appended
     start2 = clock.now_ns() + 100_000_000
     times2 = np.arange(25) * 0.02
@@ -210,11 +251,7 @@ def test_trajectory_lands_on_the_host_timeline(make_rig):
     seqs = drv.move_trajectory(times2, pts2, start_ns=start2)
     assert len(seqs) == 3 and all(drv.wait_ack(s, 1.0).ok for s in seqs)
     clock.sleep_until_ns(start2 + 900_000_000)
-    np.testing.assert_allclose(bank.position_at(clock.now_ns()), pts2[-1], atol=1e-6)
-    # motor 0 follows the 10 mm/s ramp of the first segment: halfway at start + 0.1 s (lag < 20 ms)
-    t, q = bank.history_between(start, start + 400_000_000)
-    t_half = t[np.argmax(q[:, 0] >= 0.001)]
-    assert 0.1e9 <= t_half - start < 0.12e9
+    np.testing.assert_allclose(c.positions_m(), pts2[-1], atol=tol)
 
 
 def test_runs_on_a_scaled_clock(make_rig):
@@ -254,11 +291,11 @@ def test_open_errors_name_the_port(tmp_path):
         SerialController(dataclasses.replace(ControllerConfig(), counts_per_m=(0.0,) * 4))
 
 
-def test_controller_reboot_behind_a_live_port(make_rig):
+def test_controller_reboot_behind_a_live_port(make_controller):
     """The port stays but the MCU resets: silence -> handshake again, clock refitted, seq monotonic."""
-    clock, bank, fake, drv = make_rig(silence_timeout_s=0.3)
+    clock, c, drv = make_controller(silence_timeout_s=0.3)
     clock.sleep(0.3)
-    fake.reboot()
+    c.reboot()
     assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
     clock.sleep(0.3)
     kinds = [e[0] for e in drv.events()]
@@ -266,7 +303,7 @@ def test_controller_reboot_behind_a_live_port(make_rig):
         assert kind in kinds, kinds
     samples = drv.recent()
     assert np.all(np.diff([s.seq for s in samples]) >= 1)
-    truth = fake.true_clock_model()
+    truth = c.true_clock_model()
     last = samples[-1]
     assert abs(drv.clock_model().to_host_ns(last.mcu_time_us) - truth.to_host_ns(last.mcu_time_us)) < 200_000
     assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
@@ -323,15 +360,30 @@ def test_report_to_sample_conversion_is_the_numpy_formula():
     assert [s.seq for s in got] == list(range(1000, 1200))
 
 
-def test_host_silence_still_trips_the_watchdog(make_rig):
+def test_host_silence_still_trips_the_watchdog(make_controller):
     """A host that stops pinging (ping_hz=0, nothing else sent) is stopped by the firmware."""
-    clock, bank, fake, drv = make_rig(fake_cfg=FakeControllerConfig(watchdog_s=0.3), ping_hz=0.0)
-    drv.move_to([0.02, 0.0, 0.0, 0.0])
-    assert _wait(clock, lambda: any(e[0] == "controller_event" and e[2] == "WATCHDOG"
-                                    for e in drv.events()), 2.0)
-    clock.sleep(0.05)
+    clock, c, drv = make_controller(fake_cfg=FakeControllerConfig(watchdog_s=0.3), ping_hz=0.0)
+    t0 = clock.now_ns()
+    drv.move_to([0.024, 0.0, 0.0, 0.0])                 # 1.2 s at the 20 mm/s speed limit
+    # a slow open may have let it trip already (an event still on its way): the move resets it
+    trips = []
+    assert _wait(clock, lambda: trips.extend(e[1] - t0 for e in drv.events() if e[0] == "controller_event"
+                                             and e[2] == "WATCHDOG" and e[1] > t0 + 50_000_000)
+                 or trips, c.watchdog_s + 1.7)
+    # not before the silence (the emulator counts it from the start of the loop turn in which
+    # the move arrived: up to a turn, a few ms, early)
+    assert trips[0] > c.watchdog_s * 1e9 - 10_000_000, trips
+    clock.sleep(0.1)
     assert drv.latest().status & 0x80                   # WATCHDOG bit
     assert drv.stats["disconnects"] == 0                # the reports kept coming
+    here = c.positions_m()
+    assert 0.0 < here[0] < 0.023                        # stopped on its way
+    clock.sleep(0.2)
+    np.testing.assert_allclose(c.positions_m(), here, atol=c.pos_tol_m)
+    # the next accepted move resets it
+    assert drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0).ok
+    clock.sleep(0.05)
+    assert not drv.latest().status & 0x80
 
 
 def _hold_the_gil(seconds: float) -> None:
