@@ -16,6 +16,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("sim.cli", "simulated rig: preview frames, solve shapes"),
     "capture": ("capture.cli", "record motion cycles on the rig (or the simulated rig) to MCAP"),
     "recover": ("capture.recover", "rewrite a truncated recording into a valid one beside it"),
+    "rig": ("capture.rig_check", "rig bring-up: `tdcr rig check` says whether the rig is ready"),
     "calibrate": ("calibration.cli", "intrinsics, extrinsics, depth, encoders, clock, marker colours"),
     "label": ("labeling.cli", "label the five markers in 3D; writes a .labels.mcap sidecar"),
     "view": ("viewer.cli", "inspect sessions in the Rerun viewer"),

@@ -56,6 +56,7 @@ class FakeD435Config:
     serial: str = "000000435001"
     name: str = "Intel RealSense D435 (simulated)"
     firmware: str = "5.16.0.1"
+    usb_type: str = "3.2"             # the USB link librealsense reports (a D435 on USB 2 says "2.1")
     exposure_s: float = 0.010         # colour and depth exposure (mid-exposure = readout - exposure/2)
     readout_latency_s: float = 0.030  # readout start -> frame in librealsense, minimum (USB, ISP)
     latency_jitter_s: float = 0.001   # mean of the exponential extra latency
@@ -139,6 +140,7 @@ class _Incarnation:
         self.color = self.dev.add_sensor("RGB Camera")
         for info, value in ((rs.camera_info.name, f.name), (rs.camera_info.serial_number, f.serial),
                             (rs.camera_info.firmware_version, f.firmware),
+                            (rs.camera_info.usb_type_descriptor, f.usb_type),
                             (rs.camera_info.product_line, "D400"), (rs.camera_info.product_id, "0B07")):
             self.dev.register_info(info, value)
         rng = rs.option_range()
