@@ -130,7 +130,7 @@ def controller_checks(rig: Any, cfg: CheckConfig, samples: list, lost: int, crc:
     return checks
 
 
-def calibration_checks(rig: Any, cfg: CheckConfig, camera_serial: str) -> list[Check]:
+def calibration_checks(rig: Any, cfg: CheckConfig) -> list[Check]:
     from calibration.model import CalibrationError, load_calibration
 
     src = rig.calibration_source
@@ -146,16 +146,42 @@ def calibration_checks(rig: Any, cfg: CheckConfig, camera_serial: str) -> list[C
     checks = [Check("calibration matches the rig", cal.rig_id == rig.rig_id,
                     f"{src}: rig {cal.rig_id!r}, this rig {rig.rig_id!r}",
                     "use this rig's calibration (rig.yaml `calibration:`), or recalibrate")]
-    cal_serial = str(cal.notes.get("camera_serial", "")) if isinstance(cal.notes, dict) else ""
-    if cal_serial:
-        checks.append(Check("calibration camera", cal_serial == camera_serial,
-                            f"calibrated with camera {cal_serial}, connected {camera_serial or '?'}",
-                            "recalibrate intrinsics and extrinsics for this camera"))
     age_d = (time.time_ns() - cal.created_ns) / 86400e9
     checks.append(Check("calibration age", age_d <= cfg.max_calibration_age_days,
                         f"{age_d:.1f} days old (limit {cfg.max_calibration_age_days:g})",
                         "run `tdcr calibrate check` with the board mounted; recalibrate what it flags"))
     return checks
+
+
+def marker_check(rig: Any, frames: list, samples: list) -> Check:
+    """The five markers seen with the calibration's colour model: blobs of the mask in the last
+    frames, on the robot as it stands (straight: tendons at zero)."""
+    import cv2
+    import numpy as np
+
+    from calibration.model import Calibration, CalibrationError
+
+    want = len(rig.robot.get("marker_s") or ())
+    fix = ("straighten the robot (tendons at zero), light it evenly, keep marker colours out of the "
+           "background, then `tdcr calibrate markers` (docs/rig-setup.md)")
+    try:
+        cal = Calibration.from_json(rig.calibration_json, rig.calibration_source) if rig.calibration_json else None
+    except CalibrationError as exc:
+        return Check("markers visible", False, str(exc), fix)
+    if cal is None or cal.markers is None:
+        return Check("markers visible", False, "the calibration has no marker colour model",
+                     "run `tdcr calibrate markers` on the straight robot (docs/calibration.md)")
+    kernel = np.ones((3, 3), np.uint8)
+    seen = []
+    for f in frames[-5:]:
+        mask = cv2.morphologyEx(cal.markers.mask(f.color).astype(np.uint8), cv2.MORPH_CLOSE, kernel)
+        n, _, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+        seen.append(int(np.sum(stats[1:, cv2.CC_STAT_AREA] >= 8)))
+    blobs = int(np.median(seen)) if seen else 0
+    bend = max((float(np.abs(s.q).max()) for s in samples[-1:]), default=float("nan"))
+    return Check("markers visible", blobs == want,
+                 f"{blobs} marker-coloured blobs of {want} markers (tendons within {bend * 1e3:.1f} mm of zero)",
+                 fix)
 
 
 def disk_check(cfg: CheckConfig) -> Check:
@@ -206,7 +232,8 @@ def run_checks(cfg: CheckConfig, before_open: Callable[[Any], None] | None = Non
         checks += camera_checks(rig, cfg, frames, drops)
         checks += controller_checks(rig, cfg, samples, s1["lost_reports"] - s0["lost_reports"],
                                     s1["crc_errors"] - s0["crc_errors"])
-        checks += calibration_checks(rig, cfg, _camera_info(rig.camera).get("serial", ""))
+        checks += calibration_checks(rig, cfg)
+        checks.append(marker_check(rig, frames, samples))
     finally:
         rig.close()
     checks.append(disk_check(cfg))

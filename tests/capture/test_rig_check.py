@@ -7,27 +7,49 @@ import dataclasses
 import re
 import threading
 
-from calibration.model import new_calibration, save_calibration
+import pytest
+
+from calibration.model import save_calibration
 from capture import rig_check
 from capture.rig_check import CheckConfig, run_checks
 
 STREAM_S = 3.0
+DAY_NS = 86_400 * 10**9
 
 
-def test_the_simulated_rig_is_ready(capsys, tmp_path):
-    rc = rig_check.main(["check", "--rig", "fake", "--seconds", str(STREAM_S), "--out", str(tmp_path)])
+@pytest.fixture(scope="module")
+def sim_cal():
+    """The simulated rig's true camera calibration with a colour model fitted on its rendered
+    marker pixels (labeling.simcal), stamped now: what a good calibration of this rig holds."""
+    import time
+
+    from labeling.simcal import sim_calibration
+    from sim.world import SimWorld, WorldConfig
+
+    cal = sim_calibration(SimWorld(WorldConfig()))
+    return dataclasses.replace(cal, created_ns=time.time_ns())
+
+
+def test_the_simulated_rig_is_ready(capsys, tmp_path, sim_cal):
+    cal_path = save_calibration(sim_cal, tmp_path / "calibration.json")
+    rc = rig_check.main(["check", "--rig", "fake", "--seconds", str(STREAM_S), "--out", str(tmp_path),
+                         "--calibration", str(cal_path)])
     out = capsys.readouterr()
     assert rc == 0, out.out
     assert "FAIL" not in out.out and "the rig is ready" in out.err
     for name in ("camera found", "camera USB 3 link", "camera streams at rate", "depth aligned to colour",
                  "controller handshake", "encoder reports", "controller clock fit",
-                 "e-stop and faults clear", "calibration", "disk space"):
+                 "e-stop and faults clear", "calibration matches the rig", "calibration age",
+                 "markers visible", "disk space"):
         assert f"ok    {name}" in out.out, name
+    assert "5 marker-coloured blobs of 5 markers" in out.out
 
 
-def test_each_injected_fault_fails_its_check(tmp_path):
-    cal = new_calibration("another-rig")
-    cal = dataclasses.replace(cal, created_ns=cal.created_ns - 90 * 86_400 * 10**9)      # 90 days old
+def test_each_injected_fault_fails_its_check(tmp_path, sim_cal):
+    # another rig's calibration, 90 days old, whose marker colour is the opposite hue
+    markers = dataclasses.replace(sim_cal.markers, hue_center_deg=(sim_cal.markers.hue_center_deg + 180.0) % 360.0)
+    cal = dataclasses.replace(sim_cal, rig_id="another-rig", created_ns=sim_cal.created_ns - 90 * DAY_NS,
+                              markers=markers)
     cal_path = save_calibration(cal, tmp_path / "calibration.json")
 
     def before_open(rig):
@@ -52,7 +74,7 @@ def test_each_injected_fault_fails_its_check(tmp_path):
     failed = {n for n, c in checks.items() if not c.ok}
     assert failed == {"camera USB 3 link", "camera streams at rate", "encoder reports",
                       "controller clock fit", "e-stop and faults clear", "calibration matches the rig",
-                      "calibration age", "disk space"}, {n: c.detail for n, c in checks.items()}
+                      "calibration age", "markers visible", "disk space"}, {n: c.detail for n, c in checks.items()}
     assert all(checks[n].fix for n in failed)
     assert "USB 2.1" in checks["camera USB 3 link"].detail
     # the 3 injected, and any the fake skipped because a loaded host rendered them too late
@@ -63,6 +85,7 @@ def test_each_injected_fault_fails_its_check(tmp_path):
     assert "ESTOP" in checks["e-stop and faults clear"].detail
     assert "'another-rig'" in checks["calibration matches the rig"].detail
     assert "90." in checks["calibration age"].detail and "tdcr calibrate check" in checks["calibration age"].fix
+    assert checks["markers visible"].detail.startswith("0 marker-coloured blobs of 5")
     table = rig_check.format_table(list(checks.values()))
     assert table.count("FAIL") == len(failed) and table.count("fix:") == len(failed)
 
