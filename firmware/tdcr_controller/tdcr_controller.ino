@@ -137,7 +137,8 @@ static void run_trajectory(uint64_t now) {
 }
 
 static void control_isr() {
-  static uint32_t ticks_to_report = 0;
+  static uint32_t phase = 0;                      // report_hz per tick; a sample each CONTROL_HZ
+  static uint16_t phase_hz = 0;
   static int32_t last_counts[N_MOTORS];
   const float dt = 1.0f / CONTROL_HZ;
   tick_clock();
@@ -181,9 +182,13 @@ static void control_isr() {
     drive(i, KP * err + KD * (velocity[i] - meas_v));
   }
   uint16_t hz = report_hz;
-  if (!hz) { ticks_to_report = 0; return; }
-  if (ticks_to_report == 0) {
-    ticks_to_report = CONTROL_HZ / hz;           // rates that divide 1 kHz are exact
+  if (hz != phase_hz) { phase_hz = hz; phase = CONTROL_HZ; }   // a new rate samples at once
+  if (!hz) return;
+  // rates that divide 1 kHz sample at exactly 1/report_hz; others on the first control tick at
+  // or after each sample instant (whole-millisecond intervals, the average rate exact; each
+  // sample carries its own latch time)
+  if (phase >= CONTROL_HZ) {
+    phase -= CONTROL_HZ;
     uint8_t next = ring_head + 1;
     Sample& s = ring[ring_head];
     s.sample = sample_counter++;
@@ -193,7 +198,7 @@ static void control_isr() {
     if (next == ring_tail) tx_overflow = true;    // ring full: the sample is lost (counter moved)
     else ring_head = next;
   }
-  --ticks_to_report;
+  phase += hz;
 }
 
 // ------------------------------------------------------------------ commands
@@ -255,7 +260,7 @@ static void handle(const Frame& f, uint64_t rx_us) {
       return;
     case SET_RATE: {
       uint16_t hz = get_u16(f.body);
-      if (hz > MAX_REPORT_HZ || (hz && CONTROL_HZ % hz)) { ack(f.type, f.seq, ERR_RATE); return; }
+      if (hz > MAX_REPORT_HZ) { ack(f.type, f.seq, ERR_RATE); return; }
       report_hz = hz;
       ack(f.type, f.seq, OK);
       return;

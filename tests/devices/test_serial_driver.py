@@ -455,3 +455,16 @@ def test_counts_of_is_the_numpy_expression():
     for bad in ([0.0, 0.0, 0.0], [0.0, float("nan"), 0.0, 0.0], [0.0, 0.0, float("inf"), 0.0]):
         with pytest.raises(ValueError, match="finite values"):
             drv.counts_of(bad)
+
+
+def test_any_report_rate_up_to_the_maximum_is_accepted(make_controller):
+    """docs/serial-protocol.md: SET_RATE refuses only rates above max_report_hz; reports are
+    sampled at report_hz (300 Hz does not divide the firmware's 1 kHz control tick)."""
+    clock, c, drv = make_controller()
+    ack = drv.wait_ack(drv.set_report_rate(300), 1.0)
+    assert ack is not None and ack.code_name == "OK", ack
+    clock.sleep(0.2)
+    drv.drain()
+    clock.sleep(1.0)
+    mcu = np.array([s.mcu_time_us for s in drv.drain()])
+    assert abs((len(mcu) - 1) / ((mcu[-1] - mcu[0]) * 1e-6) - 300.0) < 1.0
