@@ -22,9 +22,7 @@ from sim.motors import MotorBank, MotorConfig
 from tdcr.clock import HostClock
 
 CPM = 200_000.0          # counts per metre of both (the driver's default)
-# the firmware's 32-bit micros() wraps this long after boot, so a test running past it crosses
-# the sketch's 64-bit clock extension
-MICROS_START = 2**32 - 2_500_000
+MICROS_START = firmware_sil.MICROS_START
 
 
 @pytest.fixture(scope="session")

@@ -26,6 +26,9 @@ from tdcr.clock import HostClock
 ROOT = Path(__file__).resolve().parents[2]
 BUILD_DIR = ROOT / "build" / "firmware"
 BUILD_SCRIPT = ROOT / "firmware" / "host" / "build.sh"
+# where the tests start the firmware's clock: its 32-bit micros() wraps 2.5 s after boot, so a
+# test running past that crosses the sketch's 64-bit clock extension
+MICROS_START = 2**32 - 2_500_000
 
 
 def compiler() -> str | None:
