@@ -103,6 +103,7 @@ int64_t mono_ns() {
 }
 
 void on_alarm(int) {
+  if (!isr) return;                                 // a tick left pending by a reboot's old timer
   int saved = errno;
   int over = timer_getoverrun(timer_id);
   if (over < 0) over = 0;
