@@ -214,7 +214,9 @@ def test_limits_estop_and_refusals(make_controller):
     assert any(e[0] == "controller_event" and e[2] == code and e[3] == 2 for e in events), events
     ack = drv.wait_ack(drv.move_to([0.001, 0.0, 0.0, 0.0]), 1.0)
     assert ack.code_name == "ERR_FAULT"
-    assert ("nack", ack.acked_seq, "position", "ERR_FAULT") in [e[:1] + e[2:] for e in drv.events()]
+    seen = []                                           # the reader emits it just after the ack
+    assert _wait(clock, lambda: seen.extend(e[:1] + e[2:] for e in drv.events())
+                 or ("nack", ack.acked_seq, "position", "ERR_FAULT") in seen, 1.0), seen
     c.end_fault(2)
     assert drv.wait_ack(drv.set_report_rate(5000), 1.0).code_name == "ERR_RATE"
     assert drv.wait_ack(drv.clear(), 1.0).ok
