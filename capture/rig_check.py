@@ -131,7 +131,7 @@ def controller_checks(rig: Any, cfg: CheckConfig, samples: list, lost: int, crc:
 
 
 def calibration_checks(rig: Any, cfg: CheckConfig) -> list[Check]:
-    from calibration.model import CalibrationError, load_calibration
+    from tdcr.calibration_file import CalibrationError, load_calibration
 
     src = rig.calibration_source
     if rig.kind == "fake" and src == "simulator truth":
@@ -159,7 +159,7 @@ def marker_check(rig: Any, frames: list, samples: list) -> Check:
     import cv2
     import numpy as np
 
-    from calibration.model import Calibration, CalibrationError
+    from tdcr.calibration_file import Calibration, CalibrationError
 
     want = len(rig.robot.get("marker_s") or ())
     fix = ("straighten the robot (tendons at zero), light it evenly, keep marker colours out of the "
