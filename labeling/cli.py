@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     else:
         print(format_summary(summary))
     for s in summary.sessions:
+        for line in s.damaged:
+            print(f"tdcr label: {s.path}: {line}; labelled the rest", file=sys.stderr)
         if s.error:
             print(f"tdcr label: {s.error}", file=sys.stderr)
         elif s.truncated:

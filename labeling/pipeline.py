@@ -25,9 +25,10 @@ from labeling.camera import transform
 from labeling.errors import LabelError
 from labeling.frame import FrameLabel, FrameLabeller, LabelParams
 from labeling.qc import reasons
-from labeling.reader import Recording, iter_frames, open_recording
 from labeling.smooth import smooth_points
-from labeling.writer import SidecarWriter, sidecar_path
+from labeling.writer import SidecarWriter
+from tdcr.recording import (Recording, RecordingError, check_rig_recording, iter_frames, open_recording,
+                            sidecar_path)
 from tdcr.messages import LABEL_FLAGS, TOPIC_COLOR, TOPIC_DEPTH
 
 log = logging.getLogger(__name__)
@@ -103,6 +104,7 @@ class SessionResult:
     truncated: bool = False
     stopped_at: int | None = None
     stop_reason: str = ""
+    damaged: list[str] = field(default_factory=list)   # damaged ranges skipped, one line each
     error: str | None = None
     seconds: float = 0.0
     label_seconds: float = 0.0        # decode + label only (no file reading or writing)
@@ -199,7 +201,11 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
     params = params or LabelParams()
     path = Path(path)
     res = SessionResult(str(path))
-    rec = open_recording(path)
+    try:
+        rec = open_recording(path)
+        check_rig_recording(rec)
+    except RecordingError as exc:
+        raise LabelError(str(exc)) from None
     cal = _load_calibration(rec, calibration)
     geo = _load_robot(rec, robot)
     from tdcr.messages import TOPIC_SIM_TRUTH
@@ -208,9 +214,12 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
     labels: list[FrameLabel] = []
     truths: list[np.ndarray | None] = []
     label_s = 0.0
-    for frame in iter_frames(rec):
+    for frame in _frames(rec):
         t0 = time.perf_counter()
-        img, order = frame.decode_color()
+        try:
+            img, order = frame.decode_color()
+        except RecordingError as exc:
+            raise LabelError(f"{path}: {exc}") from None
         lab = labeller.label(frame.timestamp, img, order, frame.depth,
                              frame.frame_number if frame.frame_number is not None else len(labels))
         label_s += time.perf_counter() - t0
@@ -245,6 +254,7 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
             res.fully_labelled += 1
     res.by_reason = by_reason
     res.truncated, res.stopped_at, res.stop_reason = rec.truncated, rec.stopped_at, rec.stop_reason
+    res.damaged = [d.describe() for d in rec.damaged]
     out_path = Path(out) if out is not None else sidecar_path(path)
     if out_path.resolve() == path.resolve():
         raise LabelError(f"{path}: refusing to write labels over the raw recording")
@@ -259,7 +269,8 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
             "truncated": str(rec.truncated), "stopped_at": str(rec.stopped_at),
             "stop_reason": rec.stop_reason, "calibration_id": cal.calibration_id,
             "robot": asdict(geo), "created_ns": str(int(clock.now_ns())),
-            "points": "robot_base backbone centreline at each marker; NaN where not valid"})
+            "points": "robot_base backbone centreline at each marker; NaN where not valid"}
+            | ({"damaged": [d.as_dict() for d in rec.damaged]} if rec.damaged else {}))
         w.metadata("label_summary", {"frames": str(res.frames), "fully_labelled": str(res.fully_labelled),
                                      "flagged": str(res.flagged), "by_reason": by_reason})
         for lab in labels:
@@ -272,6 +283,14 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
     res.cpu_seconds = time.process_time() - cpu_start
     res.label_seconds = label_s
     return res
+
+
+def _frames(rec: Recording):
+    """The recording's frames; a reading error is the labeller's error."""
+    try:
+        yield from iter_frames(rec)
+    except RecordingError as exc:
+        raise LabelError(str(exc)) from None
 
 
 def _no_frame_topics(rec: Recording) -> bool:

@@ -7,9 +7,6 @@ that are not valid are NaN (a consumer that ignores `valid` gets NaN, not a plau
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -21,26 +18,19 @@ from foxglove_schemas_protobuf.Point2_pb2 import Point2
 from foxglove_schemas_protobuf.PointsAnnotation_pb2 import PointsAnnotation
 from foxglove_schemas_protobuf.TextAnnotation_pb2 import TextAnnotation
 from google.protobuf.timestamp_pb2 import Timestamp
-from mcap.writer import CompressionType
-from mcap_protobuf.writer import Writer
 
 from labeling.errors import LabelError
 from labeling.frame import FrameLabel
 from labeling.qc import reasons
 from tdcr import messages as M
-from tdcr.atomic import publish, sync_close
+from tdcr.recording import WriterError
+from tdcr.recording import writer as RW
 
 _OK = Color(r=0.1, g=0.9, b=0.2, a=1.0)
 _FLAGGED = Color(r=1.0, g=0.6, b=0.0, a=1.0)
 _INVALID = Color(r=1.0, g=0.1, b=0.1, a=1.0)
 _SHORT = {"MISSING": "miss", "OCCLUDED": "occ", "DEPTH_INVALID": "depth", "JUMP": "jump",
           "IDENTITY_UNCERTAIN": "id?", "OUT_OF_WORKSPACE": "ws"}
-
-
-def sidecar_path(path: str | Path) -> Path:
-    p = Path(path)
-    stem = p.name[:-len(".mcap")] if p.name.endswith(".mcap") else p.name
-    return p.with_name(stem + ".labels.mcap")
 
 
 def _stamp(t: int) -> Timestamp:
@@ -88,37 +78,29 @@ def label_qc(lab: FrameLabel) -> Any:
 
 
 class SidecarWriter:
+    """The labels of one session, through the recording layer's atomic sidecar writer."""
+
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        except OSError as exc:
-            raise LabelError(f"{self.path}: cannot create the sidecar: {exc.strerror}") from None
-        self.tmp = Path(tmp)
-        self._fh = os.fdopen(fd, "wb")
-        self._w = Writer(self._fh, compression=CompressionType.ZSTD)
+            self._w = RW.SidecarWriter(self.path)
+        except WriterError as exc:
+            raise LabelError(f"{self.path}: cannot create the sidecar: {exc}") from None
+        self.tmp = self._w.tmp
         self.frames = 0
 
     def metadata(self, name: str, data: dict[str, Any]) -> None:
-        flat = {str(k): v if isinstance(v, str) else json.dumps(v, sort_keys=True) for k, v in data.items()}
-        self._w.add_metadata(name, flat)
+        self._w.metadata(name, data)
 
     def write(self, lab: FrameLabel) -> None:
         t = lab.timestamp
-        self._w.write_message(M.TOPIC_LABELS_2D, annotations(lab), log_time=t, publish_time=t)
-        self._w.write_message(M.TOPIC_LABELS_3D, markers3d(lab), log_time=t, publish_time=t)
-        self._w.write_message(M.TOPIC_LABELS_QC, label_qc(lab), log_time=t, publish_time=t)
+        self._w.write_message(M.TOPIC_LABELS_2D, annotations(lab), t)
+        self._w.write_message(M.TOPIC_LABELS_3D, markers3d(lab), t)
+        self._w.write_message(M.TOPIC_LABELS_QC, label_qc(lab), t)
         self.frames += 1
 
     def close(self) -> Path:
-        try:
-            self._w.finish()
-        finally:
-            sync_close(self._fh)
-        return publish(self.tmp, self.path)
+        return self._w.close()
 
     def abort(self) -> None:
-        try:
-            self._fh.close()
-        finally:
-            self.tmp.unlink(missing_ok=True)
+        self._w.abort()

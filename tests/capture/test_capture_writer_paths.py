@@ -1,4 +1,5 @@
-"""The writer's cheaper per-message paths write what the libraries' own paths write."""
+"""The recording layer's writer (its own MCAP records, images copied from their pieces) writes
+what the mcap libraries' own writer writes: mcap_protobuf's Writer is the reference here."""
 
 from __future__ import annotations
 
@@ -125,8 +126,8 @@ def test_jpeg_of_an_rgb_image_is_bgr_encoded():
 
 
 def test_writer_file_is_the_library_file_byte_for_byte(tmp_path):
-    """RecordingWriter's own message records (mcap's add_message written out, images copied
-    straight from their pieces into the chunk) against mcap_protobuf's write_message, one
+    """RecordingWriter's own message records (images copied straight from their pieces into
+    the chunk) against mcap_protobuf's write_message, one
     chunk size and no time-based flush: the same file, byte for byte (records, chunk CRCs,
     message indexes, statistics, summary)."""
     rng = np.random.default_rng(1)
@@ -147,9 +148,7 @@ def test_writer_file_is_the_library_file_byte_for_byte(tmp_path):
         stream.append((M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k, q=[0.1, 0, 0, 0]), t))
     stream.append((M.TOPIC_DEPTH, np.zeros((0, 4), np.uint16), stream[-1][2] + 1))   # empty data
 
-    ours = _write_ours(tmp_path / "ours.mcap", stream, cfg)
-    assert ours._fast is not None, "the direct record path is not in use"
-    ours.close()
+    _write_ours(tmp_path / "ours.mcap", stream, cfg).close()
     _write_reference(tmp_path / "ref.mcap", stream, cfg)
     # zstd at level 1 (ours) and 3 (the library's default) compress differently: the messages
     # here, the bytes in the uncompressed and lz4 files below
@@ -172,10 +171,7 @@ def test_writer_file_bytes_equal_the_library_file(tmp_path, compression):
             stream.append((M.TOPIC_TENDON_STATE, M.TendonState(timestamp=t + j, seq=5 * k + j,
                                                                q=[0.1 * j, 0, 0, 0]), t + j - 20_000_000))
         stream.append((M.TOPIC_EVENTS, W.event_message(t, "info", "x", f"event {k}"), t))
-    ours = _write_ours(tmp_path / "ours.mcap", stream, cfg, flush_at=50)
-    assert ours._fast is not None
-    assert ours._w._writer._Writer__finalize_chunk == ours._finalize_chunk, "own chunk records not in use"
-    ours.close()
+    _write_ours(tmp_path / "ours.mcap", stream, cfg, flush_at=50).close()
     comp = {"none": CompressionType.NONE, "lz4": CompressionType.LZ4, "zstd": CompressionType.ZSTD}[compression]
     ref_path = tmp_path / "ref.mcap"
     _write_reference(ref_path, stream, cfg, flush_at=50, compression=comp)

@@ -1,4 +1,4 @@
-"""The zstd level of a RecordingWriter reaches the chunks, and nobody else's."""
+"""The zstd level of a RecordingWriter reaches its chunks, and nobody else's."""
 
 from __future__ import annotations
 
@@ -9,7 +9,6 @@ import pytest
 from mcap.reader import make_reader
 
 from capture import writer as W
-from tdcr import zstd_level
 
 
 def _depthish(seed: int) -> np.ndarray:
@@ -44,23 +43,27 @@ def test_levels_differ_and_read_back(tmp_path):
     assert all(np.array_equal(a, b) for a, b in zip(got, frames)) and len(got) == len(frames)
 
 
-def test_other_threads_keep_the_default():
+def test_the_level_is_the_writers_own(tmp_path):
+    """Two writers at different levels, interleaved on one thread: each compresses at its own
+    level (nothing process- or thread-wide), and the mcap library's writer is left alone."""
     import mcap.writer as mw
     import zstandard
 
-    data = b"".join(_depthish(i).tobytes() for i in range(20))
-    out = {}
-    zstd_level.set_level(19)                 # this thread only
-    try:
-        mine = mw.zstandard.compress(data)
-        t = threading.Thread(target=lambda: out.setdefault("other", mw.zstandard.compress(data)))
-        t.start()
-        t.join()
-    finally:
-        zstd_level.set_level(zstd_level.DEFAULT_LEVEL)
-    assert mine == zstandard.ZstdCompressor(level=19).compress(data)
-    assert out["other"] == zstandard.compress(data)          # what mcap did before
-    assert len(mine) < len(out["other"])
+    data = [_depthish(i) for i in range(6)]
+    writers = {lv: W.RecordingWriter(tmp_path / f"i{lv}.mcap", W.WriterConfig(zstd_level=lv)) for lv in (1, 19)}
+    for w in writers.values():
+        w.open()
+    for i, d in enumerate(data):
+        for w in writers.values():
+            w.write("/camera/depth", W.depth_message(d, 1_000 + i), 1_000 + i)
+    sizes = {}
+    for lv, w in writers.items():
+        w.close()
+        with open(w.path, "rb") as fh:
+            sizes[lv] = sum(c.compressed_size for c in make_reader(fh).get_summary().chunk_indexes)
+    alone, _ = _record(tmp_path / "alone19.mcap", 19)
+    assert sizes[19] == alone < sizes[1]
+    assert mw.zstandard is zstandard
 
 
 @pytest.mark.parametrize("level", [0, 23, -8, 1.5])
