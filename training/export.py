@@ -29,7 +29,7 @@ from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
 from tqdm import tqdm
 
 from tdcr import messages as M
-from tdcr.recording import Recording, RecordingError, iter_messages
+from tdcr.recording import Recording, RecordingError, codecs, iter_messages
 from tdcr.atomic import fsync_dir, sync_close
 
 from . import dataset_format as F
@@ -255,25 +255,12 @@ def _session_crop(s: SessionData, opts: ExportOptions) -> tuple[int, int, int, i
 # pass 2: images
 
 
-_IMREAD_RGB = getattr(cv2, "IMREAD_COLOR_RGB", cv2.IMREAD_COLOR)   # OpenCV >= 4.10 decodes to RGB
-
-
 def decode_image(proto, where: str) -> np.ndarray:
     """foxglove CompressedImage (jpeg/png) or RawImage (rgb8/bgr8) -> HxWx3 uint8 RGB."""
-    if hasattr(proto, "format"):
-        buf = np.frombuffer(proto.data, dtype=np.uint8)
-        img = cv2.imdecode(buf, _IMREAD_RGB) if buf.size else None
-        if img is None or img.ndim != 3:
-            raise ExportError(f"{where}: cannot decode {proto.format or 'compressed'} image")
-        return img if _IMREAD_RGB != cv2.IMREAD_COLOR else cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
-    w, h, step, enc = int(proto.width), int(proto.height), int(proto.step), proto.encoding
-    if enc not in ("rgb8", "bgr8"):
-        raise ExportError(f"{where}: RawImage encoding {enc!r} is not rgb8 or bgr8")
-    step = step or 3 * w
-    if len(proto.data) < step * h or step < 3 * w:
-        raise ExportError(f"{where}: RawImage has {len(proto.data)} bytes for {w}x{h} (step {step})")
-    img = np.frombuffer(proto.data, dtype=np.uint8)[: step * h].reshape(h, step)[:, : 3 * w].reshape(h, w, 3)
-    return img[..., ::-1] if enc == "bgr8" else img
+    try:
+        return codecs.decode_color(proto, where, "rgb")
+    except RecordingError as exc:
+        raise ExportError(str(exc)) from None
 
 
 @dataclass(frozen=True)

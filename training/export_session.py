@@ -1,7 +1,8 @@
 """One labelled session read into per-frame tables, and the tendon history of its frames.
 
 Reads the raw recording and its `.labels.mcap` sidecar through `tdcr.recording` (so a recording
-cut short by a crash gives what it holds), keeping only the small topics: frame sync, encoder
+cut short by a crash gives what it holds, and a damaged chunk costs only its own frames),
+keeping only the small topics: frame sync, encoder
 states, calibration, transforms, labels, and the timestamps of the colour images. Images are
 decoded later, only for the frames that become samples.
 """
@@ -16,7 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from tdcr import messages as M
-from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
+from tdcr.recording import Recording, RecordingError, codecs, is_sidecar, iter_messages, sidecar_path
+from tdcr.recording.codecs import stamp_ns
 
 from .dataset_format import sha256_file
 from .export_crop import CameraModel, Workspace
@@ -26,26 +28,6 @@ log = logging.getLogger(__name__)
 
 class SessionError(ValueError):
     """A session that cannot be exported; the message names the file and the field."""
-
-
-def stamp_ns(msg, log_time: int) -> int:
-    ts = getattr(msg, "timestamp", None)
-    if ts is not None and hasattr(ts, "seconds"):
-        v = int(ts.seconds) * 1_000_000_000 + int(ts.nanos)
-        return v if v else int(log_time)
-    return int(ts) if ts else int(log_time)
-
-
-def _quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    n = np.sqrt(x * x + y * y + z * z + w * w)
-    if not n > 0:
-        raise ValueError("zero quaternion")
-    x, y, z, w = x / n, y / n, z / n, w / n
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])
 
 
 @dataclass
@@ -196,41 +178,21 @@ class SessionData:
 
 
 def _camera_from_messages(cal, tf, path: Path, cal_doc: dict | None) -> CameraModel | None:
-    K = D = None
-    width = height = 0
-    if cal is not None and len(cal.K) == 9:
-        K = np.asarray(cal.K, dtype=np.float64).reshape(3, 3)
-        D = np.asarray(cal.D, dtype=np.float64)
-        width, height = int(cal.width), int(cal.height)
-    elif cal_doc and isinstance(cal_doc.get("intrinsics"), dict):
-        intr = cal_doc["intrinsics"]
-        try:
-            K = np.array([[intr["fx"], 0, intr["cx"]], [0, intr["fy"], intr["cy"]], [0, 0, 1]], float)
-            D = np.asarray(intr.get("coeffs", ()), dtype=np.float64)
-            width, height = int(intr["width"]), int(intr["height"])
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SessionError(f"{path}: attachment calibration.json field 'intrinsics' is incomplete: {exc}") from exc
-    cam_T_base = None
-    if tf is not None:
-        R = _quat_to_matrix(tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w)
-        T = np.eye(4)
-        T[:3, :3] = R
-        T[:3, 3] = (tf.translation.x, tf.translation.y, tf.translation.z)
-        # Foxglove: the pose of child in parent, i.e. parent_T_child
-        if tf.parent_frame_id == M.FRAME_CAMERA and tf.child_frame_id == M.FRAME_BASE:
-            cam_T_base = T
-        elif tf.parent_frame_id == M.FRAME_BASE and tf.child_frame_id == M.FRAME_CAMERA:
-            cam_T_base = np.linalg.inv(T)
-    if cam_T_base is None and cal_doc and isinstance(cal_doc.get("extrinsics"), dict):
-        try:
-            base_T_cam = np.asarray(cal_doc["extrinsics"]["base_T_camera"], dtype=np.float64).reshape(4, 4)
-        except (KeyError, TypeError, ValueError) as exc:
-            raise SessionError(f"{path}: attachment calibration.json field 'extrinsics.base_T_camera' "
-                               f"is not a 4x4 matrix: {exc}") from exc
-        cam_T_base = np.linalg.inv(base_T_cam)
-    if K is None or cam_T_base is None or width <= 0 or height <= 0:
+    """The camera model of the recording's /camera/calibration and /tf, each falling back to
+    the calibration.json attachment."""
+    try:
+        intr = (codecs.decode_calibration(cal, f"{path}: /camera/calibration")
+                if cal is not None and len(cal.K) == 9 else None)
+        if intr is None and cal_doc:
+            intr = codecs.calibration_doc_intrinsics(cal_doc, str(path))
+        cam_T_base = codecs.camera_T_base(tf) if tf is not None else None
+        if cam_T_base is None and cal_doc:
+            cam_T_base = codecs.calibration_doc_camera_T_base(cal_doc, str(path))
+    except RecordingError as exc:
+        raise SessionError(str(exc)) from exc
+    if intr is None or cam_T_base is None or intr.width <= 0 or intr.height <= 0:
         return None
-    return CameraModel(width, height, K, D, cam_T_base)
+    return CameraModel(intr.width, intr.height, intr.K, intr.D, cam_T_base)
 
 
 def resolve_inputs(paths: list[str | Path]) -> list[tuple[Path, Path]]:
@@ -238,8 +200,8 @@ def resolve_inputs(paths: list[str | Path]) -> list[tuple[Path, Path]]:
     raws: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            raws += sorted(q for q in p.glob("*.mcap") if not q.name.endswith(".labels.mcap"))
-        elif p.name.endswith(".labels.mcap"):
+            raws += sorted(q for q in p.glob("*.mcap") if not is_sidecar(q))
+        elif is_sidecar(p):
             continue
         else:
             raws.append(p)

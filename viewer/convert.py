@@ -27,7 +27,7 @@ import numpy as np
 import rerun as rr
 
 from tdcr import messages as M
-from tdcr.recording import Recording, RecordingError, iter_messages, sidecar_path
+from tdcr.recording import Recording, RecordingError, codecs, iter_messages, sidecar_path
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +49,13 @@ class ViewStats:
 
 
 def _pose_matrix(tf) -> np.ndarray:
-    from scipy.spatial.transform import Rotation
-
+    """parent_T_child of a /tf message; an unset (zero) rotation is the identity."""
     q = tf.rotation
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_quat([q.x, q.y, q.z, q.w]).as_matrix() if (q.x or q.y or q.z or q.w) else np.eye(3)
-    T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
-    return T
+    if not (q.x or q.y or q.z or q.w):
+        T = np.eye(4)
+        T[:3, 3] = [tf.translation.x, tf.translation.y, tf.translation.z]
+        return T
+    return codecs.transform_matrix(tf)
 
 
 def _depth_scale(rec: Recording) -> float:
@@ -127,13 +127,13 @@ class _Converter:
                 media = "image/png" if "png" in fmt else "image/jpeg"
                 rr.log(self.p("camera/color"), rr.EncodedImage(contents=pb.data, media_type=media))
             else:
-                img = np.frombuffer(pb.data, np.uint8).reshape(pb.height, pb.width, -1)
-                rr.log(self.p("camera/color"), rr.Image(img[..., :3]))
+                img = codecs.decode_color(pb, f"{self.rec.path}: /camera/color at {t}", "rgb")
+                rr.log(self.p("camera/color"), rr.Image(img))
             self.stats.frames += 1
             return
         if topic == M.TOPIC_DEPTH:
             _set_time(t, self.frame_at_time.get(t))
-            depth = np.frombuffer(pb.data, np.uint16).reshape(pb.height, pb.width)
+            depth = codecs.decode_depth(pb, f"{self.rec.path}: /camera/depth at {t}")
             if self.depth_scale is None:
                 self.depth_scale = _depth_scale(self.rec)
             rr.log(self.p("camera/depth"), rr.DepthImage(depth, meter=1.0 / self.depth_scale))
@@ -266,6 +266,10 @@ def log_session(path: str | Path, labels: str | Path | None = None, prefix: str 
     for msg in iter_messages(rec):
         if keep(msg) and msg.topic not in first:
             conv.handle(msg)
+    for d in rec.damaged:
+        note = f"{path.name}: {d.describe()}; showing the rest"
+        conv.stats.notices.append(note)
+        rr.log(conv.p("events"), rr.TextLog(note, level="WARN"), static=True)
     if rec.truncated:
         note = f"{path.name}: recording is truncated near byte {rec.stopped_at}; showing what was read"
         conv.stats.notices.append(note)

@@ -15,19 +15,17 @@ file read() returns None and `stats["eof"]` is True. The raw file is only ever r
 from __future__ import annotations
 
 import logging
-import struct
 from pathlib import Path
 from typing import Any, Iterator
 
-import cv2
 import numpy as np
 import pyrealsense2 as rs
-from mcap.exceptions import McapError
 
 from capture.cameras.base import CameraError, Intrinsics, RGBDFrame
 from capture.cameras.realsense import _intrinsics, choose_aligner, frame_camera_time
 from tdcr import messages as M
 from tdcr.clock import Clock, HostClock
+from tdcr.recording import Recording, RecordingError, codecs, iter_frames, open_recording
 
 log = logging.getLogger(__name__)
 
@@ -52,43 +50,16 @@ class _Pacer:
 
 # ---------------------------------------------------------------- MCAP sessions
 
-def _image_rgb(msg: Any, where: str) -> np.ndarray:
-    if hasattr(msg, "format"):                          # CompressedImage
-        buf = np.frombuffer(msg.data, np.uint8)
-        bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR)
-        if bgr is None:
-            raise CameraError(f"{where}: cannot decode {msg.format!r} image")
-        return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
-    if msg.encoding not in ("rgb8", "bgr8"):
-        raise CameraError(f"{where}: colour encoding {msg.encoding!r} (want rgb8, bgr8 or jpeg)")
-    img = _raw(msg, 3, np.uint8, where)
-    return img if msg.encoding == "rgb8" else img[..., ::-1].copy()
-
-
-def _raw(msg: Any, channels: int, dtype: Any, where: str) -> np.ndarray:
-    item = np.dtype(dtype).itemsize * channels
-    if msg.step < msg.width * item or len(msg.data) < msg.step * msg.height:
-        raise CameraError(f"{where}: {msg.width}x{msg.height} image with step {msg.step} "
-                          f"needs {msg.step * msg.height} bytes, has {len(msg.data)}")
-    rows = np.frombuffer(msg.data, np.uint8)[:msg.step * msg.height].reshape(msg.height, msg.step)
-    img = rows[:, :msg.width * item].copy().view(np.dtype(dtype).newbyteorder("<"))   # writer: little-endian
-    img = img.astype(dtype, copy=False)
-    return img.reshape(msg.height, msg.width, channels) if channels > 1 else img.reshape(msg.height, msg.width)
-
-
-def _intrinsics_of(cal: Any) -> Intrinsics:
-    K = list(cal.K)
-    if len(K) != 9:
-        raise CameraError(f"/camera/calibration: K has {len(K)} values, want 9")
-    model = "brown_conrady" if cal.distortion_model in ("plumb_bob", "brown_conrady", "") else cal.distortion_model
-    D = tuple(float(d) for d in cal.D) or (0.0,) * 5
-    return Intrinsics(int(cal.width), int(cal.height), float(K[0]), float(K[4]), float(K[2]), float(K[5]), model, D)
+def _intrinsics_of(cal: Any, where: str) -> Intrinsics:
+    c = codecs.decode_calibration(cal, where)
+    model = "brown_conrady" if c.model in ("plumb_bob", "brown_conrady", "") else c.model
+    D = tuple(float(d) for d in c.D) or (0.0,) * 5
+    return Intrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy, model, D)
 
 
 class McapReplayCamera:
-    """A recorded session as a Camera."""
-
-    TOPICS = (M.TOPIC_COLOR, M.TOPIC_DEPTH, M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_FRAME_SYNC)
+    """A recorded session as a Camera (read through the recording layer: a truncated or
+    damaged recording gives the frames it holds)."""
 
     def __init__(self, path: str | Path, clock: Clock | None = None, *, realtime: bool = False,
                  depth_scale_m: float | None = None) -> None:
@@ -97,80 +68,44 @@ class McapReplayCamera:
         self._pacer = _Pacer(self.clock, realtime)
         self._depth_scale = depth_scale_m
         self._intr: Intrinsics | None = None
-        self._fh: Any = None
+        self._rec: Recording | None = None
         self._it: Iterator[RGBDFrame] | None = None
         self._stats = {"frames": 0, "read": 0, "drops": 0, "unpaired": 0, "reconnects": 0, "eof": False}
 
     def open(self) -> None:
-        from mcap.reader import make_reader
-        from mcap_protobuf.decoder import DecoderFactory
         try:
-            self._fh = open(self.path, "rb")
-        except OSError as exc:
-            raise CameraError(f"{self.path}: cannot open recording: {exc}") from exc
-        try:
-            reader = make_reader(self._fh, decoder_factories=[DecoderFactory()])
-            if self._depth_scale is None:
-                for rec in reader.iter_metadata():
-                    if rec.name == "session" and "depth_scale_m" in rec.metadata:
-                        self._depth_scale = float(rec.metadata["depth_scale_m"])
-            self._fh.seek(0)
-            reader = make_reader(self._fh, decoder_factories=[DecoderFactory()])
-            msgs = reader.iter_decoded_messages(topics=list(self.TOPICS), log_time_order=True)
-        except CameraError:
-            raise
-        except Exception as exc:
-            raise CameraError(f"{self.path}: not a readable MCAP recording: {exc}") from exc
+            self._rec = open_recording(self.path)
+        except RecordingError as exc:
+            raise CameraError(f"not a readable MCAP recording: {exc}") from None
+        if self._depth_scale is None and "depth_scale_m" in self._rec.session:
+            self._depth_scale = float(self._rec.session["depth_scale_m"])
         if self._depth_scale is None or not self._depth_scale > 0:
             raise CameraError(f"{self.path}: no depth unit (session metadata 'depth_scale_m'); pass depth_scale_m")
-        self._it = self._frames(msgs)
+        self._it = self._frames(self._rec)
 
-    def _frames(self, msgs: Iterator[Any]) -> Iterator[RGBDFrame]:
-        color: dict[int, np.ndarray] = {}
-        depth: dict[int, np.ndarray] = {}
-        sync: dict[int, Any] = {}
+    def _frames(self, rec: Recording) -> Iterator[RGBDFrame]:
         index = 0
-
-        def ready(up_to: int) -> Iterator[RGBDFrame]:
-            nonlocal index
-            for t in sorted(k for k in set(color) | set(depth) if k < up_to):
-                c, d, s = color.pop(t, None), depth.pop(t, None), sync.pop(t, None)
-                if c is None or d is None:
-                    self._stats["unpaired"] += 1
-                    continue
+        try:
+            for f in iter_frames(rec):
+                if self._intr is None and rec.camera_calibration is not None:
+                    self._intr = _intrinsics_of(rec.camera_calibration, f"{self.path}: /camera/calibration")
+                color, _ = f.decode_color("rgb")
+                s = f.sync
                 fn = int(s.frame_number) if s is not None else index
-                cam_t = int(s.camera_time_ns) if s is not None else t
+                cam_t = int(s.camera_time_ns) if s is not None else f.timestamp
                 dropped = int(bool(s.flags & M.SYNC_FLAGS["FRAME_DROP_BEFORE"])) if s is not None else 0
                 index += 1
-                yield RGBDFrame(frame_number=fn, timestamp_ns=t, camera_time_ns=cam_t, color=c, depth=d,
+                self._stats["unpaired"] = rec.incomplete_frames
+                yield RGBDFrame(frame_number=fn, timestamp_ns=f.timestamp, camera_time_ns=cam_t,
+                                color=np.array(color, np.uint8, copy=True),
+                                depth=np.array(f.depth, np.uint16, copy=True),
                                 depth_scale=float(self._depth_scale), dropped_before=dropped,
                                 meta={"source": str(self.path), "frame_sync": s is not None})
-        try:
-            for _schema, channel, message, pb in msgs:
-                topic = channel.topic
-                where = f"{self.path}: {topic} at log_time {message.log_time}"
-                if topic == M.TOPIC_CAMERA_CALIBRATION:
-                    self._intr = _intrinsics_of(pb)
-                    continue
-                t = int(pb.timestamp.ToNanoseconds()) if topic != M.TOPIC_FRAME_SYNC else int(pb.timestamp)
-                if topic == M.TOPIC_COLOR:
-                    color[t] = _image_rgb(pb, where)
-                elif topic == M.TOPIC_DEPTH:
-                    if pb.encoding != "16UC1":
-                        raise CameraError(f"{where}: depth encoding {pb.encoding!r}, want 16UC1")
-                    depth[t] = _raw(pb, 1, np.uint16, where)
-                else:
-                    sync[t] = pb
-                # a frame is complete once the log time has moved 1 s past it (writers may lag)
-                yield from ready(message.log_time - 1_000_000_000)
-        except (McapError, EOFError, struct.error) as exc:   # a crashed session: keep what was read
-            log.warning("%s: recording ends early: %s", self.path, exc)
-        yield from ready(1 << 62)
+        except RecordingError as exc:
+            raise CameraError(str(exc)) from None
+        self._stats["unpaired"] = rec.incomplete_frames
 
     def close(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-        self._fh = None
         self._it = None
 
     def intrinsics(self) -> Intrinsics:
