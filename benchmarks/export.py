@@ -67,8 +67,9 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     from capture.cameras.base import Intrinsics
     from capture.writer import (RecordingWriter, WriterConfig, calibration_message, color_message,
                                 tf_message)
-    from mcap_protobuf.writer import Writer
     from tdcr import messages as M
+    from tdcr.recording import sidecar_path
+    from tdcr.recording.writer import SidecarWriter
 
     path = Path(path)
     rng = np.random.default_rng(seed)
@@ -172,14 +173,13 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
     w.close()
 
     if labels:
-        side = path.with_name(path.name[: -len(".mcap")] + ".labels.mcap")
         bad = bad_label_frames or {}
-        with open(side, "wb") as fh:
-            lw = Writer(fh)
+        lw = SidecarWriter(sidecar_path(path))
+        try:
             if labels_provenance:     # as the labeller writes it (labeling.writer)
-                lw.add_metadata("labels", {"labeller": "synthetic", "version": "1", "source": path.name,
-                                           "source_bytes": str(path.stat().st_size), "source_complete": "True",
-                                           "source_sha256": _sha(path), "calibration_id": cal_doc["id"]})
+                lw.metadata("labels", {"labeller": "synthetic", "version": "1", "source": path.name,
+                                       "source_bytes": str(path.stat().st_size), "source_complete": "True",
+                                       "source_sha256": _sha(path), "calibration_id": cal_doc["id"]})
             for t, k, markers in label_rows:
                 nk = len(MARKER_S)
                 valid, flags = [True] * nk, [0] * nk
@@ -187,13 +187,16 @@ def write_synthetic_session(path: str | Path, *, cycles: int = 3, cycle_s: float
                     valid[-1], flags[-1] = False, int(bad[k])
                 lw.write_message(M.TOPIC_LABELS_3D, M.Markers3D(
                     timestamp=t, frame_number=k, points_base=markers.ravel().tolist(), valid=valid,
-                    confidence=[0.9] * nk, flags=flags), log_time=t, publish_time=t)
+                    confidence=[0.9] * nk, flags=flags), t)
                 fl = 0
                 for v in flags:
                     fl |= v
                 lw.write_message(M.TOPIC_LABELS_QC, M.LabelQC(timestamp=t, frame_number=k, flags=fl,
-                                                              n_valid=sum(valid)), log_time=t, publish_time=t)
-            lw.finish()
+                                                              n_valid=sum(valid)), t)
+            lw.close()
+        except BaseException:
+            lw.abort()
+            raise
     return path
 
 

@@ -79,7 +79,7 @@ def run_world(loads, frames: int) -> dict:
 def _recorded_program(path: Path) -> str | None:
     """The motion program's file name a recording says it was made with (None: unreadable)."""
     try:
-        from labeling.reader import open_recording
+        from tdcr.recording import open_recording
         return open_recording(path).metadata.get("session", {}).get("program_file")
     except Exception:
         return None
