@@ -6,14 +6,22 @@ import threading
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from capture import writer as W
+from tdcr import messages as M
+from tdcr.recording import iter_messages
+from tdcr.recording.reader import Recording
+from tdcr.recording.scan import read_summary
 
 
 def _depthish(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return (400 + np.cumsum(rng.integers(-2, 3, (120, 160)), axis=1)).astype(np.uint16)
+
+
+def _chunk_sizes(path) -> list[int]:
+    with open(path, "rb") as fh:
+        return [c.compressed_size for c in read_summary(fh, path.stat().st_size).chunks]
 
 
 def _record(path, level: int) -> tuple[int, list[np.ndarray]]:
@@ -23,23 +31,15 @@ def _record(path, level: int) -> tuple[int, list[np.ndarray]]:
     for i, d in enumerate(frames):
         w.write("/camera/depth", W.depth_message(d, 1_000 + i), 1_000 + i)
     w.close()
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-        sizes = [c.compressed_size for c in summary.chunk_indexes]
-    return sum(sizes), frames
+    return sum(_chunk_sizes(path)), frames
 
 
 def test_levels_differ_and_read_back(tmp_path):
     small, frames = _record(tmp_path / "l19.mcap", 19)
     big, _ = _record(tmp_path / "l1.mcap", 1)
     assert small < big                       # the level was used, not zstandard's default
-    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-    with open(tmp_path / "l19.mcap", "rb") as fh:
-        got = []
-        for _, _, msg in make_reader(fh).iter_messages():
-            m = RawImage()
-            m.ParseFromString(msg.data)
-            got.append(np.frombuffer(m.data, "<u2").reshape(m.height, m.width))
+    got = [np.frombuffer(m.proto.data, "<u2").reshape(m.proto.height, m.proto.width)
+           for m in iter_messages(Recording(tmp_path / "l19.mcap"), [M.TOPIC_DEPTH])]
     assert all(np.array_equal(a, b) for a, b in zip(got, frames)) and len(got) == len(frames)
 
 
@@ -59,8 +59,7 @@ def test_the_level_is_the_writers_own(tmp_path):
     sizes = {}
     for lv, w in writers.items():
         w.close()
-        with open(w.path, "rb") as fh:
-            sizes[lv] = sum(c.compressed_size for c in make_reader(fh).get_summary().chunk_indexes)
+        sizes[lv] = sum(_chunk_sizes(w.path))
     alone, _ = _record(tmp_path / "alone19.mcap", 19)
     assert sizes[19] == alone < sizes[1]
     assert mw.zstandard is zstandard
@@ -90,7 +89,6 @@ def test_a_writer_used_from_a_new_thread_compresses_at_its_level(tmp_path):
         else:
             body()
         w.close()
-        with open(path, "rb") as fh:
-            return [c.compressed_size for c in make_reader(fh).get_summary().chunk_indexes]
+        return _chunk_sizes(path)
     assert record(tmp_path / "t19.mcap", 19, True) == record(tmp_path / "m19.mcap", 19, False)
     assert record(tmp_path / "t19b.mcap", 19, True) != record(tmp_path / "t1.mcap", 1, True)

@@ -12,6 +12,7 @@ from labeling.errors import LabelError
 from labeling.pipeline import label_session, label_sessions
 from labeling.qc import MISSING
 from tdcr import messages as M
+from tdcr.recording.writer import SidecarWriter
 
 from label_fixture import write_recording
 
@@ -111,8 +112,6 @@ def test_cli_parallel_two_sessions(tmp_path, capsys):
 
 
 def test_calibration_override_and_wrong_schema(tmp_path):
-    from mcap_protobuf.writer import Writer
-
     from label_fixture import calibration_for
     from labeling.synthetic import Scene
 
@@ -123,10 +122,9 @@ def test_calibration_override_and_wrong_schema(tmp_path):
     assert res.frames == 2 and res.accuracy.summary()["identity_swaps"] == 0
     # /camera/depth carrying the wrong schema is named in the error
     bad = tmp_path / "bad.mcap"
-    with open(bad, "wb") as fh:
-        w = Writer(fh)
-        w.write_message(M.TOPIC_COLOR, M.LabelQC(timestamp=1), log_time=1, publish_time=1)
-        w.write_message(M.TOPIC_DEPTH, M.LabelQC(timestamp=1), log_time=1, publish_time=1)
-        w.finish()
+    w = SidecarWriter(bad)
+    w.write_message(M.TOPIC_COLOR, M.LabelQC(timestamp=1), 1)
+    w.write_message(M.TOPIC_DEPTH, M.LabelQC(timestamp=1), 1)
+    w.close()
     with pytest.raises(LabelError, match="/camera/color has schema 'tdcr.LabelQC'"):
         label_session(bad, calibration=cal)

@@ -21,21 +21,21 @@ pytestmark = pytest.mark.slow
 
 def _truth_sidecar(raw: Path) -> dict[int, object]:
     """A labels sidecar whose 3D points are the simulator's true backbone points at the markers."""
-    from mcap_protobuf.writer import Writer
+    from tdcr.recording import sidecar_path
+    from tdcr.recording.writer import SidecarWriter
 
     _, msgs = scan(raw, [M.TOPIC_SIM_TRUTH])
     truth = {}
-    with open(raw.with_name(raw.name[: -len(".mcap")] + ".labels.mcap"), "wb") as fh:
-        w = Writer(fh)
-        w.add_metadata("labels", {"labeller": "sim-truth", "version": "test"})
-        for m in msgs:
-            p = m.proto
-            k = len(p.backbone_at_markers_base) // 3
-            truth[p.timestamp] = p
-            w.write_message(M.TOPIC_LABELS_3D, M.Markers3D(
-                timestamp=p.timestamp, frame_number=p.frame_number, points_base=list(p.backbone_at_markers_base),
-                valid=[True] * k, confidence=[1.0] * k, flags=[0] * k), log_time=m.log_time, publish_time=m.log_time)
-        w.finish()
+    w = SidecarWriter(sidecar_path(raw))
+    w.metadata("labels", {"labeller": "sim-truth", "version": "test"})
+    for m in msgs:
+        p = m.proto
+        k = len(p.backbone_at_markers_base) // 3
+        truth[p.timestamp] = p
+        w.write_message(M.TOPIC_LABELS_3D, M.Markers3D(
+            timestamp=p.timestamp, frame_number=p.frame_number, points_base=list(p.backbone_at_markers_base),
+            valid=[True] * k, confidence=[1.0] * k, flags=[0] * k), m.log_time)
+    w.close()
     return truth
 
 

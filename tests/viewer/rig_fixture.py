@@ -12,9 +12,9 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
 from foxglove_schemas_protobuf.Log_pb2 import Log
 from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-from mcap_protobuf.writer import Writer
 
 from tdcr import messages as M
+from tdcr.recording.mcap_writer import McapWriter
 
 T0 = 1_700_000_000_000_000_000
 FRAME_NS = 33_333_333
@@ -23,17 +23,18 @@ FRAME_NS = 33_333_333
 def write_session(path: Path, frames: int = 6, labels: bool = True) -> Path:
     """Write `frames` frames of a synthetic session (+ its labels sidecar); returns the path."""
     with open(path, "wb") as fh:
-        w = Writer(fh, chunk_size=4 * 1024)
-        w._writer.add_metadata("session", {"rig_id": "test-rig", "load": "free", "depth_scale": "0.0001"})
-        w._writer.add_attachment(T0, T0, "calibration.json", "application/json", json.dumps({"id": "x"}).encode())
+        w = McapWriter(fh, chunk_size=4 * 1024)
+        w.start()
+        w.add_metadata("session", {"rig_id": "test-rig", "load": "free", "depth_scale": "0.0001"})
+        w.add_attachment(T0, T0, "calibration.json", "application/json", json.dumps({"id": "x"}).encode())
         cal = CameraCalibration(frame_id=M.FRAME_CAMERA, width=64, height=48, distortion_model="plumb_bob",
                                 D=[0] * 5, K=[60, 0, 32, 0, 60, 24, 0, 0, 1], R=[1, 0, 0, 0, 1, 0, 0, 0, 1],
                                 P=[60, 0, 32, 0, 0, 60, 24, 0, 0, 0, 1, 0])
-        w.write_message(M.TOPIC_CAMERA_CALIBRATION, cal, log_time=T0, publish_time=T0)
+        w.write_message(M.TOPIC_CAMERA_CALIBRATION, cal, T0)
         tf = FrameTransform(parent_frame_id=M.FRAME_BASE, child_frame_id=M.FRAME_CAMERA)
         tf.translation.x, tf.translation.z = 0.35, 0.05
         tf.rotation.w = 1.0
-        w.write_message(M.TOPIC_TF, tf, log_time=T0, publish_time=T0)
+        w.write_message(M.TOPIC_TF, tf, T0)
         for i in range(frames * 17):
             t = T0 + i * 2_000_000
             w.write_message(M.TOPIC_TENDON_STATE, M.TendonState(timestamp=t, seq=i, q=[1e-4 * i, 0, -1e-4 * i, 0]),
@@ -46,9 +47,9 @@ def write_session(path: Path, frames: int = 6, labels: bool = True) -> Path:
                             log_time=t, publish_time=t)
             depth = np.full((48, 64), 3500, np.uint16)
             w.write_message(M.TOPIC_DEPTH, RawImage(frame_id=M.FRAME_CAMERA, width=64, height=48, encoding="16UC1",
-                                                   step=128, data=depth.tobytes()), log_time=t, publish_time=t)
+                                                   step=128, data=depth.tobytes()), t)
             w.write_message(M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=100 + f, q=[0, 0, 0, 0],
-                                                            sync_residual_ns=1000 * f), log_time=t, publish_time=t)
+                                                            sync_residual_ns=1000 * f), t)
             truth = np.column_stack([np.zeros(5), np.zeros(5), np.linspace(0, 0.1, 5)])
             w.write_message(M.TOPIC_SIM_TRUTH, M.SimTruth(timestamp=t, frame_number=100 + f,
                                                           backbone_at_markers_base=truth.ravel().tolist(),
@@ -60,13 +61,14 @@ def write_session(path: Path, frames: int = 6, labels: bool = True) -> Path:
     if labels:
         side = path.with_name(path.name.removesuffix(".mcap") + ".labels.mcap")
         with open(side, "wb") as fh:
-            w = Writer(fh)
+            w = McapWriter(fh)
+            w.start()
             for f in range(frames):
                 t = T0 + f * FRAME_NS
                 pts = np.column_stack([np.zeros(5), np.zeros(5), np.linspace(0, 0.1, 5)]) + 1e-4
                 w.write_message(M.TOPIC_LABELS_3D, M.Markers3D(
                     timestamp=t, frame_number=100 + f, points_base=pts.ravel().tolist(),
                     pixels=[10, 10, 20, 10, 30, 10, 40, 10, 50, 10], valid=[True] * 5, confidence=[1] * 5,
-                    flags=[0, 0, 0, 0, M.LABEL_FLAGS["OCCLUDED"] if f == 2 else 0]), log_time=t, publish_time=t)
+                    flags=[0, 0, 0, 0, M.LABEL_FLAGS["OCCLUDED"] if f == 2 else 0]), t)
             w.finish()
     return path
