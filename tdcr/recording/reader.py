@@ -73,7 +73,6 @@ class Recording:
     library: str = ""
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     attachments: dict[str, bytes] = field(default_factory=dict)
-    attachment_times: dict[str, tuple[int, int, str]] = field(default_factory=dict)  # create, log, media type
     topics: dict[str, str] = field(default_factory=dict)          # topic -> schema name
     channel_metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     counts: dict[str, int] = field(default_factory=dict)          # messages read per topic
@@ -123,7 +122,6 @@ def _describe(rec: Recording, r: Any, schemas: dict[int, str]) -> None:
         rec.metadata[r.name] = dict(r.metadata)
     elif isinstance(r, R.Attachment):
         rec.attachments[r.name] = bytes(r.data)
-        rec.attachment_times[r.name] = (r.create_time, r.log_time, r.media_type)
     elif isinstance(r, R.Schema):
         schemas[r.id] = r.name
     elif isinstance(r, R.Channel):

@@ -411,7 +411,11 @@ class Scan:
                     pos = nxt
                     continue
                 yield start, record
-                if op == Opcode.DATA_END and self.summary is not None:
+                if op == Opcode.DATA_END:
+                    if self.summary is None:                # no summary that checks out follows
+                        self._stop(pos, "the summary after the data end is missing or damaged "
+                                        "(every data record before it was read)")
+                        return
                     pos = self.size - 8 - _FOOTER_SIZE      # the summary was read already
                 if op == Opcode.FOOTER:
                     self.complete = True

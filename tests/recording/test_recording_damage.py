@@ -210,3 +210,20 @@ def test_labelling_a_damaged_recording_labels_the_rest(tmp_path, capsys):
     assert labels.isdisjoint(lost_frames) and len(labels) == res.frames
     assert cli.main([str(bad), "--no-progress"]) == 0
     assert "lost (chunk does not decode" in capsys.readouterr().err
+
+
+def test_damaged_summary_keeps_every_message(session, tmp_path):
+    """A flip in the summary: the data section is read whole, and the file says where its
+    readable part ends."""
+    with open(session, "rb") as fh:
+        fh.seek(-8 - 29, 2)
+        footer = fh.read(29)
+    summary_start = int.from_bytes(footer[9:17], "little")
+    data = bytearray(session.read_bytes())
+    _flip(data, summary_start + 40, 4)
+    bad = tmp_path / "sum.mcap"
+    bad.write_bytes(bytes(data))
+    rec, got = _messages(bad)
+    _, want = _messages(session)
+    assert got == want and not rec.damaged
+    assert rec.truncated and not rec.complete and "summary after the data end" in rec.stop_reason
