@@ -131,33 +131,43 @@ def _describe(rec: Recording, r: Any, schemas: dict[int, str]) -> None:
         rec.profile, rec.library = r.profile, r.library
 
 
-def iter_records(rec: Recording) -> Iterator[tuple[int, Any]]:
-    """(byte offset, record) in file order, chunks opened: mcap.records Schema/Channel/Metadata/
-    Attachment/Header and RawMessage (payload a view; copy it to keep it past the next chunk).
-    Fills rec's description, and rec.truncated/stopped_at/damaged as reading goes."""
+def _batches(rec: Recording) -> Iterator[tuple[int, list]]:
+    """(byte offset, records): the records of one chunk, or one top-level record, at a time.
+    Fills rec's description, counts and damage as reading goes."""
     sc = Scan(rec.path)
     rec.size = sc.size
     schemas: dict[int, str] = {}
-    channels: dict[int, str] = {}
-    for offset, r in sc.records():
-        if isinstance(r, ChunkRef):
-            try:
-                inner = chunk_records(decompress(r))
-            except Exception as exc:       # zstd/lz4/struct errors, a record cut: damage
-                sc.chunk_damaged(r, f"{type(exc).__name__}: {exc}")
-                _note_damage(rec, sc)
+    topics: dict[int, str] = {}
+    counts: dict[int, int] = {}          # channel id -> messages
+    try:
+        for offset, r in sc.records():
+            if isinstance(r, ChunkRef):
+                try:
+                    inner = chunk_records(decompress(r))
+                except Exception as exc:       # zstd/lz4/struct errors, a record cut: damage
+                    sc.chunk_damaged(r, f"{type(exc).__name__}: {exc}")
+                    _note_damage(rec, sc)
+                    continue
+                sc.chunk_read(r)
+                for x in inner:
+                    if type(x) is RawMessage:
+                        counts[x.channel_id] = counts.get(x.channel_id, 0) + 1
+                    else:
+                        _track(rec, x, schemas, topics)
+                yield offset, inner
                 continue
-            sc.chunk_read(r)
-            for x in inner:
-                _track(rec, x, schemas, channels)
-                yield offset, x
-            continue
-        if isinstance(r, (R.DataEnd, R.Footer)):
-            continue
-        if isinstance(r, R.Message):
-            r = RawMessage(r.channel_id, r.sequence, r.log_time, r.publish_time, r.data)
-        _track(rec, r, schemas, channels)
-        yield offset, r
+            if isinstance(r, (R.DataEnd, R.Footer)):
+                continue
+            if isinstance(r, R.Message):
+                r = RawMessage(r.channel_id, r.sequence, r.log_time, r.publish_time, r.data)
+                counts[r.channel_id] = counts.get(r.channel_id, 0) + 1
+            else:
+                _track(rec, r, schemas, topics)
+            yield offset, [r]
+    finally:
+        for cid, n in counts.items():
+            if cid in topics:
+                rec.counts[topics[cid]] = rec.counts.get(topics[cid], 0) + n
     rec.complete = sc.complete
     _note_damage(rec, sc)
     if sc.stopped_at is not None:
@@ -166,14 +176,19 @@ def iter_records(rec: Recording) -> Iterator[tuple[int, Any]]:
                     rec.path, sc.stopped_at, sc.size, sc.stop_reason)
 
 
-def _track(rec: Recording, r: Any, schemas: dict[int, str], channels: dict[int, str]) -> None:
-    if type(r) is RawMessage:
-        topic = channels.get(r.channel_id)
-        if topic is not None:
-            rec.counts[topic] = rec.counts.get(topic, 0) + 1
-        return
+def iter_records(rec: Recording) -> Iterator[tuple[int, Any]]:
+    """(byte offset, record) in file order, chunks opened (the offset is the chunk's):
+    mcap.records Schema/Channel/Metadata/Attachment/Header and RawMessage (payload a view;
+    copy it to keep it past the next chunk). Fills rec's description, counts, and
+    rec.truncated/stopped_at/damaged as reading goes."""
+    for offset, batch in _batches(rec):
+        for r in batch:
+            yield offset, r
+
+
+def _track(rec: Recording, r: Any, schemas: dict[int, str], topics: dict[int, str]) -> None:
     if isinstance(r, R.Channel):
-        channels[r.id] = r.topic
+        topics[r.id] = r.topic
     _describe(rec, r, schemas)
 
 
@@ -216,26 +231,27 @@ def iter_messages(rec: Recording, topics: Iterable[str] | None = None, decode: b
     not parse is an error naming the file, topic and time."""
     wanted = set(topics) if topics is not None else None
     dec = _Decoders()
-    for _, r in iter_records(rec):
-        if type(r) is not RawMessage:
-            dec.add(r)
-            continue
-        ch = dec.channels.get(r.channel_id)
-        if ch is None:
-            continue
-        topic, schema, parse = ch
-        if wanted is not None and topic not in wanted:
-            continue
-        payload: Any = r.data
-        if decode and parse is not None:
-            try:
-                payload = parse(payload)
-            except Exception as exc:
-                raise RecordingError(f"{rec.path}: {topic} message at log_time {r.log_time} does not "
-                                     f"parse as {schema}: {exc}") from None
-        else:
-            payload = bytes(payload)
-        yield Message(topic, r.log_time, schema, payload, r.sequence)
+    for _, batch in _batches(rec):
+        for r in batch:
+            if type(r) is not RawMessage:
+                dec.add(r)
+                continue
+            ch = dec.channels.get(r.channel_id)
+            if ch is None:
+                continue
+            topic, schema, parse = ch
+            if wanted is not None and topic not in wanted:
+                continue
+            payload: Any = r.data
+            if decode and parse is not None:
+                try:
+                    payload = parse(payload)
+                except Exception as exc:
+                    raise RecordingError(f"{rec.path}: {topic} message at log_time {r.log_time} does not "
+                                         f"parse as {schema}: {exc}") from None
+            else:
+                payload = bytes(payload)
+            yield Message(topic, r.log_time, schema, payload, r.sequence)
 
 
 def scan(path: str | Path, topics: Iterable[str] | None = None) -> tuple[Recording, list[Message]]:
@@ -323,51 +339,48 @@ def iter_frames(rec: Recording, max_pending: int = 6) -> Iterator[RawFrame]:
             else:
                 break
 
-    last_offset = None
-    for offset, r in iter_records(rec):
-        if offset != last_offset and pending:
-            yield from ready()          # a chunk's messages are all in: emit what is complete
-        last_offset = offset
-        if type(r) is not RawMessage:
-            if isinstance(r, R.Schema):
-                schemas[r.id] = r.name
-            elif isinstance(r, R.Channel):
-                schema = schemas.get(r.schema_id, "")
-                channels[r.id] = (r.topic, schema)
-                allowed = EXPECTED_SCHEMAS.get(r.topic)
-                if allowed and schema not in allowed:
-                    raise RecordingError(f"{path}: topic {r.topic} has schema {schema!r}, expected "
-                                         f"{' or '.join(allowed)} (byte offset {offset})")
-            continue
-        ch = channels.get(r.channel_id)
-        if ch is None:
-            continue
-        topic, schema = ch
-        if topic == M.TOPIC_CAMERA_CALIBRATION or topic == M.TOPIC_TF:
-            attr = "camera_calibration" if topic == M.TOPIC_CAMERA_CALIBRATION else "tf"
-            if getattr(rec, attr) is None:
-                setattr(rec, attr, CLASSES[schema].FromString(r.data))
-            continue
-        if topic not in FRAME_TOPICS:
-            continue
-        where = f"{path}: {topic} message at byte offset {offset}, log_time {r.log_time}"
-        try:
-            msg = CLASSES[schema].FromString(r.data)
-        except Exception as exc:
-            raise RecordingError(f"{where}: does not parse as {schema}: {exc}") from None
-        parts = pending.setdefault(r.log_time, {"offset": offset})
-        if topic == M.TOPIC_COLOR:
-            parts["color"] = codecs.color_payload(msg, where)
-        elif topic == M.TOPIC_DEPTH:
-            parts["depth"] = codecs.decode_depth(msg, where)
-        elif topic == M.TOPIC_SIM_TRUTH:
-            parts["truth"] = msg
-            seen_truth = True
-        else:
-            parts["sync"] = msg
-            seen_sync = True
-    if pending:
-        yield from ready()
+    for offset, batch in _batches(rec):
+        for r in batch:
+            if type(r) is not RawMessage:
+                if isinstance(r, R.Schema):
+                    schemas[r.id] = r.name
+                elif isinstance(r, R.Channel):
+                    schema = schemas.get(r.schema_id, "")
+                    channels[r.id] = (r.topic, schema)
+                    allowed = EXPECTED_SCHEMAS.get(r.topic)
+                    if allowed and schema not in allowed:
+                        raise RecordingError(f"{path}: topic {r.topic} has schema {schema!r}, expected "
+                                             f"{' or '.join(allowed)} (byte offset {offset})")
+                continue
+            ch = channels.get(r.channel_id)
+            if ch is None:
+                continue
+            topic, schema = ch
+            if topic == M.TOPIC_CAMERA_CALIBRATION or topic == M.TOPIC_TF:
+                attr = "camera_calibration" if topic == M.TOPIC_CAMERA_CALIBRATION else "tf"
+                if getattr(rec, attr) is None:
+                    setattr(rec, attr, CLASSES[schema].FromString(r.data))
+                continue
+            if topic not in FRAME_TOPICS:
+                continue
+            where = f"{path}: {topic} message at byte offset {offset}, log_time {r.log_time}"
+            try:
+                msg = CLASSES[schema].FromString(r.data)
+            except Exception as exc:
+                raise RecordingError(f"{where}: does not parse as {schema}: {exc}") from None
+            parts = pending.setdefault(r.log_time, {"offset": offset})
+            if topic == M.TOPIC_COLOR:
+                parts["color"] = codecs.color_payload(msg, where)
+            elif topic == M.TOPIC_DEPTH:
+                parts["depth"] = codecs.decode_depth(msg, where)
+            elif topic == M.TOPIC_SIM_TRUTH:
+                parts["truth"] = msg
+                seen_truth = True
+            else:
+                parts["sync"] = msg
+                seen_sync = True
+        if pending:                       # the chunk's messages are all in: emit what is complete
+            yield from ready()
     for t in sorted(pending):
         if "color" in pending[t] and "depth" in pending[t]:
             yield emit(t)

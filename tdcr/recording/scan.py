@@ -68,7 +68,7 @@ class ChunkRef:
     end_ns: int
     uncompressed_size: int
     crc: int
-    data: bytes
+    data: Any                        # the compressed records (a view of the record's bytes)
 
 
 @dataclass
@@ -160,8 +160,9 @@ def read_summary(fh: BinaryIO, size: int) -> Summary | None:
     return out
 
 
-def _parse_chunk(buf: Any, offset: int, length: int) -> ChunkRef:
-    """A chunk record's body (`buf` holds the body only); ValueError where it is inconsistent."""
+def _parse_chunk(buf: bytes, offset: int, length: int) -> ChunkRef:
+    """A chunk record's body (`buf` holds the body only; the chunk's data stays a view of it);
+    ValueError where it is inconsistent."""
     t0, t1, usize, crc, clen = _CHUNK_HEAD.unpack_from(buf, 0)
     if clen > 8:
         raise ValueError(f"compression name of {clen} bytes")
@@ -171,7 +172,7 @@ def _parse_chunk(buf: Any, offset: int, length: int) -> ChunkRef:
     (dlen,) = struct.unpack_from("<Q", buf, 32 + clen)
     if 40 + clen + dlen != length:
         raise ValueError(f"chunk of {length} bytes says it holds {dlen} bytes of records")
-    return ChunkRef(offset, 9 + length, comp, t0, t1, usize, crc, bytes(buf[40 + clen:40 + clen + dlen]))
+    return ChunkRef(offset, 9 + length, comp, t0, t1, usize, crc, memoryview(buf)[40 + clen:40 + clen + dlen])
 
 
 def decompress(chunk: ChunkRef) -> bytes:
@@ -289,7 +290,7 @@ class Scan:
                 if length < 40 or c + 9 + length > self.size:
                     continue
                 try:
-                    ref = _parse_chunk(memoryview(mm)[c + 9:c + 9 + length], c, length)
+                    ref = _parse_chunk(mm[c + 9:c + 9 + length], c, length)
                     if ref.start_ns > ref.end_ns:
                         continue
                     decompress(ref)
