@@ -614,7 +614,7 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
                 [s.camera.width, s.camera.height] if s.camera is not None else None,
             "block_kind": split.block_kind.get(p.session, ""),
             "metadata": dict(sorted(s.meta.items())),
-        })
+        } | ({"damaged": s.damaged} if s.damaged else {}))
     manifest = {
         "format": F.FORMAT, "format_version": F.FORMAT_VERSION,
         "software": {"tdcr": _software_version(), "numpy": np.__version__, "opencv": cv2.__version__},

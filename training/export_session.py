@@ -61,6 +61,7 @@ class SessionData:
     qc_t: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     qc_flags: np.ndarray = field(default_factory=lambda: np.zeros(0, np.uint32))
     spill: tuple[str, dict[int, tuple[int, int, int]]] | None = None   # file, time -> (offset, size, kind)
+    damaged: list[dict] = field(default_factory=list)  # ranges of the recording skipped as unreadable
 
     # -- provenance -----------------------------------------------------------------------
 
@@ -336,12 +337,16 @@ def read_session(raw: Path, labels: Path, spill: Path | None = None) -> SessionD
         lab_flags=np.array([x[5] for x in labs], np.uint32).reshape(-1, k),
         qc_t=np.array([q[0] for q in qcs], np.int64), qc_flags=np.array([q[1] for q in qcs], np.uint32),
         spill=(str(spill), spill_index) if spill is not None else None,
+        damaged=[d.as_dict() for d in rec.damaged],
     )
     data.check_labels_source()
     if np.any(np.diff(data.frame_t) <= 0):
         raise SessionError(f"{raw}: /rig/frame_sync timestamps are not strictly increasing")
     if data.truncated:
         log.warning("%s: truncated recording or sidecar; exporting what was read", raw)
+    if data.damaged:
+        log.warning("%s: %d damaged range(s) skipped (%s); exporting the rest", raw, len(data.damaged),
+                    "; ".join(d.describe() for d in rec.damaged))
     return data
 
 

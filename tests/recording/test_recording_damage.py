@@ -227,3 +227,37 @@ def test_damaged_summary_keeps_every_message(session, tmp_path):
     _, want = _messages(session)
     assert got == want and not rec.damaged
     assert rec.truncated and not rec.complete and "summary after the data end" in rec.stop_reason
+
+
+def test_export_of_a_damaged_recording_names_the_lost_range(tmp_path):
+    """The exporter gets the reader's damage handling: the frames of the damaged chunk are
+    missing from the dataset, every other labelled frame is there, the manifest says what was lost."""
+    from benchmarks.export import write_synthetic_session
+    from training import dataset_format as F
+    from training.export import ExportOptions, export_dataset
+    from training.splits import SplitPolicy
+
+    raw = write_synthetic_session(tmp_path / "a.mcap", cycles=2, cycle_s=1.0, size=(96, 72), lead_s=0.2,
+                                  labels_provenance=False)     # the sidecar does not pin the bytes
+    chunks = _chunk_index(raw)
+    c = chunks[len(chunks) // 2]
+    by_chunk = _by_chunk(raw)
+    lost = {t for topic, t, _ in by_chunk[c.chunk_start_offset] if topic == M.TOPIC_FRAME_SYNC}
+    assert lost
+    opts = ExportOptions(split=SplitPolicy(kind="random"), image_size=(32, 32), crop=(0, 0, 96, 72))
+    export_dataset([raw], tmp_path / "ok", opts)
+    data = bytearray(raw.read_bytes())
+    _flip(data, c.chunk_start_offset + c.chunk_length // 2)
+    raw.write_bytes(bytes(data))
+    export_dataset([raw], tmp_path / "dmg", opts)
+
+    def times(root):
+        return {int(t) for name in ("train", "test")
+                for t in np.load(F.array_path(root, name, "frame_time_ns"))}
+    after = times(tmp_path / "dmg")
+    assert after and after.isdisjoint(lost)
+    (src,) = F.read_manifest(tmp_path / "dmg")["sources"]
+    (ok,) = F.read_manifest(tmp_path / "ok")["sources"]
+    assert src["frames"] == ok["frames"] - len(lost)             # only the damaged chunk's frames
+    assert [(d["start_ns"], d["end_ns"]) for d in src["damaged"]] == [(c.message_start_time, c.message_end_time)]
+    assert "damaged" not in ok
