@@ -92,10 +92,6 @@ class Recording:
     def session(self) -> dict[str, str]:
         return self.metadata.get("session", {})
 
-    def damage_report(self) -> str:
-        """One line per damaged range, '' when there is none."""
-        return "\n".join(f"{self.path}: {d.describe()}" for d in self.damaged)
-
 
 def open_recording(path: str | Path) -> Recording:
     """The description of a recording: metadata, attachments, and its topics when the file is

@@ -69,22 +69,31 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False,
         raise RecoverError(str(exc)) from None
     if first is None or not isinstance(first[1], R.Header):
         raise RecoverError(f"{src}: no complete MCAP header; nothing to recover")
+    made = [p for p in [out.parent, *out.parent.parents] if not p.exists()]   # folders -o creates
     try:
-        out.parent.mkdir(parents=True, exist_ok=True)
-        w = SidecarWriter(out, profile=first[1].profile, library=first[1].library)
-    except WriterError as exc:
-        cause = exc.__context__ if isinstance(exc.__context__, OSError) else None
-        raise (_write_error(out, cause) if cause else RecoverError(str(exc))) from None
-    except OSError as exc:
-        raise _write_error(out, exc) from None
-    try:
-        res = _copy(rec, records, w, progress)
-        path = w.close()
-    except OSError as exc:
-        w.abort()
-        raise _write_error(out, exc) from None
+        try:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            w = SidecarWriter(out, profile=first[1].profile, library=first[1].library)
+        except WriterError as exc:
+            cause = exc.__context__ if isinstance(exc.__context__, OSError) else None
+            raise (_write_error(out, cause) if cause else RecoverError(str(exc))) from None
+        except OSError as exc:
+            raise _write_error(out, exc) from None
+        try:
+            res = _copy(rec, records, w, progress)
+            path = w.close()
+        except OSError as exc:
+            w.abort()
+            raise _write_error(out, exc) from None
+        except BaseException:
+            w.abort()
+            raise
     except BaseException:
-        w.abort()
+        for p in made:                  # nothing left behind: not even the folders made for it
+            try:
+                p.rmdir()
+            except OSError:
+                break
         raise
     res.path = str(path)
     return res

@@ -95,3 +95,11 @@ def test_output_folder_cannot_be_made(cut, tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(Path, "mkdir", mkdir)
     assert recover_main([str(cut), "-o", str(tmp_path / "new" / "z.mcap")]) == 1
     assert "Read-only file system (EROFS)" in _only_line(capsys.readouterr().err)
+
+
+def test_folders_made_for_the_output_are_removed_again(cut, tmp_path, monkeypatch, capsys):
+    real = os.fdopen
+    monkeypatch.setattr(RW.os, "fdopen", lambda fd, mode: _FullDisk(real(fd, mode), 20_000))
+    assert recover_main([str(cut), "-o", str(tmp_path / "a" / "b" / "z.mcap")]) == 1
+    assert "ENOSPC" in _only_line(capsys.readouterr().err)
+    assert list(tmp_path.iterdir()) == []
