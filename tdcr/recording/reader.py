@@ -82,6 +82,7 @@ class Recording:
     stopped_at: int | None = None                 # byte offset where the readable part ends
     stop_reason: str = ""
     damaged: list[Damage] = field(default_factory=list)           # ranges skipped as unreadable
+    orphans: int = 0                              # messages whose channel was defined in a damaged chunk
     frames_read: int = 0
     incomplete_frames: int = 0                    # colour without depth or the reverse
 
@@ -164,6 +165,11 @@ def _batches(rec: Recording) -> Iterator[tuple[int, list]]:
         for cid, n in counts.items():
             if cid in topics:
                 rec.counts[topics[cid]] = rec.counts.get(topics[cid], 0) + n
+            else:
+                rec.orphans += n
+        if rec.orphans:
+            log.warning("%s: %d messages of channels defined only in damaged chunks cannot be read",
+                        rec.path, rec.orphans)
     rec.complete = sc.complete
     _note_damage(rec, sc)
     if sc.stopped_at is not None:

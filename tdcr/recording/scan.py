@@ -8,7 +8,9 @@ Damage: a record that does not parse, a chunk that does not decompress or fails 
 skipped and noted as a `Damage` (byte range, the time range it held where known), and reading
 goes on at the next record that is whole:
 - in a complete file (footer and summary intact, summary CRC checked), by the summary's chunk
-  index: the damaged chunk's end, or the next indexed chunk after an unparseable record;
+  index: the damaged chunk's end, or the next indexed chunk after an unparseable record (and
+  the summary's schemas and channels are handed out right after the header, so a damaged chunk
+  does not take the channel definitions later chunks need with it);
 - in a truncated one, right after a damaged chunk whose own header is consistent, else by
   scanning forward to the next chunk that parses, decompresses and passes its CRC.
 Where nothing whole follows, the file is taken as ending there (`Scan.stopped_at`).
@@ -100,6 +102,7 @@ class Summary:
     """What a complete file's summary says (CRC checked)."""
 
     chunks: list[R.ChunkIndex]
+    start: int = 0                   # byte offset of the summary section
     schemas: dict[int, R.Schema] = field(default_factory=dict)
     channels: dict[int, R.Channel] = field(default_factory=dict)
     statistics: R.Statistics | None = None
@@ -134,7 +137,7 @@ def read_summary(fh: BinaryIO, size: int) -> Summary | None:
     data = fh.read(size - 8 - _FOOTER_SIZE - start)
     if crc and zlib.crc32(tail[:_FOOTER_SIZE - 4], zlib.crc32(data)) != crc:
         return None
-    out = Summary(chunks=[])
+    out = Summary(chunks=[], start=start)
     off = 0
     try:
         while off + 9 <= len(data):
@@ -412,6 +415,11 @@ class Scan:
                     pos = nxt
                     continue
                 yield start, record
+                if op == Opcode.HEADER and self.summary is not None:
+                    # the summary's schemas and channels up front: a damaged chunk that held the
+                    # first definition of a channel does not cost the messages of later chunks
+                    for r in (*self.summary.schemas.values(), *self.summary.channels.values()):
+                        yield self.summary.start, r
                 if op == Opcode.DATA_END:
                     if self.summary is None:                # no summary that checks out follows
                         self._stop(pos, "the summary after the data end is missing or damaged "

@@ -261,3 +261,41 @@ def test_export_of_a_damaged_recording_names_the_lost_range(tmp_path):
     assert src["frames"] == ok["frames"] - len(lost)             # only the damaged chunk's frames
     assert [(d["start_ns"], d["end_ns"]) for d in src["damaged"]] == [(c.message_start_time, c.message_end_time)]
     assert "damaged" not in ok
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_flips_anywhere_lose_only_what_they_touch(session, tmp_path, seed):
+    """Flips of 1-16 bytes anywhere past the magic, in the complete file and cut short after the
+    flip: every message of a chunk the flip does not touch is read, nothing else is made up. In
+    a cut file, a damaged chunk that defined a channel also costs that channel's later messages
+    (no summary repeats the definition); they are counted as orphans."""
+    import random
+
+    chunks = _chunk_index(session)
+    by_chunk = _by_chunk(session)
+    full = set().union(*by_chunk.values())
+    first: dict[str, int] = {}            # topic -> the chunk its channel is first defined in
+    for off, r in iter_records(Recording(session)):
+        if hasattr(r, "topic") and off in by_chunk:
+            first.setdefault(r.topic, off)
+    data0 = session.read_bytes()
+    rnd = random.Random(seed)
+    for trial in range(30):
+        data = bytearray(data0)
+        n = rnd.choice([1, 4, 16])
+        at = rnd.randrange(8, len(data) - n)
+        cut = None if trial % 2 else rnd.randrange(at + n, len(data) + 1)
+        _flip(data, at, n)
+        p = tmp_path / f"f{trial}.mcap"
+        p.write_bytes(bytes(data if cut is None else data[:cut]))
+        rec, got = _messages(p)
+        hit = {c.chunk_start_offset for c in chunks
+               if c.chunk_start_offset < at + n and at < c.chunk_start_offset + c.chunk_length}
+        whole = [c for c in chunks if cut is None or c.chunk_start_offset + c.chunk_length <= cut]
+        want = set().union(*(by_chunk[c.chunk_start_offset] for c in whole if c.chunk_start_offset not in hit))
+        if cut is not None:                  # no summary: the channels defined in a damaged chunk are lost
+            gone = {t for t, off in first.items() if off in hit}
+            want = {m for m in want if m[0] not in gone}
+        assert got <= full, (trial, at, n, cut)
+        assert want <= got, (trial, at, n, cut, [d.describe() for d in rec.damaged], rec.stop_reason)
+        assert all(d.offset < at + n for d in rec.damaged)      # a damaged record holds the flip
