@@ -100,7 +100,7 @@ def recover(src: str | Path, dst: str | Path | None = None, force: bool = False,
 
 
 def _copy(rec: Recording, records: Any, w: SidecarWriter, progress: bool) -> RecoverResult:
-    from tqdm import tqdm
+    from tdcr.progress import bar as progress_bar
 
     m = w.mcap
     schema_ids: dict[int, int] = {}
@@ -109,7 +109,7 @@ def _copy(rec: Recording, records: Any, w: SidecarWriter, progress: bool) -> Rec
     n_msg = n_att = n_meta = 0
     chunk_offsets: set[int] = set()
     last_t = 0
-    bar = tqdm(total=rec.size or None, unit="B", unit_scale=True, desc="recover", disable=not progress)
+    bar = progress_bar(total=rec.size or None, unit="B", unit_scale=True, desc="recover", enabled=progress)
     done = 0
     try:
         for offset, r in records:
