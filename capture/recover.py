@@ -24,7 +24,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--force", action="store_true", help="replace an existing output file")
     args = ap.parse_args(argv)
     try:
-        res = recover(args.recording, args.output, force=args.force, progress=True)   # drawn only on a terminal (tdcr.progress)
+        # the bar is drawn only on a terminal (tdcr.progress)
+        res = recover(args.recording, args.output, force=args.force, progress=True)
     except RecoverError as exc:
         print(f"tdcr recover: {exc}", file=sys.stderr)
         return 1
