@@ -54,7 +54,8 @@ def _intrinsics_of(cal: Any, where: str) -> Intrinsics:
     c = codecs.decode_calibration(cal, where)
     model = "brown_conrady" if c.model in ("plumb_bob", "brown_conrady", "") else c.model
     D = tuple(float(d) for d in c.D) or (0.0,) * 5
-    return Intrinsics(c.width, c.height, c.fx, c.fy, c.cx, c.cy, model, D)
+    K = c.K
+    return Intrinsics(c.width, c.height, float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), model, D)
 
 
 class McapReplayCamera:

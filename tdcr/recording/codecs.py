@@ -251,14 +251,21 @@ def color_payload(msg: Any, where: str) -> tuple[str, Any]:
         if fmt not in ("jpeg", "jpg", "png"):
             raise RecordingError(f"{where}: colour format {msg.format!r} not supported (jpeg, png)")
         return fmt, msg.data
-    if msg.encoding not in ("rgb8", "bgr8"):
-        raise RecordingError(f"{where}: colour encoding {msg.encoding!r}, expected rgb8 or bgr8 (or jpeg)")
-    h, w, step = msg.height, msg.width, msg.step or 3 * msg.width
-    if len(msg.data) < h * step or step < 3 * w:
-        raise RecordingError(f"{where}: colour image {w}x{h} step {step} needs {h * step} bytes, "
+    rows = _raw_rows(msg, ("rgb8", "bgr8"), 3, "colour", "rgb8 or bgr8 (or jpeg)", where)
+    return msg.encoding, rows.reshape(msg.height, msg.width, 3)
+
+
+def _raw_rows(msg: Any, encodings: tuple[str, ...], px_bytes: int, what: str, expected: str,
+              where: str) -> np.ndarray:
+    """The pixel rows of a RawImage, uint8 [height, width * px_bytes] (a view of its bytes),
+    after checking its encoding and that its data holds `height` rows of `step` bytes."""
+    if msg.encoding not in encodings:
+        raise RecordingError(f"{where}: {what} encoding {msg.encoding!r}, expected {expected}")
+    h, w, step = msg.height, msg.width, msg.step or px_bytes * msg.width
+    if len(msg.data) < h * step or step < px_bytes * w:
+        raise RecordingError(f"{where}: {what} image {w}x{h} step {step} needs {h * step} bytes, "
                              f"has {len(msg.data)}")
-    a = np.frombuffer(msg.data, np.uint8, count=h * step).reshape(h, step)[:, : 3 * w]
-    return msg.encoding, a.reshape(h, w, 3)
+    return np.frombuffer(msg.data, np.uint8, count=h * step).reshape(h, step)[:, : px_bytes * w]
 
 
 def decode_color_payload(fmt: str, data: Any, where: str, order: str | None = None) -> tuple[np.ndarray, str]:
@@ -292,14 +299,7 @@ def decode_color(msg: Any, where: str, order: str | None = "rgb") -> np.ndarray:
 
 def decode_depth(msg: Any, where: str) -> np.ndarray:
     """The HxW uint16 image (depth units) of a /camera/depth RawImage: a view of its bytes."""
-    if msg.encoding not in ("16UC1", "mono16"):
-        raise RecordingError(f"{where}: depth encoding {msg.encoding!r}, expected 16UC1")
-    h, w, step = msg.height, msg.width, msg.step or 2 * msg.width
-    if len(msg.data) < h * step or step < 2 * w:
-        raise RecordingError(f"{where}: depth image {w}x{h} step {step} needs {h * step} bytes, "
-                             f"has {len(msg.data)}")
-    a = np.frombuffer(msg.data, dtype="<u2", count=h * step // 2).reshape(h, step // 2)
-    return a[:, :w]
+    return _raw_rows(msg, ("16UC1", "mono16"), 2, "depth", "16UC1", where).view("<u2")
 
 
 def quaternion_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -343,22 +343,6 @@ class CameraIntrinsics:
     K: np.ndarray                  # 3x3
     D: np.ndarray                  # distortion coefficients
     model: str
-
-    @property
-    def fx(self) -> float:
-        return float(self.K[0, 0])
-
-    @property
-    def fy(self) -> float:
-        return float(self.K[1, 1])
-
-    @property
-    def cx(self) -> float:
-        return float(self.K[0, 2])
-
-    @property
-    def cy(self) -> float:
-        return float(self.K[1, 2])
 
 
 def decode_calibration(cal: Any, where: str) -> CameraIntrinsics:

@@ -377,11 +377,9 @@ class Scan:
                     if self.summary is None and op in _KNOWN and self._find_chunk(fh, start + 1) is None:
                         self._stop(start, why)          # a record cut short: the file's end
                         return
-                    nxt = self._damaged(fh, start, why, None)
-                    if nxt is None:
-                        self._stop(start, why)
+                    pos = self._skip(fh, start, why)
+                    if pos is None:
                         return
-                    pos = nxt
                     continue
                 if op in _SKIPPED:
                     continue
@@ -393,11 +391,9 @@ class Scan:
                     try:
                         ref = _parse_chunk(body, start, length)
                     except (ValueError, UnicodeDecodeError, struct.error) as exc:
-                        nxt = self._damaged(fh, start, f"chunk does not parse: {exc}", None)
-                        if nxt is None:
-                            self._stop(start, f"chunk does not parse: {exc}")
+                        pos = self._skip(fh, start, f"chunk does not parse: {exc}")
+                        if pos is None:
                             return
-                        pos = nxt
                         continue
                     self._compressions.add(ref.compression)
                     yield start, ref
@@ -407,12 +403,9 @@ class Scan:
                     stream = ReadDataStream(BytesIO(body))
                     record = R.Message.read(stream, length) if op == Opcode.MESSAGE else _TOP_LEVEL[op].read(stream)
                 except Exception as exc:   # a record garbled
-                    why = f"record (opcode {op}) does not parse: {type(exc).__name__}: {exc}"
-                    nxt = self._damaged(fh, start, why, None)
-                    if nxt is None:
-                        self._stop(start, why)
+                    pos = self._skip(fh, start, f"record (opcode {op}) does not parse: {type(exc).__name__}: {exc}")
+                    if pos is None:
                         return
-                    pos = nxt
                     continue
                 yield start, record
                 if op == Opcode.HEADER and self.summary is not None:
@@ -429,6 +422,14 @@ class Scan:
                 if op == Opcode.FOOTER:
                     self.complete = True
                     return
+
+    def _skip(self, fh: BinaryIO, at: int, why: str) -> int | None:
+        """Where to read on after an unreadable record at `at`; None (and the file ends there)
+        when nothing whole follows."""
+        nxt = self._damaged(fh, at, why, None)
+        if nxt is None:
+            self._stop(at, why)
+        return nxt
 
     def _stop(self, at: int, why: str) -> None:
         self.stopped_at, self.stop_reason = at, why
