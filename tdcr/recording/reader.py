@@ -197,7 +197,7 @@ def _track(rec: Recording, r: Any, schemas: dict[int, str], topics: dict[int, st
 def _note_damage(rec: Recording, sc: Scan) -> None:
     for d in sc.damage[len(rec.damaged):]:
         rec.damaged.append(d)
-        log.warning("%s: %s; reading on after it", rec.path, d.describe())
+        log.debug("%s: %s; reading on after it", rec.path, d.describe())   # the stages report it
 
 
 class _Decoders:
