@@ -166,3 +166,23 @@ def test_sync_error_is_the_interpolated_q_against_the_true_encoder_q(monkeypatch
     assert [p for p, _ in logged] == ["plots/sync/q_error_vs_truth_um"] * 2
     assert np.allclose([v for _, v in logged], [3.0, 5.0])
     assert not conv.q_sync and not conv.q_true
+
+
+def test_damaged_recording_is_shown_with_a_notice(tmp_path, caplog):
+    """The viewer reads through the one reader: a damaged chunk costs its own frames, the rest
+    is shown and the lost range is named."""
+    from tdcr.recording.scan import read_summary
+
+    session = write_session(tmp_path / "s.mcap", frames=12)
+    with open(session, "rb") as fh:
+        chunks = read_summary(fh, session.stat().st_size).chunks
+    c = chunks[len(chunks) // 2]
+    data = bytearray(session.read_bytes())
+    data[c.chunk_start_offset + c.chunk_length // 2] ^= 0xFF
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    rrd = tmp_path / "bad.rrd"
+    assert main([str(bad), "--save", str(rrd)]) == 0
+    assert f"{c.message_start_time}..{c.message_end_time} ns" in caplog.text
+    rows = _rows_per_entity(rrd)
+    assert 0 < rows[("/camera/color", "EncodedImage")] < 12
