@@ -1,4 +1,4 @@
-"""The zstd level of a RecordingWriter reaches the chunks, and nobody else's."""
+"""The zstd level of a RecordingWriter reaches its chunks, and nobody else's."""
 
 from __future__ import annotations
 
@@ -6,15 +6,22 @@ import threading
 
 import numpy as np
 import pytest
-from mcap.reader import make_reader
 
 from capture import writer as W
-from tdcr import zstd_level
+from tdcr import messages as M
+from tdcr.recording import iter_messages
+from tdcr.recording.reader import Recording
+from tdcr.recording.scan import read_summary
 
 
 def _depthish(seed: int) -> np.ndarray:
     rng = np.random.default_rng(seed)
     return (400 + np.cumsum(rng.integers(-2, 3, (120, 160)), axis=1)).astype(np.uint16)
+
+
+def _chunk_sizes(path) -> list[int]:
+    with open(path, "rb") as fh:
+        return [c.compressed_size for c in read_summary(fh, path.stat().st_size).chunks]
 
 
 def _record(path, level: int) -> tuple[int, list[np.ndarray]]:
@@ -24,43 +31,38 @@ def _record(path, level: int) -> tuple[int, list[np.ndarray]]:
     for i, d in enumerate(frames):
         w.write("/camera/depth", W.depth_message(d, 1_000 + i), 1_000 + i)
     w.close()
-    with open(path, "rb") as fh:
-        summary = make_reader(fh).get_summary()
-        sizes = [c.compressed_size for c in summary.chunk_indexes]
-    return sum(sizes), frames
+    return sum(_chunk_sizes(path)), frames
 
 
 def test_levels_differ_and_read_back(tmp_path):
     small, frames = _record(tmp_path / "l19.mcap", 19)
     big, _ = _record(tmp_path / "l1.mcap", 1)
     assert small < big                       # the level was used, not zstandard's default
-    from foxglove_schemas_protobuf.RawImage_pb2 import RawImage
-    with open(tmp_path / "l19.mcap", "rb") as fh:
-        got = []
-        for _, _, msg in make_reader(fh).iter_messages():
-            m = RawImage()
-            m.ParseFromString(msg.data)
-            got.append(np.frombuffer(m.data, "<u2").reshape(m.height, m.width))
+    got = [np.frombuffer(m.proto.data, "<u2").reshape(m.proto.height, m.proto.width)
+           for m in iter_messages(Recording(tmp_path / "l19.mcap"), [M.TOPIC_DEPTH])]
     assert all(np.array_equal(a, b) for a, b in zip(got, frames)) and len(got) == len(frames)
 
 
-def test_other_threads_keep_the_default():
+def test_the_level_is_the_writers_own(tmp_path):
+    """Two writers at different levels, interleaved on one thread: each compresses at its own
+    level (nothing process- or thread-wide), and the mcap library's writer is left alone."""
     import mcap.writer as mw
     import zstandard
 
-    data = b"".join(_depthish(i).tobytes() for i in range(20))
-    out = {}
-    zstd_level.set_level(19)                 # this thread only
-    try:
-        mine = mw.zstandard.compress(data)
-        t = threading.Thread(target=lambda: out.setdefault("other", mw.zstandard.compress(data)))
-        t.start()
-        t.join()
-    finally:
-        zstd_level.set_level(zstd_level.DEFAULT_LEVEL)
-    assert mine == zstandard.ZstdCompressor(level=19).compress(data)
-    assert out["other"] == zstandard.compress(data)          # what mcap did before
-    assert len(mine) < len(out["other"])
+    data = [_depthish(i) for i in range(6)]
+    writers = {lv: W.RecordingWriter(tmp_path / f"i{lv}.mcap", W.WriterConfig(zstd_level=lv)) for lv in (1, 19)}
+    for w in writers.values():
+        w.open()
+    for i, d in enumerate(data):
+        for w in writers.values():
+            w.write("/camera/depth", W.depth_message(d, 1_000 + i), 1_000 + i)
+    sizes = {}
+    for lv, w in writers.items():
+        w.close()
+        sizes[lv] = sum(_chunk_sizes(w.path))
+    alone, _ = _record(tmp_path / "alone19.mcap", 19)
+    assert sizes[19] == alone < sizes[1]
+    assert mw.zstandard is zstandard
 
 
 @pytest.mark.parametrize("level", [0, 23, -8, 1.5])
@@ -87,7 +89,6 @@ def test_a_writer_used_from_a_new_thread_compresses_at_its_level(tmp_path):
         else:
             body()
         w.close()
-        with open(path, "rb") as fh:
-            return [c.compressed_size for c in make_reader(fh).get_summary().chunk_indexes]
+        return _chunk_sizes(path)
     assert record(tmp_path / "t19.mcap", 19, True) == record(tmp_path / "m19.mcap", 19, False)
     assert record(tmp_path / "t19b.mcap", 19, True) != record(tmp_path / "t1.mcap", 1, True)
