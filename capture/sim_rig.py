@@ -55,6 +55,8 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
             world = SimWorld(_world_config(WorldConfig, as_load(cfg.load), cfg), clock)
         if made:
             world.snapshot(np.zeros(4))     # compile (or load) the render kernels before any frame
+        # the embedded truth calibration's marker colours, rendered while the clock still stands
+        markers = None if cfg.calibration else _marker_colours(world)
         if paced and not cfg.fast_factor > 0:
             # the clock waits for a late render (and for the daemon), so nothing is gained by
             # running slower than this when rendering is slow: the session just takes longer
@@ -97,7 +99,7 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     if cfg.calibration:
         apply_calibration(rig, load_calibration(Path(cfg.calibration)), cfg.calibration)
     else:
-        cal = _sim_calibration(world, fake_cam)
+        cal = _sim_calibration(world, fake_cam, markers)
         if cal is not None:
             apply_calibration(rig, cal, SIM_TRUTH)
         else:
@@ -129,7 +131,7 @@ def _robot_of(world: Any) -> dict:
     return robot.to_dict() if hasattr(robot, "to_dict") else dict(robot)
 
 
-def _sim_calibration(world: Any, fake_cam: FakeD435) -> Calibration | None:
+def _sim_calibration(world: Any, fake_cam: FakeD435, markers: Any = None) -> Calibration | None:
     """A Calibration holding the simulated camera's true figures, every section marked
     `sim_truth` (a measured one comes from `tdcr calibrate` on the simulated rig, --calibration)."""
     camera = getattr(world, "camera", None)
@@ -143,7 +145,7 @@ def _sim_calibration(world: Any, fake_cam: FakeD435) -> Calibration | None:
         depth=DepthCal(depth_scale_m=float(truth["depth_scale_m"]),
                        depth_bias_m=float(truth.get("depth_bias_m", 0.0)), method="sim_truth"),
         extrinsics=ExtrinsicsCal.from_matrix(np.asarray(truth["base_T_camera"], float), method="sim_truth"),
-        markers=_marker_colours(world),
+        markers=markers,
         notes={"source": SIM_TRUTH, "by": "capture.sim_rig (no --calibration given)",
                "markers": "fitted on the renderer's marker pixels"})
 

@@ -53,7 +53,7 @@ def test_each_injected_fault_fails_its_check(tmp_path, sim_cal):
     cal_path = save_calibration(cal, tmp_path / "calibration.json")
 
     def before_open(rig):
-        cam = rig.fake_camera                          # a D435 on a USB 2 port
+        cam = rig.sim.camera                          # a D435 on a USB 2 port
         cam.fake = dataclasses.replace(cam.fake, usb_type="2.1")
         cam.unplug()
         cam.replug()
@@ -61,9 +61,9 @@ def test_each_injected_fault_fails_its_check(tmp_path, sim_cal):
     fakes = {}
 
     def after_open(rig):
-        fakes["camera"] = rig.fake_camera
-        threading.Timer(1.0, rig.fake_camera.drop_frames, (3,)).start()     # once frames flow
-        ctrl = rig.fake_controller
+        fakes["camera"] = rig.sim.camera
+        threading.Timer(1.0, rig.sim.camera.drop_frames, (3,)).start()     # once frames flow
+        ctrl = rig.sim.controller
         threading.Timer(1.0, ctrl.drop_next, (7,)).start()
         ctrl.cfg = dataclasses.replace(ctrl.cfg, mcu_jitter_us=3000.0)    # a bad PING time stamp
         ctrl.press_estop()

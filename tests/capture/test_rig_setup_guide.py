@@ -48,7 +48,7 @@ def test_the_guide_runs_on_the_simulated_rig(tmp_path):
                OMP_NUM_THREADS="1")
     for args in cmds:
         argv = _on_the_fake_rig(args)
-        res = subprocess.run([sys.executable, "-m", "tdcr.cli", "-q", *argv], cwd=tmp_path, env=env,
+        res = subprocess.run([sys.executable, "-m", "tdcr_cli", "-q", *argv], cwd=tmp_path, env=env,
                              capture_output=True, text=True, timeout=240)
         assert res.returncode == 0, f"tdcr {shlex.join(argv)} exited {res.returncode}:\n{res.stdout}\n{res.stderr}"
     assert (tmp_path / "recordings" / "first" / "first.labels.mcap").is_file()
@@ -60,7 +60,7 @@ def test_hardware_commands_parse(args):
     """The commands that need the camera: their tool's parser takes them as written."""
     import importlib
 
-    from tdcr.cli import COMMANDS
+    from tdcr_cli.main import COMMANDS
 
     module = importlib.import_module(COMMANDS[args[0]][0])
     module.build_parser().parse_args(args[1:])          # SystemExit(2) on a flag it lacks
