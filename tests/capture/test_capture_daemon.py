@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 import capture.daemon as daemon
+import capture.status
 from capture.daemon import SessionConfig, record
 from tdcr import messages as M
 from tdcr.clock import ScaledClock
@@ -166,7 +167,7 @@ def test_disk_nearly_full_stops_cleanly(tmp_path, monkeypatch):
     def fake_free(path):
         calls["n"] += 1
         return 10**12 if calls["n"] < 8 else 10**6
-    monkeypatch.setattr(daemon, "disk_free_bytes", fake_free)
+    monkeypatch.setattr(capture.status, "disk_free_bytes", fake_free)
     s = record(_cfg(tmp_path, duration_s=30.0, min_free_mb=100.0), stub_rig(ScaledClock(4.0)))
     assert s.stop_reason.startswith("disk nearly full")
     assert s.duration_s < 10
@@ -183,7 +184,7 @@ def test_refuses_to_start_without_space_or_with_a_bad_program(tmp_path, monkeypa
     with pytest.raises(ProgramError, match="bend_deg 90"):
         record(_cfg(tmp_path, program=str(bad)), rig)
     assert rig.controller.commands == [] and not list(tmp_path.glob("*.mcap*"))
-    monkeypatch.setattr(daemon, "disk_free_bytes", lambda p: 5 * 10**6)
+    monkeypatch.setattr(capture.status, "disk_free_bytes", lambda p: 5 * 10**6)
     with pytest.raises(daemon.CaptureError, match="MB free"):
         record(_cfg(tmp_path, min_free_mb=100.0), rig)
 

@@ -1,0 +1,97 @@
+"""The camera thread: frames of the session window into the frame queue, gaps and losses counted."""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+
+from capture.cameras.base import RGBDFrame
+from capture.session.queues import STOP
+from capture.session.state import Session
+
+log = logging.getLogger(__name__)
+
+
+def camera_loop(sess: Session) -> None:
+    sess.register_thread("camera")
+    cfg, clock = sess.cfg, sess.clock
+    cam = sess.rig.camera
+    gap_ns = int(max(cfg.gap_after_s, 10 / cfg.fps) * 1e9)
+    last_seen = clock.now_ns()
+    in_gap = False
+    first_in_window = True
+    last_in_t: int | None = None
+    try:
+        while not sess.ending.is_set():
+            try:
+                frame = cam.read(timeout_s=0.2)
+            except Exception as exc:  # a driver error is a gap, not the end
+                log.debug("camera read: %s", exc)
+                frame = None
+                clock.sleep(0.05)
+            now = clock.now_ns()
+            if frame is None:
+                if not in_gap and now - last_seen > gap_ns:
+                    in_gap = True
+                    sess.event("error", "camera_gap", f"no camera frame for {(now - last_seen) / 1e9:.2f} s")
+                if now - last_seen > cfg.device_timeout_s * 1e9:
+                    sess.event("error", "camera_timeout",
+                               f"camera gone {(now - last_seen) / 1e9:.1f} s > {cfg.device_timeout_s} s")
+                    sess.request_stop("camera lost")
+                continue
+            if in_gap:
+                in_gap = False
+                sess.event("warning", "camera_back",
+                           f"camera frames again after {(now - last_seen) / 1e9:.2f} s (frame {frame.frame_number})")
+            last_seen = now
+            if frame.timestamp_ns < sess.t_start:
+                continue
+            if frame.timestamp_ns >= sess.t_end:
+                _count_end_losses(sess, frame, last_in_t)
+                sess.request_stop("duration reached")
+                break
+            last_in_t = frame.timestamp_ns
+            sess.stats.add("frames_in")
+            if first_in_window:
+                first_in_window = False
+                period = 1e9 / cfg.fps                   # of its reported losses, count those
+                inside = int((frame.timestamp_ns - sess.t_start) // period)   # inside the window
+                frame.dropped_before = min(int(frame.dropped_before), inside)
+                if inside > frame.dropped_before:
+                    sess.event("info", "camera_first_frame",
+                               f"first frame {(frame.timestamp_ns - sess.t_start) / 1e9:.3f} s after "
+                               f"the session start (frame {frame.frame_number})")
+            if frame.dropped_before:
+                sess.stats.add("dropped_camera", int(frame.dropped_before))
+                sess.event("warning", "frame_drop",
+                           f"camera lost {frame.dropped_before} frame(s) before frame {frame.frame_number}")
+            try:
+                sess.frame_q.put_nowait(frame)
+                sess.stats.peak("frame_q_max", sess.frame_q.qsize())
+                sess.pacer.pace()
+            except queue.Full:
+                sess.stats.add("dropped_queue")
+                with sess.reason_lock:
+                    sess.queue_drops_pending += 1
+                sess.event("warning", "frame_drop",
+                           f"frame {frame.frame_number} dropped: frame queue full ({cfg.frame_queue}), "
+                           f"encoder/writer behind")
+    except BaseException as exc:
+        sess.fail("camera thread", exc)
+    finally:
+        sess.camera_done.set()
+        sess.frame_q.put(STOP)
+
+
+def _count_end_losses(sess: Session, frame: RGBDFrame, last_in_t: int | None) -> None:
+    """The first frame after the window reports losses; count those exposed inside it."""
+    if not frame.dropped_before or last_in_t is None:
+        return
+    period = 1e9 / sess.cfg.fps
+    inside = max(0, math.ceil((sess.t_end - last_in_t) / period) - 1)
+    n = min(int(frame.dropped_before), inside)
+    if n:
+        sess.stats.add("dropped_camera", n)
+        sess.event("warning", "frame_drop", f"camera lost {n} frame(s) at the end of the session "
+                                            f"(reported by frame {frame.frame_number})")

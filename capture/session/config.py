@@ -1,0 +1,100 @@
+"""A session's settings and its summary."""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from capture import writer as W
+from capture.cameras.base import CameraConfig
+
+
+class CaptureError(RuntimeError):
+    """A session could not start or had to stop on an error; the message says why."""
+
+
+@dataclass
+class SessionConfig:
+    rig: str = "fake"                       # "fake" or a rig.yaml path
+    program: str = "programs/cycles.yaml"
+    load: str = "free"                      # free | fe1 | fe2 | fe3 (sim.loads presets)
+    out_dir: str = "recordings"
+    duration_s: float | None = None         # None: the program's duration + tail_s
+    tail_s: float = 0.5                     # recorded after the program ends (robot at rest)
+    operator: str = ""
+    note: str = ""
+    fast: bool = False                      # simulated rig only: run on a capture.pacing.PacedClock
+    fast_factor: float = 0.0                # x real time; 0: capture.rig.DEFAULT_FAST_FACTOR (8)
+    render_process: bool = False            # simulated rig: its camera renders in a child process
+    calibration: str | None = None          # calibration.json (else the rig's / sim truth)
+    color_format: str = "jpeg"
+    compression: str = "zstd"               # MCAP chunks: zstd (smaller) | lz4 (less CPU) | none
+    zstd_level: int = 1                     # 1: half the CPU of 3 for ~12 % bigger files
+    jpeg_quality: int = 90
+    fps: int = 30
+    width: int = 640
+    height: int = 480
+    session_name: str | None = None         # default: <UTC time>_<load>_<program>
+    min_free_mb: float = 1024.0             # stop (cleanly) below this much free disk
+    device_timeout_s: float = 10.0          # a device gone this long ends the session
+    gap_after_s: float = 0.5                # no data this long counts as a device gap
+    sync_wait_s: float = 0.1                # how long a frame waits for an encoder sample after it
+    settle_s: float = 1.0                   # devices stream at least this long before the session
+    camera_offset_quantile: float = 0.03    # camera clock line: this quantile above the envelope
+    settle_max_s: float = 5.0               # ... and until both clock fits have their drift, or this
+    frame_queue: int = 32
+    write_queue: int = 32
+    flush_interval_s: float = 0.5
+    status: bool = True
+    status_interval_s: float = 1.0
+    seed: int = 0
+
+    def writer_config(self) -> W.WriterConfig:
+        return W.WriterConfig(color_format=self.color_format, jpeg_quality=self.jpeg_quality,
+                              flush_interval_s=self.flush_interval_s, compression=self.compression,
+                              zstd_level=self.zstd_level)
+
+    def camera_config(self, serial: str | None = None) -> CameraConfig:
+        return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
+                            reconnect_timeout_s=self.device_timeout_s,
+                            clock_offset_quantile=self.camera_offset_quantile)
+
+
+@dataclass
+class SessionSummary:
+    path: str
+    session: str
+    stop_reason: str
+    frames: int
+    dropped_frames: int
+    dropped_camera: int
+    dropped_queue: int
+    frame_gaps: int                     # frame-number jumps not reported by anyone (expect 0)
+    first_frame: int
+    last_frame: int
+    encoder_samples: int
+    encoder_rate_hz: float
+    commands: int
+    events: int
+    duration_s: float                   # host-clock seconds recorded
+    wall_s: float
+    fps: float
+    bytes: int
+    mb_per_s: float                     # per recorded second
+    frame_q_max: int
+    write_q_max: int
+    sync_flags: dict = field(default_factory=dict)
+    thread_cpu_s: dict = field(default_factory=dict)   # daemon thread name -> CPU seconds
+    sim_thread_cpu_s: dict = field(default_factory=dict)  # simulated devices' threads (fake rig)
+    daemon_cpu_s: float = 0.0
+    process_cpu_s: float = 0.0
+    clock_factor: float = 1.0
+    clock_held_wall_s: float = 0.0      # fast mode: wall time the simulated clock stood still
+    camera_latency_s: float | None = None
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    def line(self) -> str:
+        return (f"{self.path}: {self.frames} frames in {self.duration_s:.1f} s ({self.fps:.1f} fps), "
+                f"{self.dropped_frames} dropped, encoders {self.encoder_rate_hz:.0f} Hz, "
+                f"{self.bytes / 1e6:.1f} MB, stop: {self.stop_reason}")
