@@ -82,7 +82,7 @@ def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[A
                                           f"{c.dropped_frames} dropped")
         end_ns = sess.clock.now_ns()
         cpu = cpu_use(sess, cpu0)
-        final = phases.close_session(sess, c, end_ns)
+        final = phases.close_session(sess, threads, c, end_ns)
     except BaseException:
         phases.abort(sess, threads)
         raise

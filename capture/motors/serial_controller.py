@@ -56,6 +56,7 @@ class ControllerError(RuntimeError):
     """The controller cannot be opened or refused the handshake (message names the port)."""
 
 
+RECONNECT_PAUSE_S = 0.05    # wall time between two tries to reopen a lost port
 PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
 # the silence timeout counts only time this reader was there to hear: a loop turn that took
 # longer than this (wall) means the process was not scheduled (a loaded host; in the simulated
@@ -213,6 +214,7 @@ class SerialController:
         self.info: P.Info | None = None
         self._thread: threading.Thread | None = None
         self._running = False
+        self._closing = threading.Event()      # close(): every wait of the reader ends
         self._connected = False
         self._lost_at = 0
         self._last_rx_ns = 0
@@ -230,6 +232,7 @@ class SerialController:
     def open(self) -> None:
         if self._running:
             return
+        self._closing.clear()
         try:
             self._connect()
         except (serial.SerialException, OSError) as exc:
@@ -244,6 +247,7 @@ class SerialController:
 
     def close(self) -> None:
         self._running = False
+        self._closing.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
@@ -506,7 +510,7 @@ class SerialController:
     def _pump_until(self, done: Callable[[], bool], timeout_ns: int) -> bool:
         deadline = self.clock.now_ns() + timeout_ns
         while not done():
-            if self.clock.now_ns() > deadline:
+            if self.clock.now_ns() > deadline or self._closing.is_set():
                 return False
             self._read_once()
         return True
@@ -610,7 +614,10 @@ class SerialController:
                     log.error("motor controller at %s still away after %.1f s: %s",
                               self.cfg.port, waited * 1e-9, exc)
                     self._emit("reconnect_timeout", waited)
-                self.clock.sleep(0.05 * self.clock.factor)   # 50 ms of real time between tries
+                # RECONNECT_PAUSE_S of wall time between tries, not of the session clock: a
+                # held clock (fast mode, a camera nobody reads any more) must not keep close() waiting
+                if self._closing.wait(RECONNECT_PAUSE_S):
+                    return
                 continue
             gap = self.clock.now_ns() - lost_at
             self._stats["reconnects"] += 1

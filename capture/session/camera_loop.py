@@ -5,6 +5,8 @@ from __future__ import annotations
 import logging
 import math
 import queue
+import time
+from typing import Any
 
 from capture.cameras.base import RGBDFrame
 from capture.session.queues import STOP
@@ -82,6 +84,20 @@ def camera_loop(sess: Session) -> None:
     finally:
         sess.camera_done.set()
         sess.frame_q.put(STOP)
+        _take_until_released(sess, cam)
+
+
+def _take_until_released(sess: Session, cam: Any) -> None:
+    """Frames after the end are taken from the driver and dropped until the other threads
+    have ended: a camera on a clock that can be held (fast mode) stands at a frame until the
+    host takes it, and the program's last acknowledgements and the encoder's last waits need
+    that clock to go on."""
+    while not sess.camera_release.is_set():
+        try:
+            cam.read(timeout_s=0.05)
+        except Exception as exc:
+            log.debug("camera read after the end: %s", exc)
+            time.sleep(0.01)
 
 
 def _count_end_losses(sess: Session, frame: RGBDFrame, last_in_t: int | None) -> None:

@@ -68,11 +68,23 @@ def _tendon_state_at(sess: Session, t: int, wait_ns: int):
         try:
             while res is None:
                 sess.clock.sleep(0.002)
-                res = sess.history.resolve(t, sess.clock.now_ns(), wait_ns)
+                now = sess.clock.now_ns()
+                if _reports_stopped(sess, now):
+                    now = t + wait_ns            # no report is coming: resolve as after the wait
+                res = sess.history.resolve(t, now, wait_ns)
         finally:
             sess.pacer.pace(blocked=False)
     sess.history.trim_before(t - 1_000_000_000)
     return res
+
+
+def _reports_stopped(sess: Session, now: int) -> bool:
+    """The session is stopping and the controller has been silent for a gap: frames still
+    queued do not wait for a report after them."""
+    if not sess.ending.is_set():
+        return False
+    latest = sess.history.latest_ns()
+    return latest is None or now - latest > sess.cfg.gap_after_s * 1e9
 
 
 def _encode_one(sess: Session, frame: RGBDFrame, wcfg: W.WriterConfig, wait_ns: int, last_t: int) -> None:

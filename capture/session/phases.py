@@ -33,6 +33,8 @@ log = logging.getLogger(__name__)
 SETTLE_CAMERA_FRAMES = 15       # frames in the camera's clock fit before a session starts
 START_DELAY_S = 0.05            # the session starts this long after the devices have settled
 JOIN_TIMEOUT_S = 30.0           # a thread not done this long after the end is logged
+ABORT_JOIN_TIMEOUT_S = 5.0      # ... after an error in the main thread
+WRITER_THREAD, CAMERA_THREAD = "cap-writer", "cap-camera"
 
 
 # ---------------------------------------------------------------- check
@@ -165,19 +167,36 @@ def run(sess: Session, threads: list[threading.Thread]) -> None:
         if clock.now_ns() >= sess.t_end + int(max(1.0, 10 / cfg.fps) * 1e9):
             sess.request_stop("duration reached (no frame at the end)")  # camera stalled at the end
         time.sleep(0.02)
-    for th in threads:
-        th.join(timeout=JOIN_TIMEOUT_S)
-        if th.is_alive():
-            log.error("thread %s did not finish", th.name)
+    join(sess, threads, JOIN_TIMEOUT_S)
     sess.serial_open = False
 
 
+def join(sess: Session, threads: list[threading.Thread], timeout_s: float) -> None:
+    """The threads ended, the camera's last: it keeps the clock going until the others are done."""
+    for th in threads:
+        if th.name != CAMERA_THREAD:
+            th.join(timeout=timeout_s)
+    sess.camera_release.set()
+    for th in threads:
+        th.join(timeout=timeout_s)
+        if th.is_alive():
+            log.error("thread %s did not finish", th.name)
+
+
+def writer_busy(threads: list[threading.Thread]) -> bool:
+    """The writer thread still runs: the file must not be touched (it may be writing)."""
+    return any(th.name == WRITER_THREAD and th.is_alive() for th in threads)
+
+
 # ---------------------------------------------------------------- close
-def close_session(sess: Session, counters: Counters, end_ns: int) -> Path:
+def close_session(sess: Session, threads: list[threading.Thread], counters: Counters, end_ns: int) -> Path:
     """The last records (the light queue's rest, `session_end`) and the file finished; on a
-    failing writer (disk) the file is still finished if it can be. Returns the file's path."""
+    failing writer (disk) the file is still finished if it can be. A writer thread that has
+    not ended leaves the file as it is (`tdcr recover` finishes it). Returns the file's path."""
     w = sess.writer
     assert w is not None
+    if writer_busy(threads):
+        return _left_unfinished(sess, w)
     c = counters
     try:
         sess.drain_light(w)
@@ -203,11 +222,20 @@ def close_session(sess: Session, counters: Counters, end_ns: int) -> Path:
 def abort(sess: Session, threads: list[threading.Thread]) -> None:
     """An error in the main thread: the threads stopped, the file finished with what it has."""
     sess.request_stop("error")
-    for th in threads:
-        th.join(timeout=5.0)
-    if sess.writer is not None and sess.writer._w is not None:
+    join(sess, threads, ABORT_JOIN_TIMEOUT_S)
+    if sess.writer is not None and writer_busy(threads):
+        _left_unfinished(sess, sess.writer)
+    elif sess.writer is not None and sess.writer._w is not None:
         try:
             final_err = sess.writer.close()
             log.error("session ended on an error; what was recorded is in %s", final_err)
         except Exception:
             log.exception("could not finish %s", sess.writer.part_path)
+
+
+def _left_unfinished(sess: Session, w: W.RecordingWriter) -> Path:
+    log.error("the writer thread did not finish; %s is left as it is: run `tdcr recover %s`",
+              w.part_path, w.part_path)
+    if sess.error is None:
+        sess.error = CaptureError(f"the writer thread did not finish within {JOIN_TIMEOUT_S:g} s")
+    return Path(w.part_path)

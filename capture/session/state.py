@@ -41,6 +41,10 @@ class Session:
         self.reason_lock = threading.Lock()
         self.ending = threading.Event()        # stop acquiring (camera, program)
         self.camera_done = threading.Event()
+        # the threads that need the clock to go on have ended: the camera thread, which takes
+        # the driver's frames until then (a fast-mode camera holds the clock at a frame nobody
+        # takes), may end too
+        self.camera_release = threading.Event()
         self.encode_done = threading.Event()
         self.serial_open = True
         self.thread_ids: dict[str, int] = {}

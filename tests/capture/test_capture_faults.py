@@ -41,3 +41,41 @@ def test_camera_and_controller_unplugged_and_back(tmp_path):
     gaps = [(b - a) / 1e9 for a, b in zip(frames, frames[1:])]
     assert max(gaps) > 0.5 and frames[-1] - frames[0] > 4.0e9
     assert rec.counts[M.TOPIC_FRAME_SYNC] == len(frames)
+
+
+def test_fast_session_whose_controller_is_gone_for_good_ends_at_once(tmp_path, monkeypatch):
+    """Stopping releases every wait: the fake camera's paced clock no longer waits for a daemon
+    that stopped reading, and frames no longer wait for encoder reports that cannot come; the
+    writer is closed only once the threads that write to it have ended."""
+    import time
+
+    from capture import writer as W
+    from capture.pacing import PacedClock
+
+    alive_at_close = []
+    real_close = W.RecordingWriter.close
+
+    def close(self):
+        alive_at_close.extend(t.name for t in threading.enumerate() if t.name.startswith("cap-"))
+        return real_close(self)
+    monkeypatch.setattr(W.RecordingWriter, "close", close)
+    clock = PacedClock(8.0)
+    cfg = SessionConfig(program="programs/smoke.yaml", out_dir=str(tmp_path), min_free_mb=1.0, status=False,
+                        fast=True, duration_s=30.0, device_timeout_s=2.0, settle_s=0.0, settle_max_s=0.0)
+    rig = make_fake_rig(cfg, clock, world=MotorWorld(clock))
+    unplugged = []
+
+    def unplug_for_good():
+        clock.sleep(1.0)
+        unplugged.append(time.monotonic())
+        rig.fake_controller.disconnect()
+    rig.on_open.append(lambda: threading.Thread(target=unplug_for_good, daemon=True).start())
+    s = record(cfg, rig)
+    ended = time.monotonic()
+    assert s.stop_reason == "controller lost"
+    # 2 s of simulated time at up to 8x to notice, then the threads end; it took 36-40 s when
+    # the clock stood at the fake camera's undelivered frames
+    assert ended - unplugged[0] < 6.0, ended - unplugged[0]
+    assert alive_at_close == []
+    rec, msgs = scan(s.path)
+    assert not rec.truncated and rec.counts[M.TOPIC_FRAME_SYNC] == s.frames > 0
