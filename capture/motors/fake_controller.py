@@ -1,9 +1,9 @@
 """Firmware emulator of the motor controller behind a pseudo-terminal.
 
-It speaks docs/serial-protocol.md on the master side of a pty and drives a `sim.motors.MotorBank`,
-so the host driver opens the slave path with pyserial exactly as it opens /dev/ttyACM0. The path
-handed out is a symlink in a temp dir that follows the current /dev/pts/N, so an unplug (the pty
-closes) and a replug (a new pty) look like a USB device vanishing and coming back at one path.
+It speaks docs/serial-protocol.md on the master side of a pty (capture.motors.fake_link: a path
+that stays across unplug and replug) and drives a `sim.motors.MotorBank`, so the host driver
+opens the slave path with pyserial exactly as it opens /dev/ttyACM0. Frames are encoded by
+capture.motors.protocol; the reports' noise comes from capture.motors.fake_noise.
 
 Encoder reports are sampled on a fixed host-time grid at `report_hz`; when the emulator thread is
 late (a loaded machine, a ScaledClock) it catches up with the samples of the missed ticks, taken
@@ -12,23 +12,20 @@ at their own times, so the data stay exact and only the delivery is bursty, as w
 
 from __future__ import annotations
 
-import errno
 import logging
-import os
 import select
-import shutil
-import tempfile
 import threading
 import time
-import tty
 from collections import deque
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 
 from capture.motors import protocol as P
+from capture.motors.wire_kernels import MAX_REPORT_WIRE
 from capture.motors.base import ClockModel
+from capture.motors.fake_link import PtyLink
+from capture.motors.fake_noise import ReportNoise
 from sim.motors import MotorBank
 from tdcr.clock import Clock
 
@@ -80,32 +77,20 @@ class FakeController:
         self.clock = clock
         self.cfg = cfg or FakeControllerConfig()
         self._rng = np.random.default_rng(self.cfg.seed)
-        # the reports' noise (4 encoder, 4 current, 1 timestamp jitter per report) comes from its
-        # own generator in blocks, so report i's noise is a function of (seed, i) whatever else
-        # draws from _rng, and a report costs no generator calls
-        self._noise_rng = np.random.default_rng([self.cfg.seed, 1])
-        self._noise: list[tuple] = []                  # the block's rows, handed out from _noise_i
-        self._noise_i = 0
-        self._noise_enc = np.zeros((0, 4))             # the same block as arrays (batch path)
-        self._noise_cur = np.zeros((0, 4), dtype=np.int64)
-        self._noise_jit: list[float] = []
+        # the reports' noise: a function of (seed, report number) whatever else draws from _rng
+        self._noise = ReportNoise(self.cfg.seed, self.cfg.encoder_noise_counts, self.cfg.current_noise_ma,
+                                  self.cfg.mcu_jitter_us)
         self._cpm_a = np.asarray(self.cfg.counts_per_m, dtype=np.float64)
         self._zero_a = np.asarray(self.cfg.zero_counts, dtype=np.int64)
         self._sign_a = np.asarray(self.cfg.sign, dtype=np.int64)
         self._cpm_min = float(np.min(self.cfg.counts_per_m))
-        self._wire = np.empty(0, dtype=np.uint8)       # batch path: encoded frames
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
         self._drift_k = 1.0 + self.cfg.mcu_drift_ppm * 1e-6
         self._lock = threading.RLock()
-        self._dir = tempfile.mkdtemp(prefix="tdcr-fake-ctrl-")
-        self.port = os.path.join(self._dir, "ttyTDCR0")
-        self._master: int | None = None
-        self._slave: int | None = None
         self._thread: threading.Thread | None = None
         self._running = False
-        self._wake_r, self._wake_w = os.pipe()
         self._boot_ns = 0
         self._mcu_offset_us = int(self.cfg.mcu_offset_us)
         # jittered timestamps kept monotonic per stream: reports are made for their tick times,
@@ -137,9 +122,7 @@ class FakeController:
         self._max_accel = int(self.cfg.max_accel_cps2)
         self._traj: deque[tuple[int, np.ndarray]] = deque()   # (mcu_us, counts)
         self._traj_prev: tuple[int, np.ndarray] | None = None
-        self._out = bytearray()
         # fault injection
-        self._garbage = bytearray()
         self._corrupt = 0
         self._drop = 0
         self._stall_until = 0
@@ -151,6 +134,8 @@ class FakeController:
         self.stats = {"reports": 0, "frames": 0, "dropped": 0, "corrupted": 0, "garbage_bytes": 0,
                       "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
                       "lost_while_unplugged": 0, "reboots": 0}
+        self.link = PtyLink(self.cfg.tx_buffer_bytes, self.stats)
+        self.port = self.link.port
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> str:
@@ -160,7 +145,7 @@ class FakeController:
             self._boot_ns = self.clock.now_ns()
             self._host_quiet_ns = 0
             self._poll_ns, self._poll_wall = self._boot_ns, time.monotonic()
-            self._open_pty()
+            self._open_link()
             self._running = True
         self._thread = threading.Thread(target=self._run, name="fake-controller", daemon=True)
         self._thread.start()
@@ -169,19 +154,12 @@ class FakeController:
     def stop(self) -> None:
         with self._lock:
             self._running = False
-        self._wake()
+        self.link.wake()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
         with self._lock:
-            self._close_pty()
-        for fd in (self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self._wake_r = self._wake_w = -1
-        shutil.rmtree(self._dir, ignore_errors=True)
+            self.link.shutdown()
 
     def __enter__(self) -> "FakeController":
         self.start()
@@ -193,24 +171,24 @@ class FakeController:
     @property
     def connected(self) -> bool:
         with self._lock:
-            return self._master is not None
+            return self.link.connected
 
     # --- fault injection -------------------------------------------------------------------
     def disconnect(self) -> None:
         """Unplug: the pty closes under the host and the path disappears."""
         with self._lock:
-            if self._master is not None:
-                self._close_pty()
+            if self.link.connected:
+                self.link.close()
                 self.stats["disconnects"] += 1
-        self._wake()
+        self.link.wake()
 
     def reconnect(self) -> str:
         """Replug: a new pty behind the same path. The MCU kept running (own supply)."""
         with self._lock:
-            if self._master is None:
-                self._open_pty()
+            if not self.link.connected:
+                self._open_link()
             self._reconnect_at = None
-        self._wake()
+        self.link.wake()
         return self.port
 
     def unplug(self, duration_s: float) -> None:
@@ -218,14 +196,14 @@ class FakeController:
         self.disconnect()
         with self._lock:
             self._reconnect_at = self.clock.now_ns() + int(duration_s * 1e9)
-        self._wake()
+        self.link.wake()
 
     def inject_garbage(self, data: bytes | int) -> None:
         """Bytes put on the wire between two frames (an int: that many random bytes)."""
         with self._lock:                    # the generator is shared with the firmware thread
             if isinstance(data, int):
                 data = self._rng.integers(0, 256, size=data, dtype=np.uint8).tobytes()
-            self._garbage += data
+            self.link.garbage += data
 
     def corrupt_next(self, n: int = 1) -> None:
         """Flip one byte in each of the next n encoder-report frames."""
@@ -257,7 +235,7 @@ class FakeController:
             self._estop = self._fault = self._watchdog = False
             self._traj.clear()
             self._traj_prev = None
-            self._out.clear()
+            self.link.out.clear()
             self._parser.reset()
             self.motors.halt()
             self.stats["reboots"] += 1
@@ -303,37 +281,9 @@ class FakeController:
         c = np.asarray(counts, dtype=float) - self._zero_a     # the config's tuples as arrays, once
         return self._sign_a * c / self._cpm_a
 
-    # --- pty -------------------------------------------------------------------------------
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)                  # no echo, no line discipline: 0x00 and 0x0d pass
-        os.set_blocking(master, False)
-        self._master, self._slave = master, slave
-        tmp = self.port + ".tmp"
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        os.symlink(os.ttyname(slave), tmp)
-        os.replace(tmp, self.port)
-        self._out.clear()
+    def _open_link(self) -> None:
+        self.link.open()
         self._parser.reset()
-
-    def _close_pty(self) -> None:
-        if os.path.lexists(self.port):
-            os.unlink(self.port)
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self._master = self._slave = None
-        self._out.clear()
-
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"x")
-        except OSError:
-            pass
 
     # --- firmware loop ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -360,17 +310,19 @@ class FakeController:
                         self._tick(now)
                         self._flush()
                     wait_ns = self._wait_ns(now)
-                    fds = [self._wake_r] + ([self._master] if self._master is not None and not stalled else [])
-                    wfds = [self._master] if self._out and self._master is not None and not stalled else []
+                    link = self.link
+                    up = link.connected and not stalled
+                    fds = [link.wake_r] + ([link.master] if up else [])
+                    wfds = [link.master] if up and link.out else []
                 timeout = max(0.0, wait_ns * 1e-9 / self.clock.factor)
                 try:
                     readable = self._select(fds, wfds, timeout, now)
                 except (OSError, ValueError):   # the pty was closed under us (unplug): go round
                     continue
                 with self._lock:
-                    if self._wake_r in readable:
-                        os.read(self._wake_r, 4096)
-                    if self._master is not None and self._master in readable:
+                    if self.link.wake_r in readable:
+                        self.link.drain_wake()
+                    if self.link.connected and self.link.master in readable:
                         self._receive(self.clock.now_ns())
         except Exception:                   # the emulator must say why it died, not vanish
             log.exception("fake controller thread crashed")
@@ -385,7 +337,7 @@ class FakeController:
         wakes us (host frames, _wake) or leaves frames to send. Returns the readable fds."""
         while True:
             readable, writable, _ = select.select(fds, wfds, [], timeout)
-            if readable or writable or self._out or self.clock.now_ns() != now:
+            if readable or writable or self.link.out or self.clock.now_ns() != now:
                 return readable
             self._poll_wall = time.monotonic()       # listening all along (the watchdog's count)
 
@@ -416,14 +368,7 @@ class FakeController:
 
     def _receive(self, now: int) -> bool:
         """Read and handle what the host sent; True if anything was read."""
-        try:
-            data = os.read(self._master, 4096)
-        except BlockingIOError:
-            return False
-        except OSError as exc:
-            if exc.errno == errno.EIO:     # no process holds the slave open: nothing to read
-                return False
-            raise
+        data = self.link.read()
         if not data:
             return False
         before = self._parser.stats.errors
@@ -442,7 +387,7 @@ class FakeController:
                 and self._host_quiet_ns > self.cfg.watchdog_s * 1e9)
 
     def _tick(self, now: int) -> None:
-        if self._host_silent() and self._master is not None:
+        if self._host_silent() and self.link.connected:
             self._receive(now)              # host frames waiting unread (this thread was late) are not silence
         if self._host_silent():
             self._watchdog = True
@@ -482,60 +427,42 @@ class FakeController:
         self.motors.command(self._metres_of(target), self._max_speed / self._cpm_min,
                             at_ns=t_ns)
 
-    _NOISE_BLOCK = 512
-
-    def _next_noise(self) -> tuple:
-        """(encoder noise [4] in counts, currents [4] in mA, jitter in ns) of the next report."""
-        if self._noise_i >= len(self._noise):
-            self._new_noise_block()
-        i = self._noise_i
-        self._noise_i = i + 1
-        return self._noise[i]
-
-    def _new_noise_block(self) -> None:
-        cfg, n = self.cfg, self._NOISE_BLOCK
-        z = self._noise_rng.standard_normal((n, 9))
-        enc = z[:, :4] * cfg.encoder_noise_counts
-        cur = np.clip(np.round(150.0 + cfg.current_noise_ma * z[:, 4:8]), -32767, 32767).astype(np.int64)
-        jit = (z[:, 8] * (cfg.mcu_jitter_us * 1000.0 if cfg.mcu_jitter_us > 0 else 0.0)).tolist()
-        self._noise = list(zip(enc.tolist(), map(tuple, cur.tolist()), jit))
-        self._noise_enc, self._noise_cur, self._noise_jit = enc, cur, jit
-        self._noise_i = 0
-
     def _reports(self, ts: list[int]) -> None:
         """The reports sampled at ts (one tick each, in order). Normally in one go: the motor
-        states of all of them in one MotorBank.sample_at call, the frames in one kernel
-        (_encode_reports), the same bytes as `_report` one by one (the path taken whenever a
-        fault is being injected, the link is away, the TX buffer could fill or the noise block
-        ends within the burst)."""
+        states of all of them in one MotorBank.sample_at call, their counts and status bits as
+        arrays, the frames by protocol.encode_reports: the same bytes as `_report` one by one
+        (the path taken whenever a fault is being injected, the link is away, the TX buffer
+        could fill or the noise block ends within the burst)."""
         n = len(ts)
-        i0 = self._noise_i
+        noise = self._noise
+        i0 = noise.i
         sample_at = getattr(self.motors, "sample_at", None)
-        if (sample_at is None or self._master is None or self._drop or self._corrupt or self._garbage
-                or i0 + n > len(self._noise) or len(self._out) + _MAX_REPORT_WIRE * n > self.cfg.tx_buffer_bytes):
+        if (sample_at is None or not self.link.connected or self._drop or self._corrupt or self.link.garbage
+                or n > noise.left() or not self.link.fits(MAX_REPORT_WIRE * n)):
             for t in ts:
                 self._report(t)
             return
         q, moving = sample_at(np.array(ts, dtype=np.int64))
-        jit = self._noise_jit
+        jit = noise.jit
         mcus, last, off, boot, k = [], self._last_report_us, self._mcu_offset_us, self._boot_ns, self._drift_k
         for i, t in enumerate(ts):
             last = max(last, off + int(((t - boot) * k + jit[i0 + i]) // 1000))
             mcus.append(last)
-        base = self._status_base()
-        first = base | self._error_bits()
-        counts = np.empty((n, 4), dtype=np.int64)
-        if len(self._wire) < _MAX_REPORT_WIRE * n:
-            self._wire = np.empty(_MAX_REPORT_WIRE * max(n, 16), dtype=np.uint8)
-        size = _encode_reports(self._tx_seq, self._sample, np.array(mcus, dtype=np.int64), q,
-                               self._noise_enc[i0:i0 + n], self._noise_cur[i0:i0 + n], self._cpm_a,
-                               self._zero_a, self._sign_a, self._lo_a, self._hi_a, moving, base, first,
-                               counts, self._wire)
-        if size < 0:                        # a field out of range: the codec says which
+        # counts: zero + sign * round-half-even(q * cpm + noise), as `_report` rounds them
+        counts = self._zero_a + self._sign_a * np.rint(q * self._cpm_a + noise.enc[i0:i0 + n]).astype(np.int64)
+        lo, hi = self._lo_a, self._hi_a
+        status = np.full(n, self._status_base(), dtype=np.int64)
+        status[0] |= self._error_bits()
+        status[np.asarray(moving, dtype=bool)] |= P.STATUS_BITS["MOVING"]
+        status[((counts <= lo) | (counts >= hi)).any(axis=1)] |= P.STATUS_BITS["AT_LIMIT"]
+        try:
+            wire = P.encode_reports(self._tx_seq, self._sample, np.array(mcus, dtype=np.int64), counts,
+                                    noise.cur[i0:i0 + n], status)
+        except P.ProtocolError:            # a field out of range: the one-by-one path says which
             for t in ts:
                 self._report(t)
             return
-        self._noise_i = i0 + n
+        noise.i = i0 + n
         self._last_report_us = last
         self._rx_error = self._tx_overflow = False
         sample = self._sample
@@ -543,7 +470,7 @@ class FakeController:
         self._tx_seq = (self._tx_seq + n) & 0xFFFF
         self.sent.extend(zip([(sample + i) & 0xFFFFFFFF for i in range(n)], mcus,
                              map(tuple, counts.tolist()), ts))
-        self._out += memoryview(self._wire)[:size]
+        self.link.out += wire
         self.stats["frames"] += n
         self.stats["reports"] += n
 
@@ -551,7 +478,7 @@ class FakeController:
         sample = self._sample
         self._sample = (self._sample + 1) & 0xFFFFFFFF
         q = self.motors.position_at(t_ns).tolist()
-        noise, currents, jitter = self._next_noise()
+        noise, currents, jitter = self._noise.next()
         # Python floats on four values (numpy per call costs more than the arithmetic);
         # round() is round-half-even as np.round
         counts = tuple(z + g * round(qi * c + e) for qi, c, e, z, g in
@@ -563,7 +490,7 @@ class FakeController:
         self._rx_error = self._tx_overflow = False
         seq = self._next_seq()
         self.sent.append((sample, mcu, counts, t_ns))
-        if self._master is None:
+        if not self.link.connected:
             self.stats["lost_while_unplugged"] += 1
             return
         if self._drop > 0:
@@ -616,39 +543,21 @@ class FakeController:
 
     def _send(self, msg: P.Message) -> None:
         msg = P.with_seq(msg, self._next_seq())
-        if self._master is not None:
+        if self.link.connected:
             self._write(P.encode(msg))
 
     def _write(self, frame: bytes) -> None:
-        if self._garbage:
-            self._out += self._garbage
-            self.stats["garbage_bytes"] += len(self._garbage)
-            self._garbage.clear()
-        if len(self._out) + len(frame) > self.cfg.tx_buffer_bytes:
-            self.stats["tx_overflow"] += 1
+        if not self.link.write(frame):
             self._tx_overflow = True
-            return
-        self._out += frame
-        self.stats["frames"] += 1
 
     def _flush(self) -> None:
-        if not self._out or self._master is None:
-            return
-        try:
-            n = os.write(self._master, self._out)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            if exc.errno in (errno.EIO, errno.EAGAIN):
-                return
-            raise
-        del self._out[:n]
+        self.link.flush()
 
     # --- command handling ------------------------------------------------------------------
     def _ack(self, msg: P.Message, code: str) -> None:
         """`_send(P.Ack(...))`, encoded straight from the values (one a host command)."""
         seq = self._next_seq()
-        if self._master is not None:
+        if self.link.connected:
             self._write(P.encode_ack(seq, msg.TYPE, msg.seq, P.ACK_CODE[code]))
 
     def _handle(self, msg: P.Message, now: int) -> None:
@@ -749,85 +658,3 @@ class FakeController:
         self._traj_prev = None
         self.motors.halt()
 
-
-# --- encoder reports in bulk ----------------------------------------------------------------
-# P.encode_report's bytes for a burst of reports, in one call: the struct layout "<BH" +
-# EncoderReport.FORMAT, CRC-32/ISO-HDLC (zlib's), COBS and the delimiters, written out by hand.
-# tests/devices/test_serial_fake.py checks it against the codec byte for byte.
-_REPORT_RAW = 3 + P.EncoderReport.STRUCT.size + 4          # 45 decoded bytes
-_MAX_REPORT_WIRE = _REPORT_RAW + 1 + 2                      # COBS adds one byte (< 254), delimiters
-_MOVING, _AT_LIMIT = P.STATUS_BITS["MOVING"], P.STATUS_BITS["AT_LIMIT"]
-
-
-def _crc_table() -> np.ndarray:
-    table = np.zeros(256, dtype=np.uint32)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
-        table[i] = c
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
-@nb.njit(cache=True)
-def _put(raw, at, value, nbytes):
-    for b in range(nbytes):
-        raw[at + b] = (value >> (8 * b)) & 0xFF
-
-
-@nb.njit("int64(int64, int64, int64[::1], float64[:, ::1], float64[:, ::1], int64[:, ::1], "
-         "float64[::1], int64[::1], int64[::1], int64[::1], int64[::1], boolean[::1], int64, int64, "
-         "int64[:, ::1], uint8[::1])", cache=True)
-def _encode_reports(seq0, sample0, mcu, q, enc, cur, cpm, zero, sign, lo, hi, moving, base, first,
-                    counts, out):
-    """Counts (zero + sign * round-half-even(q * cpm + noise)), status (base, MOVING, AT_LIMIT;
-    `first` for the first report) and the wire frames of len(mcu) reports into `out`; returns
-    the bytes written, or -1 if a field does not fit its type (the caller takes the codec's path)."""
-    raw = np.empty(_REPORT_RAW, dtype=np.uint8)
-    o = 0
-    for i in range(mcu.shape[0]):
-        status = first if i == 0 else base
-        for m in range(4):
-            c = zero[m] + sign[m] * np.int64(np.rint(q[i, m] * cpm[m] + enc[i, m]))
-            counts[i, m] = c
-            if c < -2147483648 or c > 2147483647 or cur[i, m] < -32768 or cur[i, m] > 32767:
-                return -1
-            if c <= lo[m] or c >= hi[m]:
-                status |= _AT_LIMIT
-        if moving[i]:
-            status |= _MOVING
-        if mcu[i] < 0 or status > 0xFFFF:
-            return -1
-        raw[0] = 0x90
-        _put(raw, 1, (seq0 + i) & 0xFFFF, 2)
-        _put(raw, 3, (sample0 + i) & 0xFFFFFFFF, 4)
-        _put(raw, 7, mcu[i], 8)
-        for m in range(4):
-            _put(raw, 15 + 4 * m, counts[i, m] & 0xFFFFFFFF, 4)
-            _put(raw, 31 + 2 * m, cur[i, m] & 0xFFFF, 2)
-        _put(raw, 39, status, 2)
-        crc = np.uint32(0xFFFFFFFF)
-        for b in range(_REPORT_RAW - 4):
-            crc = _CRC_TABLE[(crc ^ raw[b]) & 0xFF] ^ (crc >> np.uint32(8))
-        _put(raw, _REPORT_RAW - 4, np.int64(crc ^ np.uint32(0xFFFFFFFF)), 4)
-        out[o] = 0                                           # delimiter, then COBS
-        code_at = o + 1
-        o += 2
-        code = 1
-        for b in range(_REPORT_RAW):
-            if raw[b] == 0:
-                out[code_at] = code
-                code_at = o
-                o += 1
-                code = 1
-            else:
-                out[o] = raw[b]
-                o += 1
-                code += 1
-        out[code_at] = code
-        out[o] = 0
-        o += 1
-    return o

@@ -12,6 +12,8 @@ import zlib
 from dataclasses import dataclass, field, fields
 from typing import ClassVar
 
+import numpy as np
+
 PROTOCOL_MAJOR = 1
 PROTOCOL_MINOR = 0
 N_MOTORS = 4
@@ -407,6 +409,22 @@ def encode_report(seq: int, sample: int, mcu_time_us: int, counts, current_ma, s
     except struct.error as exc:
         raise ProtocolError(f"EncoderReport: {exc}") from exc
     return b"\x00" + cobs_encode(raw + _CRC.pack(zlib.crc32(raw))) + b"\x00"
+
+
+def encode_reports(seq0: int, sample0: int, mcu_time_us: np.ndarray, counts: np.ndarray,
+                   current_ma: np.ndarray, status: np.ndarray) -> bytes:
+    """The frames of a burst of len(mcu_time_us) encoder reports, seq and sample counting up
+    (wrapping) from seq0 and sample0: `encode_report` of each, joined, in one compiled call (a
+    firmware's burst). Arrays: int64 [n], [n, 4], [n, 4], [n]."""
+    from capture.motors import wire_kernels as K     # compiled on first use, not on import
+    mcu = np.ascontiguousarray(mcu_time_us, dtype=np.int64)
+    out = np.empty(K.MAX_REPORT_WIRE * len(mcu), dtype=np.uint8)
+    size = K.encode_report_frames(int(seq0), int(sample0), mcu, np.ascontiguousarray(counts, dtype=np.int64),
+                                  np.ascontiguousarray(current_ma, dtype=np.int64),
+                                  np.ascontiguousarray(status, dtype=np.int64), out)
+    if size < 0:
+        raise ProtocolError("EncoderReport: a field of the burst does not fit its type")
+    return out[:size].tobytes()
 
 
 _MOVE = struct.Struct("<BH" + Move.FORMAT)

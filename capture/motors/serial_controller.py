@@ -21,12 +21,9 @@ Events (`events()` / `subscribe_events`) are tuples `(kind, t_ns, *detail)`:
 from __future__ import annotations
 
 import dataclasses
-import errno
 import itertools
 import logging
 import math
-import os
-import select
 import threading
 import time
 from collections import deque
@@ -35,14 +32,10 @@ from typing import Callable
 import numpy as np
 import serial
 
-try:
-    from serial.serialposix import Serial as _PosixSerial
-except ImportError:                          # not a POSIX host: pyserial's read everywhere
-    _PosixSerial = None
-
 from capture.motors import protocol as P
 from capture.motors.base import ClockModel, ControllerConfig, EncoderSample
 from capture.motors.clock_sync import ClockSync, ClockSyncConfig
+from capture.motors.serial_port import SerialPort
 from tdcr.clock import Clock, HostClock
 
 log = logging.getLogger(__name__)
@@ -66,95 +59,6 @@ LISTEN_GAP_S = 0.1
 _SAMPLE_FIELDS = ("seq", "mcu_time_us", "host_ns", "arrival_ns", "counts", "q", "current", "status")
 assert tuple(f.name for f in dataclasses.fields(EncoderSample)) == _SAMPLE_FIELDS, \
     "EncoderSample changed: update _encoder_sample"
-
-
-_RETRY_ERRNOS = (errno.EAGAIN, errno.EALREADY, errno.EWOULDBLOCK, errno.EINPROGRESS, errno.EINTR)
-
-
-class _PortPoll:
-    """An epoll holding a POSIX port's fd and pyserial's cancel pipe for as long as the port is
-    open: the reader waits on it 500 times a second, and select() would register and unregister
-    both fds at every wait. `poll` answers as select's readable list."""
-
-    def __init__(self, ser: serial.SerialBase) -> None:
-        self.ser = ser
-        self._ep = select.epoll()
-        try:
-            self._ep.register(ser.fd, select.EPOLLIN)
-            abort = getattr(ser, "pipe_abort_read_r", None)
-            if abort is not None:
-                self._ep.register(abort, select.EPOLLIN)
-        except OSError:
-            self._ep.close()
-            raise
-
-    @classmethod
-    def of(cls, ser: serial.SerialBase) -> "_PortPoll | None":
-        """One for an open POSIX port where the OS has epoll, else None (select is used)."""
-        if _PosixSerial is None or not isinstance(ser, _PosixSerial) or not hasattr(select, "epoll") \
-                or getattr(ser, "fd", None) is None:
-            return None
-        return cls(ser)
-
-    def poll(self, timeout_s: float) -> list[int]:
-        return [fd for fd, _ in self._ep.poll(timeout_s)]   # IN, or HUP/ERR: read() says which
-
-    def close(self) -> None:
-        self._ep.close()
-
-
-def _read_available(ser: serial.SerialBase, timeout_s: float, poll: _PortPoll | None = None) -> bytes:
-    """What the port holds, waiting up to timeout_s for the first byte.
-
-    pyserial's `read(max(1, in_waiting))` wakes on the first byte of a burst, returns that one
-    (a frame's leading delimiter) and needs a second pass for the rest: an ioctl, two selects and
-    its Timeout bookkeeping per burst. On a POSIX port this is one wait (on `poll`, the port's
-    _PortPoll, else select) and one os.read, with pyserial's error semantics (no data after
-    readiness = disconnected); other ports (URLs) keep pyserial's read."""
-    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
-    if fd is None:                           # also a closed port: pyserial raises PortNotOpenError
-        return ser.read(max(1, ser.in_waiting))
-    abort = getattr(ser, "pipe_abort_read_r", None)
-    try:
-        if poll is not None and poll.ser is ser:
-            ready = poll.poll(timeout_s)
-        else:
-            ready, _, _ = select.select([fd] if abort is None else [fd, abort], [], [], timeout_s)
-        if not ready:
-            return b""
-        if abort is not None and abort in ready:    # cancel_read()
-            os.read(abort, 1000)
-            return b""
-        data = os.read(fd, 65536)
-    except OSError as exc:
-        if exc.errno in _RETRY_ERRNOS:
-            return b""
-        raise serial.SerialException(f"read failed: {exc}") from exc
-    except ValueError as exc:                # the poll closed under us (port closed)
-        raise serial.SerialException(f"read failed: {exc}") from exc
-    if not data:
-        raise serial.SerialException("device reports readiness to read but returned no data "
-                                     "(device disconnected or multiple access on port?)")
-    return data
-
-
-def _write_all(ser: serial.SerialBase, data: bytes) -> None:
-    """ser.write(data) for a frame. On a POSIX port (opened non-blocking by pyserial) one
-    os.write takes a frame whole whenever the link's buffer has room, without pyserial's
-    Timeout objects and its select after every write; a partial or refused write hands the rest
-    to pyserial's write, which waits within write_timeout and raises as it always did."""
-    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
-    if fd is None:                           # not POSIX, or closed: pyserial raises PortNotOpenError
-        ser.write(data)
-        return
-    try:
-        n = os.write(fd, data)
-    except OSError as exc:
-        if exc.errno not in _RETRY_ERRNOS:
-            raise serial.SerialException(f"write failed: {exc}") from exc
-        n = 0
-    if n < len(data):
-        ser.write(data[n:])
 
 
 def _encoder_sample(*values) -> EncoderSample:
@@ -184,10 +88,8 @@ class SerialController:
         # (zero, sign, counts_per_m) of motor 0, 1, 2, 3 in one flat tuple (_on_report unpacks it)
         self._conv = tuple(v for zgm in zip(self._zero_l, self._sign_l, self._cpm_l) for v in zgm)
         self.sync = ClockSync(sync_cfg)
-        self._ser: serial.SerialBase | None = None
-        self._poll: _PortPoll | None = None
+        self._port: SerialPort | None = None
         self._parser = P.StreamParser()
-        self._wlock = threading.Lock()
         self._lock = threading.Lock()
         self._acks: dict[int, P.Ack] = {}
         self._ack_cv = threading.Condition(self._lock)
@@ -252,7 +154,7 @@ class SerialController:
             self._thread.join(timeout=5.0)
             self._thread = None
         self._release_ping_holds()
-        if self._ser is not None and self._connected:
+        if self._port is not None and self._connected:
             try:
                 self._write(P.SetRate(0, 0))
             except (serial.SerialException, OSError):
@@ -295,12 +197,11 @@ class SerialController:
         data = P.encode_move(seq, counts, speed)
         with self._lock:
             self._acks.pop(seq, None)
-        ser = self._ser
+        port = self._port
         try:
-            if ser is None:
+            if port is None:
                 raise serial.SerialException("port not open (controller disconnected)")
-            with self._wlock:
-                _write_all(ser, data)
+            port.write(data)
         except (serial.SerialException, OSError) as exc:
             raise ControllerError(f"motor controller at {self.cfg.port!r}: command not sent ({exc})") from exc
         return seq
@@ -418,38 +319,20 @@ class SerialController:
 
     # --- port ------------------------------------------------------------------------------
     def _open_port(self) -> None:
-        ser = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baudrate,
-                                    timeout=self.cfg.read_timeout_s, write_timeout=1.0)
-        try:
-            ser.reset_input_buffer()
-        except (serial.SerialException, OSError, AttributeError):
-            pass
-        try:
-            self._poll = _PortPoll.of(ser)
-        except OSError:                      # no epoll for this fd: select it is
-            self._poll = None
-        self._ser = ser
+        self._port = SerialPort(self.cfg.port, self.cfg.baudrate, self.cfg.read_timeout_s)
         self._parser.reset()
 
     def _close_port(self) -> None:
-        ser, self._ser = self._ser, None
-        poll, self._poll = self._poll, None
-        if poll is not None:
-            poll.close()
+        port, self._port = self._port, None
         self._connected = False
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
+        if port is not None:
+            port.close()
 
     def _write(self, msg: P.Message) -> None:
-        ser = self._ser
-        if ser is None:
+        port = self._port
+        if port is None:
             raise serial.SerialException("port not open (controller disconnected)")
-        data = P.encode(msg)
-        with self._wlock:
-            _write_all(ser, data)
+        port.write(P.encode(msg))
 
     def _connect(self) -> None:
         """Open, handshake, fit the clock on a ping burst, then start streaming."""
@@ -529,11 +412,11 @@ class SerialController:
 
     def _read_once(self) -> None:
         self._release_ping_holds(older_than_s=PING_HOLD_WALL_S)
-        ser = self._ser
-        if ser is None:
+        port = self._port
+        if port is None:
             self._release_ping_holds()
             raise serial.SerialException("port closed")
-        data = _read_available(ser, self.cfg.read_timeout_s, self._poll)
+        data = port.read()
         if data:
             t = self.clock.now_ns()
             for msg in self._parser.feed(data):

@@ -99,7 +99,7 @@ def _emulate(burst_path: bool, seed: int = 2) -> tuple[bytes, list, dict]:
                                                             seed=seed))
     if not burst_path:
         fake._reports = lambda ts: [fake._report(t) for t in ts]     # the one-by-one codec path
-    fake._master = -1                   # "connected": frames stay in fake._out, read from there
+    fake.link.master = -1               # "connected": frames stay in fake.link.out, read from there
     fake._ready, fake._rate, fake._next_tick = True, 500.0, clock.now_ns()
     rng = np.random.default_rng(seed)
     wire = bytearray()
@@ -114,13 +114,13 @@ def _emulate(burst_path: bool, seed: int = 2) -> tuple[bytes, list, dict]:
             fake.corrupt_next(2)
         clock.advance(float(rng.choice([0.0005, 0.002, 0.008, 0.031])))
         fake._tick(clock.now_ns())
-        wire += fake._out
-        fake._out.clear()
+        wire += fake.link.out
+        fake.link.out.clear()
     return bytes(wire), list(fake.sent), dict(fake.stats)
 
 
 def test_report_bursts_are_the_codecs_bytes():
-    """Reports sampled a burst at a time (MotorBank.sample_at, one encoding kernel) put the same
+    """Reports sampled a burst at a time (MotorBank.sample_at, protocol.encode_reports) put the same
     bytes on the wire, log the same truth and count the same as one report at a time through
     P.encode_report: status bits (MOVING, AT_LIMIT, RX_ERROR), noise, timestamps, drops and
     corruptions included."""

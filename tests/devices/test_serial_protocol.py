@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import random
 
+import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
@@ -122,7 +123,8 @@ def test_faulty_stream_yields_exactly_the_untouched_frames(msgs, faults, chunk, 
             del body[pos]
         else:
             body[pos:pos] = payload
-    damaged = [bytes(f) != P.encode(m) for f, m in zip(frames, msgs)]   # two flips may cancel
+    # two flips may cancel; a zero put next to a delimiter is one more delimiter, not damage
+    damaged = [bytes(f).strip(b"\x00") != P.encode(m).strip(b"\x00") for f, m in zip(frames, msgs)]
     wire = b"".join(bytes(g) + bytes(f) for g, f in zip(gaps, frames)) + gaps[-1]
     parser = P.StreamParser()
     out = []
@@ -286,3 +288,24 @@ def test_with_seq_is_dataclasses_replace(msg):
     assert P.encode(got) == P.encode(want) and msg.seq != 0x1234
     with pytest.raises(dataclasses.FrozenInstanceError):
         got.seq = 1
+
+
+def test_a_burst_of_reports_is_each_reports_frame():
+    """protocol.encode_reports (one compiled call) = encode_report of each report, joined: seq and
+    sample wrap, negative counts, zero bytes for COBS; a field out of range is refused."""
+    rng = np.random.default_rng(3)
+    n = 40
+    mcu = np.cumsum(rng.integers(0, 3000, n)).astype(np.int64) + (1 << 40)
+    counts = rng.integers(-2**31, 2**31, (n, 4)).astype(np.int64)
+    counts[::3] = 0
+    cur = rng.integers(-32768, 32768, (n, 4)).astype(np.int64)
+    status = rng.integers(0, 1 << 16, n).astype(np.int64)
+    seq0, sample0 = 0xFFF0, 0xFFFFFFF0
+    want = b"".join(P.encode_report((seq0 + i) & 0xFFFF, (sample0 + i) & 0xFFFFFFFF, int(mcu[i]),
+                                    counts[i].tolist(), cur[i].tolist(), int(status[i])) for i in range(n))
+    assert P.encode_reports(seq0, sample0, mcu, counts, cur, status) == want
+    msgs = P.StreamParser().feed(want)
+    assert [m.sample for m in msgs] == [(sample0 + i) & 0xFFFFFFFF for i in range(n)]
+    counts[5, 2] = 2**31
+    with pytest.raises(P.ProtocolError):
+        P.encode_reports(seq0, sample0, mcu, counts, cur, status)
