@@ -2,8 +2,8 @@
 
 Prints the recording's path on stdout (a one-line summary on stderr). Ctrl-C or SIGTERM ends the
 session cleanly. Exit status: 0 recorded to the end (or stopped by a signal), 3 ended early but
-cleanly (device lost, disk nearly full: the file is valid), 1 could not record (the message says
-why), 2 bad arguments.
+cleanly (device lost, controller in e-stop, disk nearly full: the file is valid), 1 could not
+record (the message says why), 2 bad arguments.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from capture.daemon import CaptureError, SessionConfig, record
 
 log = logging.getLogger(__name__)
 
-EARLY = ("camera lost", "controller lost", "disk nearly full", "error")
+EARLY = ("camera lost", "controller lost", "controller in e-stop", "disk nearly full", "error")
 
 
 def build_parser() -> argparse.ArgumentParser:

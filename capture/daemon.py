@@ -14,6 +14,7 @@ from typing import Any
 
 from capture.program import load_program
 from capture.session import phases
+from capture.session.camera_loop import count_lost_at_end
 from capture.session.config import CaptureError, SessionConfig, SessionSummary
 from capture.session.cpu import CpuStart, cpu_use
 from capture.session.state import Session
@@ -77,10 +78,13 @@ def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[A
         phases.write_header(sess, opened, duration_s, settle_info)
         threads = phases.start_threads(sess)
         phases.run(sess, threads)
+        end_ns = sess.clock.now_ns()
+        count_lost_at_end(sess, end_ns)
+        if sess.serial_sink is not None:
+            sess.serial_sink.flush()
         c = sess.stats.snapshot()
         sess.event("info", "session_end", f"stop: {sess.stop_reason}; {c.frames_written} frames, "
                                           f"{c.dropped_frames} dropped")
-        end_ns = sess.clock.now_ns()
         cpu = cpu_use(sess, cpu0)
         final = phases.close_session(sess, threads, c, end_ns)
     except BaseException:

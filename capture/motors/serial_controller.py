@@ -125,6 +125,7 @@ class SerialController:
         self._quiet_wall = 0.0
         self._poll_ns, self._poll_wall = 0, 0.0
         self._streaming = False
+        self._booted = False                   # the controller said BOOT: handshake again now
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
                        "ring_overflow": 0, "controller_events": 0, "callback_errors": 0,
@@ -446,6 +447,10 @@ class SerialController:
                 continue
             try:
                 self._read_once()
+                if self._booted:
+                    self._booted = False
+                    self._lost("controller rebooted (BOOT)")
+                    continue
                 now = self.clock.now_ns()
                 if silence_ns and self._silent(now, silence_ns):
                     # the port is there but no reports come (controller reset or hung): handshake again
@@ -548,6 +553,8 @@ class SerialController:
             self._stats["controller_events"] += 1
             log.warning("controller event %s motor %d value %d", msg.code_name, msg.motor, msg.value)
             self._emit("controller_event", msg.code_name, msg.motor, msg.value, t=t)
+            if msg.code_name == "BOOT" and self._streaming:
+                self._booted = True              # it forgot the handshake: do it again at once
         elif isinstance(msg, P.Info):
             self.info = msg
 

@@ -79,6 +79,8 @@ def camera_loop(sess: Session) -> None:
                 sess.event("warning", "frame_drop",
                            f"frame {frame.frame_number} dropped: frame queue full ({cfg.frame_queue}), "
                            f"encoder/writer behind")
+        if in_gap:                 # the end came while the camera was away
+            sess.camera_away_after = last_in_t if last_in_t is not None else int(sess.t_start - 1e9 / cfg.fps)
     except BaseException as exc:
         sess.fail("camera thread", exc)
     finally:
@@ -98,6 +100,23 @@ def _take_until_released(sess: Session, cam: Any) -> None:
         except Exception as exc:
             log.debug("camera read after the end: %s", exc)
             time.sleep(0.01)
+
+
+def count_lost_at_end(sess: Session, end_ns: int) -> None:
+    """The session ended with the camera away (lost for good, or gone at the end): the frames
+    the recorded window should have had after the last one that came are lost, and counted (a
+    camera that comes back reports its gap on its next frame instead). Main thread, once the
+    threads have ended."""
+    last = sess.camera_away_after
+    if last is None:
+        return
+    period = 1e9 / sess.cfg.fps
+    now = min(end_ns, sess.t_end)
+    n = max(0, math.ceil((now - last) / period) - 1)
+    if n:
+        sess.stats.add("dropped_camera", n)
+        sess.event("warning", "frame_drop", f"camera lost {n} frame(s) at the end of the session "
+                                            f"(no frame for {(now - last) / 1e9:.2f} s)")
 
 
 def _count_end_losses(sess: Session, frame: RGBDFrame, last_in_t: int | None) -> None:

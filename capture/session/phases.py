@@ -68,7 +68,7 @@ def open_session(sess: Session, out: Path) -> Opened:
     cfg, rig, clock = sess.cfg, sess.rig, sess.clock
     rig.open()
     t_open = clock.now_ns()
-    sink = SerialSink(sess)
+    sink = sess.serial_sink = SerialSink(sess)
     rig.controller.subscribe(sink.on_sample)
     if hasattr(rig.controller, "subscribe_events"):
         rig.controller.subscribe_events(sink.on_controller_event)

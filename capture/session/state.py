@@ -54,10 +54,12 @@ class Session:
         self.last_frame_ns: int | None = None
         self.first_frame = -1
         self.last_frame = -1
+        self.camera_away_after: int | None = None   # the camera was away at the end, since this frame
         self.queue_drops_pending = 0           # frames the daemon dropped since the last written one
         self.writer: W.RecordingWriter | None = None
         self.error: BaseException | None = None
         self.pacer = Pacer(self.clock, self.frame_q, self.ending)
+        self.serial_sink: Any = None           # capture.session.serial_sink.SerialSink, once open
 
     def register_thread(self, name: str) -> None:
         self.thread_ids[name] = threading.get_native_id()

@@ -159,6 +159,9 @@ def test_device_timeout_ends_cleanly(tmp_path):
     assert s.stop_reason == "camera lost"
     info = read_info(s.path)
     assert not info.truncated and info.metadata["session_end"]["stop_reason"] == "camera lost"
+    # the frames of the last second (no frame came) are counted as lost, as a replug's gap is
+    assert s.dropped_camera >= 25
+    assert abs(s.frames + s.dropped_frames - s.duration_s * 30) <= 2, (s.frames, s.dropped_frames, s.duration_s)
 
 
 def test_disk_nearly_full_stops_cleanly(tmp_path, monkeypatch):

@@ -79,3 +79,43 @@ def test_fast_session_whose_controller_is_gone_for_good_ends_at_once(tmp_path, m
     assert alive_at_close == []
     rec, msgs = scan(s.path)
     assert not rec.truncated and rec.counts[M.TOPIC_FRAME_SYNC] == s.frames > 0
+
+
+def test_a_session_whose_controller_is_in_estop_ends_with_that_reason(tmp_path):
+    from capture.cli import EARLY
+
+    clock = ScaledClock(1.5)
+    cfg = SessionConfig(program="programs/smoke.yaml", out_dir=str(tmp_path), min_free_mb=1.0, status=False,
+                        fast=True, duration_s=5.0, settle_s=0.0, settle_max_s=0.0)
+    rig = make_fake_rig(cfg, clock, world=MotorWorld(clock))
+
+    def estop():
+        clock.sleep(1.0)
+        rig.fake_controller.press_estop()
+    rig.on_open.append(lambda: threading.Thread(target=estop, daemon=True).start())
+    s = record(cfg, rig)
+    assert s.stop_reason == "controller in e-stop" and s.stop_reason.startswith(EARLY)  # exit 3
+    assert s.duration_s < 3.0
+    rec, msgs = scan(s.path)
+    assert not rec.truncated
+    assert "controller_estop" in [m.proto.name for m in msgs if m.topic == M.TOPIC_EVENTS]
+
+
+def test_repeated_refusals_are_counted_not_logged_one_by_one():
+    from types import SimpleNamespace
+
+    from capture.session.serial_sink import SerialSink
+    from tdcr.clock import ManualClock
+
+    clock = ManualClock()
+    events = []
+    sess = SimpleNamespace(serial_open=True, clock=clock, event=lambda *e: events.append(e))
+    sink = SerialSink(sess)
+    for i in range(240):                   # 50 refused targets a second for 4.8 s
+        sink.on_controller_event(("nack", clock.now_ns(), i, "position", "ERR_ESTOP"))
+        clock.sleep(0.02)
+    sink.flush()
+    nacks = [e for e in events if e[1] == "controller_nack"]
+    assert 5 <= len(nacks) <= 12, nacks    # about one a second, the rest counted
+    said = sum(int(e[2].split(" x ")[0].split()[-1]) if "more refused" in e[2] else 1 for e in nacks)
+    assert said == 240

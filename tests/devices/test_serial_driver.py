@@ -272,6 +272,20 @@ def test_controller_reboot_behind_a_live_port(make_rig):
     assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
 
 
+def test_controller_reboot_is_handshaken_again_on_its_boot_message(make_rig):
+    """A reset MCU says BOOT and streams nothing until the next handshake: the driver handshakes
+    again on that message, not after its silence timeout (1 s: 27 frames without encoders)."""
+    clock, bank, fake, drv = make_rig(silence_timeout_s=1.0)
+    clock.sleep(0.3)
+    t_boot = clock.now_ns()
+    fake.reboot()
+    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
+    assert _wait(clock, lambda: drv.latest() is not None and drv.latest().host_ns > t_boot, 1.0)
+    first = min(s.host_ns for s in drv.recent() if s.host_ns > t_boot)
+    assert first - t_boot < 0.5e9, (first - t_boot) / 1e9       # the silence timeout is 1 s
+    assert any(e[0] == "disconnected" and "BOOT" in str(e[2:]) for e in drv.events())
+
+
 def test_version_refusal_is_a_clear_error(monkeypatch):
     """A controller of another major version answers Hello with ERR_VERSION: say so, at once."""
     from capture.motors import protocol as P
