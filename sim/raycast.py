@@ -42,7 +42,7 @@ GAMMA = 2.2
 
 @nb.njit(cache=True, nogil=True, fastmath=False)
 def _hit_sphere(P, k, dx, dy, dz):
-    cx, cy, cz, r = P[k, 1], P[k, 2], P[k, 3], P[k, 7]
+    cx, cy, cz, r = P[k, C_A], P[k, C_A + 1], P[k, C_A + 2], P[k, C_R]
     dd = dx * dx + dy * dy + dz * dz
     b = dx * cx + dy * cy + dz * cz
     c = cx * cx + cy * cy + cz * cz - r * r
@@ -58,9 +58,9 @@ def _hit_sphere(P, k, dx, dy, dz):
 @nb.njit(cache=True, nogil=True)
 def _hit_segment_body(P, k, dx, dy, dz):
     """Ray against the infinite cylinder around segment a-b; returns (t_in, t_out, y_in scale)."""
-    ax, ay, az = P[k, 1], P[k, 2], P[k, 3]
-    bax, bay, baz = P[k, 4] - ax, P[k, 5] - ay, P[k, 6] - az
-    r = P[k, 7]
+    ax, ay, az = P[k, C_A], P[k, C_A + 1], P[k, C_A + 2]
+    bax, bay, baz = P[k, C_B] - ax, P[k, C_B + 1] - ay, P[k, C_B + 2] - az
+    r = P[k, C_R]
     oax, oay, oaz = -ax, -ay, -az
     baba = bax * bax + bay * bay + baz * baz
     bard = bax * dx + bay * dy + baz * dz
@@ -77,7 +77,7 @@ def _hit_segment_body(P, k, dx, dy, dz):
 @nb.njit(cache=True, nogil=True)
 def _hit_capsule(P, k, dx, dy, dz):
     a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
-    r = P[k, 7]
+    r = P[k, C_R]
     if a > 1e-18 * baba:
         h = b * b - a * c
         if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
@@ -88,15 +88,15 @@ def _hit_capsule(P, k, dx, dy, dz):
             if t > 0.0 and 0.0 < y < baba:
                 # normal: (w - ba*y/baba)/r with w = t*d - a
                 kk = y / baba
-                nx = (t * dx - P[k, 1] - (P[k, 4] - P[k, 1]) * kk) / r
-                ny = (t * dy - P[k, 2] - (P[k, 5] - P[k, 2]) * kk) / r
-                nz = (t * dz - P[k, 3] - (P[k, 6] - P[k, 3]) * kk) / r
+                nx = (t * dx - P[k, C_A] - (P[k, C_B] - P[k, C_A]) * kk) / r
+                ny = (t * dy - P[k, C_A + 1] - (P[k, C_B + 1] - P[k, C_A + 1]) * kk) / r
+                nz = (t * dz - P[k, C_A + 2] - (P[k, C_B + 2] - P[k, C_A + 2]) * kk) / r
                 return t, nx, ny, nz
     # end caps: the nearer hemisphere along the axis
     best = np.inf
     bnx = bny = bnz = 0.0
     for end in range(2):
-        o = 1 + 3 * end
+        o = QG_A + 3 * end              # a, then b
         cx, cy, cz = P[k, o], P[k, o + 1], P[k, o + 2]
         dd = dx * dx + dy * dy + dz * dz
         bb = dx * cx + dy * cy + dz * cz
@@ -114,7 +114,7 @@ def _hit_capsule(P, k, dx, dy, dz):
 def _hit_cylinder(P, k, dx, dy, dz):
     """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
     a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
-    r = P[k, 7]
+    r = P[k, C_R]
     if a > 1e-18 * baba:
         h = b * b - a * c
         if h < 0.0:
@@ -143,12 +143,12 @@ def _hit_cylinder(P, k, dx, dy, dz):
     ln = np.sqrt(baba)
     if s0 >= t0:  # entered through a cap
         sgn = -1.0 if bard > 0.0 else 1.0
-        return tin, sgn * (P[k, 4] - P[k, 1]) / ln, sgn * (P[k, 5] - P[k, 2]) / ln, sgn * (P[k, 6] - P[k, 3]) / ln
+        return tin, sgn * (P[k, C_B] - P[k, C_A]) / ln, sgn * (P[k, C_B + 1] - P[k, C_A + 1]) / ln, sgn * (P[k, C_B + 2] - P[k, C_A + 2]) / ln
     y = baoa + tin * bard
     kk = y / baba
-    nx = (tin * dx - P[k, 1] - (P[k, 4] - P[k, 1]) * kk) / r
-    ny = (tin * dy - P[k, 2] - (P[k, 5] - P[k, 2]) * kk) / r
-    nz = (tin * dz - P[k, 3] - (P[k, 6] - P[k, 3]) * kk) / r
+    nx = (tin * dx - P[k, C_A] - (P[k, C_B] - P[k, C_A]) * kk) / r
+    ny = (tin * dy - P[k, C_A + 1] - (P[k, C_B + 1] - P[k, C_A + 1]) * kk) / r
+    nz = (tin * dz - P[k, C_A + 2] - (P[k, C_B + 2] - P[k, C_A + 2]) * kk) / r
     return tin, nx, ny, nz
 
 
@@ -160,10 +160,10 @@ def _hit_box(P, k, dx, dy, dz):
     axis = -1
     sgn = 1.0
     for i in range(3):
-        rx, ry, rz = P[k, 15 + i], P[k, 18 + i], P[k, 21 + i]   # column i of R
-        o = -(rx * P[k, 1] + ry * P[k, 2] + rz * P[k, 3])
+        rx, ry, rz = P[k, C_ROT + i], P[k, C_ROT + 3 + i], P[k, C_ROT + 6 + i]   # column i of R
+        o = -(rx * P[k, C_A] + ry * P[k, C_A + 1] + rz * P[k, C_A + 2])
         d = rx * dx + ry * dy + rz * dz
-        hlf = P[k, 4 + i]
+        hlf = P[k, C_B + i]
         if abs(d) < 1e-300:
             if abs(o) > hlf:
                 return np.inf, 0.0, 0.0, 0.0
@@ -182,17 +182,17 @@ def _hit_box(P, k, dx, dy, dz):
             tout = tb
     if tin > tout or tin <= 0.0 or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
-    return tin, sgn * P[k, 15 + axis], sgn * P[k, 18 + axis], sgn * P[k, 21 + axis]
+    return tin, sgn * P[k, C_ROT + axis], sgn * P[k, C_ROT + 3 + axis], sgn * P[k, C_ROT + 6 + axis]
 
 
 @nb.njit(cache=True, nogil=True)
 def _hit(P, k, dx, dy, dz):
-    kind = int(P[k, 0])
-    if kind == 0:
+    kind = int(P[k, C_TYPE])
+    if kind == SPHERE:
         return _hit_sphere(P, k, dx, dy, dz)
-    if kind == 1:
+    if kind == CAPSULE:
         return _hit_capsule(P, k, dx, dy, dz)
-    if kind == 2:
+    if kind == CYLINDER:
         return _hit_cylinder(P, k, dx, dy, dz)
     return _hit_box(P, k, dx, dy, dz)
 
@@ -206,51 +206,60 @@ def _hit(P, k, dx, dy, dz):
 # are inlined into their callers at numba level: called across the kind dispatch they cost ~4x
 # (the call and its tuple return dominate a ~5 ns intersection).
 NQ = 26
+Q_TYPE = 0
+# sphere: centre, radius, |c|^2 - r^2
+QS_C, QS_R, QS_CC = 1, 4, 5
+# capsule / flat cylinder (the segment a-b): a, b, radius, b - a, -a, |b-a|^2, (b-a).(-a), the
+# quadratic's constant, the end spheres' constants at a and at b, |b - a|, the degenerate-axis bound
+QG_A, QG_B, QG_R, QG_BA, QG_OA, QG_BABA, QG_BAOA, QG_C, QG_SA, QG_SB, QG_LEN, QG_EPS = \
+    1, 4, 7, 8, 11, 14, 15, 16, 17, 18, 19, 20
+# box: rotation column i at QB_ROT + 3 i, slab offsets, slab bounds (low, high), half extents
+QB_ROT, QB_O, QB_LO, QB_HI, QB_HALF = 4, 13, 16, 19, 22
 
 
 @nb.njit(cache=True, nogil=True)
 def _prepare(p, q):
     """Ray-independent terms of primitive row p into q (NQ,)."""
-    kind = int(p[0])
-    q[0] = kind
-    if kind == 0:                               # sphere: centre, radius, |c|^2 - r^2
-        cx, cy, cz, r = p[1], p[2], p[3], p[7]
-        q[1], q[2], q[3], q[4] = cx, cy, cz, r
-        q[5] = cx * cx + cy * cy + cz * cz - r * r
+    kind = int(p[C_TYPE])
+    q[Q_TYPE] = kind
+    if kind == SPHERE:                               # sphere: centre, radius, |c|^2 - r^2
+        cx, cy, cz, r = p[C_A], p[C_A + 1], p[C_A + 2], p[C_R]
+        q[QS_C], q[QS_C + 1], q[QS_C + 2], q[QS_R] = cx, cy, cz, r
+        q[QS_CC] = cx * cx + cy * cy + cz * cz - r * r
         return
-    if kind == 3:                               # box: centre, rotation columns, slab offsets
+    if kind == BOX:                               # box: centre, rotation columns, slab offsets
         for i in range(3):
-            rx, ry, rz = p[15 + i], p[18 + i], p[21 + i]
-            o = -(rx * p[1] + ry * p[2] + rz * p[3])
-            hlf = p[4 + i]
-            q[4 + 3 * i] = rx
-            q[5 + 3 * i] = ry
-            q[6 + 3 * i] = rz
-            q[13 + i] = o
-            q[16 + i] = -hlf - o
-            q[19 + i] = hlf - o
-            q[22 + i] = hlf
+            rx, ry, rz = p[C_ROT + i], p[C_ROT + 3 + i], p[C_ROT + 6 + i]
+            o = -(rx * p[C_A] + ry * p[C_A + 1] + rz * p[C_A + 2])
+            hlf = p[C_B + i]
+            q[QB_ROT + 3 * i] = rx
+            q[QB_ROT + 3 * i + 1] = ry
+            q[QB_ROT + 3 * i + 2] = rz
+            q[QB_O + i] = o
+            q[QB_LO + i] = -hlf - o
+            q[QB_HI + i] = hlf - o
+            q[QB_HALF + i] = hlf
         return
     # capsule / flat cylinder: the segment a-b
-    ax, ay, az = p[1], p[2], p[3]
-    bax, bay, baz = p[4] - ax, p[5] - ay, p[6] - az
-    r = p[7]
+    ax, ay, az = p[C_A], p[C_A + 1], p[C_A + 2]
+    bax, bay, baz = p[C_B] - ax, p[C_B + 1] - ay, p[C_B + 2] - az
+    r = p[C_R]
     oax, oay, oaz = -ax, -ay, -az
     baba = bax * bax + bay * bay + baz * baz
     baoa = bax * oax + bay * oay + baz * oaz
     oaoa = oax * oax + oay * oay + oaz * oaz
-    q[1], q[2], q[3] = ax, ay, az
-    q[4], q[5], q[6] = p[4], p[5], p[6]
-    q[7] = r
-    q[8], q[9], q[10] = bax, bay, baz
-    q[11], q[12], q[13] = oax, oay, oaz
-    q[14] = baba
-    q[15] = baoa
-    q[16] = baba * oaoa - baoa * baoa - r * r * baba
-    q[17] = ax * ax + ay * ay + az * az - r * r             # end sphere at a
-    q[18] = p[4] * p[4] + p[5] * p[5] + p[6] * p[6] - r * r  # end sphere at b
-    q[19] = np.sqrt(baba)
-    q[20] = 1e-18 * baba
+    q[QG_A], q[QG_A + 1], q[QG_A + 2] = ax, ay, az
+    q[QG_B], q[QG_B + 1], q[QG_B + 2] = p[C_B], p[C_B + 1], p[C_B + 2]
+    q[QG_R] = r
+    q[QG_BA], q[QG_BA + 1], q[QG_BA + 2] = bax, bay, baz
+    q[QG_OA], q[QG_OA + 1], q[QG_OA + 2] = oax, oay, oaz
+    q[QG_BABA] = baba
+    q[QG_BAOA] = baoa
+    q[QG_C] = baba * oaoa - baoa * baoa - r * r * baba
+    q[QG_SA] = ax * ax + ay * ay + az * az - r * r             # end sphere at a
+    q[QG_SB] = p[C_B] * p[C_B] + p[C_B + 1] * p[C_B + 1] + p[C_B + 2] * p[C_B + 2] - r * r  # end sphere at b
+    q[QG_LEN] = np.sqrt(baba)
+    q[QG_EPS] = 1e-18 * baba
 
 
 @nb.njit(cache=True, nogil=True)
@@ -263,10 +272,10 @@ def _prepare_all(P):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_sphere(Q, k, dx, dy):
-    cx, cy, cz, r = Q[k, 1], Q[k, 2], Q[k, 3], Q[k, 4]
+    cx, cy, cz, r = Q[k, QS_C], Q[k, QS_C + 1], Q[k, QS_C + 2], Q[k, QS_R]
     dd = dx * dx + dy * dy + 1.0
     b = dx * cx + dy * cy + cz
-    h = b * b - dd * Q[k, 5]
+    h = b * b - dd * Q[k, QS_CC]
     if h < 0.0:
         return np.inf, 0.0, 0.0, 0.0
     t = (b - np.sqrt(h)) / dd
@@ -277,32 +286,32 @@ def _hitq_sphere(Q, k, dx, dy):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_capsule(Q, k, dx, dy):
-    bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
-    baba = Q[k, 14]
-    baoa = Q[k, 15]
-    r = Q[k, 7]
+    bax, bay, baz = Q[k, QG_BA], Q[k, QG_BA + 1], Q[k, QG_BA + 2]
+    baba = Q[k, QG_BABA]
+    baoa = Q[k, QG_BAOA]
+    r = Q[k, QG_R]
     bard = bax * dx + bay * dy + baz
-    rdoa = dx * Q[k, 11] + dy * Q[k, 12] + Q[k, 13]
+    rdoa = dx * Q[k, QG_OA] + dy * Q[k, QG_OA + 1] + Q[k, QG_OA + 2]
     dd = dx * dx + dy * dy + 1.0
     a = baba * dd - bard * bard
     b = baba * rdoa - baoa * bard
-    if a > Q[k, 20]:
-        h = b * b - a * Q[k, 16]
+    if a > Q[k, QG_EPS]:
+        h = b * b - a * Q[k, QG_C]
         if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
             return np.inf, 0.0, 0.0, 0.0
         t = (-b - np.sqrt(h)) / a
         y = baoa + t * bard
         if t > 0.0 and 0.0 < y < baba:
             kk = y / baba
-            return (t, (t * dx - Q[k, 1] - bax * kk) / r, (t * dy - Q[k, 2] - bay * kk) / r,
-                    (t - Q[k, 3] - baz * kk) / r)
+            return (t, (t * dx - Q[k, QG_A] - bax * kk) / r, (t * dy - Q[k, QG_A + 1] - bay * kk) / r,
+                    (t - Q[k, QG_A + 2] - baz * kk) / r)
     best = np.inf
     bnx = bny = bnz = 0.0
     for end in range(2):
-        o = 1 + 3 * end
+        o = QG_A + 3 * end              # a, then b
         cx, cy, cz = Q[k, o], Q[k, o + 1], Q[k, o + 2]
         bb = dx * cx + dy * cy + cz
-        h = bb * bb - dd * Q[k, 17 + end]
+        h = bb * bb - dd * Q[k, QG_SA + end]
         if h >= 0.0:
             t = (bb - np.sqrt(h)) / dd
             if 0.0 < t < best:
@@ -313,17 +322,17 @@ def _hitq_capsule(Q, k, dx, dy):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_cylinder(Q, k, dx, dy):
-    bax, bay, baz = Q[k, 8], Q[k, 9], Q[k, 10]
-    baba = Q[k, 14]
-    baoa = Q[k, 15]
-    r = Q[k, 7]
+    bax, bay, baz = Q[k, QG_BA], Q[k, QG_BA + 1], Q[k, QG_BA + 2]
+    baba = Q[k, QG_BABA]
+    baoa = Q[k, QG_BAOA]
+    r = Q[k, QG_R]
     bard = bax * dx + bay * dy + baz
-    rdoa = dx * Q[k, 11] + dy * Q[k, 12] + Q[k, 13]
+    rdoa = dx * Q[k, QG_OA] + dy * Q[k, QG_OA + 1] + Q[k, QG_OA + 2]
     dd = dx * dx + dy * dy + 1.0
     a = baba * dd - bard * bard
     b = baba * rdoa - baoa * bard
-    c = Q[k, 16]
-    if a > Q[k, 20]:
+    c = Q[k, QG_C]
+    if a > Q[k, QG_EPS]:
         h = b * b - a * c
         if h < 0.0:
             return np.inf, 0.0, 0.0, 0.0
@@ -348,13 +357,13 @@ def _hitq_cylinder(Q, k, dx, dy):
     if tin > tout or tin <= 0.0:
         return np.inf, 0.0, 0.0, 0.0
     if s0 >= t0:  # entered through a cap
-        ln = Q[k, 19]
+        ln = Q[k, QG_LEN]
         sgn = -1.0 if bard > 0.0 else 1.0
         return tin, sgn * bax / ln, sgn * bay / ln, sgn * baz / ln
     y = baoa + tin * bard
     kk = y / baba
-    return (tin, (tin * dx - Q[k, 1] - bax * kk) / r, (tin * dy - Q[k, 2] - bay * kk) / r,
-            (tin - Q[k, 3] - baz * kk) / r)
+    return (tin, (tin * dx - Q[k, QG_A] - bax * kk) / r, (tin * dy - Q[k, QG_A + 1] - bay * kk) / r,
+            (tin - Q[k, QG_A + 2] - baz * kk) / r)
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
@@ -364,13 +373,13 @@ def _hitq_box(Q, k, dx, dy):
     axis = -1
     sgn = 1.0
     for i in range(3):
-        d = Q[k, 4 + 3 * i] * dx + Q[k, 5 + 3 * i] * dy + Q[k, 6 + 3 * i]
+        d = Q[k, QB_ROT + 3 * i] * dx + Q[k, QB_ROT + 3 * i + 1] * dy + Q[k, QB_ROT + 3 * i + 2]
         if abs(d) < 1e-300:
-            if abs(Q[k, 13 + i]) > Q[k, 22 + i]:
+            if abs(Q[k, QB_O + i]) > Q[k, QB_HALF + i]:
                 return np.inf, 0.0, 0.0, 0.0
             continue
-        ta = Q[k, 16 + i] / d
-        tb = Q[k, 19 + i] / d
+        ta = Q[k, QB_LO + i] / d
+        tb = Q[k, QB_HI + i] / d
         s = -1.0
         if ta > tb:
             ta, tb = tb, ta
@@ -383,18 +392,18 @@ def _hitq_box(Q, k, dx, dy):
             tout = tb
     if tin > tout or tin <= 0.0 or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
-    return tin, sgn * Q[k, 4 + 3 * axis], sgn * Q[k, 5 + 3 * axis], sgn * Q[k, 6 + 3 * axis]
+    return tin, sgn * Q[k, QB_ROT + 3 * axis], sgn * Q[k, QB_ROT + 3 * axis + 1], sgn * Q[k, QB_ROT + 3 * axis + 2]
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _hitq(Q, k, dx, dy):
     """`_hit(P, k, dx, dy, 1.0)` from the prepared row Q[k] of P[k], bit for bit."""
-    kind = int(Q[k, 0])
-    if kind == 0:
+    kind = int(Q[k, Q_TYPE])
+    if kind == SPHERE:
         return _hitq_sphere(Q, k, dx, dy)
-    if kind == 1:
+    if kind == CAPSULE:
         return _hitq_capsule(Q, k, dx, dy)
-    if kind == 2:
+    if kind == CYLINDER:
         return _hitq_cylinder(Q, k, dx, dy)
     return _hitq_box(Q, k, dx, dy)
 
@@ -418,10 +427,10 @@ def _shade(P, k, dx, dy, dz, nx, ny, nz, lights, ambient):
             ndh = (nx * hx + ny * hy + nz * hz) / hn
             if ndh > 0.0:
                 # Schlick's rational stand-in for ndh**n: no pow in the inner loop
-                n = P[k, 12]
+                n = P[k, C_SHINE]
                 spec += li * ndh / (n - n * ndh + ndh)
-    ks = P[k, 11]
-    return P[k, 8] * diff + ks * spec, P[k, 9] * diff + ks * spec, P[k, 10] * diff + ks * spec
+    ks = P[k, C_KS]
+    return P[k, C_ALBEDO] * diff + ks * spec, P[k, C_ALBEDO + 1] * diff + ks * spec, P[k, C_ALBEDO + 2] * diff + ks * spec
 
 
 ENC_N = 4096
@@ -457,43 +466,43 @@ def _inflated(p, delta):
     Minkowski sum with a ball of radius delta): a pixel's centre ray hits it whenever any ray
     within delta (at the solid's depth) of the centre ray hits p."""
     q = p.copy()
-    k = int(p[0])
-    if k == 3:                          # box: half extents
-        q[4] += delta
-        q[5] += delta
-        q[6] += delta
+    k = int(p[C_TYPE])
+    if k == BOX:                          # box: half extents
+        q[C_B] += delta
+        q[C_B + 1] += delta
+        q[C_B + 2] += delta
         return q
-    q[7] += delta
-    if k == 2:                          # flat cylinder: the caps move out along the axis
-        ax, ay, az = p[4] - p[1], p[5] - p[2], p[6] - p[3]
+    q[C_R] += delta
+    if k == CYLINDER:                          # flat cylinder: the caps move out along the axis
+        ax, ay, az = p[C_B] - p[C_A], p[C_B + 1] - p[C_A + 1], p[C_B + 2] - p[C_A + 2]
         ln = np.sqrt(ax * ax + ay * ay + az * az)
         if ln > 0.0:
             ax, ay, az = ax / ln * delta, ay / ln * delta, az / ln * delta
-            q[1] -= ax
-            q[2] -= ay
-            q[3] -= az
-            q[4] += ax
-            q[5] += ay
-            q[6] += az
+            q[C_A] -= ax
+            q[C_A + 1] -= ay
+            q[C_A + 2] -= az
+            q[C_B] += ax
+            q[C_B + 1] += ay
+            q[C_B + 2] += az
     return q
 
 
 @nb.njit(cache=True, nogil=True)
 def _near_z(p):
     """Smallest camera z of a primitive."""
-    k = int(p[0])
-    if k == 3:
-        return p[3] - (abs(p[21]) * p[4] + abs(p[22]) * p[5] + abs(p[23]) * p[6])
-    return min(p[3], p[6]) - p[7]
+    k = int(p[C_TYPE])
+    if k == BOX:
+        return p[C_A + 2] - (abs(p[C_ROT + 6]) * p[C_B] + abs(p[C_ROT + 7]) * p[C_B + 1] + abs(p[C_ROT + 8]) * p[C_B + 2])
+    return min(p[C_A + 2], p[C_B + 2]) - p[C_R]
 
 
 @nb.njit(cache=True, nogil=True)
 def _far_z(p):
     """Largest camera z of a primitive (bounds the lateral reach of a pixel's rays there)."""
-    k = int(p[0])
-    if k == 3:
-        return p[3] + abs(p[21]) * p[4] + abs(p[22]) * p[5] + abs(p[23]) * p[6]
-    return max(p[3], p[6]) + p[7]
+    k = int(p[C_TYPE])
+    if k == BOX:
+        return p[C_A + 2] + abs(p[C_ROT + 6]) * p[C_B] + abs(p[C_ROT + 7]) * p[C_B + 1] + abs(p[C_ROT + 8]) * p[C_B + 2]
+    return max(p[C_A + 2], p[C_B + 2]) + p[C_R]
 
 
 HULL_SIDES = 12            # rims of a flat cylinder as circumscribed polygons (`_cylinder_hull_px`)
@@ -504,11 +513,11 @@ HULL_PAD = 0.01            # px of slack round a hull for rounding (the errors a
 def _stadium_radius_px(p, r, f):
     """`footprints`' bound on how far (px) the image of primitive p, taken with radius r about its
     axis (a box: its centre), lies from the projected axis, + HULL_PAD; inf where unknown."""
-    ax, ay, az = p[1], p[2], p[3]
-    if int(p[0]) == 3:
+    ax, ay, az = p[C_A], p[C_A + 1], p[C_A + 2]
+    if int(p[C_TYPE]) == BOX:
         bx, by, bz = ax, ay, az
     else:
-        bx, by, bz = p[4], p[5], p[6]
+        bx, by, bz = p[C_B], p[C_B + 1], p[C_B + 2]
     zmin = min(az, bz) - r
     if not zmin > 1e-4:
         return np.inf
@@ -523,7 +532,7 @@ def _cylinder_hull_px(p, fx, fy, cx, cy, hx, hy):
     hx, hy (room for 4 * HULL_SIDES + 1); returns the number of hull vertices, 0 where some
     vertex is not in front of the camera. Monotone chain, counter-clockwise."""
     m = HULL_SIDES
-    ax, ay, az = p[4] - p[1], p[5] - p[2], p[6] - p[3]
+    ax, ay, az = p[C_B] - p[C_A], p[C_B + 1] - p[C_A + 1], p[C_B + 2] - p[C_A + 2]
     ln = np.sqrt(ax * ax + ay * ay + az * az)
     if not ln > 0.0:
         return 0
@@ -535,12 +544,12 @@ def _cylinder_hull_px(p, fx, fy, cx, cy, hx, hy):
     n1 = np.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
     e1x, e1y, e1z = e1x / n1, e1y / n1, e1z / n1
     e2x, e2y, e2z = ay * e1z - az * e1y, az * e1x - ax * e1z, ax * e1y - ay * e1x
-    rc_ = p[7] / np.cos(np.pi / m) * (1.0 + 1e-9)
+    rc_ = p[C_R] / np.cos(np.pi / m) * (1.0 + 1e-9)
     n = 2 * m
     px = np.empty(n)
     py = np.empty(n)
     for end in range(2):
-        o = 1 + 3 * end
+        o = QG_A + 3 * end              # a, then b
         for i in range(m):
             th = i * (2.0 * np.pi / m)
             c, sn = np.cos(th) * rc_, np.sin(th) * rc_
@@ -659,27 +668,27 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
     hy = np.empty(4 * HULL_SIDES + 1)
     for k in range(npr):
         p = prims[k]
-        flags = int(p[13])
+        flags = int(p[C_FLAGS])
         bu0, bv0, bu1, bv1 = bbox[k, 0], bbox[k, 1], bbox[k, 2], bbox[k, 3]
         if bu1 < bu0 or bv1 < bv0:
             continue
-        thin = (flags & 2) != 0
-        r_main = p[7]                 # what a centre ray must reach: the solid, or its grown copy
+        thin = (flags & F_THIN) != 0
+        r_main = p[C_R]                 # what a centre ray must reach: the solid, or its grown copy
         if thin:
             # a copy inflated by ~1 px marks the pixels a sub-pixel solid may touch
             fat = p.copy()
             # (grown by the reach of a pixel's sub-samples at its far depth: every pixel that a
             # sub-sample of the solid can touch, and no more)
-            fat[7] = p[7] + reach * max(_far_z(p), 1e-3)
+            fat[C_R] = p[C_R] + reach * max(_far_z(p), 1e-3)
             _prepare(fat, Qf[0])
-            r_main = fat[7]
+            r_main = fat[C_R]
         sax, say, sbx, sby, srad = spans[k, 0], spans[k, 1], spans[k, 2], spans[k, 3], spans[k, 4]
         if srad >= 0.0:
             # the stadium holds the image with a pixel to spare (and thin solids grown by one);
             # centre rays only need the image of what they test: the same bound, for r_main
             srad = min(srad, _stadium_radius_px(p, r_main, max(fxp, fyp)))
         nh = 0
-        if srad >= 0.0 and int(p[0]) == 2 and not thin and w > 1 and h > 1:
+        if srad >= 0.0 and int(p[C_TYPE]) == CYLINDER and not thin and w > 1 and h > 1:
             nh = _cylinder_hull_px(p, fxp, fyp, cxp, cyp, hx, hy)
         for v in range(bv0, bv1 + 1):
             cu0, cu1 = bu0, bu1
@@ -725,7 +734,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                 if t == np.inf:
                     continue
                 stats[k, 3] += 1.0
-                if flags & 1 and t < zdep[v, u]:
+                if flags & F_DEPTH and t < zdep[v, u]:
                     zdep[v, u] = t
                 if t < zcol[v, u]:
                     zcol[v, u] = t
@@ -802,7 +811,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                             o = pid[vv, uu]
                             if o == me or (o < 0 and me < 0):
                                 continue
-                            lo = prims[o, 14] if o >= 0 else -2.0
+                            lo = prims[o, C_LABEL] if o >= 0 else -2.0
                             if lo != lm or abs(zcol[vv, uu] - zm) > 0.002:
                                 edge = True
                                 break
@@ -836,7 +845,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                     continue
                             tg = 0.0
                             # spheres and capsules: the stadium is as tight as the grown solid
-                            if not always[k] and (sr < 0.0 or prims[k, 0] >= 2.0):
+                            if not always[k] and (sr < 0.0 or prims[k, C_TYPE] >= CYLINDER):
                                 tg, _a, _b, _c = _hitq(Qg, k, xn[v, u], yn[v, u])
                             if tg < np.inf:
                                 # keep candidates nearest first (insertion; lists are short)
@@ -846,7 +855,7 @@ def render_prims(prims, bbox, xn, yn, lights, ambient, vig,
                                     j -= 1
                                 cand[j] = k
                                 nc += 1
-                                if int(prims[k, 13]) & 4:      # a marker may cover part of this pixel
+                                if int(prims[k, C_FLAGS]) & F_PRECISE:      # a marker may cover part of this pixel
                                     precise = True
                     ss = ss_hi if precise else ss_lo
                     inv = 1.0 / (ss * ss)
@@ -960,14 +969,14 @@ def stadium_boxes(prims, fx, fy, cx, cy, thin_px, reach_px, w, h):
     fmin = min(fx, fy)
     fmax = max(fx, fy)
     for i in range(n):
-        is_box = prims[i, 0] == BOX
-        ax, ay, az = prims[i, 1], prims[i, 2], prims[i, 3]
+        is_box = prims[i, C_TYPE] == BOX
+        ax, ay, az = prims[i, C_A], prims[i, C_A + 1], prims[i, C_A + 2]
         if is_box:
             bx, by, bz = ax, ay, az
         else:
-            bx, by, bz = prims[i, 4], prims[i, 5], prims[i, 6]
-        r0 = prims[i, 7]
-        thin = (np.int64(prims[i, 13]) & F_THIN) != 0
+            bx, by, bz = prims[i, C_B], prims[i, C_B + 1], prims[i, C_B + 2]
+        r0 = prims[i, C_R]
+        thin = (np.int64(prims[i, C_FLAGS]) & F_THIN) != 0
         zmax = max(az, bz)
         r = r0 + thin_px * 1.01 * zmax / fmin if thin else r0
         zmin = min(az, bz) - r

@@ -6,7 +6,7 @@ markers, wire, mass) ray cast over their small bounding boxes on top of it (`sim
 Planar textured boards (a ChArUco target for calibration) go between the two, per frame.
 Colour noise and the D435 depth model (`sim.depth_noise`) are applied last, from a caller's
 generator, so a seeded world is reproducible. `Renderer.render_and_sense` does both for a frame
-in one compiled call (`_frame_kernel`): what `SimWorld.observe` uses, bit for bit `render` then
+in one compiled call (`render_kernels.frame_kernel`): what `SimWorld.observe` uses, bit for bit `render` then
 `sensor`, releasing the interpreter lock once a frame instead of once per kernel.
 
 Colours are shaded in linear RGB and written as sRGB; albedos below are linear.
@@ -20,10 +20,10 @@ import threading
 from dataclasses import dataclass, field
 
 import cv2
-import numba as nb
 import numpy as np
 
 from sim import depth_noise, raycast
+from sim import render_kernels as RK
 from sim.camera import SimCamera, transform
 
 # object labels of the label image (`Frame.labels()`)
@@ -166,9 +166,9 @@ def _breadboard(xw: np.ndarray, yw: np.ndarray, footprint: np.ndarray, rng: np.r
 
 def _merge_boxes(boxes, gap: int) -> tuple[tuple[int, int, int, int], ...]:
     """Inclusive pixel boxes, those less than `gap` px apart merged into their bounding box
-    (`_merge_boxes_nb`, the frame kernel's merge, for boxes given as a sequence)."""
+    (`render_kernels.merge_boxes`, the frame kernel's merge, for boxes given as a sequence)."""
     arr = np.asarray([[int(x) for x in b] for b in boxes], dtype=np.int64).reshape(-1, 4)
-    return tuple(map(tuple, _merge_boxes_nb(arr, int(gap)).tolist()))
+    return tuple(map(tuple, RK.merge_boxes(arr, int(gap)).tolist()))
 
 
 def _union(boxes) -> tuple[int, int, int, int] | None:
@@ -177,185 +177,6 @@ def _union(boxes) -> tuple[int, int, int, int] | None:
     if not len(b):
         return None
     return int(b[:, 0].min()), int(b[:, 1].min()), int(b[:, 2].max()), int(b[:, 3].max())
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _add_noise(color, tile, oy, ox):
-    """clip(color + tile[oy:oy + h, ox:ox + w], 0, 255) as a new image: the colour sensor noise in
-    one int16 pass (two saturating OpenCV passes over a positive and a negative tile, before,
-    gave the same bytes: only one of the two was non-zero per value, at 2-3x the time)."""
-    h, w, c = color.shape
-    n = w * c
-    out = np.empty_like(color)
-    src = color.reshape(h, n)
-    dst = out.reshape(h, n)
-    off = ox * c
-    for v in range(h):
-        _noise_row(src[v], tile[v + oy].reshape(-1)[off:off + n], dst[v])
-    return out
-
-
-@nb.njit(cache=True, nogil=True, error_model="numpy")
-def _noise_row(src, noise, dst):
-    lo, hi = np.int16(0), np.int16(255)
-    for i in range(src.shape[0]):
-        x = np.int16(np.int16(src[i]) + np.int16(noise[i]))
-        dst[i] = np.uint8(min(max(x, lo), hi))
-
-
-@nb.njit(cache=True, nogil=True)
-def _frame_boxes(prims, bbox, w, h):
-    """(per-label boxes (L, 4) of the non-empty solids the depth camera sees, in label order;
-    the union of every non-empty box grown by 1 px and clipped, (1, 1, 0, 0) for none; False
-    where a label is not an integer in 0..255)."""
-    lo = np.full((256, 2), np.iinfo(np.int64).max)
-    hi = np.full((256, 2), -1)
-    seen = np.zeros(256, np.bool_)
-    ring = np.array([w, h, -1, -1])
-    for k in range(prims.shape[0]):
-        if bbox[k, 2] < bbox[k, 0] or bbox[k, 3] < bbox[k, 1]:
-            continue
-        ring[0] = min(ring[0], max(bbox[k, 0] - 1, 0))
-        ring[1] = min(ring[1], max(bbox[k, 1] - 1, 0))
-        ring[2] = max(ring[2], min(bbox[k, 2] + 1, w - 1))
-        ring[3] = max(ring[3], min(bbox[k, 3] + 1, h - 1))
-        if (np.int64(prims[k, 13]) & 1) == 0:
-            continue
-        lab = np.int64(prims[k, 14])               # labels are uint8 values (Frame.prim_labels)
-        if not (0 <= lab <= 255 and prims[k, 14] == lab):
-            return np.empty((0, 4), np.int64), ring, False
-        seen[lab] = True
-        lo[lab, 0] = min(lo[lab, 0], bbox[k, 0])
-        lo[lab, 1] = min(lo[lab, 1], bbox[k, 1])
-        hi[lab, 0] = max(hi[lab, 0], bbox[k, 2])
-        hi[lab, 1] = max(hi[lab, 1], bbox[k, 3])
-    out = np.empty((seen.sum(), 4), np.int64)
-    j = 0
-    for lab in range(256):
-        if seen[lab]:
-            out[j, 0], out[j, 1], out[j, 2], out[j, 3] = lo[lab, 0], lo[lab, 1], hi[lab, 0], hi[lab, 1]
-            j += 1
-    if ring[2] < 0:
-        ring[0], ring[1], ring[2], ring[3] = 1, 1, 0, 0
-    return out, ring, True
-
-
-# keeps the interpreter lock: a call is a few microseconds, and a release lets any thread that
-# waits for the lock take it, which can cost the frame a switch interval (5 ms) to get it back
-@nb.njit(cache=True)
-def _mark_thin_rows(prims, fx):
-    """`Renderer._mark_thin` on finite rows, row by row (the same operations)."""
-    for k in range(prims.shape[0]):
-        box = prims[k, 0] == raycast.BOX
-        zmin = prims[k, 3] if box else min(prims[k, 3], prims[k, 6])
-        px = fx * prims[k, 7] / max(zmin, 1e-3)
-        flags = np.int64(prims[k, 13])
-        if px < 1.2 and not box:
-            flags |= raycast.F_THIN
-        prims[k, 13] = flags
-
-
-@nb.njit(cache=True, nogil=True)
-def _merge_boxes_nb(boxes, gap):
-    """(n, 4) int64 inclusive boxes, those less than `gap` px apart merged into their bounding
-    box: repeatedly the first pair found (i < j), j taken out, until none merges."""
-    out = boxes.copy()
-    m = out.shape[0]
-    merged = True
-    while merged and m > 1:
-        merged = False
-        for i in range(m):
-            for j in range(i + 1, m):
-                if (out[i, 0] - gap <= out[j, 2] and out[j, 0] - gap <= out[i, 2]
-                        and out[i, 1] - gap <= out[j, 3] and out[j, 1] - gap <= out[i, 3]):
-                    out[i, 0] = min(out[i, 0], out[j, 0])
-                    out[i, 1] = min(out[i, 1], out[j, 1])
-                    out[i, 2] = max(out[i, 2], out[j, 2])
-                    out[i, 3] = max(out[i, 3], out[j, 3])
-                    for r in range(j, m - 1):
-                        out[r] = out[r + 1]
-                    m -= 1
-                    merged = True
-                    break
-            if merged:
-                break
-    return out[:m].copy()
-
-
-@nb.njit(cache=True, nogil=True)
-def _restore_nb(dst, src, box):
-    """`_restore` (box (4,) inclusive; u1 < u0: nothing), for 2-d and 3-d images."""
-    u0, v0, u1, v1 = box[0], box[1], box[2], box[3]
-    if u1 < u0 or v1 < v0:
-        return
-    dst[v0:v1 + 1, u0:u1 + 1] = src[v0:v1 + 1, u0:u1 + 1]
-
-
-@nb.njit(cache=True, nogil=True)
-def _frame_kernel(draw, prims, fx, fy, cx, cy, reach_px, xn, yn, lights, ambient, vig,
-                  rgb, zcol, zdep, pid, s_rgb, s_z, s_zdep, s_pid, restore, rbox, ss_hi, ss_lo, reach, stats,
-                  noisy_color, tile, oy, ox,
-                  zf, edge, zf0, edge0, zbox, reuse_rows, fat_px, jump, fat, edges, margin,
-                  bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias, zmin, zmax, unit,
-                  s_hidden, s_prev, hptr, hcol, eptr, ecol, s_disp):
-    """One frame in one compiled call (one release of the interpreter lock instead of ~8): with
-    draw, what `Renderer.render` does for a board-free scene (restore the reused buffers, boxes
-    and spans, ray casting, the frame's dirty boxes), then what `Renderer.sensor` does for it
-    (colour noise, the depth model's dirty boxes, `depth_noise.finish`), each by the very kernels
-    those call, in the same order; without draw only the sensor part, on the changed boxes
-    reuse_rows of an earlier call (a frame at rest). Returns (status, per-label boxes, ring,
-    dirty boxes, depth-changed boxes, noisy colour, depth); status 1: some solid needs
-    `Renderer.bboxes` (nothing done), 2: a label is not in 0..255 (drawn, no sensor)."""
-    h, w = zcol.shape
-    none4 = np.empty((0, 4), np.int64)
-    ring = np.array([1, 1, 0, 0])
-    c_out = np.empty((0, 0, 3), np.uint8)
-    d_out = np.empty((0, 0), np.uint16)
-    per_label = none4
-    dirty = none4
-    if draw:
-        sp, bb, ok = raycast.stadium_boxes(prims, fx, fy, cx, cy, 1.0, reach_px, w, h)
-        if not ok.all():
-            return 1, none4, ring, none4, none4, c_out, d_out
-        if restore[0]:
-            _restore_nb(rgb, s_rgb, rbox)
-        if restore[1]:
-            _restore_nb(zcol, s_z, rbox)
-        if restore[2]:
-            _restore_nb(zdep, s_zdep, rbox)
-        if restore[3]:
-            _restore_nb(pid, s_pid, rbox)
-        raycast.render_prims(prims, bb, xn, yn, lights, ambient, vig, rgb, zcol, zdep, pid, s_rgb, s_z,
-                             ss_hi, ss_lo, stats, reach, sp)
-        per_label, ring, lab_ok = _frame_boxes(prims, bb, w, h)
-        if not lab_ok:
-            return 2, none4, ring, none4, none4, c_out, d_out
-        dirty = _merge_boxes_nb(per_label, 8)
-    if noisy_color:
-        c_out = _add_noise(rgb, tile, oy, ox)
-    if draw:
-        _restore_nb(zf, zf0, zbox)
-        _restore_nb(edge, edge0, zbox)
-        changed = np.empty((dirty.shape[0], 4), np.int64)
-        n = 0
-        for i in range(dirty.shape[0]):
-            # depth_noise.update_region
-            a0 = max(dirty[i, 0] - margin, 0)
-            b0 = max(dirty[i, 1] - margin, 0)
-            a1 = min(dirty[i, 2] + margin, w - 1)
-            b1 = min(dirty[i, 3] + margin, h - 1)
-            if a1 < a0 or b1 < b0:
-                continue
-            depth_noise._fatten_edges_box(zdep, zf, edge, a0, b0, a1, b1, fat_px, jump, fat, edges)
-            changed[n, 0], changed[n, 1], changed[n, 2], changed[n, 3] = a0, b0, a1, b1
-            n += 1
-        changed = changed[:n].copy()
-    else:
-        changed = reuse_rows
-    rows = depth_noise._changed_rows(h, changed)
-    d_out = depth_noise._finish(zf, edge, bank, offs, signs, seed, fB, subpixel, dropout, shadow, left, bias,
-                                zmin, zmax, unit, s_hidden, s_prev, rows, hptr, hcol, eptr, ecol, s_disp)
-    return 0, per_label, ring, dirty, changed, c_out, d_out
 
 
 _RENDER_IDS = itertools.count(1)       # Frame.render_id: unique over all renderers of a process
@@ -549,7 +370,7 @@ class Renderer:
         if not len(prims):
             return prims
         if prims.flags.c_contiguous and prims.dtype == np.float64 and np.isfinite(prims[:, :8]).all():
-            _mark_thin_rows(prims, float(self.camera.fx))         # the same, compiled
+            RK.mark_thin_rows(prims, float(self.camera.fx))         # the same, compiled
             return prims
         zmin = np.minimum(prims[:, raycast.C_A + 2], np.where(prims[:, 0] == raycast.BOX, np.inf, prims[:, raycast.C_B + 2]))
         px = self.camera.fx * prims[:, raycast.C_R] / np.maximum(zmin, 1e-3)
@@ -689,7 +510,7 @@ class Renderer:
                 if sys.getrefcount(w[i]) > 2:          # the tuple's reference and getrefcount's
                     fresh.append(statics[i].copy())
                 else:
-                    if deferred:                       # (deferred: `_frame_kernel` restores it)
+                    if deferred:                       # (deferred: the frame kernel restores it)
                         restore[i] = True
                     else:
                         _restore(w[i], statics[i], self._drawn)
@@ -743,7 +564,7 @@ class Renderer:
             # depth changes only under solids the depth camera sees: one box per object (label,
             # in label order); the next frame restores every solid's box and a 1 px ring (the
             # boundary pass rewrites pixels beside drawn ones, which lie 2 px inside a box)
-            per_label, ring, ok = _frame_boxes(prims, bbox, self.w, self.h)
+            per_label, ring, ok = RK.frame_boxes(prims, bbox, self.w, self.h)
             if not ok:
                 raise RenderError("render: primitive labels must be integers in 0..255")
             rects.extend(map(tuple, per_label.tolist()))
@@ -758,7 +579,7 @@ class Renderer:
                          rng: np.random.Generator) -> tuple[Frame, np.ndarray, np.ndarray]:
         """`f = render(prims_world, boards)` and `sensor(f, rng)` as (f, colour, depth), the same
         arrays and state bit for bit. A board-free frame of an undistorted camera (the fake
-        camera's) is drawn and sensed by one compiled call (`_frame_kernel`): it releases and
+        camera's) is drawn and sensed by one compiled call (`render_kernels.frame_kernel`): it releases and
         re-takes the interpreter lock once, not once per kernel, which is what a frame waits for
         when other threads keep the lock busy (a fast capture session). Anything else, or a scene
         the kernel declines, goes through `render` and `sensor`."""
@@ -833,7 +654,7 @@ class Renderer:
         return (frame,) + self.sensor(frame, rng)
 
     def _kernel(self, draw, prims, work, restore, stats, zf0, edge0, zf, edge, zbox, reuse_rows, scan, cfg, rng):
-        """`_frame_kernel` with the random draws `sensor` makes, in its order."""
+        """`render_kernels.frame_kernel` with the random draws `sensor` makes, in its order."""
         cam = self.camera
         if self._tile is not None:
             oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
@@ -856,18 +677,23 @@ class Renderer:
             rgb, zcol, zdep, pid = self._work
             restore, rbox, zb, stats = _NO_RESTORE, _EMPTY_BOX, _EMPTY_BOX, _NO_STATS
         reach_px = float(self.reach * max(cam.fx, cam.fy))
-        return _frame_kernel(
-            draw, prims, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), reach_px,
-            self.xn, self.yn, self.lights, self.ambient, self.vig,
-            rgb, zcol, zdep, pid, self.static_rgb, self.static_z, self.static_zdep, self.static_pid,
-            restore, rbox, int(self.options.ss_marker), int(self.options.ss_edge), self.reach, stats,
-            self._tile is not None, tile, oy, ox,
-            zf, edge, zf0, edge0, zb, reuse_rows, int(cfg.fatten_px), np.float32(cfg.edge_jump_m),
-            bool(on and cfg.fatten_px > 0), bool(on and cfg.edge_dropout > 0), depth_noise.margin(cfg),
-            bank, offs, signs, seed, float(cam.fx * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
-            float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on), cfg.shadow_side == "left",
-            float(cam.depth_bias_m), float(cfg.min_z_m), float(cfg.max_z_m), float(cam.depth_unit_m),
-            scan[0], scan[1], scan[2], scan[3], scan[4], scan[5], scan[6])
+        return RK.frame_kernel(
+            draw, prims,
+            RK.KCamera(float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy), reach_px),
+            RK.KShading(self.xn, self.yn, self.lights, self.ambient, self.vig),
+            RK.KImages(rgb, zcol, zdep, pid),
+            RK.KImages(self.static_rgb, self.static_z, self.static_zdep, self.static_pid),
+            RK.KRaster(restore, rbox, int(self.options.ss_marker), int(self.options.ss_edge), self.reach, stats),
+            RK.KColorNoise(self._tile is not None, tile, oy, ox),
+            RK.KDepthWork(zf, edge, zf0, edge0, zb, reuse_rows),
+            RK.KDepthModel(int(cfg.fatten_px), np.float32(cfg.edge_jump_m), bool(on and cfg.fatten_px > 0),
+                           bool(on and cfg.edge_dropout > 0), depth_noise.margin(cfg),
+                           float(cam.fx * cfg.baseline_m), float(cfg.subpixel) if on else 0.0,
+                           float(cfg.edge_dropout) if on else 0.0, bool(cfg.shadow and on),
+                           cfg.shadow_side == "left", float(cam.depth_bias_m), float(cfg.min_z_m),
+                           float(cfg.max_z_m), float(cam.depth_unit_m)),
+            RK.KDepthDraw(bank, offs, signs, seed),
+            scan)
 
     def sensor(self, frame: Frame, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
         """(colour uint8 with sensor noise, depth uint16 in depth units with the D435 model).
@@ -878,7 +704,7 @@ class Renderer:
             oy, ox = (int(x) for x in rng.integers(0, self._pad, 2))
             if color.shape != (self.h, self.w, 3):
                 raise RenderError(f"sensor: colour must be {self.h}x{self.w}x3, got {color.shape}")
-            color = _add_noise(np.ascontiguousarray(color, np.uint8), self._tile, oy, ox)
+            color = RK.add_noise(np.ascontiguousarray(color, np.uint8), self._tile, oy, ox)
         cfg = self.camera.depth_noise
         if not self.options.depth_noise:
             cfg = depth_noise.DepthNoiseConfig(**{**cfg.__dict__, "enabled": False})

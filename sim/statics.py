@@ -559,14 +559,8 @@ class Shape:
     def points_at(self, s_query) -> np.ndarray:
         """(K, 3) backbone points; cubic Hermite between nodes using the exact tangents R e3."""
         _, k, _, basis = self._lookup(s_query)
-        p, R = self.p, self.R
-        if type(p) is np.ndarray and type(R) is np.ndarray and p.dtype == np.float64 \
-                and R.dtype == np.float64 and p.ndim == 2 and R.ndim == 3:
-            return _hermite(p, R, k, *basis)              # the same operations, compiled
-        h, c0, c1, c2, c3 = basis
-        p0, p1 = p[k], p[k + 1]
-        m0, m1 = R[k, :, 2] * h, R[k + 1, :, 2] * h
-        return c0 * p0 + c1 * m0 + c2 * p1 + c3 * m1
+        return _hermite(np.ascontiguousarray(self.p, np.float64), np.ascontiguousarray(self.R, np.float64),
+                        k, *basis)
 
     def frames_at(self, s_query) -> np.ndarray:
         """(K, 3, 3) material frames, geodesic interpolation between nodes."""
@@ -580,8 +574,8 @@ class Shape:
 # ones, twice a frame (the rows and the truth)
 @njit(cache=True)
 def _hermite(p, R, k, h, c0, c1, c2, c3):
-    """`Shape.points_at`'s numpy expression element by element, in its order and rounding:
-    c0 p0 + c1 (R0 e3 h) + c2 p1 + c3 (R1 e3 h), summed left to right (no contraction)."""
+    """c0 p0 + c1 (R0 e3 h) + c2 p1 + c3 (R1 e3 h) per query, element by element, summed left to
+    right (no contraction): the numpy expression of tests/sim/test_sim_frame_kernels.py, bit for bit."""
     n = k.shape[0]
     out = np.empty((n, 3))
     for i in range(n):

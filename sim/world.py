@@ -272,13 +272,9 @@ class SimWorld:
         cTb = self.camera_T_base
         centres_c = transform(cTb, centres_b)
         # the marker surface point an RGB-D sensor measures: on the sphere, facing the camera
-        stats = frame.stats
-        if centres_c.dtype == np.float64 and stats.dtype == np.float64 and stats.ndim == 2 \
-                and stats.shape[1] >= 4 and marker_rows.dtype == np.int64:
-            # the numpy expressions below in one compiled call (no lock hand-over)
-            surf_c, frac, cent = _truth_parts(centres_c, float(rb.marker_radius), stats, marker_rows)
-        else:
-            surf_c, frac, cent = _truth_parts_np(centres_c, rb.marker_radius, stats[marker_rows])
+        surf_c, frac, cent = _truth_parts(np.ascontiguousarray(centres_c, np.float64), float(rb.marker_radius),
+                                          np.ascontiguousarray(frame.stats, np.float64),
+                                          np.ascontiguousarray(marker_rows, np.int64))
         surf_b = transform(self.base_T_camera, surf_c)
         dense_s = self._dense_s.copy()
         return Truth(
@@ -336,25 +332,14 @@ def _turning_keep(q_prev, seq):
     return keep
 
 
-def _truth_parts_np(centres_c: np.ndarray, radius: float, st: np.ndarray
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(marker surface points, camera frame; visible fraction; visible centroid) from the marker
-    centres and their rows of the frame's coverage stats: `_truth_parts`, in numpy."""
-    view = centres_c / np.linalg.norm(centres_c, axis=1, keepdims=True)
-    surf_c = centres_c - radius * view
-    full = st[:, 3]
-    vis_area = st[:, 0]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
-        cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
-    return surf_c, frac, cent
-
-
 # keeps the interpreter lock: a call is a few microseconds, in place of ~15 small numpy calls
 @nb.njit(cache=True, error_model="numpy")
 def _truth_parts(centres_c, radius, stats, rows):
-    """`_truth_parts_np` element by element, in its order and rounding: |c| as numpy's norm sums
-    the squares, ((x^2 + y^2) + z^2); np.maximum and np.clip by their float rules."""
+    """(marker surface points, camera frame; visible fraction; visible centroid) from the marker
+    centres and their rows of the frame's coverage stats (columns: visible area, its u and v
+    sums, full area). The numpy expression it equals bit for bit is in
+    tests/sim/test_sim_frame_kernels.py: |c| as numpy's norm sums the squares, ((x^2 + y^2) +
+    z^2); np.maximum and np.clip by their float rules."""
     n = centres_c.shape[0]
     surf = np.empty((n, 3))
     frac = np.empty(n)

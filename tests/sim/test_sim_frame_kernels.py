@@ -4,7 +4,19 @@ they replace (tests/sim/render_reference.py checks whole worlds against an older
 import numpy as np
 
 from sim.statics import Shape
-from sim.world import _truth_parts, _truth_parts_np
+from sim.world import _truth_parts
+
+
+def _truth_parts_np(centres_c: np.ndarray, radius: float, st: np.ndarray):
+    """The numpy reference of sim.world._truth_parts (st: the markers' rows of the stats)."""
+    view = centres_c / np.linalg.norm(centres_c, axis=1, keepdims=True)
+    surf_c = centres_c - radius * view
+    full = st[:, 3]
+    vis_area = st[:, 0]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        frac = np.where(full > 0, np.clip(vis_area / np.maximum(full, 1e-9), 0, 1), 0.0)
+        cent = np.where(vis_area[:, None] > 0, st[:, 1:3] / vis_area[:, None], np.nan)
+    return surf_c, frac, cent
 
 
 def _bits(a) -> np.ndarray:
@@ -24,7 +36,7 @@ def test_points_at_kernel_is_the_numpy_hermite_bit_for_bit():
         _, k, _, (h, c0, c1, c2, c3) = shape._lookup(q)
         ref = c0 * p[k] + c1 * (R[k, :, 2] * h) + c2 * p[k + 1] + c3 * (R[k + 1, :, 2] * h)
         np.testing.assert_array_equal(_bits(shape.points_at(q)), _bits(ref))
-    # non-float arrays take the numpy path, with the same result as float ones
+    # non-float arrays are taken as float64: the same result as float ones
     si = Shape(s=s, p=np.round(p * 1e3).astype(np.int64), R=R, tension=np.zeros(4))
     sf = Shape(s=s, p=np.round(p * 1e3), R=R, tension=np.zeros(4))
     np.testing.assert_array_equal(si.points_at(q), sf.points_at(q))

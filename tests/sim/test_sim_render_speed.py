@@ -303,7 +303,7 @@ def _split_path(ren):
 @pytest.mark.parametrize("load, opts", [("fe1", {}), ("free", {"color_noise": False}),
                                         ("fe2", {"depth_noise": False, "ss_marker": 3})])
 def test_one_call_frame_equals_render_then_sensor(load, opts):
-    """`Renderer.render_and_sense` (one compiled call a frame: `_frame_kernel`) gives what
+    """`Renderer.render_and_sense` (one compiled call a frame: `render_kernels.frame_kernel`) gives what
     `render` then `sensor` give, bit for bit, and leaves the same state behind: moving frames,
     frames at rest (the last frame again, its depth work reused), frames held by the caller
     (the next one draws into fresh buffers), a board (the two-call path), and a solid behind
@@ -379,7 +379,8 @@ def _merge_reference(boxes, gap):
 
 
 def test_merge_boxes_compiled_equals_python():
-    from sim.render import _merge_boxes, _merge_boxes_nb
+    from sim.render import _merge_boxes
+    from sim.render_kernels import merge_boxes as _merge_boxes_nb
     rng = np.random.default_rng(2)
     for n in (0, 1, 2, 5, 12, 30):
         for _ in range(20):
