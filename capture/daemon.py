@@ -10,14 +10,16 @@ import gc
 import signal
 import threading
 import time
+from pathlib import Path
 from typing import Any
 
 from capture.program import load_program
 from capture.session import phases
 from capture.session.camera_loop import count_lost_at_end
 from capture.session.config import CaptureError, SessionConfig, SessionSummary
-from capture.session.cpu import CpuStart, cpu_use
+from capture.session.cpu import CpuStart, CpuUse, cpu_use
 from capture.session.state import Session
+from capture.status import Counters
 
 __all__ = ["CaptureError", "SessionConfig", "SessionSummary", "record", "record_fake"]
 
@@ -102,7 +104,7 @@ def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[A
     return _summary(sess, opened.name, final, c, end_ns, cpu, time.monotonic() - wall0, settle_info)
 
 
-def _summary(sess: Session, name: str, final: Any, c: Any, end_ns: int, cpu: Any, wall: float,
+def _summary(sess: Session, name: str, final: Path, c: Counters, end_ns: int, cpu: CpuUse, wall: float,
              settle_info: dict) -> SessionSummary:
     clock, w = sess.clock, sess.writer
     assert w is not None
