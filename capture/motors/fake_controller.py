@@ -25,6 +25,7 @@ from capture.motors import protocol as P
 from capture.motors.wire_kernels import MAX_REPORT_WIRE
 from capture.motors.base import ClockModel
 from capture.motors.fake_link import PtyLink
+from capture.motors.fake_firmware import Firmware
 from capture.motors.fake_noise import ReportNoise
 from sim.motors import MotorBank
 from tdcr.clock import Clock
@@ -70,7 +71,7 @@ class FakeControllerConfig:
 class FakeController:
     """Start with `.start()` (returns the port path), stop with `.stop()`; faults via methods."""
 
-    CONTROL_PERIOD_NS = 2_000_000       # trajectory interpolation runs at 500 Hz
+    CONTROL_PERIOD_NS = Firmware.CONTROL_PERIOD_NS
 
     def __init__(self, motors: MotorBank, clock: Clock, cfg: FakeControllerConfig | None = None) -> None:
         self.motors = motors
@@ -83,7 +84,6 @@ class FakeController:
         self._cpm_a = np.asarray(self.cfg.counts_per_m, dtype=np.float64)
         self._zero_a = np.asarray(self.cfg.zero_counts, dtype=np.int64)
         self._sign_a = np.asarray(self.cfg.sign, dtype=np.int64)
-        self._cpm_min = float(np.min(self.cfg.counts_per_m))
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
@@ -102,13 +102,8 @@ class FakeController:
         self._parser = P.StreamParser()
         self._tx_seq = 0
         self._sample = 0
-        self._ready = False
-        self._rate = 0.0
         self._next_tick = 0
         self._next_ctrl = 0
-        self._estop = False
-        self._fault = False
-        self._watchdog = False
         self._rx_error = False
         self._tx_overflow = False
         # host silence for the watchdog, counted only while this emulator ran on time (a turn of
@@ -116,12 +111,6 @@ class FakeController:
         # starves, and the host's silence over that stretch is the same starvation's)
         self._host_quiet_ns = 0
         self._poll_ns, self._poll_wall = 0, 0.0
-        self._set_limits(np.array(self.cfg.min_counts, dtype=np.int64),
-                         np.array(self.cfg.max_counts, dtype=np.int64))
-        self._max_speed = int(self.cfg.max_speed_cps)
-        self._max_accel = int(self.cfg.max_accel_cps2)
-        self._traj: deque[tuple[int, np.ndarray]] = deque()   # (mcu_us, counts)
-        self._traj_prev: tuple[int, np.ndarray] | None = None
         # fault injection
         self._corrupt = 0
         self._drop = 0
@@ -135,6 +124,7 @@ class FakeController:
                       "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
                       "lost_while_unplugged": 0, "reboots": 0}
         self.link = PtyLink(self.cfg.tx_buffer_bytes, self.stats)
+        self.fw = Firmware(self.cfg, motors, clock, send=self._send, ack=self._ack, on_rate=self._on_rate)
         self.port = self.link.port
 
     # --- lifecycle -------------------------------------------------------------------------
@@ -231,10 +221,7 @@ class FakeController:
             self._mcu_offset_us = 1_000
             self._last_report_us = self._last_rx_us = 0
             self._sample = self._tx_seq = 0
-            self._ready, self._rate = False, 0.0
-            self._estop = self._fault = self._watchdog = False
-            self._traj.clear()
-            self._traj_prev = None
+            self.fw.reset()
             self.link.out.clear()
             self._parser.reset()
             self.motors.halt()
@@ -244,14 +231,14 @@ class FakeController:
     def press_estop(self) -> None:
         """The hardware e-stop input: motors off, ESTOP latched, an event to the host."""
         with self._lock:
-            self._do_estop()
+            self.fw.do_estop()
             self._send(P.Event(0, P.EVENT_CODE["ESTOP_INPUT"], 0xFF, 0))
 
     def inject_fault(self, motor: int, code: str = "OVERCURRENT", value: int = 0) -> None:
         with self._lock:
-            self._fault = True
+            self.fw.fault = True
             self.motors.halt()
-            self._traj.clear()
+            self.fw.traj.clear()
             self._send(P.Event(0, P.EVENT_CODE[code], motor, value))
 
     # --- truth for tests and benchmarks ----------------------------------------------------
@@ -275,11 +262,7 @@ class FakeController:
 
     def counts_of(self, q_m: np.ndarray) -> np.ndarray:
         """Encoder counts of motor displacement q (noise-free)."""
-        return (self._zero_a + self._sign_a * np.round(np.asarray(q_m) * self._cpm_a)).astype(np.int64)
-
-    def _metres_of(self, counts) -> np.ndarray:
-        c = np.asarray(counts, dtype=float) - self._zero_a     # the config's tuples as arrays, once
-        return self._sign_a * c / self._cpm_a
+        return self.fw.counts_of(q_m)
 
     def _open_link(self) -> None:
         self.link.open()
@@ -346,8 +329,8 @@ class FakeController:
         (the counter moves on, so the host sees the gap); later ones are caught up as usual."""
         end = self._stall_until
         self._stall_until = 0
-        if self._rate > 0 and self._next_tick < end:
-            period = int(round(1e9 / self._rate))
+        if self.fw.rate > 0 and self._next_tick < end:
+            period = int(round(1e9 / self.fw.rate))
             skipped = -(-(end - self._next_tick) // period)
             self._next_tick += skipped * period
             self._sample = (self._sample + skipped) & 0xFFFFFFFF
@@ -355,10 +338,10 @@ class FakeController:
 
     def _wait_ns(self, now: int) -> int:
         waits = [50_000_000]
-        if self._rate > 0:
+        if self.fw.rate > 0:
             batch = max(1, int(self.cfg.report_batch)) - 1
-            waits.append(self._next_tick + batch * int(round(1e9 / self._rate)) - now)
-        if self._traj:
+            waits.append(self._next_tick + batch * int(round(1e9 / self.fw.rate)) - now)
+        if self.fw.traj:
             waits.append(self._next_ctrl - now)
         if self._stall_until > now:
             waits.append(self._stall_until - now)
@@ -383,49 +366,31 @@ class FakeController:
 
     def _host_silent(self) -> bool:
         """The watchdog's condition: the host said nothing for watchdog_s while we listened."""
-        return (self.cfg.watchdog_s > 0 and self._ready and not self._watchdog
+        return (self.cfg.watchdog_s > 0 and self.fw.ready and not self.fw.watchdog
                 and self._host_quiet_ns > self.cfg.watchdog_s * 1e9)
 
     def _tick(self, now: int) -> None:
         if self._host_silent() and self.link.connected:
             self._receive(now)              # host frames waiting unread (this thread was late) are not silence
         if self._host_silent():
-            self._watchdog = True
-            self._traj.clear()
+            self.fw.watchdog = True
+            self.fw.traj.clear()
             self.motors.stop()
             self._send(P.Event(0, P.EVENT_CODE["WATCHDOG"], 0xFF, 0))
-        if self._traj:
+        if self.fw.traj:
             while self._next_ctrl <= now:
-                self._run_trajectory(self._next_ctrl)
+                self.fw.run_trajectory(self._next_ctrl, self.mcu_time_us(self._next_ctrl))
                 self._next_ctrl += self.CONTROL_PERIOD_NS
         else:
             self._next_ctrl = now
-        if self._rate <= 0:
+        if self.fw.rate <= 0:
             return
-        period = int(round(1e9 / self._rate))
+        period = int(round(1e9 / self.fw.rate))
         if self._next_tick <= now:
             n = (now - self._next_tick) // period + 1
             ts = [self._next_tick + i * period for i in range(n)]
             self._next_tick += n * period
             self._reports(ts)
-
-    def _run_trajectory(self, t_ns: int) -> None:
-        if not self._traj:
-            return
-        mcu = self.mcu_time_us(t_ns)
-        while self._traj and self._traj[0][0] <= mcu:
-            self._traj_prev = self._traj.popleft()
-        if self._traj_prev is None:
-            return                          # not started yet
-        if self._traj:
-            (t0, c0), (t1, c1) = self._traj_prev, self._traj[0]
-            target = c0 + (c1 - c0) * ((mcu - t0) / max(1, t1 - t0))
-        else:
-            target = self._traj_prev[1]
-        # at the tick's own time: a late thread (a loaded host, a GC pause) catching up its ticks
-        # moves the motors as the firmware would have, not shifted by its lateness
-        self.motors.command(self._metres_of(target), self._max_speed / self._cpm_min,
-                            at_ns=t_ns)
 
     def _reports(self, ts: list[int]) -> None:
         """The reports sampled at ts (one tick each, in order). Normally in one go: the motor
@@ -450,8 +415,8 @@ class FakeController:
             mcus.append(last)
         # counts: zero + sign * round-half-even(q * cpm + noise), as `_report` rounds them
         counts = self._zero_a + self._sign_a * np.rint(q * self._cpm_a + noise.enc[i0:i0 + n]).astype(np.int64)
-        lo, hi = self._lo_a, self._hi_a
-        status = np.full(n, self._status_base(), dtype=np.int64)
+        lo, hi = self.fw.lo_a, self.fw.hi_a
+        status = np.full(n, self.fw.status_base(), dtype=np.int64)
         status[0] |= self._error_bits()
         status[np.asarray(moving, dtype=bool)] |= P.STATUS_BITS["MOVING"]
         status[((counts <= lo) | (counts >= hi)).any(axis=1)] |= P.STATUS_BITS["AT_LIMIT"]
@@ -508,17 +473,11 @@ class FakeController:
         self._write(frame)
         self.stats["reports"] += 1
 
-    def _set_limits(self, lo: np.ndarray, hi: np.ndarray) -> None:
-        self._min, self._max = lo, hi
-        self._lim_l = tuple(zip(lo.tolist(), hi.tolist()))
-        self._lo_a = np.ascontiguousarray(lo, dtype=np.int64)
-        self._hi_a = np.ascontiguousarray(hi, dtype=np.int64)
-
     def _status(self, counts: tuple[int, ...]) -> int:
-        s = self._status_base()
+        s = self.fw.status_base()
         s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
         s |= P.STATUS_BITS["AT_LIMIT"] if any(c <= lo or c >= hi for c, (lo, hi) in
-                                              zip(counts, self._lim_l)) else 0
+                                              zip(counts, self.fw.lim_l)) else 0
         return s | self._error_bits()
 
     def _error_bits(self) -> int:
@@ -526,16 +485,6 @@ class FakeController:
         return (P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0) \
             | (P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0)
 
-    def _status_base(self) -> int:
-        """The status bits that hold for a whole burst of reports (latched states, trajectory)."""
-        s = 0
-        s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
-        s |= P.STATUS_BITS["FAULT"] if self._fault else 0
-        s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
-        s |= P.STATUS_BITS["WATCHDOG"] if self._watchdog else 0
-        return s
-
-    # --- output ----------------------------------------------------------------------------
     def _next_seq(self) -> int:
         seq = self._tx_seq
         self._tx_seq = (self._tx_seq + 1) & 0xFFFF
@@ -554,107 +503,17 @@ class FakeController:
         self.link.flush()
 
     # --- command handling ------------------------------------------------------------------
+    def _handle(self, msg: P.Message, now: int) -> None:
+        mcu_rx = max(self._last_rx_us, self.mcu_time_us(now, jitter=True))
+        self._last_rx_us = mcu_rx
+        self.fw.handle(msg, now, mcu_rx)
+
+    def _on_rate(self, now: int) -> None:
+        self._next_tick = now              # reports from now on, at the firmware's new rate
+
     def _ack(self, msg: P.Message, code: str) -> None:
         """`_send(P.Ack(...))`, encoded straight from the values (one a host command)."""
         seq = self._next_seq()
         if self.link.connected:
             self._write(P.encode_ack(seq, msg.TYPE, msg.seq, P.ACK_CODE[code]))
-
-    def _handle(self, msg: P.Message, now: int) -> None:
-        mcu_rx = max(self._last_rx_us, self.mcu_time_us(now, jitter=True))
-        self._last_rx_us = mcu_rx
-        if isinstance(msg, P.Ping):
-            self._send(P.Pong(0, msg.token, mcu_rx))
-            return
-        if isinstance(msg, P.Hello):
-            if msg.major != P.PROTOCOL_MAJOR:
-                self._ack(msg, "ERR_VERSION")
-                return
-            self._ready = True
-            self._rate = 0.0
-            self._send(P.Info(0, P.PROTOCOL_MAJOR, P.PROTOCOL_MINOR, self.cfg.firmware, P.N_MOTORS,
-                              self.cfg.max_report_hz, 0, mcu_rx, self.cfg.device_id[:8].ljust(8, b"\0")))
-            return
-        if not isinstance(msg, (P.Move, P.Trajectory, P.Stop, P.EStop, P.Clear, P.SetRate, P.SetLimits)):
-            return                          # controller-to-host types sent to us: ignore
-        if not self._ready:
-            self._ack(msg, "ERR_NOT_READY")
-            return
-        if isinstance(msg, P.EStop):
-            self._do_estop()
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.Stop):
-            self._traj.clear()
-            self._traj_prev = None
-            self.motors.stop()
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.Clear):
-            self._estop = self._fault = self._watchdog = False
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.SetRate):
-            if not 0 <= msg.report_hz <= self.cfg.max_report_hz:
-                self._ack(msg, "ERR_RATE")
-                return
-            self._rate = float(msg.report_hz)
-            self._next_tick = now
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.SetLimits):
-            lo, hi = np.array(msg.min_counts), np.array(msg.max_counts)
-            if np.any(lo >= hi) or msg.max_speed <= 0 or msg.max_accel <= 0:
-                self._ack(msg, "ERR_BAD_ARG")
-                return
-            self._set_limits(lo, hi)
-            self._max_speed, self._max_accel = int(msg.max_speed), int(msg.max_accel)
-            self._ack(msg, "OK")
-        elif self._estop or self._fault:
-            self._ack(msg, "ERR_ESTOP" if self._estop else "ERR_FAULT")
-        elif isinstance(msg, P.Move):
-            if any(c < lo or c > hi for c, (lo, hi) in zip(msg.target, self._lim_l)):
-                self._ack(msg, "ERR_LIMIT")
-                return
-            target = np.array(msg.target)
-            speed = msg.max_speed or self._max_speed
-            code = "OK_CLAMPED" if speed > self._max_speed else "OK"
-            speed = min(speed, self._max_speed)
-            self._traj.clear()
-            self._traj_prev = None
-            self._watchdog = False
-            self.motors.command(self._metres_of(target), speed / self._cpm_min)
-            self._ack(msg, code)
-        elif isinstance(msg, P.Trajectory):
-            self._trajectory(msg, mcu_rx)
-
-    def _trajectory(self, msg: P.Trajectory, mcu_rx: int) -> None:
-        times = [t for t, _ in msg.points]
-        pts = np.array([c for _, c in msg.points], dtype=np.int64)
-        if any(b <= a for a, b in zip(times, times[1:])):
-            self._ack(msg, "ERR_TRAJECTORY")
-            return
-        if np.any(pts < self._min) or np.any(pts > self._max):
-            self._ack(msg, "ERR_LIMIT")
-            return
-        start = msg.start_us or mcu_rx
-        rows = [(start + t, p) for t, p in zip(times, pts)]
-        if msg.append and self._traj and rows[0][0] <= self._traj[-1][0]:
-            self._ack(msg, "ERR_TRAJECTORY")
-            return
-        if not msg.append:
-            self._traj.clear()
-            self._traj_prev = None
-        if len(self._traj) + len(rows) > 256:
-            self._ack(msg, "ERR_QUEUE_FULL")
-            return
-        if self._traj_prev is None and not self._traj:
-            # start from where the motors are, so the first segment is a ramp, not a jump
-            here = self.counts_of(self.motors.position_at(self.clock.now_ns()))
-            self._traj_prev = (mcu_rx, here) if rows[0][0] > mcu_rx else None
-        self._traj.extend(rows)
-        self._watchdog = False
-        self._ack(msg, "OK")
-
-    def _do_estop(self) -> None:
-        self._estop = True
-        self._traj.clear()
-        self._traj_prev = None
-        self.motors.halt()
 

@@ -100,7 +100,7 @@ def _emulate(burst_path: bool, seed: int = 2) -> tuple[bytes, list, dict]:
     if not burst_path:
         fake._reports = lambda ts: [fake._report(t) for t in ts]     # the one-by-one codec path
     fake.link.master = -1               # "connected": frames stay in fake.link.out, read from there
-    fake._ready, fake._rate, fake._next_tick = True, 500.0, clock.now_ns()
+    fake.fw.ready, fake.fw.rate, fake._next_tick = True, 500.0, clock.now_ns()
     rng = np.random.default_rng(seed)
     wire = bytearray()
     for i in range(2500):
