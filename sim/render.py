@@ -369,9 +369,11 @@ class Renderer:
         """Flag solids whose image is under ~1 px in radius: their whole footprint is supersampled."""
         if not len(prims):
             return prims
-        if prims.flags.c_contiguous and prims.dtype == np.float64 and np.isfinite(prims[:, :8]).all():
+        prims = np.ascontiguousarray(prims, np.float64)
+        if np.isfinite(prims[:, :8]).all():
             RK.mark_thin_rows(prims, float(self.camera.fx))         # the same, compiled
             return prims
+        # a row with a non-finite coordinate: numpy's NaN rules decide
         zmin = np.minimum(prims[:, raycast.C_A + 2], np.where(prims[:, 0] == raycast.BOX, np.inf, prims[:, raycast.C_B + 2]))
         px = self.camera.fx * prims[:, raycast.C_R] / np.maximum(zmin, 1e-3)
         thin = (px < 1.2) & (prims[:, 0] != raycast.BOX)

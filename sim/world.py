@@ -169,7 +169,9 @@ class SimWorld:
                    compiled: bool = True) -> None:
         """Feed hyst the motor steps in (t_from, t_to], then the position at t_to (q_to if known);
         compiled=False: by the numpy steps `_integrate_ring` equals (for tests)."""
-        if compiled and q_to is not None and type(q_to) is np.ndarray and q_to.shape == (4,) and q_to.dtype == np.float64:
+        if q_to is not None:
+            q_to = np.ascontiguousarray(q_to, np.float64)
+        if compiled and q_to is not None and q_to.shape == (4,):
             m = self.motors
             with m.lock:                  # the ring is read in place: nothing integrates meanwhile
                 ring, k0, k1, t0, step = m.history_ring(t_from, t_to)
