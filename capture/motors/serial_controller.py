@@ -35,6 +35,7 @@ import serial
 from capture.motors import protocol as P
 from capture.motors.base import ClockModel, ControllerConfig, EncoderSample
 from capture.motors.clock_sync import ClockSync, ClockSyncConfig
+from capture.motors.pings import PING_HOLD_WALL_S, Pings
 from capture.motors.serial_port import SerialPort
 from tdcr.clock import Clock, HostClock
 
@@ -50,7 +51,6 @@ class ControllerError(RuntimeError):
 
 
 RECONNECT_PAUSE_S = 0.05    # wall time between two tries to reopen a lost port
-PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
 # the silence timeout counts only time this reader was there to hear: a loop turn that took
 # longer than this (wall) means the process was not scheduled (a loaded host; in the simulated
 # rig the emulator starved with it), and that stretch is not the controller's silence
@@ -100,12 +100,7 @@ class SerialController:
         self._event_callbacks: list[Callable[[tuple], None]] = []
         self._latest: EncoderSample | None = None
         self._tx_seq = itertools.count()
-        self._tokens = itertools.count(1)
-        self._pending_pings: dict[int, int] = {}
-        # fast mode (a clock that can be held, capture.pacing.PacedClock): simulated time stands
-        # while a ping is out, so the link's wall-time latency does not become simulated round
-        # trip (which the factor would multiply); token -> (hold, wall time sent)
-        self._ping_holds: dict[int, tuple[int, float]] = {}
+        self._pings = Pings(self.clock)
         self._next_ping_ns = 0
         self._last_raw: int | None = None      # firmware report counter, unwrapped
         self._last_seq: int | None = None      # last EncoderSample.seq handed out
@@ -154,7 +149,7 @@ class SerialController:
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-        self._release_ping_holds()
+        self._pings.release()
         if self._port is not None and self._connected:
             try:
                 self._write(P.SetRate(0, 0))
@@ -339,7 +334,7 @@ class SerialController:
         """Open, handshake, fit the clock on a ping burst, then start streaming."""
         self._open_port()
         self._last_rx_seq = None
-        self._pending_pings.clear()
+        self._pings.forget()
         timeout_ns = int(self.cfg.handshake_timeout_s * 1e9)
         for attempt in range(3):
             self.info = None
@@ -372,7 +367,7 @@ class SerialController:
         self._streaming = False
         for _ in range(self.cfg.initial_pings):
             t = self._send_ping()
-            self._pump_until(lambda t=t: t not in self._pending_pings, timeout_ns // 10)
+            self._pump_until(lambda t=t: not self._pings.is_out(t), timeout_ns // 10)
         seq = next(self._tx_seq) & 0xFFFF
         self._write(P.SetRate(seq, int(round(self.cfg.report_hz))))
         if not self._pump_until(lambda: (seq in self._acks), timeout_ns):
@@ -399,23 +394,11 @@ class SerialController:
             self._read_once()
         return True
 
-    def _release_ping_holds(self, token: int | None = None, older_than_s: float | None = None) -> None:
-        """Release the hold of one ping (its pong came), of pings out longer than older_than_s
-        of wall time (lost: the clock must not stand for them), or all (token and age None)."""
-        if not self._ping_holds:
-            return
-        now = time.monotonic()
-        for tok, (hold, sent) in list(self._ping_holds.items()):
-            if (token is None and older_than_s is None) or tok == token or \
-                    (older_than_s is not None and now - sent > older_than_s):
-                del self._ping_holds[tok]
-                self.clock.release(hold)     # type: ignore[attr-defined]
-
     def _read_once(self) -> None:
-        self._release_ping_holds(older_than_s=PING_HOLD_WALL_S)
+        self._pings.release(older_than_s=PING_HOLD_WALL_S)
         port = self._port
         if port is None:
-            self._release_ping_holds()
+            self._pings.release()
             raise serial.SerialException("port closed")
         data = port.read()
         if data:
@@ -425,14 +408,7 @@ class SerialController:
             self._check_parser(t)
 
     def _send_ping(self) -> int:
-        token = next(self._tokens) & 0xFFFFFFFF
-        if len(self._pending_pings) > 64:
-            self._pending_pings.clear()
-        t = self.clock.now_ns()
-        hold = getattr(self.clock, "hold_at", None)
-        if hold is not None:
-            self._ping_holds[token] = (hold(t), time.monotonic())
-        self._pending_pings[token] = t
+        token = self._pings.new()
         self._write(P.Ping(next(self._tx_seq) & 0xFFFF, token))
         self._stats["pings"] += 1
         return token
@@ -481,7 +457,7 @@ class SerialController:
         return self._quiet_ns > silence_ns and self._quiet_wall > silence_ns * 1e-9
 
     def _lost(self, reason: str) -> None:
-        self._release_ping_holds()
+        self._pings.release()
         self._close_port()
         self._stats["disconnects"] += 1
         self._lost_at = self.clock.now_ns()
@@ -528,7 +504,7 @@ class SerialController:
         if type(msg) is P.EncoderReport:
             self._on_report(msg, t)
         elif isinstance(msg, P.Pong):
-            sent = self._pending_pings.pop(msg.token, None)
+            sent = self._pings.answered(msg.token)
             if sent is not None:
                 self._stats["pongs"] += 1
                 restarts = self.sync.restarts
@@ -536,7 +512,7 @@ class SerialController:
                 if self.sync.restarts != restarts:
                     self._rebase = True
                     self._emit("clock_reset", "controller clock went backwards (controller reset?)", t=t)
-            self._release_ping_holds(msg.token)
+            self._pings.release(msg.token)
         elif isinstance(msg, P.Ack):
             with self._ack_cv:
                 self._acks[msg.acked_seq] = msg
