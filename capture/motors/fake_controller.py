@@ -1,9 +1,9 @@
 """Firmware emulator of the motor controller behind a pseudo-terminal.
 
-It speaks docs/serial-protocol.md on the master side of a pty and drives a `sim.motors.MotorBank`,
-so the host driver opens the slave path with pyserial exactly as it opens /dev/ttyACM0. The path
-handed out is a symlink in a temp dir that follows the current /dev/pts/N, so an unplug (the pty
-closes) and a replug (a new pty) look like a USB device vanishing and coming back at one path.
+It speaks docs/serial-protocol.md on the master side of a pty (capture.motors.fake_link: a path
+that stays across unplug and replug) and drives a `MotorPlant` (the simulated world's motor bank), so the host driver
+opens the slave path with pyserial exactly as it opens /dev/ttyACM0. Frames are encoded by
+capture.motors.protocol; the reports' noise comes from capture.motors.fake_noise.
 
 Encoder reports are sampled on a fixed host-time grid at `report_hz`; when the emulator thread is
 late (a loaded machine, a ScaledClock) it catches up with the samples of the missed ticks, taken
@@ -12,23 +12,21 @@ at their own times, so the data stay exact and only the delivery is bursty, as w
 
 from __future__ import annotations
 
-import errno
 import logging
-import os
 import select
-import shutil
-import tempfile
 import threading
 import time
-import tty
 from collections import deque
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 
 from capture.motors import protocol as P
 from capture.motors.base import ClockModel, MotorPlant
+from capture.motors.fake_firmware import Firmware
+from capture.motors.fake_link import PtyLink
+from capture.motors.fake_noise import ReportNoise
+from capture.motors.wire_kernels import MAX_REPORT_WIRE
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)
@@ -72,39 +70,26 @@ class FakeControllerConfig:
 class FakeController:
     """Start with `.start()` (returns the port path), stop with `.stop()`; faults via methods."""
 
-    CONTROL_PERIOD_NS = 2_000_000       # trajectory interpolation runs at 500 Hz
+    CONTROL_PERIOD_NS = Firmware.CONTROL_PERIOD_NS
 
     def __init__(self, motors: MotorPlant, clock: Clock, cfg: FakeControllerConfig | None = None) -> None:
         self.motors = motors
         self.clock = clock
         self.cfg = cfg or FakeControllerConfig()
         self._rng = np.random.default_rng(self.cfg.seed)
-        # the reports' noise (4 encoder, 4 current, 1 timestamp jitter per report) comes from its
-        # own generator in blocks, so report i's noise is a function of (seed, i) whatever else
-        # draws from _rng, and a report costs no generator calls
-        self._noise_rng = np.random.default_rng([self.cfg.seed, 1])
-        self._noise: list[tuple] = []                  # the block's rows, handed out from _noise_i
-        self._noise_i = 0
-        self._noise_enc = np.zeros((0, 4))             # the same block as arrays (batch path)
-        self._noise_cur = np.zeros((0, 4), dtype=np.int64)
-        self._noise_jit: list[float] = []
+        # the reports' noise: a function of (seed, report number) whatever else draws from _rng
+        self._noise = ReportNoise(self.cfg.seed, self.cfg.encoder_noise_counts, self.cfg.current_noise_ma,
+                                  self.cfg.mcu_jitter_us)
         self._cpm_a = np.asarray(self.cfg.counts_per_m, dtype=np.float64)
         self._zero_a = np.asarray(self.cfg.zero_counts, dtype=np.int64)
         self._sign_a = np.asarray(self.cfg.sign, dtype=np.int64)
-        self._cpm_min = float(np.min(self.cfg.counts_per_m))
-        self._wire = np.empty(0, dtype=np.uint8)       # batch path: encoded frames
         self._cpm_l = tuple(float(c) for c in self.cfg.counts_per_m)
         self._zero_l = tuple(int(z) for z in self.cfg.zero_counts)
         self._sign_l = tuple(int(g) for g in self.cfg.sign)
         self._drift_k = 1.0 + self.cfg.mcu_drift_ppm * 1e-6
         self._lock = threading.RLock()
-        self._dir = tempfile.mkdtemp(prefix="tdcr-fake-ctrl-")
-        self.port = os.path.join(self._dir, "ttyTDCR0")
-        self._master: int | None = None
-        self._slave: int | None = None
         self._thread: threading.Thread | None = None
         self._running = False
-        self._wake_r, self._wake_w = os.pipe()
         self._boot_ns = 0
         self._mcu_offset_us = int(self.cfg.mcu_offset_us)
         # jittered timestamps kept monotonic per stream: reports are made for their tick times,
@@ -116,13 +101,8 @@ class FakeController:
         self._parser = P.StreamParser()
         self._tx_seq = 0
         self._sample = 0
-        self._ready = False
-        self._rate = 0.0
         self._next_tick = 0
         self._next_ctrl = 0
-        self._estop = False
-        self._fault = False
-        self._watchdog = False
         self._rx_error = False
         self._tx_overflow = False
         # host silence for the watchdog, counted only while this emulator ran on time (a turn of
@@ -130,15 +110,7 @@ class FakeController:
         # starves, and the host's silence over that stretch is the same starvation's)
         self._host_quiet_ns = 0
         self._poll_ns, self._poll_wall = 0, 0.0
-        self._set_limits(np.array(self.cfg.min_counts, dtype=np.int64),
-                         np.array(self.cfg.max_counts, dtype=np.int64))
-        self._max_speed = int(self.cfg.max_speed_cps)
-        self._max_accel = int(self.cfg.max_accel_cps2)
-        self._traj: deque[tuple[int, np.ndarray]] = deque()   # (mcu_us, counts)
-        self._traj_prev: tuple[int, np.ndarray] | None = None
-        self._out = bytearray()
         # fault injection
-        self._garbage = bytearray()
         self._corrupt = 0
         self._drop = 0
         self._stall_until = 0
@@ -150,6 +122,9 @@ class FakeController:
         self.stats = {"reports": 0, "frames": 0, "dropped": 0, "corrupted": 0, "garbage_bytes": 0,
                       "tx_overflow": 0, "rx_frames": 0, "rx_errors": 0, "disconnects": 0,
                       "lost_while_unplugged": 0, "reboots": 0}
+        self.link = PtyLink(self.cfg.tx_buffer_bytes, self.stats)
+        self.fw = Firmware(self.cfg, motors, clock, send=self._send, ack=self._ack, on_rate=self._on_rate)
+        self.port = self.link.port
 
     # --- lifecycle -------------------------------------------------------------------------
     def start(self) -> str:
@@ -159,7 +134,7 @@ class FakeController:
             self._boot_ns = self.clock.now_ns()
             self._host_quiet_ns = 0
             self._poll_ns, self._poll_wall = self._boot_ns, time.monotonic()
-            self._open_pty()
+            self._open_link()
             self._running = True
         self._thread = threading.Thread(target=self._run, name="fake-controller", daemon=True)
         self._thread.start()
@@ -168,19 +143,12 @@ class FakeController:
     def stop(self) -> None:
         with self._lock:
             self._running = False
-        self._wake()
+        self.link.wake()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
         with self._lock:
-            self._close_pty()
-        for fd in (self._wake_r, self._wake_w):
-            try:
-                os.close(fd)
-            except OSError:
-                pass
-        self._wake_r = self._wake_w = -1
-        shutil.rmtree(self._dir, ignore_errors=True)
+            self.link.shutdown()
 
     def __enter__(self) -> "FakeController":
         self.start()
@@ -192,24 +160,24 @@ class FakeController:
     @property
     def connected(self) -> bool:
         with self._lock:
-            return self._master is not None
+            return self.link.connected
 
     # --- fault injection -------------------------------------------------------------------
     def disconnect(self) -> None:
         """Unplug: the pty closes under the host and the path disappears."""
         with self._lock:
-            if self._master is not None:
-                self._close_pty()
+            if self.link.connected:
+                self.link.close()
                 self.stats["disconnects"] += 1
-        self._wake()
+        self.link.wake()
 
     def reconnect(self) -> str:
         """Replug: a new pty behind the same path. The MCU kept running (own supply)."""
         with self._lock:
-            if self._master is None:
-                self._open_pty()
+            if not self.link.connected:
+                self._open_link()
             self._reconnect_at = None
-        self._wake()
+        self.link.wake()
         return self.port
 
     def unplug(self, duration_s: float) -> None:
@@ -217,14 +185,14 @@ class FakeController:
         self.disconnect()
         with self._lock:
             self._reconnect_at = self.clock.now_ns() + int(duration_s * 1e9)
-        self._wake()
+        self.link.wake()
 
     def inject_garbage(self, data: bytes | int) -> None:
         """Bytes put on the wire between two frames (an int: that many random bytes)."""
         with self._lock:                    # the generator is shared with the firmware thread
             if isinstance(data, int):
                 data = self._rng.integers(0, 256, size=data, dtype=np.uint8).tobytes()
-            self._garbage += data
+            self.link.garbage += data
 
     def corrupt_next(self, n: int = 1) -> None:
         """Flip one byte in each of the next n encoder-report frames."""
@@ -252,11 +220,8 @@ class FakeController:
             self._mcu_offset_us = 1_000
             self._last_report_us = self._last_rx_us = 0
             self._sample = self._tx_seq = 0
-            self._ready, self._rate = False, 0.0
-            self._estop = self._fault = self._watchdog = False
-            self._traj.clear()
-            self._traj_prev = None
-            self._out.clear()
+            self.fw.reset()
+            self.link.out.clear()
             self._parser.reset()
             self.motors.halt()
             self.stats["reboots"] += 1
@@ -265,14 +230,14 @@ class FakeController:
     def press_estop(self) -> None:
         """The hardware e-stop input: motors off, ESTOP latched, an event to the host."""
         with self._lock:
-            self._do_estop()
+            self.fw.do_estop()
             self._send(P.Event(0, P.EVENT_CODE["ESTOP_INPUT"], 0xFF, 0))
 
     def inject_fault(self, motor: int, code: str = "OVERCURRENT", value: int = 0) -> None:
         with self._lock:
-            self._fault = True
+            self.fw.fault = True
             self.motors.halt()
-            self._traj.clear()
+            self.fw.traj.clear()
             self._send(P.Event(0, P.EVENT_CODE[code], motor, value))
 
     # --- truth for tests and benchmarks ----------------------------------------------------
@@ -296,43 +261,11 @@ class FakeController:
 
     def counts_of(self, q_m: np.ndarray) -> np.ndarray:
         """Encoder counts of motor displacement q (noise-free)."""
-        return (self._zero_a + self._sign_a * np.round(np.asarray(q_m) * self._cpm_a)).astype(np.int64)
+        return self.fw.counts_of(q_m)
 
-    def _metres_of(self, counts) -> np.ndarray:
-        c = np.asarray(counts, dtype=float) - self._zero_a     # the config's tuples as arrays, once
-        return self._sign_a * c / self._cpm_a
-
-    # --- pty -------------------------------------------------------------------------------
-    def _open_pty(self) -> None:
-        master, slave = os.openpty()
-        tty.setraw(slave)                  # no echo, no line discipline: 0x00 and 0x0d pass
-        os.set_blocking(master, False)
-        self._master, self._slave = master, slave
-        tmp = self.port + ".tmp"
-        if os.path.lexists(tmp):
-            os.unlink(tmp)
-        os.symlink(os.ttyname(slave), tmp)
-        os.replace(tmp, self.port)
-        self._out.clear()
+    def _open_link(self) -> None:
+        self.link.open()
         self._parser.reset()
-
-    def _close_pty(self) -> None:
-        if os.path.lexists(self.port):
-            os.unlink(self.port)
-        for fd in (self._master, self._slave):
-            if fd is not None:
-                try:
-                    os.close(fd)
-                except OSError:
-                    pass
-        self._master = self._slave = None
-        self._out.clear()
-
-    def _wake(self) -> None:
-        try:
-            os.write(self._wake_w, b"x")
-        except OSError:
-            pass
 
     # --- firmware loop ---------------------------------------------------------------------
     def _run(self) -> None:
@@ -359,17 +292,19 @@ class FakeController:
                         self._tick(now)
                         self._flush()
                     wait_ns = self._wait_ns(now)
-                    fds = [self._wake_r] + ([self._master] if self._master is not None and not stalled else [])
-                    wfds = [self._master] if self._out and self._master is not None and not stalled else []
+                    link = self.link
+                    up = link.connected and not stalled
+                    fds = [link.wake_r] + ([link.master] if up else [])
+                    wfds = [link.master] if up and link.out else []
                 timeout = max(0.0, wait_ns * 1e-9 / self.clock.factor)
                 try:
                     readable = self._select(fds, wfds, timeout, now)
                 except (OSError, ValueError):   # the pty was closed under us (unplug): go round
                     continue
                 with self._lock:
-                    if self._wake_r in readable:
-                        os.read(self._wake_r, 4096)
-                    if self._master is not None and self._master in readable:
+                    if self.link.wake_r in readable:
+                        self.link.drain_wake()
+                    if self.link.connected and self.link.master in readable:
                         self._receive(self.clock.now_ns())
         except Exception:                   # the emulator must say why it died, not vanish
             log.exception("fake controller thread crashed")
@@ -384,7 +319,7 @@ class FakeController:
         wakes us (host frames, _wake) or leaves frames to send. Returns the readable fds."""
         while True:
             readable, writable, _ = select.select(fds, wfds, [], timeout)
-            if readable or writable or self._out or self.clock.now_ns() != now:
+            if readable or writable or self.link.out or self.clock.now_ns() != now:
                 return readable
             self._poll_wall = time.monotonic()       # listening all along (the watchdog's count)
 
@@ -393,8 +328,8 @@ class FakeController:
         (the counter moves on, so the host sees the gap); later ones are caught up as usual."""
         end = self._stall_until
         self._stall_until = 0
-        if self._rate > 0 and self._next_tick < end:
-            period = int(round(1e9 / self._rate))
+        if self.fw.rate > 0 and self._next_tick < end:
+            period = int(round(1e9 / self.fw.rate))
             skipped = -(-(end - self._next_tick) // period)
             self._next_tick += skipped * period
             self._sample = (self._sample + skipped) & 0xFFFFFFFF
@@ -402,10 +337,10 @@ class FakeController:
 
     def _wait_ns(self, now: int) -> int:
         waits = [50_000_000]
-        if self._rate > 0:
+        if self.fw.rate > 0:
             batch = max(1, int(self.cfg.report_batch)) - 1
-            waits.append(self._next_tick + batch * int(round(1e9 / self._rate)) - now)
-        if self._traj:
+            waits.append(self._next_tick + batch * int(round(1e9 / self.fw.rate)) - now)
+        if self.fw.traj:
             waits.append(self._next_ctrl - now)
         if self._stall_until > now:
             waits.append(self._stall_until - now)
@@ -415,14 +350,7 @@ class FakeController:
 
     def _receive(self, now: int) -> bool:
         """Read and handle what the host sent; True if anything was read."""
-        try:
-            data = os.read(self._master, 4096)
-        except BlockingIOError:
-            return False
-        except OSError as exc:
-            if exc.errno == errno.EIO:     # no process holds the slave open: nothing to read
-                return False
-            raise
+        data = self.link.read()
         if not data:
             return False
         before = self._parser.stats.errors
@@ -437,104 +365,68 @@ class FakeController:
 
     def _host_silent(self) -> bool:
         """The watchdog's condition: the host said nothing for watchdog_s while we listened."""
-        return (self.cfg.watchdog_s > 0 and self._ready and not self._watchdog
+        return (self.cfg.watchdog_s > 0 and self.fw.ready and not self.fw.watchdog
                 and self._host_quiet_ns > self.cfg.watchdog_s * 1e9)
 
     def _tick(self, now: int) -> None:
-        if self._host_silent() and self._master is not None:
+        if self._host_silent() and self.link.connected:
             self._receive(now)              # host frames waiting unread (this thread was late) are not silence
         if self._host_silent():
-            self._watchdog = True
-            self._traj.clear()
+            self.fw.watchdog = True
+            self.fw.traj.clear()
             self.motors.stop()
             self._send(P.Event(0, P.EVENT_CODE["WATCHDOG"], 0xFF, 0))
-        if self._traj:
+        if self.fw.traj:
             while self._next_ctrl <= now:
-                self._run_trajectory(self._next_ctrl)
+                self.fw.run_trajectory(self._next_ctrl, self.mcu_time_us(self._next_ctrl))
                 self._next_ctrl += self.CONTROL_PERIOD_NS
         else:
             self._next_ctrl = now
-        if self._rate <= 0:
+        if self.fw.rate <= 0:
             return
-        period = int(round(1e9 / self._rate))
+        period = int(round(1e9 / self.fw.rate))
         if self._next_tick <= now:
             n = (now - self._next_tick) // period + 1
             ts = [self._next_tick + i * period for i in range(n)]
             self._next_tick += n * period
             self._reports(ts)
 
-    def _run_trajectory(self, t_ns: int) -> None:
-        if not self._traj:
-            return
-        mcu = self.mcu_time_us(t_ns)
-        while self._traj and self._traj[0][0] <= mcu:
-            self._traj_prev = self._traj.popleft()
-        if self._traj_prev is None:
-            return                          # not started yet
-        if self._traj:
-            (t0, c0), (t1, c1) = self._traj_prev, self._traj[0]
-            target = c0 + (c1 - c0) * ((mcu - t0) / max(1, t1 - t0))
-        else:
-            target = self._traj_prev[1]
-        # at the tick's own time: a late thread (a loaded host, a GC pause) catching up its ticks
-        # moves the motors as the firmware would have, not shifted by its lateness
-        self.motors.command(self._metres_of(target), self._max_speed / self._cpm_min,
-                            at_ns=t_ns)
-
-    _NOISE_BLOCK = 512
-
-    def _next_noise(self) -> tuple:
-        """(encoder noise [4] in counts, currents [4] in mA, jitter in ns) of the next report."""
-        if self._noise_i >= len(self._noise):
-            self._new_noise_block()
-        i = self._noise_i
-        self._noise_i = i + 1
-        return self._noise[i]
-
-    def _new_noise_block(self) -> None:
-        cfg, n = self.cfg, self._NOISE_BLOCK
-        z = self._noise_rng.standard_normal((n, 9))
-        enc = z[:, :4] * cfg.encoder_noise_counts
-        cur = np.clip(np.round(150.0 + cfg.current_noise_ma * z[:, 4:8]), -32767, 32767).astype(np.int64)
-        jit = (z[:, 8] * (cfg.mcu_jitter_us * 1000.0 if cfg.mcu_jitter_us > 0 else 0.0)).tolist()
-        self._noise = list(zip(enc.tolist(), map(tuple, cur.tolist()), jit))
-        self._noise_enc, self._noise_cur, self._noise_jit = enc, cur, jit
-        self._noise_i = 0
-
     def _reports(self, ts: list[int]) -> None:
         """The reports sampled at ts (one tick each, in order). Normally in one go: the motor
-        states of all of them in one MotorBank.sample_at call, the frames in one kernel
-        (_encode_reports), the same bytes as `_report` one by one (the path taken whenever a
-        fault is being injected, the link is away, the TX buffer could fill or the noise block
-        ends within the burst)."""
+        states of all of them in one MotorBank.sample_at call, their counts and status bits as
+        arrays, the frames by protocol.encode_reports: the same bytes as `_report` one by one
+        (the path taken whenever a fault is being injected, the link is away, the TX buffer
+        could fill or the noise block ends within the burst)."""
         n = len(ts)
-        i0 = self._noise_i
+        noise = self._noise
+        i0 = noise.i
         sample_at = getattr(self.motors, "sample_at", None)
-        if (sample_at is None or self._master is None or self._drop or self._corrupt or self._garbage
-                or i0 + n > len(self._noise) or len(self._out) + _MAX_REPORT_WIRE * n > self.cfg.tx_buffer_bytes):
+        if (sample_at is None or not self.link.connected or self._drop or self._corrupt or self.link.garbage
+                or n > noise.left() or not self.link.fits(MAX_REPORT_WIRE * n)):
             for t in ts:
                 self._report(t)
             return
         q, moving = sample_at(np.array(ts, dtype=np.int64))
-        jit = self._noise_jit
+        jit = noise.jit
         mcus, last, off, boot, k = [], self._last_report_us, self._mcu_offset_us, self._boot_ns, self._drift_k
         for i, t in enumerate(ts):
             last = max(last, off + int(((t - boot) * k + jit[i0 + i]) // 1000))
             mcus.append(last)
-        base = self._status_base()
-        first = base | self._error_bits()
-        counts = np.empty((n, 4), dtype=np.int64)
-        if len(self._wire) < _MAX_REPORT_WIRE * n:
-            self._wire = np.empty(_MAX_REPORT_WIRE * max(n, 16), dtype=np.uint8)
-        size = _encode_reports(self._tx_seq, self._sample, np.array(mcus, dtype=np.int64), q,
-                               self._noise_enc[i0:i0 + n], self._noise_cur[i0:i0 + n], self._cpm_a,
-                               self._zero_a, self._sign_a, self._lo_a, self._hi_a, moving, base, first,
-                               counts, self._wire)
-        if size < 0:                        # a field out of range: the codec says which
+        # counts: zero + sign * round-half-even(q * cpm + noise), as `_report` rounds them
+        counts = self._zero_a + self._sign_a * np.rint(q * self._cpm_a + noise.enc[i0:i0 + n]).astype(np.int64)
+        lo, hi = self.fw.lo_a, self.fw.hi_a
+        status = np.full(n, self.fw.status_base(), dtype=np.int64)
+        status[0] |= self._error_bits()
+        status[np.asarray(moving, dtype=bool)] |= P.STATUS_BITS["MOVING"]
+        status[((counts <= lo) | (counts >= hi)).any(axis=1)] |= P.STATUS_BITS["AT_LIMIT"]
+        try:
+            wire = P.encode_reports(self._tx_seq, self._sample, np.array(mcus, dtype=np.int64), counts,
+                                    noise.cur[i0:i0 + n], status)
+        except P.ProtocolError:            # a field out of range: the one-by-one path says which
             for t in ts:
                 self._report(t)
             return
-        self._noise_i = i0 + n
+        noise.i = i0 + n
         self._last_report_us = last
         self._rx_error = self._tx_overflow = False
         sample = self._sample
@@ -542,7 +434,7 @@ class FakeController:
         self._tx_seq = (self._tx_seq + n) & 0xFFFF
         self.sent.extend(zip([(sample + i) & 0xFFFFFFFF for i in range(n)], mcus,
                              map(tuple, counts.tolist()), ts))
-        self._out += memoryview(self._wire)[:size]
+        self.link.out += wire
         self.stats["frames"] += n
         self.stats["reports"] += n
 
@@ -550,7 +442,7 @@ class FakeController:
         sample = self._sample
         self._sample = (self._sample + 1) & 0xFFFFFFFF
         q = self.motors.position_at(t_ns).tolist()
-        noise, currents, jitter = self._next_noise()
+        noise, currents, jitter = self._noise.next()
         # Python floats on four values (numpy per call costs more than the arithmetic);
         # round() is round-half-even as np.round
         counts = tuple(z + g * round(qi * c + e) for qi, c, e, z, g in
@@ -562,7 +454,7 @@ class FakeController:
         self._rx_error = self._tx_overflow = False
         seq = self._next_seq()
         self.sent.append((sample, mcu, counts, t_ns))
-        if self._master is None:
+        if not self.link.connected:
             self.stats["lost_while_unplugged"] += 1
             return
         if self._drop > 0:
@@ -580,17 +472,11 @@ class FakeController:
         self._write(frame)
         self.stats["reports"] += 1
 
-    def _set_limits(self, lo: np.ndarray, hi: np.ndarray) -> None:
-        self._min, self._max = lo, hi
-        self._lim_l = tuple(zip(lo.tolist(), hi.tolist()))
-        self._lo_a = np.ascontiguousarray(lo, dtype=np.int64)
-        self._hi_a = np.ascontiguousarray(hi, dtype=np.int64)
-
     def _status(self, counts: tuple[int, ...]) -> int:
-        s = self._status_base()
+        s = self.fw.status_base()
         s |= P.STATUS_BITS["MOVING"] if self.motors.moving() else 0
         s |= P.STATUS_BITS["AT_LIMIT"] if any(c <= lo or c >= hi for c, (lo, hi) in
-                                              zip(counts, self._lim_l)) else 0
+                                              zip(counts, self.fw.lim_l)) else 0
         return s | self._error_bits()
 
     def _error_bits(self) -> int:
@@ -598,16 +484,6 @@ class FakeController:
         return (P.STATUS_BITS["RX_ERROR"] if self._rx_error else 0) \
             | (P.STATUS_BITS["TX_OVERFLOW"] if self._tx_overflow else 0)
 
-    def _status_base(self) -> int:
-        """The status bits that hold for a whole burst of reports (latched states, trajectory)."""
-        s = 0
-        s |= P.STATUS_BITS["ESTOP"] if self._estop else 0
-        s |= P.STATUS_BITS["FAULT"] if self._fault else 0
-        s |= P.STATUS_BITS["TRAJECTORY"] if self._traj else 0
-        s |= P.STATUS_BITS["WATCHDOG"] if self._watchdog else 0
-        return s
-
-    # --- output ----------------------------------------------------------------------------
     def _next_seq(self) -> int:
         seq = self._tx_seq
         self._tx_seq = (self._tx_seq + 1) & 0xFFFF
@@ -615,218 +491,28 @@ class FakeController:
 
     def _send(self, msg: P.Message) -> None:
         msg = P.with_seq(msg, self._next_seq())
-        if self._master is not None:
+        if self.link.connected:
             self._write(P.encode(msg))
 
     def _write(self, frame: bytes) -> None:
-        if self._garbage:
-            self._out += self._garbage
-            self.stats["garbage_bytes"] += len(self._garbage)
-            self._garbage.clear()
-        if len(self._out) + len(frame) > self.cfg.tx_buffer_bytes:
-            self.stats["tx_overflow"] += 1
+        if not self.link.write(frame):
             self._tx_overflow = True
-            return
-        self._out += frame
-        self.stats["frames"] += 1
 
     def _flush(self) -> None:
-        if not self._out or self._master is None:
-            return
-        try:
-            n = os.write(self._master, self._out)
-        except BlockingIOError:
-            return
-        except OSError as exc:
-            if exc.errno in (errno.EIO, errno.EAGAIN):
-                return
-            raise
-        del self._out[:n]
+        self.link.flush()
 
     # --- command handling ------------------------------------------------------------------
-    def _ack(self, msg: P.Message, code: str) -> None:
-        """`_send(P.Ack(...))`, encoded straight from the values (one a host command)."""
-        seq = self._next_seq()
-        if self._master is not None:
-            self._write(P.encode_ack(seq, msg.TYPE, msg.seq, P.ACK_CODE[code]))
-
     def _handle(self, msg: P.Message, now: int) -> None:
         mcu_rx = max(self._last_rx_us, self.mcu_time_us(now, jitter=True))
         self._last_rx_us = mcu_rx
-        if isinstance(msg, P.Ping):
-            self._send(P.Pong(0, msg.token, mcu_rx))
-            return
-        if isinstance(msg, P.Hello):
-            if msg.major != P.PROTOCOL_MAJOR:
-                self._ack(msg, "ERR_VERSION")
-                return
-            self._ready = True
-            self._rate = 0.0
-            self._send(P.Info(0, P.PROTOCOL_MAJOR, P.PROTOCOL_MINOR, self.cfg.firmware, P.N_MOTORS,
-                              self.cfg.max_report_hz, 0, mcu_rx, self.cfg.device_id[:8].ljust(8, b"\0")))
-            return
-        if not isinstance(msg, (P.Move, P.Trajectory, P.Stop, P.EStop, P.Clear, P.SetRate, P.SetLimits)):
-            return                          # controller-to-host types sent to us: ignore
-        if not self._ready:
-            self._ack(msg, "ERR_NOT_READY")
-            return
-        if isinstance(msg, P.EStop):
-            self._do_estop()
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.Stop):
-            self._traj.clear()
-            self._traj_prev = None
-            self.motors.stop()
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.Clear):
-            self._estop = self._fault = self._watchdog = False
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.SetRate):
-            if not 0 <= msg.report_hz <= self.cfg.max_report_hz:
-                self._ack(msg, "ERR_RATE")
-                return
-            self._rate = float(msg.report_hz)
-            self._next_tick = now
-            self._ack(msg, "OK")
-        elif isinstance(msg, P.SetLimits):
-            lo, hi = np.array(msg.min_counts), np.array(msg.max_counts)
-            if np.any(lo >= hi) or msg.max_speed <= 0 or msg.max_accel <= 0:
-                self._ack(msg, "ERR_BAD_ARG")
-                return
-            self._set_limits(lo, hi)
-            self._max_speed, self._max_accel = int(msg.max_speed), int(msg.max_accel)
-            self._ack(msg, "OK")
-        elif self._estop or self._fault:
-            self._ack(msg, "ERR_ESTOP" if self._estop else "ERR_FAULT")
-        elif isinstance(msg, P.Move):
-            if any(c < lo or c > hi for c, (lo, hi) in zip(msg.target, self._lim_l)):
-                self._ack(msg, "ERR_LIMIT")
-                return
-            target = np.array(msg.target)
-            speed = msg.max_speed or self._max_speed
-            code = "OK_CLAMPED" if speed > self._max_speed else "OK"
-            speed = min(speed, self._max_speed)
-            self._traj.clear()
-            self._traj_prev = None
-            self._watchdog = False
-            self.motors.command(self._metres_of(target), speed / self._cpm_min)
-            self._ack(msg, code)
-        elif isinstance(msg, P.Trajectory):
-            self._trajectory(msg, mcu_rx)
+        self.fw.handle(msg, now, mcu_rx)
 
-    def _trajectory(self, msg: P.Trajectory, mcu_rx: int) -> None:
-        times = [t for t, _ in msg.points]
-        pts = np.array([c for _, c in msg.points], dtype=np.int64)
-        if any(b <= a for a, b in zip(times, times[1:])):
-            self._ack(msg, "ERR_TRAJECTORY")
-            return
-        if np.any(pts < self._min) or np.any(pts > self._max):
-            self._ack(msg, "ERR_LIMIT")
-            return
-        start = msg.start_us or mcu_rx
-        rows = [(start + t, p) for t, p in zip(times, pts)]
-        if msg.append and self._traj and rows[0][0] <= self._traj[-1][0]:
-            self._ack(msg, "ERR_TRAJECTORY")
-            return
-        if not msg.append:
-            self._traj.clear()
-            self._traj_prev = None
-        if len(self._traj) + len(rows) > 256:
-            self._ack(msg, "ERR_QUEUE_FULL")
-            return
-        if self._traj_prev is None and not self._traj:
-            # start from where the motors are, so the first segment is a ramp, not a jump
-            here = self.counts_of(self.motors.position_at(self.clock.now_ns()))
-            self._traj_prev = (mcu_rx, here) if rows[0][0] > mcu_rx else None
-        self._traj.extend(rows)
-        self._watchdog = False
-        self._ack(msg, "OK")
+    def _on_rate(self, now: int) -> None:
+        self._next_tick = now              # reports from now on, at the firmware's new rate
 
-    def _do_estop(self) -> None:
-        self._estop = True
-        self._traj.clear()
-        self._traj_prev = None
-        self.motors.halt()
+    def _ack(self, msg: P.Message, code: str) -> None:
+        """`_send(P.Ack(...))`, encoded straight from the values (one a host command)."""
+        seq = self._next_seq()
+        if self.link.connected:
+            self._write(P.encode_ack(seq, msg.TYPE, msg.seq, P.ACK_CODE[code]))
 
-
-# --- encoder reports in bulk ----------------------------------------------------------------
-# P.encode_report's bytes for a burst of reports, in one call: the struct layout "<BH" +
-# EncoderReport.FORMAT, CRC-32/ISO-HDLC (zlib's), COBS and the delimiters, written out by hand.
-# tests/devices/test_serial_fake.py checks it against the codec byte for byte.
-_REPORT_RAW = 3 + P.EncoderReport.STRUCT.size + 4          # 45 decoded bytes
-_MAX_REPORT_WIRE = _REPORT_RAW + 1 + 2                      # COBS adds one byte (< 254), delimiters
-_MOVING, _AT_LIMIT = P.STATUS_BITS["MOVING"], P.STATUS_BITS["AT_LIMIT"]
-
-
-def _crc_table() -> np.ndarray:
-    table = np.zeros(256, dtype=np.uint32)
-    for i in range(256):
-        c = i
-        for _ in range(8):
-            c = (c >> 1) ^ 0xEDB88320 if c & 1 else c >> 1
-        table[i] = c
-    return table
-
-
-_CRC_TABLE = _crc_table()
-
-
-@nb.njit(cache=True)
-def _put(raw, at, value, nbytes):
-    for b in range(nbytes):
-        raw[at + b] = (value >> (8 * b)) & 0xFF
-
-
-@nb.njit("int64(int64, int64, int64[::1], float64[:, ::1], float64[:, ::1], int64[:, ::1], "
-         "float64[::1], int64[::1], int64[::1], int64[::1], int64[::1], boolean[::1], int64, int64, "
-         "int64[:, ::1], uint8[::1])", cache=True)
-def _encode_reports(seq0, sample0, mcu, q, enc, cur, cpm, zero, sign, lo, hi, moving, base, first,
-                    counts, out):
-    """Counts (zero + sign * round-half-even(q * cpm + noise)), status (base, MOVING, AT_LIMIT;
-    `first` for the first report) and the wire frames of len(mcu) reports into `out`; returns
-    the bytes written, or -1 if a field does not fit its type (the caller takes the codec's path)."""
-    raw = np.empty(_REPORT_RAW, dtype=np.uint8)
-    o = 0
-    for i in range(mcu.shape[0]):
-        status = first if i == 0 else base
-        for m in range(4):
-            c = zero[m] + sign[m] * np.int64(np.rint(q[i, m] * cpm[m] + enc[i, m]))
-            counts[i, m] = c
-            if c < -2147483648 or c > 2147483647 or cur[i, m] < -32768 or cur[i, m] > 32767:
-                return -1
-            if c <= lo[m] or c >= hi[m]:
-                status |= _AT_LIMIT
-        if moving[i]:
-            status |= _MOVING
-        if mcu[i] < 0 or status > 0xFFFF:
-            return -1
-        raw[0] = 0x90
-        _put(raw, 1, (seq0 + i) & 0xFFFF, 2)
-        _put(raw, 3, (sample0 + i) & 0xFFFFFFFF, 4)
-        _put(raw, 7, mcu[i], 8)
-        for m in range(4):
-            _put(raw, 15 + 4 * m, counts[i, m] & 0xFFFFFFFF, 4)
-            _put(raw, 31 + 2 * m, cur[i, m] & 0xFFFF, 2)
-        _put(raw, 39, status, 2)
-        crc = np.uint32(0xFFFFFFFF)
-        for b in range(_REPORT_RAW - 4):
-            crc = _CRC_TABLE[(crc ^ raw[b]) & 0xFF] ^ (crc >> np.uint32(8))
-        _put(raw, _REPORT_RAW - 4, np.int64(crc ^ np.uint32(0xFFFFFFFF)), 4)
-        out[o] = 0                                           # delimiter, then COBS
-        code_at = o + 1
-        o += 2
-        code = 1
-        for b in range(_REPORT_RAW):
-            if raw[b] == 0:
-                out[code_at] = code
-                code_at = o
-                o += 1
-                code = 1
-            else:
-                out[o] = raw[b]
-                o += 1
-                code += 1
-        out[code_at] = code
-        out[o] = 0
-        o += 1
-    return o

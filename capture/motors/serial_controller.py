@@ -21,12 +21,9 @@ Events (`events()` / `subscribe_events`) are tuples `(kind, t_ns, *detail)`:
 from __future__ import annotations
 
 import dataclasses
-import errno
 import itertools
 import logging
 import math
-import os
-import select
 import threading
 import time
 from collections import deque
@@ -35,14 +32,11 @@ from typing import Callable
 import numpy as np
 import serial
 
-try:
-    from serial.serialposix import Serial as _PosixSerial
-except ImportError:                          # not a POSIX host: pyserial's read everywhere
-    _PosixSerial = None
-
 from capture.motors import protocol as P
 from capture.motors.base import ClockModel, ControllerConfig, EncoderSample
 from capture.motors.clock_sync import ClockSync, ClockSyncConfig
+from capture.motors.pings import PING_HOLD_WALL_S, Pings
+from capture.motors.serial_port import SerialPort
 from tdcr.clock import Clock, HostClock
 
 log = logging.getLogger(__name__)
@@ -56,7 +50,7 @@ class ControllerError(RuntimeError):
     """The controller cannot be opened or refused the handshake (message names the port)."""
 
 
-PING_HOLD_WALL_S = 0.05     # fast mode: a pong later than this (wall) no longer holds the clock
+RECONNECT_PAUSE_S = 0.05    # wall time between two tries to reopen a lost port
 # the silence timeout counts only time this reader was there to hear: a loop turn that took
 # longer than this (wall) means the process was not scheduled (a loaded host; in the simulated
 # rig the emulator starved with it), and that stretch is not the controller's silence
@@ -65,95 +59,6 @@ LISTEN_GAP_S = 0.1
 _SAMPLE_FIELDS = ("seq", "mcu_time_us", "host_ns", "arrival_ns", "counts", "q", "current", "status")
 assert tuple(f.name for f in dataclasses.fields(EncoderSample)) == _SAMPLE_FIELDS, \
     "EncoderSample changed: update _encoder_sample"
-
-
-_RETRY_ERRNOS = (errno.EAGAIN, errno.EALREADY, errno.EWOULDBLOCK, errno.EINPROGRESS, errno.EINTR)
-
-
-class _PortPoll:
-    """An epoll holding a POSIX port's fd and pyserial's cancel pipe for as long as the port is
-    open: the reader waits on it 500 times a second, and select() would register and unregister
-    both fds at every wait. `poll` answers as select's readable list."""
-
-    def __init__(self, ser: serial.SerialBase) -> None:
-        self.ser = ser
-        self._ep = select.epoll()
-        try:
-            self._ep.register(ser.fd, select.EPOLLIN)
-            abort = getattr(ser, "pipe_abort_read_r", None)
-            if abort is not None:
-                self._ep.register(abort, select.EPOLLIN)
-        except OSError:
-            self._ep.close()
-            raise
-
-    @classmethod
-    def of(cls, ser: serial.SerialBase) -> "_PortPoll | None":
-        """One for an open POSIX port where the OS has epoll, else None (select is used)."""
-        if _PosixSerial is None or not isinstance(ser, _PosixSerial) or not hasattr(select, "epoll") \
-                or getattr(ser, "fd", None) is None:
-            return None
-        return cls(ser)
-
-    def poll(self, timeout_s: float) -> list[int]:
-        return [fd for fd, _ in self._ep.poll(timeout_s)]   # IN, or HUP/ERR: read() says which
-
-    def close(self) -> None:
-        self._ep.close()
-
-
-def _read_available(ser: serial.SerialBase, timeout_s: float, poll: _PortPoll | None = None) -> bytes:
-    """What the port holds, waiting up to timeout_s for the first byte.
-
-    pyserial's `read(max(1, in_waiting))` wakes on the first byte of a burst, returns that one
-    (a frame's leading delimiter) and needs a second pass for the rest: an ioctl, two selects and
-    its Timeout bookkeeping per burst. On a POSIX port this is one wait (on `poll`, the port's
-    _PortPoll, else select) and one os.read, with pyserial's error semantics (no data after
-    readiness = disconnected); other ports (URLs) keep pyserial's read."""
-    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
-    if fd is None:                           # also a closed port: pyserial raises PortNotOpenError
-        return ser.read(max(1, ser.in_waiting))
-    abort = getattr(ser, "pipe_abort_read_r", None)
-    try:
-        if poll is not None and poll.ser is ser:
-            ready = poll.poll(timeout_s)
-        else:
-            ready, _, _ = select.select([fd] if abort is None else [fd, abort], [], [], timeout_s)
-        if not ready:
-            return b""
-        if abort is not None and abort in ready:    # cancel_read()
-            os.read(abort, 1000)
-            return b""
-        data = os.read(fd, 65536)
-    except OSError as exc:
-        if exc.errno in _RETRY_ERRNOS:
-            return b""
-        raise serial.SerialException(f"read failed: {exc}") from exc
-    except ValueError as exc:                # the poll closed under us (port closed)
-        raise serial.SerialException(f"read failed: {exc}") from exc
-    if not data:
-        raise serial.SerialException("device reports readiness to read but returned no data "
-                                     "(device disconnected or multiple access on port?)")
-    return data
-
-
-def _write_all(ser: serial.SerialBase, data: bytes) -> None:
-    """ser.write(data) for a frame. On a POSIX port (opened non-blocking by pyserial) one
-    os.write takes a frame whole whenever the link's buffer has room, without pyserial's
-    Timeout objects and its select after every write; a partial or refused write hands the rest
-    to pyserial's write, which waits within write_timeout and raises as it always did."""
-    fd = ser.fd if _PosixSerial is not None and isinstance(ser, _PosixSerial) else None
-    if fd is None:                           # not POSIX, or closed: pyserial raises PortNotOpenError
-        ser.write(data)
-        return
-    try:
-        n = os.write(fd, data)
-    except OSError as exc:
-        if exc.errno not in _RETRY_ERRNOS:
-            raise serial.SerialException(f"write failed: {exc}") from exc
-        n = 0
-    if n < len(data):
-        ser.write(data[n:])
 
 
 def _encoder_sample(*values) -> EncoderSample:
@@ -183,10 +88,8 @@ class SerialController:
         # (zero, sign, counts_per_m) of motor 0, 1, 2, 3 in one flat tuple (_on_report unpacks it)
         self._conv = tuple(v for zgm in zip(self._zero_l, self._sign_l, self._cpm_l) for v in zgm)
         self.sync = ClockSync(sync_cfg)
-        self._ser: serial.SerialBase | None = None
-        self._poll: _PortPoll | None = None
+        self._port: SerialPort | None = None
         self._parser = P.StreamParser()
-        self._wlock = threading.Lock()
         self._lock = threading.Lock()
         self._acks: dict[int, P.Ack] = {}
         self._ack_cv = threading.Condition(self._lock)
@@ -197,12 +100,7 @@ class SerialController:
         self._event_callbacks: list[Callable[[tuple], None]] = []
         self._latest: EncoderSample | None = None
         self._tx_seq = itertools.count()
-        self._tokens = itertools.count(1)
-        self._pending_pings: dict[int, int] = {}
-        # fast mode (a clock that can be held, capture.pacing.PacedClock): simulated time stands
-        # while a ping is out, so the link's wall-time latency does not become simulated round
-        # trip (which the factor would multiply); token -> (hold, wall time sent)
-        self._ping_holds: dict[int, tuple[int, float]] = {}
+        self._pings = Pings(self.clock)
         self._next_ping_ns = 0
         self._last_raw: int | None = None      # firmware report counter, unwrapped
         self._last_seq: int | None = None      # last EncoderSample.seq handed out
@@ -213,6 +111,7 @@ class SerialController:
         self.info: P.Info | None = None
         self._thread: threading.Thread | None = None
         self._running = False
+        self._closing = threading.Event()      # close(): every wait of the reader ends
         self._connected = False
         self._lost_at = 0
         self._last_rx_ns = 0
@@ -221,6 +120,7 @@ class SerialController:
         self._quiet_wall = 0.0
         self._poll_ns, self._poll_wall = 0, 0.0
         self._streaming = False
+        self._booted = False                   # the controller said BOOT: handshake again now
         self._stats = {"reports": 0, "lost_reports": 0, "gaps": 0, "link_lost_frames": 0,
                        "reconnects": 0, "disconnects": 0, "pings": 0, "pongs": 0, "nacks": 0,
                        "ring_overflow": 0, "controller_events": 0, "callback_errors": 0,
@@ -230,6 +130,7 @@ class SerialController:
     def open(self) -> None:
         if self._running:
             return
+        self._closing.clear()
         try:
             self._connect()
         except (serial.SerialException, OSError) as exc:
@@ -244,11 +145,12 @@ class SerialController:
 
     def close(self) -> None:
         self._running = False
+        self._closing.set()
         if self._thread is not None:
             self._thread.join(timeout=5.0)
             self._thread = None
-        self._release_ping_holds()
-        if self._ser is not None and self._connected:
+        self._pings.release()
+        if self._port is not None and self._connected:
             try:
                 self._write(P.SetRate(0, 0))
             except (serial.SerialException, OSError):
@@ -291,12 +193,11 @@ class SerialController:
         data = P.encode_move(seq, counts, speed)
         with self._lock:
             self._acks.pop(seq, None)
-        ser = self._ser
+        port = self._port
         try:
-            if ser is None:
+            if port is None:
                 raise serial.SerialException("port not open (controller disconnected)")
-            with self._wlock:
-                _write_all(ser, data)
+            port.write(data)
         except (serial.SerialException, OSError) as exc:
             raise ControllerError(f"motor controller at {self.cfg.port!r}: command not sent ({exc})") from exc
         return seq
@@ -414,44 +315,26 @@ class SerialController:
 
     # --- port ------------------------------------------------------------------------------
     def _open_port(self) -> None:
-        ser = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baudrate,
-                                    timeout=self.cfg.read_timeout_s, write_timeout=1.0)
-        try:
-            ser.reset_input_buffer()
-        except (serial.SerialException, OSError, AttributeError):
-            pass
-        try:
-            self._poll = _PortPoll.of(ser)
-        except OSError:                      # no epoll for this fd: select it is
-            self._poll = None
-        self._ser = ser
+        self._port = SerialPort(self.cfg.port, self.cfg.baudrate, self.cfg.read_timeout_s)
         self._parser.reset()
 
     def _close_port(self) -> None:
-        ser, self._ser = self._ser, None
-        poll, self._poll = self._poll, None
-        if poll is not None:
-            poll.close()
+        port, self._port = self._port, None
         self._connected = False
-        if ser is not None:
-            try:
-                ser.close()
-            except (serial.SerialException, OSError):
-                pass
+        if port is not None:
+            port.close()
 
     def _write(self, msg: P.Message) -> None:
-        ser = self._ser
-        if ser is None:
+        port = self._port
+        if port is None:
             raise serial.SerialException("port not open (controller disconnected)")
-        data = P.encode(msg)
-        with self._wlock:
-            _write_all(ser, data)
+        port.write(P.encode(msg))
 
     def _connect(self) -> None:
         """Open, handshake, fit the clock on a ping burst, then start streaming."""
         self._open_port()
         self._last_rx_seq = None
-        self._pending_pings.clear()
+        self._pings.forget()
         timeout_ns = int(self.cfg.handshake_timeout_s * 1e9)
         for attempt in range(3):
             self.info = None
@@ -484,7 +367,7 @@ class SerialController:
         self._streaming = False
         for _ in range(self.cfg.initial_pings):
             t = self._send_ping()
-            self._pump_until(lambda t=t: t not in self._pending_pings, timeout_ns // 10)
+            self._pump_until(lambda t=t: not self._pings.is_out(t), timeout_ns // 10)
         seq = next(self._tx_seq) & 0xFFFF
         self._write(P.SetRate(seq, int(round(self.cfg.report_hz))))
         if not self._pump_until(lambda: (seq in self._acks), timeout_ns):
@@ -506,30 +389,18 @@ class SerialController:
     def _pump_until(self, done: Callable[[], bool], timeout_ns: int) -> bool:
         deadline = self.clock.now_ns() + timeout_ns
         while not done():
-            if self.clock.now_ns() > deadline:
+            if self.clock.now_ns() > deadline or self._closing.is_set():
                 return False
             self._read_once()
         return True
 
-    def _release_ping_holds(self, token: int | None = None, older_than_s: float | None = None) -> None:
-        """Release the hold of one ping (its pong came), of pings out longer than older_than_s
-        of wall time (lost: the clock must not stand for them), or all (token and age None)."""
-        if not self._ping_holds:
-            return
-        now = time.monotonic()
-        for tok, (hold, sent) in list(self._ping_holds.items()):
-            if (token is None and older_than_s is None) or tok == token or \
-                    (older_than_s is not None and now - sent > older_than_s):
-                del self._ping_holds[tok]
-                self.clock.release(hold)     # type: ignore[attr-defined]
-
     def _read_once(self) -> None:
-        self._release_ping_holds(older_than_s=PING_HOLD_WALL_S)
-        ser = self._ser
-        if ser is None:
-            self._release_ping_holds()
+        self._pings.release(older_than_s=PING_HOLD_WALL_S)
+        port = self._port
+        if port is None:
+            self._pings.release()
             raise serial.SerialException("port closed")
-        data = _read_available(ser, self.cfg.read_timeout_s, self._poll)
+        data = port.read()
         if data:
             t = self.clock.now_ns()
             for msg in self._parser.feed(data):
@@ -537,14 +408,7 @@ class SerialController:
             self._check_parser(t)
 
     def _send_ping(self) -> int:
-        token = next(self._tokens) & 0xFFFFFFFF
-        if len(self._pending_pings) > 64:
-            self._pending_pings.clear()
-        t = self.clock.now_ns()
-        hold = getattr(self.clock, "hold_at", None)
-        if hold is not None:
-            self._ping_holds[token] = (hold(t), time.monotonic())
-        self._pending_pings[token] = t
+        token = self._pings.new()
         self._write(P.Ping(next(self._tx_seq) & 0xFFFF, token))
         self._stats["pings"] += 1
         return token
@@ -559,6 +423,10 @@ class SerialController:
                 continue
             try:
                 self._read_once()
+                if self._booted:
+                    self._booted = False
+                    self._lost("controller rebooted (BOOT)")
+                    continue
                 now = self.clock.now_ns()
                 if silence_ns and self._silent(now, silence_ns):
                     # the port is there but no reports come (controller reset or hung): handshake again
@@ -589,7 +457,7 @@ class SerialController:
         return self._quiet_ns > silence_ns and self._quiet_wall > silence_ns * 1e-9
 
     def _lost(self, reason: str) -> None:
-        self._release_ping_holds()
+        self._pings.release()
         self._close_port()
         self._stats["disconnects"] += 1
         self._lost_at = self.clock.now_ns()
@@ -610,7 +478,10 @@ class SerialController:
                     log.error("motor controller at %s still away after %.1f s: %s",
                               self.cfg.port, waited * 1e-9, exc)
                     self._emit("reconnect_timeout", waited)
-                self.clock.sleep(0.05 * self.clock.factor)   # 50 ms of real time between tries
+                # RECONNECT_PAUSE_S of wall time between tries, not of the session clock: a
+                # held clock (fast mode, a camera nobody reads any more) must not keep close() waiting
+                if self._closing.wait(RECONNECT_PAUSE_S):
+                    return
                 continue
             gap = self.clock.now_ns() - lost_at
             self._stats["reconnects"] += 1
@@ -633,7 +504,7 @@ class SerialController:
         if type(msg) is P.EncoderReport:
             self._on_report(msg, t)
         elif isinstance(msg, P.Pong):
-            sent = self._pending_pings.pop(msg.token, None)
+            sent = self._pings.answered(msg.token)
             if sent is not None:
                 self._stats["pongs"] += 1
                 restarts = self.sync.restarts
@@ -641,7 +512,7 @@ class SerialController:
                 if self.sync.restarts != restarts:
                     self._rebase = True
                     self._emit("clock_reset", "controller clock went backwards (controller reset?)", t=t)
-            self._release_ping_holds(msg.token)
+            self._pings.release(msg.token)
         elif isinstance(msg, P.Ack):
             with self._ack_cv:
                 self._acks[msg.acked_seq] = msg
@@ -658,6 +529,8 @@ class SerialController:
             self._stats["controller_events"] += 1
             log.warning("controller event %s motor %d value %d", msg.code_name, msg.motor, msg.value)
             self._emit("controller_event", msg.code_name, msg.motor, msg.value, t=t)
+            if msg.code_name == "BOOT" and self._streaming:
+                self._booted = True              # it forgot the handshake: do it again at once
         elif isinstance(msg, P.Info):
             self.info = msg
 
