@@ -212,8 +212,9 @@ class _Session:
     """One recording; `run()` blocks until it ended and returns the summary."""
 
     def __init__(self, cfg: SessionConfig, rig: Any, program: Program, traj: Trajectory,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, on_frame: Callable[..., None] | None = None) -> None:
         self.cfg, self.rig, self.program, self.traj = cfg, rig, program, traj
+        self.on_frame = on_frame
         self.clock: Clock = rig.clock
         self.stop_request = stop
         self.stats = Stats()
@@ -593,11 +594,14 @@ class _Session:
                 (M.TOPIC_DEPTH, W.encoded_depth_message(frame.depth, t)),
                 (M.TOPIC_FRAME_SYNC, sync)]
         truth_fn: Callable | None = getattr(self.rig, "truth", None)
+        truth = None
         if truth_fn is not None:
             truth = truth_fn(frame)
             if truth is not None:
                 msgs.append((M.TOPIC_SIM_TRUTH, truth))
         self.heavy_q.put([(topic, msg, t) for topic, msg in msgs])
+        if self.on_frame is not None:
+            self.on_frame(frame, sync, truth, self.event)
         self.stats.peak("write_q_max", self.heavy_q.qsize())
         if self.first_frame < 0:
             self.first_frame = int(frame.frame_number)
@@ -767,18 +771,21 @@ def _session_name(cfg: SessionConfig, program: Program, t_ns: int) -> str:
 
 
 def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = None,
-           handle_signals: bool = False) -> SessionSummary:
+           handle_signals: bool = False, on_frame: Callable[..., None] | None = None) -> SessionSummary:
     """Record one session; returns when it has ended and the file is complete.
 
     `rig`: an unopened rig (capture.rig.Rig); default: capture.rig.make_rig(cfg). The program is
     validated against the rig's robot before any device opens. handle_signals: SIGINT and
     SIGTERM end the session cleanly from the first line on, not only once it records (building
     the simulated rig on a cold numba cache compiles for a minute): a signal before the session
-    exists stops it as soon as it does, with the signal as its stop reason.
+    exists stops it as soon as it does, with the signal as its stop reason. on_frame: called
+    on the encode thread for every recorded frame as `on_frame(frame, frame_sync, sim_truth or None,
+    event)` (`event(level, name, text)` adds to /rig/events); it must return at once (live
+    estimation hands the frame to its own thread).
     """
     stop = stop or threading.Event()
     if not (handle_signals and threading.current_thread() is threading.main_thread()):
-        return _record(cfg, rig, stop, [])
+        return _record(cfg, rig, stop, [], on_frame)
     stopper: list[Any] = []            # the session's request_stop once it exists, else the reasons
 
     def _on_signal(signum: int, _frame: Any) -> None:
@@ -790,13 +797,14 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         stop.set()                     # the waits before the session's threads start end too
     old_handlers = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _record(cfg, rig, stop, stopper)
+        return _record(cfg, rig, stop, stopper, on_frame)
     finally:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
 
 
-def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any]) -> SessionSummary:
+def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any],
+            on_frame: Callable[..., None] | None = None) -> SessionSummary:
     program = load_program(cfg.program)
     cfg.writer_config()                              # bad writer settings fail before any device opens
     if rig is None:
@@ -813,7 +821,7 @@ def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[A
         raise CaptureError(f"{out}: only {free / 1e6:.0f} MB free, need at least {cfg.min_free_mb:.0f} MB "
                            f"(--min-free-mb)")
     clock = rig.clock
-    sess = _Session(cfg, rig, program, traj, stop)
+    sess = _Session(cfg, rig, program, traj, stop, on_frame)
     sess._register_thread("main")
     for reason in stopper:             # signalled while the rig was being built
         sess.request_stop(reason)

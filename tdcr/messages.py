@@ -93,15 +93,20 @@ SCHEMAS: dict[str, list[tuple[str, str, bool]]] = {
         ("n_valid", "uint32", False),
         ("reasons", "string", True),         # human-readable flag names
     ],
-    # /estimate/shape: live estimate (training.estimate)
+    # /estimate/shape: shape estimate of one frame (training.estimate, live or offline)
     "ShapeEstimate": [
-        ("timestamp", "int64", False),
+        ("timestamp", "int64", False),       # the frame's mid-exposure host time (its frame time)
         ("frame_number", "uint64", False),
-        ("model", "string", False),
-        ("points_base", "double", True),     # predicted marker points [K*3]
-        ("bezier_control_base", "double", True),  # 5 control points [15], base point fixed
-        ("curve_base", "double", True),      # sampled curve [N*3]
-        ("latency_ns", "int64", False),
+        ("model", "string", False),          # model kind and run folder name
+        ("points_base", "double", True),     # predicted marker points [K*3], robot_base
+        ("bezier_control_base", "double", True),  # 5 control points [15], the first the base point
+        ("curve_base", "double", True),      # the Bezier sampled at curve_s [N*3]
+        ("latency_ns", "int64", False),      # frame time -> estimate published (live); compute time (offline)
+        ("markers", "uint32", True),         # [K] 1-based marker numbers of points_base
+        ("curve_s", "double", True),         # [N] normalised arc lengths of curve_base, 0 = base, 1 = tip
+        ("published_ns", "int64", False),    # host time the estimate was ready
+        ("skipped_before", "uint32", False),  # frames skipped (model busy) since the previous estimate
+        ("sync_flags", "uint32", False),     # OR of SYNC_FLAGS over the history window
     ],
 }
 

@@ -234,12 +234,13 @@ def _camera_from_messages(cal, tf, path: Path, cal_doc: dict | None) -> CameraMo
 
 
 def resolve_inputs(paths: list[str | Path]) -> list[tuple[Path, Path]]:
-    """Raw session paths (directories expanded; sidecars given by a glob skipped) + sidecar paths."""
+    """Raw session paths (directories expanded; label and estimate sidecars given by a glob skipped)
+    + label sidecar paths."""
     raws: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            raws += sorted(q for q in p.glob("*.mcap") if not q.name.endswith(".labels.mcap"))
-        elif p.name.endswith(".labels.mcap"):
+            raws += sorted(q for q in p.glob("*.mcap") if not q.name.endswith((".labels.mcap", ".estimate.mcap")))
+        elif p.name.endswith((".labels.mcap", ".estimate.mcap")):
             continue
         else:
             raws.append(p)
