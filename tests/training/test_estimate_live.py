@@ -1,0 +1,206 @@
+"""Live estimation: newest frame first with skipped frames counted, gaps, and the session wiring.
+
+The worker is driven here by a frame source in a thread (camera rate) and, for the session
+wiring, by a stand-in for capture.daemon.record that plays a recorded session through the same
+per-frame hook the daemon calls.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+import estimate_standins as S
+from benchmarks.export import write_synthetic_session
+from tdcr import messages as M
+from tdcr.recording import scan
+from training import export as E
+from training.estimate.history import HistoryPolicy
+from training.estimate.live import LiveConfig, run_live
+from training.estimate.loop import LatestSlot, LiveEstimator
+from training.estimate.model import EstimateError, load_model
+from training.estimate.offline import estimate_recording
+from training.estimate.source import iter_colour, read_session
+from training.splits import SplitPolicy
+
+T = 4
+
+
+@pytest.fixture(autouse=True)
+def standins(monkeypatch):
+    S.register(monkeypatch)
+    S.install_bezier(monkeypatch)
+
+
+def _feed(est: LiveEstimator, n: int, fps: float, jump_at: int | None = None) -> None:
+    period = 1.0 / fps
+    t0 = time.monotonic()
+    for k in range(n):
+        time.sleep(max(0.0, t0 + k * period - time.monotonic()))
+        number = k + (5 if jump_at is not None and k >= jump_at else 0)
+        est.on_frame(time.monotonic_ns(), number, np.full(4, 1e-3 * k), 0, np.zeros((8, 8, 3), np.uint8))
+
+
+def _worker(delay_s: float, done: list):
+    def make():
+        def estimate(frame):
+            time.sleep(delay_s)
+            done.append(frame.frame_number)
+            p = np.tile(frame.history[-1, :3].astype(float), (2, 1))
+            return p, np.zeros((5, 3)), np.zeros((3, 3)), np.linspace(0, 1, 3)
+        return estimate
+    return make
+
+
+def test_latest_slot_replaces_and_counts():
+    slot = LatestSlot()
+    assert slot.put(1) and not slot.put(2) and not slot.put(3)
+    assert slot.take(0.01) == (3, 2)
+    assert slot.take(0.01) is None
+    slot.close()
+    assert slot.take(None) is None and slot.replaced == 2
+
+
+def test_a_slow_model_skips_frames_and_counts_them_never_queues():
+    events: list[tuple[str, str, str]] = []
+    done: list[int] = []
+    est = LiveEstimator(HistoryPolicy(T), [1, 2], _worker(0.1, done), time.monotonic_ns,
+                        event=lambda *e: events.append(e), event_interval_s=0.2)
+    published = []
+    est.sinks.append(lambda e, f: published.append(e))
+    est.start()
+    n = 45                                          # 1.5 s at 30 fps, the model manages ~10 fps
+    _feed(est, n, 30.0)
+    est.stop()
+    st = est.stats
+    assert st.frames == n and st.no_history == T - 1
+    assert st.estimates + st.skipped == n - (T - 1)         # every frame with a history: estimated or counted
+    assert st.skipped >= 10 and st.estimates <= 25
+    assert sum(e.skipped_before for e in published) == st.skipped
+    assert done == sorted(done)                              # newest first, never an older frame later
+    # never queued: each estimate is of a frame at most a model call (plus a frame) old when taken
+    lat = np.array([e.latency_ns for e in published]) * 1e-9
+    assert np.percentile(lat, 90) < 0.6, lat                # a queue would reach ~3 s by the end
+    assert any(name == "estimate_skipped" for _, name, _ in events)
+
+
+def test_a_gap_restarts_the_history_and_is_reported():
+    events: list[tuple[str, str, str]] = []
+    done: list[int] = []
+    est = LiveEstimator(HistoryPolicy(T), [1, 2], _worker(0.0, done), time.monotonic_ns,
+                        event=lambda *e: events.append(e))
+    est.start()
+    _feed(est, 20, 60.0, jump_at=10)
+    est.stop()
+    assert est.stats.gaps == 1 and est.stats.skipped == 0
+    assert [e for e in events if e[1] == "estimate_gap"]
+    # frames 15..17 (after the jump to 15) have no full window; 18 (the 4th after it) has
+    assert not {15, 16, 17} & set(done) and 18 in done
+    assert est.stats.no_history == 2 * (T - 1)
+
+
+# -- the session wiring, with the daemon's per-frame hook played from a recording ---------------
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    d = tmp_path_factory.mktemp("est_live")
+    raw = write_synthetic_session(d / "src.mcap", size=(160, 120), cycles=1, cycle_s=1.0, seed=4)
+    ds = d / "ds"
+    E.export_dataset([raw], ds, E.ExportOptions(history=T, image_size=(32, 24), progress=False, jobs=1,
+                                                 split=SplitPolicy(kind="random", seed=1)))
+    return raw, ds
+
+
+def _fake_rig(raw: Path, calibration_id: str | None = None):
+    sess = read_session(raw)
+    import json
+    cam = sess.camera
+    intr = SimpleNamespace(width=cam.width, height=cam.height, fx=cam.K[0, 0], fy=cam.K[1, 1], cx=cam.K[0, 2],
+                           cy=cam.K[1, 2], coeffs=tuple(cam.D))
+    return SimpleNamespace(rig_id=sess.rig_id, calibration_id=calibration_id or sess.calibration_id,
+                           robot=json.loads(sess.robot_json), clock=SimpleNamespace(now_ns=time.monotonic_ns),
+                           intrinsics=lambda: intr, base_T_camera=np.linalg.inv(cam.camera_T_base)), sess
+
+
+def _player(raw: Path, sess, out_name: str, stop_after: int | None = None, interrupt: bool = False):
+    """A stand-in for capture.daemon.record: each recorded frame through on_frame, one at a time."""
+    def record(scfg, rig=None, handle_signals=False, on_frame=None):
+        est = on_frame.__self__
+        frames = {f.t_ns: f for f in sess.frames}
+        events = []
+        path = Path(scfg.out_dir) / f"{out_name}.mcap"
+        path.write_bytes(raw.read_bytes())             # what the daemon would have recorded
+        for k, (t, rgb) in enumerate(iter_colour(raw)):
+            if stop_after is not None and k == stop_after:
+                if interrupt:
+                    raise KeyboardInterrupt
+                break
+            f = frames[t]
+            sync = SimpleNamespace(timestamp=t, frame_number=f.frame_number, q=f.q, flags=f.flags)
+            on_frame(SimpleNamespace(color=rgb), sync, None, lambda *e: events.append(e))
+            while est.slot._item is not None:           # let the worker take it: no skips here
+                time.sleep(0.001)
+        return SimpleNamespace(path=str(path), stop_reason="signal SIGINT" if stop_after else "duration reached",
+                               frames=len(frames), dropped_frames=0, duration_s=1.0)
+    return record
+
+
+def test_live_session_records_the_sidecar_equal_to_offline(recorded, tmp_path, monkeypatch):
+    raw, ds = recorded
+    model = load_model(S.make_run(tmp_path / "run", ds))
+    rig, sess = _fake_rig(raw)
+    import capture.daemon
+    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "live"))
+    out = tmp_path / "rec"
+    summary = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+    side = out / "live.estimate.mcap"
+    assert summary["sidecar"] == str(side) and side.is_file()
+    assert not list(out.glob(".*tmp"))
+    rec, msgs = scan(side, [M.TOPIC_ESTIMATE])
+    assert rec.metadata["estimate"]["mode"] == "live" and not rec.truncated
+    live = {m.proto.timestamp: np.array(m.proto.points_base) for m in msgs}
+    ref_out = tmp_path / "off.estimate.mcap"
+    estimate_recording(raw, model, ref_out, progress=False)
+    offline = {m.proto.timestamp: np.array(m.proto.points_base) for m in scan(ref_out, [M.TOPIC_ESTIMATE])[1]}
+    assert live.keys() == offline.keys() and len(live) > 10
+    for t in live:
+        np.testing.assert_allclose(live[t], offline[t], rtol=0, atol=1e-12)
+    assert summary["skipped_frames"] == 0 and summary["estimates"] == len(live)
+
+
+def test_live_ctrl_c_leaves_a_valid_sidecar(recorded, tmp_path, monkeypatch):
+    raw, ds = recorded
+    model = load_model(S.make_run(tmp_path / "run", ds))
+    rig, sess = _fake_rig(raw)
+    import capture.daemon
+    out = tmp_path / "rec"
+    # the daemon ends the session on SIGINT and returns; a second Ctrl-C interrupts it outright
+    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "a", stop_after=12))
+    s = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+    assert s["stop_reason"] == "signal SIGINT"
+    n = len(scan(out / "a.estimate.mcap", [M.TOPIC_ESTIMATE])[1])
+    assert n == 12 - (T - 1)
+    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "b", stop_after=12, interrupt=True))
+    with pytest.raises(KeyboardInterrupt):
+        run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+    rec, msgs = scan(out / "b.estimate.mcap", [M.TOPIC_ESTIMATE])
+    assert not rec.truncated and len(msgs) == 12 - (T - 1)
+    assert not list(out.glob(".*tmp"))
+
+
+def test_live_refuses_a_model_of_another_calibration(recorded, tmp_path, monkeypatch):
+    raw, ds = recorded
+    model = load_model(S.make_run(tmp_path / "run", ds))
+    rig, _ = _fake_rig(raw, calibration_id="sim-truth")
+    import capture.daemon
+
+    def never(*a, **k):
+        raise AssertionError("the rig must not start")
+    monkeypatch.setattr(capture.daemon, "record", never)
+    with pytest.raises(EstimateError, match="calibration 'sim-truth'.*--allow-calibration-mismatch"):
+        run_live(LiveConfig(record=False, viewer="none", status=False), model, rig=rig)
