@@ -20,11 +20,12 @@ def default_blueprint(prefixes: list[str] | None = None) -> rrb.Blueprint:
         plots = rrb.Vertical(
             rrb.TimeSeriesView(name="tendon displacement (mm)", origin=f"{pre}plots/tendons"),
             rrb.TimeSeriesView(name="label error vs truth (mm)", origin=f"{pre}plots/label_error"),
+            rrb.TimeSeriesView(name="estimate error vs truth (mm)", origin=f"{pre}plots/estimate_error"),
             rrb.TimeSeriesView(name="sync residual (µs)", origin=f"{pre}plots/sync"),
             rrb.TimeSeriesView(name="flagged markers per frame", origin=f"{pre}plots/qc"),
             rrb.Tabs(rrb.TextLogView(name="events", origin=f"{pre}events"),
                      rrb.TextDocumentView(name="session", origin=f"{pre}session")),
-            row_shares=[3, 2, 1, 1, 2],
+            row_shares=[3, 2, 2, 1, 1, 2],
         )
         columns.append(rrb.Horizontal(images, scene, plots, column_shares=[2, 3, 2]))
     body = columns[0] if len(columns) == 1 else rrb.Tabs(*columns)

@@ -8,9 +8,12 @@ Entity tree (what the default blueprint in `viewer.blueprint` lays out):
   world/camera           camera pose from the calibration + pinhole frustum
   world/labels/...       labelled marker points and the polyline through them
   world/truth/...        simulated rig only: true markers and true backbone
+  world/estimate/...     shape estimates (`<session>.estimate.mcap`): points, Bezier curve
+  camera/color/estimate  the estimated curve and points projected into the colour image
   plots/tendons/...      measured (and commanded) tendon displacements, mm
   plots/sync/...         frame-sync residual, µs
   plots/label_error/...  per-marker 3D label error against the truth, mm
+  plots/estimate_error   RMS error of the estimated markers against the truth, mm
   events                 drops, reconnects, faults as log lines
   session                session metadata
 Timelines: `host_time` (every message) and `frame` (camera frame number, per-frame data).
@@ -35,6 +38,7 @@ _LOG_LEVELS = {0: "TRACE", 1: "DEBUG", 2: "INFO", 3: "WARN", 4: "ERROR", 5: "CRI
 _OK = (40, 220, 90)
 _BAD = (235, 60, 50)
 _TRUTH = (255, 200, 0)
+_EST = (0, 170, 255)
 
 
 @dataclass
@@ -45,6 +49,8 @@ class ViewStats:
     tendon_samples: int = 0
     events: int = 0
     label_error_mm: list[float] = field(default_factory=list)
+    estimated_frames: int = 0
+    estimate_error_mm: list[float] = field(default_factory=list)
     notices: list[str] = field(default_factory=list)
 
 
@@ -104,6 +110,9 @@ class _Converter:
         self.tendon_q: list[list[float]] = []
         self.cmd_t: list[int] = []
         self.cmd_q: list[list[float]] = []
+        self.K: np.ndarray | None = None
+        self.D: np.ndarray | None = None
+        self.camera_T_base: np.ndarray | None = None
 
     def p(self, path: str) -> str:
         return f"{self.prefix}{path}" if self.prefix else path
@@ -141,6 +150,7 @@ class _Converter:
         if topic == M.TOPIC_CAMERA_CALIBRATION:
             # the calibration is constant for a session: static, so it holds at every time
             K = np.array(pb.K, float).reshape(3, 3)
+            self.K, self.D = K, np.array(pb.D, float)
             rr.log(self.p("world/camera"), rr.Pinhole(image_from_camera=K, resolution=[pb.width, pb.height],
                                                         camera_xyz=rr.ViewCoordinates.RDF, image_plane_distance=0.05),
                    static=True)
@@ -149,6 +159,7 @@ class _Converter:
             T = _pose_matrix(pb)
             if pb.parent_frame_id == M.FRAME_CAMERA:    # given as base in camera: invert
                 T = np.linalg.inv(T)
+            self.camera_T_base = np.linalg.inv(T)
             rr.log(self.p("world/camera"), rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]), static=True)
             return
         if topic == M.TOPIC_FRAME_SYNC:
@@ -178,6 +189,8 @@ class _Converter:
             return
         if topic == M.TOPIC_LABELS_QC:
             return  # per-marker flags come with /labels/markers_3d (a curve, not an event per frame)
+        if topic == M.TOPIC_ESTIMATE:
+            self._estimate(pb)
 
     def _labels(self, pb) -> None:
         _set_time(pb.timestamp, pb.frame_number)
@@ -208,6 +221,39 @@ class _Converter:
                     rr.log(self.p(f"plots/label_error/m{k + 1}"), rr.Scalars(float(err[k])))
                     self.stats.label_error_mm.append(float(err[k]))
 
+    def _project(self, pts: np.ndarray) -> np.ndarray:
+        import cv2
+
+        pc = pts @ self.camera_T_base[:3, :3].T + self.camera_T_base[:3, 3]
+        pc = pc[pc[:, 2] > 1e-3]
+        if not len(pc):
+            return np.zeros((0, 2))
+        D = self.D if self.D is not None and self.D.size else None
+        uv, _ = cv2.projectPoints(pc.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), self.K, D)
+        return uv.reshape(-1, 2)
+
+    def _estimate(self, pb) -> None:
+        _set_time(pb.timestamp, pb.frame_number)
+        self.stats.estimated_frames += 1
+        pts = np.array(pb.points_base, float).reshape(-1, 3)
+        curve = np.array(pb.curve_base, float).reshape(-1, 3)
+        rr.log(self.p("world/estimate/points"), rr.Points3D(pts, radii=0.0018, colors=_EST))
+        if len(curve) >= 2:
+            rr.log(self.p("world/estimate/curve"), rr.LineStrips3D([curve], colors=_EST, radii=0.0007))
+        if self.K is not None and self.camera_T_base is not None:
+            if len(curve) >= 2:
+                rr.log(self.p("camera/color/estimate/curve"), rr.LineStrips2D([self._project(curve)], colors=_EST,
+                                                                              radii=1.5))
+            rr.log(self.p("camera/color/estimate/points"), rr.Points2D(self._project(pts), radii=4.0, colors=_EST))
+        if pb.latency_ns:
+            rr.log(self.p("plots/estimate/latency_ms"), rr.Scalars(pb.latency_ns / 1e6))
+        truth = self.truth.get(int(pb.frame_number))
+        markers = [int(m) for m in pb.markers] or list(range(1, len(pts) + 1))
+        if truth is not None and max(markers) <= len(truth):
+            err = float(np.sqrt(np.mean(np.sum((pts - truth[[m - 1 for m in markers]]) ** 2, axis=1))) * 1e3)
+            rr.log(self.p("plots/estimate_error/rmse_mm"), rr.Scalars(err))
+            self.stats.estimate_error_mm.append(err)
+
     def flush_series(self) -> None:
         """Tendon curves as columns: one call for thousands of 500 Hz samples. Each sample is
         also on the frame timeline, at the frame shown when it was taken (the last frame at or
@@ -233,9 +279,15 @@ class _Converter:
 _SESSION_TOPICS = (M.TOPIC_CAMERA_CALIBRATION, M.TOPIC_TF)
 
 
+def estimate_sidecar_path(path: str | Path) -> Path:
+    """`x.mcap` -> `x.estimate.mcap` (written by `tdcr estimate`)."""
+    p = Path(path)
+    return p.with_name(p.name[: -len(".mcap")] + ".estimate.mcap")
+
+
 def log_session(path: str | Path, labels: str | Path | None = None, prefix: str = "",
                 start_s: float = 0.0, end_s: float | None = None) -> ViewStats:
-    """Log one session (and its sidecar if present) into the current Rerun recording.
+    """Log one session (and its sidecars if present: labels, estimates) into the current Rerun recording.
 
     `start_s`/`end_s` (seconds from the first camera frame) keep a window of a long session.
     """
@@ -284,6 +336,14 @@ def log_session(path: str | Path, labels: str | Path | None = None, prefix: str 
         note = f"{path.name}: no labels sidecar ({side.name}); run `tdcr label {path}` to add markers"
         conv.stats.notices.append(note)
         rr.log(conv.p("events"), rr.TextLog(note, level="INFO"), static=True)
+    est = estimate_sidecar_path(path)
+    if est.exists():
+        erec = Recording(est)
+        for msg in iter_messages(erec, topics=[M.TOPIC_ESTIMATE]):
+            if keep(msg) and (not frames or int(msg.proto.frame_number) in frames):
+                conv.handle(msg)
+        if erec.truncated:
+            conv.stats.notices.append(f"{est.name}: estimates truncated near byte {erec.stopped_at}")
     conv.flush_series()
     meta_lines = [f"# {path.name}", ""]
     for name, values in sorted(rec.metadata.items()):
