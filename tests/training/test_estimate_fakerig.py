@@ -85,3 +85,27 @@ def test_live_session_on_the_fake_rig(fakerig_dataset, tmp_path):
     assert len(common) >= len(msgs) - 1
     for m in common:
         np.testing.assert_allclose(np.array(m.proto.points_base), offline[m.proto.timestamp], rtol=0, atol=2e-4)
+
+
+def test_bench_estimate_reports_its_figures(fakerig_session, fakerig_dataset, tmp_path, capsys):
+    import json
+
+    from benchmarks import estimate as bench
+    from training.data import ShapeDataset
+
+    raw, _ = fakerig_session
+    run = S.make_run(tmp_path / "run", fakerig_dataset)
+    ds = ShapeDataset(fakerig_dataset, "test", fields=("history", "image"))
+    b = ds[np.arange(len(ds))]
+    pred = S.load_standin(RunFolder.open(run)).predict(b["history"].numpy(), b["image"].movedim(-3, -1).numpy())
+    RunFolder.open(run).save_predictions("test", np.arange(len(ds)), pred, ds.markers)
+    assert bench.main(["--json", "--run", str(run), "--recording", str(raw), "--load", "fe1",
+                       "--live-duration", "2"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    if out["live_frames"] < 2 * T:
+        pytest.skip(f"the fake rig delivered only {out['live_frames']} frames on this machine")
+    for key in ("estimate_hz", "latency_p50_ms", "latency_p95_ms", "live_rmse_truth_mm", "frames_per_s",
+                "offline_test_rmse_truth_mm", "offline_test_rmse_label_mm", "live_vs_offline_rmse"):
+        assert isinstance(out[key], float) and out[key] > 0, key
+    assert out["skipped_frames"] >= 0 and set(out["goals"]) == {"skipped_frames_0", "latency_p95_le_50ms",
+                                                                "live_rmse_within_10pct"}

@@ -48,6 +48,9 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--fps", type=int, default=30, choices=(6, 15, 30, 60))
     live.add_argument("--fast", action="store_true", help="simulated rig only: faster than real time")
     live.add_argument("--seed", type=int, default=0, help="simulated rig: noise seed")
+    live.add_argument("--calibration", default=None,
+                      help="calibration.json (default: the rig's; for --rig fake the simulator's truth); "
+                           "it must be the one the model's dataset was recorded with")
     live.add_argument("--viewer", choices=("spawn", "web", "none"), default="spawn",
                       help="live Rerun view: spawn the viewer, serve the web viewer, or none")
     live.add_argument("--save-rrd", default=None, metavar="OUT.rrd", help="write the live view to an .rrd file")
@@ -83,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
         from .live import LiveConfig, run_live
         cfg = LiveConfig(rig=args.rig, program=args.program, load=args.load, duration_s=args.duration,
                          record=args.record, out_dir=args.out or "recordings", session_name=args.session_name,
-                         fps=args.fps, fast=args.fast, seed=args.seed,
+                         fps=args.fps, fast=args.fast, seed=args.seed, calibration=args.calibration,
                          allow_mismatch=args.allow_calibration_mismatch, viewer=args.viewer,
                          save_rrd=args.save_rrd, status=not args.no_status)
         s = run_live(cfg, model)

@@ -43,6 +43,7 @@ class LiveConfig:
     fps: int = 30
     fast: bool = False
     seed: int = 0
+    calibration: str | None = None        # calibration.json (default: the rig's; fake rig: the sim's truth)
     allow_mismatch: bool = False
     viewer: str = "spawn"                 # spawn | web | none
     save_rrd: str | None = None
@@ -113,7 +114,7 @@ def run_live(cfg: LiveConfig, model: Model, rig: Any = None,
     folder.mkdir(parents=True, exist_ok=True)
     scfg = SessionConfig(rig=cfg.rig, program=cfg.program, load=cfg.load, out_dir=str(folder),
                          duration_s=cfg.duration_s, session_name=cfg.session_name, fps=cfg.fps,
-                         fast=cfg.fast, seed=cfg.seed, status=False,
+                         fast=cfg.fast, seed=cfg.seed, status=False, calibration=cfg.calibration,
                          min_free_mb=1024.0 if cfg.record else 64.0)
     try:
         if rig is None:
