@@ -8,7 +8,8 @@ labeller, exported (blocked split: whole motion cycles held out), trained with
 - live: a `--live-duration` session on the fake rig in real time at 30 fps running the program
   (`training.estimate.live.run_live`, the path of `tdcr estimate --rig fake`): `estimate_hz`,
   `skipped_frames`, `latency_p50_ms` / `latency_p95_ms` (frame mid-exposure -> estimate
-  published, host clock), `live_rmse_truth_mm` (RMS 3D error of the estimated markers against
+  published, host clock; `arrival_p50_ms`: frame -> handed over by the capture, `compute_p50_ms`:
+  preprocessing, model and shape fit), `live_rmse_truth_mm` (RMS 3D error of the estimated markers against
   /sim/truth's backbone points);
 - offline: the model's test-split predictions against the simulator's truth at the same frames
   (`offline_test_rmse_truth_mm`) and against the labels (`offline_test_rmse_label_mm`), and
@@ -132,7 +133,7 @@ def run(args) -> dict:
                                    fps=30, seed=args.seed + 1, viewer="none", status=False,
                                    calibration=args.calibration), model)
         for key in ("estimate_hz", "skipped_frames", "latency_p50_ms", "latency_p95_ms", "latency_max_ms",
-                    "live_rmse_truth_mm", "estimates", "frames", "frames_without_history", "history_restarts",
+                    "arrival_p50_ms", "compute_p50_ms", "live_rmse_truth_mm", "estimates", "frames", "frames_without_history", "history_restarts",
                     "capture_dropped", "duration_s"):
             out[key if key not in ("estimates", "frames", "duration_s") else f"live_{key}"] = live[key]
         ref = out.get("offline_test_rmse_truth_mm")

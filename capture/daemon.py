@@ -590,18 +590,16 @@ class _Session:
                            before_seq=int(res.before_seq), after_seq=int(res.after_seq),
                            before_ns=int(res.before_ns), after_ns=int(res.after_ns),
                            sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
+        truth_fn: Callable | None = getattr(self.rig, "truth", None)
+        truth = truth_fn(frame) if truth_fn is not None else None
+        if self.on_frame is not None:          # before the encoding: a live consumer waits less
+            self.on_frame(frame, sync, truth, self.event)
         msgs = [(M.TOPIC_COLOR, W.encoded_color_message(frame.color, t, wcfg)),
                 (M.TOPIC_DEPTH, W.encoded_depth_message(frame.depth, t)),
                 (M.TOPIC_FRAME_SYNC, sync)]
-        truth_fn: Callable | None = getattr(self.rig, "truth", None)
-        truth = None
-        if truth_fn is not None:
-            truth = truth_fn(frame)
-            if truth is not None:
-                msgs.append((M.TOPIC_SIM_TRUTH, truth))
+        if truth is not None:
+            msgs.append((M.TOPIC_SIM_TRUTH, truth))
         self.heavy_q.put([(topic, msg, t) for topic, msg in msgs])
-        if self.on_frame is not None:
-            self.on_frame(frame, sync, truth, self.event)
         self.stats.peak("write_q_max", self.heavy_q.qsize())
         if self.first_frame < 0:
             self.first_frame = int(frame.frame_number)

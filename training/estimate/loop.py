@@ -86,6 +86,8 @@ class LiveStats:
     gaps: int = 0                     # history restarts
     errors: int = 0
     latency_ns: list[int] = field(default_factory=list)
+    arrival_ns: list[int] = field(default_factory=list)      # frame time -> handed to the estimator
+    compute_ns: list[int] = field(default_factory=list)      # model + shape fit per estimate
     truth_sq_m2: list[float] = field(default_factory=list)   # per estimate: mean squared error vs truth
     first_estimate_ns: int | None = None
     last_estimate_ns: int | None = None
@@ -100,6 +102,10 @@ class LiveStats:
                "latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
                "latency_p95_ms": float(np.percentile(lat, 95)) if lat.size else None,
                "latency_max_ms": float(lat.max()) if lat.size else None}
+        arr = np.array(self.arrival_ns, float) * 1e-6
+        comp = np.array(self.compute_ns, float) * 1e-6
+        out["arrival_p50_ms"] = float(np.percentile(arr, 50)) if arr.size else None
+        out["compute_p50_ms"] = float(np.percentile(comp, 50)) if comp.size else None
         out["live_rmse_truth_mm"] = (float(np.sqrt(np.mean(self.truth_sq_m2)) * 1e3)
                                      if self.truth_sq_m2 else None)
         return out
@@ -169,6 +175,7 @@ class LiveEstimator:
                 self._estimating = False
                 return
             self._estimating = True
+            self.stats.arrival_ns.append(int(self.now_ns()) - int(t_ns))
             hist, _, wflags = window
             self.slot.put(LiveFrame(int(t_ns), int(frame_number), hist, int(wflags), rgb, truth))
         except Exception:
@@ -227,6 +234,7 @@ class LiveEstimator:
                 with self._lock:
                     self.stats.skipped += skipped
                     self._pending_skips += skipped
+            c0 = time.perf_counter_ns()
             try:
                 points, control, curve, curve_s = estimate(frame)
             except Exception as exc:
@@ -236,6 +244,7 @@ class LiveEstimator:
                 log.exception("estimate of frame %d failed", frame.frame_number)
                 continue
             published = int(self.now_ns())
+            self.stats.compute_ns.append(time.perf_counter_ns() - c0)
             est = Estimate(frame.t_ns, frame.frame_number, self.markers, points, control, curve, curve_s,
                            published, published - frame.t_ns, skipped, frame.sync_flags)
             st = self.stats
