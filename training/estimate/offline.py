@@ -10,7 +10,6 @@ leaves none.
 from __future__ import annotations
 
 import logging
-import sys
 import time
 from pathlib import Path
 
@@ -29,11 +28,8 @@ log = logging.getLogger(__name__)
 
 
 def _progress(total: int, enabled: bool, desc: str):
-    if not enabled:
-        return None
-    from tqdm import tqdm
-    tty = sys.stderr.isatty()
-    return tqdm(total=total, desc=desc, unit="frame", leave=False, mininterval=0.5 if tty else 30.0)
+    from tdcr.progress import bar
+    return bar(total=total, enabled=enabled, desc=desc, unit="frame", leave=False)
 
 
 def estimate_recording(recording: str | Path, model: Model, out: str | Path | None = None, *,
