@@ -204,3 +204,34 @@ def test_live_refuses_a_model_of_another_calibration(recorded, tmp_path, monkeyp
     monkeypatch.setattr(capture.daemon, "record", never)
     with pytest.raises(EstimateError, match="calibration 'sim-truth'.*--allow-calibration-mismatch"):
         run_live(LiveConfig(record=False, viewer="none", status=False), model, rig=rig)
+
+
+def test_live_view_logs_frame_curve_truth_and_events(tmp_path):
+    import subprocess
+    import sys
+
+    from training.estimate.live_view import LiveView, project
+    from training.estimate.loop import LiveFrame
+    from training.estimate.sidecar import Estimate
+
+    K = np.array([[600.0, 0, 320], [0, 600.0, 240], [0, 0, 1]])
+    cTb = np.eye(4)
+    cTb[:3, 3] = [0, 0, 0.3]
+    np.testing.assert_allclose(project(K, None, cTb, np.array([[0.0, 0.0, 0.0], [0.03, 0.0, 0.0]])),
+                               [[320, 240], [380, 240]])
+    rrd = tmp_path / "live.rrd"
+    view = LiveView("none", str(rrd), camera=(K, np.zeros(5), cTb))
+    pts = np.array([[0.0, 0.0, 0.05], [0.0, 0.0, 0.1]])
+    truth = SimpleNamespace(backbone_at_markers_base=[0, 0, 0.01, 0, 0, 0.05, 0.001, 0, 0.1],
+                            backbone_base=np.linspace(0, 0.1, 30).repeat(3).tolist())
+    for k in range(3):
+        est = Estimate(10**9 + k * 33_000_000, k, [2, 3], pts, np.zeros((5, 3)), np.linspace([0, 0, 0], [0, 0, 0.1], 5),
+                       np.linspace(0, 1, 5), 0, 20_000_000, skipped_before=k)
+        view(est, LiveFrame(est.t_ns, k, np.zeros((T, 4), np.float32), 0, np.zeros((48, 64, 3), np.uint8), truth))
+    view.event("warning", "estimate_gap", "history restarted")
+    view.close()
+    out = subprocess.run([str(Path(sys.executable).with_name("rerun")), "rrd", "print", str(rrd)],
+                         capture_output=True, text=True, check=True).stdout
+    for entity in ("/camera/color ", "/camera/color/estimate/curve", "/world/estimate/curve", "/world/truth/backbone",
+                   "/plots/estimate_error/rmse_mm", "/events"):
+        assert entity in out, entity

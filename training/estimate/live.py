@@ -153,6 +153,8 @@ def run_live(cfg: LiveConfig, model: Model, rig: Any = None,
             sinks.append(view)
         sinks += extra_sinks or []
         est = LiveEstimator(model.policy, model.markers, make_worker, rig.clock.now_ns, sinks)
+        if view_holder:
+            est.listeners.append(view_holder[0].event)
         status = StatusLine(est, cfg.status_interval_s, cfg.status)
         est.start()
         status.start()

@@ -110,8 +110,14 @@ class LiveView:
                 rr.log("world/truth/markers", rr.Points3D(truth, radii=0.0015, colors=TRUTH))
             log_estimate(rr, est, self.camera, truth)
 
+    def event(self, level: str, name: str, text: str) -> None:
+        """Gaps and skipped frames as log lines in the view."""
+        lv = {"error": "ERROR", "warning": "WARN"}.get(level, "INFO")
+        self.rr.log("events", self.rr.TextLog(f"[{name}] {text}", level=lv), recording=self.rec)
+
     def close(self) -> None:
         self.rec.flush()
+        self.rec.disconnect()          # an .rrd file is complete from here on
 
 
 class _bound:
@@ -135,5 +141,6 @@ def _blueprint() -> Any:
         rrb.Spatial2DView(name="colour + estimate", origin="camera/color"),
         rrb.Spatial3DView(name="robot_base", origin="world", eye_controls=eye),
         rrb.Vertical(rrb.TimeSeriesView(name="error vs truth (mm)", origin="plots/estimate_error"),
-                     rrb.TimeSeriesView(name="latency (ms), skipped", origin="plots/estimate")),
+                     rrb.TimeSeriesView(name="latency (ms), skipped", origin="plots/estimate"),
+                     rrb.TextLogView(name="gaps, skipped frames", origin="events")),
         column_shares=[2, 3, 2]), rrb.TimePanel(state="collapsed"))

@@ -149,14 +149,16 @@ class LiveEstimator:
         self._last_skip_event = 0.0
         self._event_interval = event_interval_s
         self.error: BaseException | None = None
+        self.listeners: list[Callable[[str, str, str], None]] = []   # also told of every event (the view)
 
     # -- producer side (the capture's thread): must not block ---------------------------------
 
     def _event(self, level: str, name: str, text: str) -> None:
-        getattr(log, "warning" if level in ("warning", "error") else "info")("%s: %s", name, text)
-        if self.event is not None:
+        if self.event is None:      # the capture's event() logs what it records
+            getattr(log, "warning" if level in ("warning", "error") else "info")("%s: %s", name, text)
+        for fn in ([self.event] if self.event is not None else []) + self.listeners:
             try:
-                self.event(level, name, text)
+                fn(level, name, text)
             except Exception:       # reporting must never stop the capture
                 log.exception("could not report event %s", name)
 
