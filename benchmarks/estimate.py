@@ -103,6 +103,13 @@ def offline_test_rmse(model) -> dict:
     return out
 
 
+def _open_rig(settings: dict):
+    """training.estimate.live.OpenRig over the capture daemon, as `tdcr estimate --rig` opens it."""
+    from capture.daemon import SessionConfig, open_session
+
+    return open_session(SessionConfig(**settings))
+
+
 def run(args) -> dict:
     import torch
 
@@ -131,7 +138,7 @@ def run(args) -> dict:
         out.update(offline_test_rmse(model))
         live = run_live(LiveConfig(rig="fake", program=args.program, load=args.load, duration_s=args.live_duration,
                                    fps=30, seed=args.seed + 1, viewer="none", status=False,
-                                   calibration=args.calibration), model)
+                                   calibration=args.calibration), model, _open_rig)
         for key in ("estimate_hz", "skipped_frames", "latency_p50_ms", "latency_p95_ms", "latency_max_ms",
                     "arrival_p50_ms", "compute_p50_ms", "live_rmse_truth_mm", "estimates", "frames", "frames_without_history", "history_restarts",
                     "capture_dropped", "duration_s"):

@@ -971,6 +971,20 @@ def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[A
         camera_latency_s=(settle_info or {}).get("camera_latency_s"))
 
 
+def open_session(cfg: SessionConfig, handle_signals: bool = True) -> tuple[Any, Callable[..., SessionSummary]]:
+    """The rig of `cfg` (built, not opened) and `record(on_frame=None)`, which records its session.
+
+    For callers that need the rig's description (ids, robot, clock) before the session starts,
+    as live estimation does; `on_frame` is record()'s per-frame hook."""
+    from capture.rig import make_rig
+
+    rig = make_rig(cfg)
+
+    def run(on_frame: Callable[..., None] | None = None) -> SessionSummary:
+        return record(cfg, rig=rig, handle_signals=handle_signals, on_frame=on_frame)
+    return rig, run
+
+
 def record_fake(load: str = "free", out_dir: str = "recordings", program: str = "programs/cycles.yaml",
                 fast: bool = True, **overrides: Any) -> SessionSummary:
     """One session on the simulated rig (the demo's and the benchmarks' entry point).

@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("training.export", "turn labelled sessions into ST-Net datasets"),
     "train": ("training.train", "train ST-Net, its ablations and baselines"),
     "evaluate": ("training.evaluate", "evaluate trained models; Table I and II reports"),
-    "estimate": ("training.estimate", "estimate the shape live at camera rate"),
+    "estimate": ("tdcr_cli.estimate", "estimate the shape live at camera rate"),
     "demo": ("tdcr.demo", "run the main job end to end on the simulated rig"),
     "bench": ("benchmarks.cli", "print benchmark figures as JSON"),
 }

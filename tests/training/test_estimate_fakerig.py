@@ -16,6 +16,7 @@ from tdcr import messages as M
 from tdcr.recording import scan
 from training import dataset_format as F
 from training import export as E
+from tdcr_cli.estimate import capture_rig
 from training.estimate.live import LiveConfig, run_live
 from training.estimate.model import load_model
 from training.estimate.offline import estimate_recording
@@ -66,7 +67,7 @@ def test_live_session_on_the_fake_rig(fakerig_dataset, tmp_path):
     run = S.make_run(tmp_path / "run", fakerig_dataset)
     model = load_model(run)
     s = run_live(LiveConfig(rig="fake", load="fe1", duration_s=2.0, record=True, out_dir=str(tmp_path / "rec"),
-                            viewer="none", status=False), model)
+                            viewer="none", status=False), model, capture_rig)
     if s["capture_frames"] < 2 * T:
         pytest.skip(f"the fake rig delivered only {s['capture_frames']} frames on this machine")
     rec_path, side = s["recording"], s["sidecar"]

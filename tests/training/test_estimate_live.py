@@ -127,13 +127,20 @@ def _fake_rig(raw: Path, calibration_id: str | None = None):
                            intrinsics=lambda: intr, base_T_camera=np.linalg.inv(cam.camera_T_base)), sess
 
 
-def _player(raw: Path, sess, out_name: str, stop_after: int | None = None, interrupt: bool = False):
-    """A stand-in for capture.daemon.record: each recorded frame through on_frame, one at a time."""
-    def record(scfg, rig=None, handle_signals=False, on_frame=None):
+def _player(raw: Path, rig, sess, out_name: str, stop_after: int | None = None, interrupt: bool = False):
+    """A stand-in for capture.daemon.open_session: record() plays each recorded frame through
+    on_frame, one at a time."""
+    seen = {}
+
+    def open_rig(settings):
+        seen.update(settings)
+        return rig, record
+
+    def record(on_frame):
         est = on_frame.__self__
         frames = {f.t_ns: f for f in sess.frames}
         events = []
-        path = Path(scfg.out_dir) / f"{out_name}.mcap"
+        path = Path(seen["out_dir"]) / f"{out_name}.mcap"
         path.write_bytes(raw.read_bytes())             # what the daemon would have recorded
         for k, (t, rgb) in enumerate(iter_colour(raw)):
             if stop_after is not None and k == stop_after:
@@ -147,17 +154,16 @@ def _player(raw: Path, sess, out_name: str, stop_after: int | None = None, inter
                 time.sleep(0.001)
         return SimpleNamespace(path=str(path), stop_reason="signal SIGINT" if stop_after else "duration reached",
                                frames=len(frames), dropped_frames=0, duration_s=1.0)
-    return record
+    return open_rig
 
 
-def test_live_session_records_the_sidecar_equal_to_offline(recorded, tmp_path, monkeypatch):
+def test_live_session_records_the_sidecar_equal_to_offline(recorded, tmp_path):
     raw, ds = recorded
     model = load_model(S.make_run(tmp_path / "run", ds))
     rig, sess = _fake_rig(raw)
-    import capture.daemon
-    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "live"))
     out = tmp_path / "rec"
-    summary = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+    summary = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model,
+                       _player(raw, rig, sess, "live"))
     side = out / "live.estimate.mcap"
     assert summary["sidecar"] == str(side) and side.is_file()
     assert not list(out.glob(".*tmp"))
@@ -173,37 +179,34 @@ def test_live_session_records_the_sidecar_equal_to_offline(recorded, tmp_path, m
     assert summary["skipped_frames"] == 0 and summary["estimates"] == len(live)
 
 
-def test_live_ctrl_c_leaves_a_valid_sidecar(recorded, tmp_path, monkeypatch):
+def test_live_ctrl_c_leaves_a_valid_sidecar(recorded, tmp_path):
     raw, ds = recorded
     model = load_model(S.make_run(tmp_path / "run", ds))
     rig, sess = _fake_rig(raw)
-    import capture.daemon
     out = tmp_path / "rec"
     # the daemon ends the session on SIGINT and returns; a second Ctrl-C interrupts it outright
-    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "a", stop_after=12))
-    s = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+    s = run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model,
+                 _player(raw, rig, sess, "a", stop_after=12))
     assert s["stop_reason"] == "signal SIGINT"
     n = len(scan(out / "a.estimate.mcap", [M.TOPIC_ESTIMATE])[1])
     assert n == 12 - (T - 1)
-    monkeypatch.setattr(capture.daemon, "record", _player(raw, sess, "b", stop_after=12, interrupt=True))
     with pytest.raises(KeyboardInterrupt):
-        run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model, rig=rig)
+        run_live(LiveConfig(record=True, out_dir=str(out), viewer="none", status=False), model,
+                 _player(raw, rig, sess, "b", stop_after=12, interrupt=True))
     rec, msgs = scan(out / "b.estimate.mcap", [M.TOPIC_ESTIMATE])
     assert not rec.truncated and len(msgs) == 12 - (T - 1)
     assert not list(out.glob(".*tmp"))
 
 
-def test_live_refuses_a_model_of_another_calibration(recorded, tmp_path, monkeypatch):
+def test_live_refuses_a_model_of_another_calibration(recorded, tmp_path):
     raw, ds = recorded
     model = load_model(S.make_run(tmp_path / "run", ds))
     rig, _ = _fake_rig(raw, calibration_id="sim-truth")
-    import capture.daemon
 
-    def never(*a, **k):
+    def never(on_frame):
         raise AssertionError("the rig must not start")
-    monkeypatch.setattr(capture.daemon, "record", never)
     with pytest.raises(EstimateError, match="calibration 'sim-truth'.*--allow-calibration-mismatch"):
-        run_live(LiveConfig(record=False, viewer="none", status=False), model, rig=rig)
+        run_live(LiveConfig(record=False, viewer="none", status=False), model, lambda settings: (rig, never))
 
 
 def test_live_view_logs_frame_curve_truth_and_events(tmp_path):
@@ -235,3 +238,12 @@ def test_live_view_logs_frame_curve_truth_and_events(tmp_path):
     for entity in ("/camera/color ", "/camera/color/estimate/curve", "/world/estimate/curve", "/world/truth/backbone",
                    "/plots/estimate_error/rmse_mm", "/events"):
         assert entity in out, entity
+
+
+def test_live_mode_needs_the_capture_layer(recorded, tmp_path, capsys):
+    from training.estimate.cli import main
+
+    raw, ds = recorded
+    run = S.make_run(tmp_path / "run", ds)
+    assert main(["--rig", "fake", "--model", str(run), "--viewer", "none"]) == 2
+    assert "tdcr_cli.estimate" in capsys.readouterr().err

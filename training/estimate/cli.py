@@ -58,8 +58,14 @@ def build_parser() -> argparse.ArgumentParser:
     return ap
 
 
-def main(argv: list[str] | None = None) -> int:
+def main(argv: list[str] | None = None, open_rig=None) -> int:
+    """`open_rig`: how live mode opens the rig (training.estimate.live.OpenRig); the `tdcr` command
+    passes the capture daemon's (tdcr_cli.estimate), training does not import capture."""
     args = build_parser().parse_args(argv)
+    if args.rig and open_rig is None:
+        print("tdcr estimate: live mode (--rig) opens the rig through the capture layer; run it as "
+              "`tdcr estimate` (tdcr_cli.estimate)", file=sys.stderr)
+        return 2
     if args.duration is not None and not args.duration > 0:
         print("tdcr estimate: --duration must be > 0", file=sys.stderr)
         return 2
@@ -89,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
                          fps=args.fps, fast=args.fast, seed=args.seed, calibration=args.calibration,
                          allow_mismatch=args.allow_calibration_mismatch, viewer=args.viewer,
                          save_rrd=args.save_rrd, status=not args.no_status)
-        s = run_live(cfg, model)
+        s = run_live(cfg, model, open_rig)
         if args.json:
             print(json.dumps(s, indent=2))
         elif s.get("sidecar"):

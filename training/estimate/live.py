@@ -1,7 +1,11 @@
 """`tdcr estimate --rig`: the rig opened as `tdcr capture` opens it, estimates at camera rate.
 
-The session is a capture session (capture.daemon.record, the same drivers, clock sync and frame
-sync as `tdcr capture`, the simulated rig too) with the estimator on its per-frame hook. With
+The session is a capture session (the same drivers, clock sync and frame sync as `tdcr capture`,
+the simulated rig too) with the estimator on its per-frame hook. Training sits beside capture in
+the stages layer and does not import it: the caller (the CLI, the benchmark) passes `open_rig`,
+which turns the session settings (`LiveConfig.session_settings`, capture.daemon.SessionConfig's
+fields) into the unopened rig and the function that records its session
+(capture.daemon.open_session). With
 `--record` the recording goes to `--out` and the estimates beside it as `<session>.estimate.mcap`;
 without, the capture writes into a temporary folder that is removed at the end. Ctrl-C ends the
 session cleanly: the recording is finished by the daemon, the sidecar with what was estimated.
@@ -102,23 +106,28 @@ class StatusLine:
                 sys.stderr.write("\n")
 
 
-def run_live(cfg: LiveConfig, model: Model, rig: Any = None,
-             extra_sinks: list[Callable] | None = None) -> dict:
-    """Run one live session; returns a summary (estimates, skipped, latency, live error)."""
-    from capture.daemon import SessionConfig, record
-    from capture.rig import make_rig
+# open_rig(session settings) -> (rig, record): the rig (rig_id, calibration_id, robot, clock,
+# intrinsics(), base_T_camera) and record(on_frame) -> the capture's session summary (path,
+# stop_reason, frames, dropped_frames, duration_s); on_frame(frame, frame_sync, sim_truth, event)
+OpenRig = Callable[[dict], tuple[Any, Callable[[Callable], Any]]]
 
+
+def session_settings(cfg: LiveConfig, folder: Path) -> dict:
+    """The capture session's settings (capture.daemon.SessionConfig fields) for a live run."""
+    return {"rig": cfg.rig, "program": cfg.program, "load": cfg.load, "out_dir": str(folder),
+            "duration_s": cfg.duration_s, "session_name": cfg.session_name, "fps": cfg.fps, "fast": cfg.fast,
+            "seed": cfg.seed, "status": False, "calibration": cfg.calibration,
+            "min_free_mb": 1024.0 if cfg.record else 64.0}
+
+
+def run_live(cfg: LiveConfig, model: Model, open_rig: OpenRig, extra_sinks: list[Callable] | None = None) -> dict:
+    """Run one live session; returns a summary (estimates, skipped, latency, live error)."""
     out = Path(cfg.out_dir)
     tmp_dir = None if cfg.record else Path(tempfile.mkdtemp(prefix="tdcr-estimate-"))
     folder = out if cfg.record else tmp_dir
     folder.mkdir(parents=True, exist_ok=True)
-    scfg = SessionConfig(rig=cfg.rig, program=cfg.program, load=cfg.load, out_dir=str(folder),
-                         duration_s=cfg.duration_s, session_name=cfg.session_name, fps=cfg.fps,
-                         fast=cfg.fast, seed=cfg.seed, status=False, calibration=cfg.calibration,
-                         min_free_mb=1024.0 if cfg.record else 64.0)
     try:
-        if rig is None:
-            rig = make_rig(scfg)
+        rig, record = open_rig(session_settings(cfg, folder))
         where = f"rig {cfg.rig} ({rig.rig_id})"
         matches = model.check_session(rig.calibration_id, rig.rig_id, cfg.allow_mismatch, where)
         robot = robot_from_json(rig.robot, where)
@@ -160,7 +169,7 @@ def run_live(cfg: LiveConfig, model: Model, rig: Any = None,
         status.start()
         summary = None
         try:
-            summary = record(scfg, rig=rig, handle_signals=True, on_frame=est.on_capture_frame)
+            summary = record(est.on_capture_frame)
         finally:
             est.stop()
             status.stop()
