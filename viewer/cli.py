@@ -25,7 +25,8 @@ def build_parser() -> argparse.ArgumentParser:
         prog="tdcr view",
         description="Inspect rig sessions in the Rerun viewer: colour with 2D labels, depth, the robot in 3D "
         "(labels, and on the simulated rig the true backbone), tendon curves, tendon sync quality, camera clock residual, events. "
-        "The labels sidecar (<session>.labels.mcap) is picked up automatically.",
+        "The labels sidecar (<session>.labels.mcap) and the estimates (<session>.estimate.mcap, "
+        "tdcr estimate) are picked up automatically.",
     )
     p.add_argument("sessions", nargs="+", type=Path, help="raw session .mcap files")
     p.add_argument("--labels", type=Path, help="labels sidecar (only with one session; default: beside it)")
