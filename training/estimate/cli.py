@@ -11,7 +11,7 @@ import json
 import logging
 import sys
 
-from .model import EstimateError, load_model
+from .errors import EstimateError
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +73,7 @@ def main(argv: list[str] | None = None, open_rig=None) -> int:
         print("tdcr estimate: --out names one sidecar; give one --recording", file=sys.stderr)
         return 2
     try:
+        from .model import load_model
         model = load_model(args.model, args.device)
         if args.recording:
             from .offline import estimate_recording

@@ -28,7 +28,8 @@ import numpy as np
 from training.runs import now_iso, sha256_file
 
 from .loop import LiveEstimator, LiveFrame
-from .model import EstimateError, Model, robot_from_json
+from .errors import EstimateError
+from .model import Model, robot_from_json
 from .shape import ShapeFit
 from .sidecar import EstimateWriter, estimate_path
 

@@ -20,13 +20,10 @@ from training import runs
 from training.data import frame_preprocessor
 from training.dataset_format import MANIFEST, DatasetError, read_manifest, sha256_file
 
+from .errors import EstimateError
 from .history import HistoryPolicy
 
 log = logging.getLogger(__name__)
-
-
-class EstimateError(Exception):
-    """Estimation cannot start or go on; the message names the file, field or device."""
 
 
 @dataclass

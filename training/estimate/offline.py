@@ -19,7 +19,8 @@ from training.runs import now_iso, sha256_file
 
 from .history import FrameHistory
 from .loop import LiveStats
-from .model import EstimateError, Model, robot_from_json
+from .errors import EstimateError
+from .model import Model, robot_from_json
 from .shape import ShapeFit
 from .sidecar import Estimate, EstimateWriter, estimate_path, is_sidecar
 from .source import iter_colour, read_session

@@ -14,7 +14,7 @@ from typing import Callable
 
 import numpy as np
 
-from .model import EstimateError
+from .errors import EstimateError
 
 CURVE_SAMPLES = 50
 

@@ -22,7 +22,7 @@ from mcap_protobuf.writer import Writer
 from tdcr import messages as M
 from tdcr.atomic import publish, sync_close
 
-from .model import EstimateError
+from .errors import EstimateError
 
 SUFFIX = ".estimate.mcap"
 

@@ -18,7 +18,7 @@ import numpy as np
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, iter_messages
 
-from .model import EstimateError
+from .errors import EstimateError
 
 
 @dataclass
