@@ -108,7 +108,8 @@ def _real_bezier() -> bool:
         import training.bezier as real
     except ImportError:
         return False
-    return hasattr(real, "fit_bezier") and hasattr(real, "sample_bezier")
+    return ((hasattr(real, "fit_bezier") and hasattr(real, "sample_bezier"))
+            or (hasattr(real, "fit") and hasattr(real, "evaluate")))
 
 
 def _fallback_module() -> types.ModuleType:

@@ -1,8 +1,8 @@
 """The continuous shape from the predicted marker points: the paper's 4th-order Bezier, base fixed.
 
 The fit itself is `training.bezier` (shared with evaluation):
-`fit_bezier(points [B, K, 3], s [K] normalised arc lengths in (0, 1], base [3]) -> control [B, 5, 3]`
-and `sample_bezier(control [B, 5, 3], s [M]) -> [B, M, 3]`. The markers' arc lengths come from
+`fit(points [B, K, 3], s [K] normalised arc lengths, base [3]) -> control [B, 5, 3]` and
+`evaluate(control [B, 5, 3], s [M]) -> [B, M, 3]` (also found as `fit_bezier` / `sample_bezier`). The markers' arc lengths come from
 the robot description (robot.json `marker_s`, normalised by `length`); the base point is the
 origin of robot_base (the base disk's centre); a marker on the base (s = 0) is left out of the fit.
 """
@@ -20,12 +20,20 @@ CURVE_SAMPLES = 50
 
 
 def _bezier() -> tuple[Callable, Callable]:
+    """training.bezier's fit and sampler: `fit_bezier` / `sample_bezier`, or its `fit` / `evaluate`
+    (the same signatures: points [N, K, 3], parameters [K], base [3] -> controls [N, 5, 3];
+    controls, parameters [M] -> points [N, M, 3])."""
     try:
-        from training.bezier import fit_bezier, sample_bezier
+        import training.bezier as bz
     except ImportError as exc:
-        raise EstimateError(f"the Bezier shape fit is missing (training.bezier.fit_bezier/sample_bezier: {exc}); "
+        raise EstimateError(f"the Bezier shape fit is missing (training.bezier: {exc}); "
                             f"this build cannot estimate shapes") from exc
-    return fit_bezier, sample_bezier
+    fit = getattr(bz, "fit_bezier", None) or getattr(bz, "fit", None)
+    sample = getattr(bz, "sample_bezier", None) or getattr(bz, "evaluate", None)
+    if fit is None or sample is None:
+        raise EstimateError("training.bezier has neither fit_bezier/sample_bezier nor fit/evaluate; "
+                            "this build cannot estimate shapes")
+    return fit, sample
 
 
 def marker_arc_lengths(robot: dict, markers: list[int], where: str) -> np.ndarray:
