@@ -13,6 +13,7 @@ import pytest
 
 import estimate_standins as S
 from tdcr import messages as M
+from test_export_fakerig import recorded  # noqa: F401  (the fake-rig session fixture, shared)
 from tdcr.recording import scan
 from training import dataset_format as F
 from training import export as E
@@ -34,8 +35,8 @@ def standins(monkeypatch):
 
 
 @pytest.fixture(scope="module")
-def fakerig_dataset(fakerig_session, tmp_path_factory):
-    raw, _ = fakerig_session
+def fakerig_dataset(recorded, tmp_path_factory):
+    raw, _ = recorded
     out = tmp_path_factory.mktemp("est_fr") / "ds"
     rec, msgs = scan(raw, [M.TOPIC_TF])
     E.export_dataset([raw], out, E.ExportOptions(history=T, image_size=(48, 48), progress=False, jobs=1,
@@ -44,8 +45,8 @@ def fakerig_dataset(fakerig_session, tmp_path_factory):
     return out
 
 
-def test_offline_estimates_of_a_daemon_recording_equal_predictions(fakerig_session, fakerig_dataset, tmp_path):
-    raw, truth = fakerig_session
+def test_offline_estimates_of_a_daemon_recording_equal_predictions(recorded, fakerig_dataset, tmp_path):
+    raw, truth = recorded
     run = S.make_run(tmp_path / "run", fakerig_dataset)
     summary = estimate_recording(raw, load_model(run), tmp_path / "e.estimate.mcap", progress=False)
     est = {m.proto.timestamp: np.array(m.proto.points_base).reshape(-1, 3)
@@ -88,13 +89,13 @@ def test_live_session_on_the_fake_rig(fakerig_dataset, tmp_path):
         np.testing.assert_allclose(np.array(m.proto.points_base), offline[m.proto.timestamp], rtol=0, atol=2e-4)
 
 
-def test_bench_estimate_reports_its_figures(fakerig_session, fakerig_dataset, tmp_path, capsys):
+def test_bench_estimate_reports_its_figures(recorded, fakerig_dataset, tmp_path, capsys):
     import json
 
     from benchmarks import estimate as bench
     from training.data import ShapeDataset
 
-    raw, _ = fakerig_session
+    raw, _ = recorded
     run = S.make_run(tmp_path / "run", fakerig_dataset)
     ds = ShapeDataset(fakerig_dataset, "test", fields=("history", "image"))
     b = ds[np.arange(len(ds))]
