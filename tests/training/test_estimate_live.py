@@ -247,3 +247,16 @@ def test_live_mode_needs_the_capture_layer(recorded, tmp_path, capsys):
     run = S.make_run(tmp_path / "run", ds)
     assert main(["--rig", "fake", "--model", str(run), "--viewer", "none"]) == 2
     assert "tdcr_cli.estimate" in capsys.readouterr().err
+
+
+def test_a_worker_that_cannot_start_is_reported_and_leaves_the_capture_alone():
+    events = []
+
+    def broken():
+        raise EstimateError("no crop for this camera")
+    est = LiveEstimator(HistoryPolicy(T), [1, 2], broken, time.monotonic_ns, event=lambda *e: events.append(e))
+    est.start()
+    _feed(est, 12, 120.0)
+    est.stop()
+    assert isinstance(est.error, EstimateError) and est.stats.estimates == 0
+    assert [e for e in events if e[1] == "estimate_failed" and "no crop" in e[2]]

@@ -124,7 +124,7 @@ def truth_points(truth: Any, markers: list[int]) -> np.ndarray | None:
 class LiveEstimator:
     """Turns frames into estimates on its own thread; see the module docstring.
 
-    `make_worker()` runs on the worker thread before the first estimate and returns
+    `make_worker()` runs on the worker thread when the first frame is there and returns
     `estimate(frame: LiveFrame) -> (points [K, 3], control [5, 3], curve [M, 3], curve_s [M])`
     (it builds the preprocessor, which may need the opened camera). `sinks` get every Estimate
     with its frame. `now_ns` is the rig's host clock; `event(level, name, text)` reports to
@@ -163,6 +163,8 @@ class LiveEstimator:
                 log.exception("could not report event %s", name)
 
     def on_frame(self, t_ns: int, frame_number: int, q, flags: int, rgb: np.ndarray, truth: Any = None) -> None:
+        if self.error is not None and self.slot.closed:
+            return                      # the worker could not start: the capture goes on alone
         try:
             self.stats.frames += 1
             reason = self.history.push(t_ns, frame_number, q, flags)
@@ -218,19 +220,21 @@ class LiveEstimator:
                     f"{self.stats.skipped} skipped in total)")
 
     def _run(self) -> None:
-        try:
-            estimate = self.make_worker()
-        except BaseException as exc:
-            self.error = exc
-            log.error("live estimation cannot start: %s", exc)
-            self.slot.close()
-            return
+        estimate = None
         while True:
             got = self.slot.take(timeout=0.2)
             if got is None:
                 if self.slot.closed:
                     break
                 continue
+            if estimate is None:        # at the first frame: the devices are open by then
+                try:
+                    estimate = self.make_worker()
+                except BaseException as exc:
+                    self.error = exc
+                    self._event("error", "estimate_failed", f"live estimation cannot start: {exc}")
+                    self.slot.close()
+                    return
             frame, skipped = got
             if skipped:
                 with self._lock:
