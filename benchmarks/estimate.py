@@ -80,6 +80,7 @@ def make_run(work: Path, args) -> tuple[Path, Path]:
             "--seed", str(args.seed), "--overwrite"]
     if args.epochs:
         argv += ["--epochs", str(args.epochs)]
+    argv += list(args.train_arg or [])
     rc = train_main(argv)
     if rc:
         raise RuntimeError(f"training.train.main({argv}) exited {rc}")
@@ -188,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--history", type=int, default=10)
     ap.add_argument("--image-size", type=int, default=128)
     ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the cpu profile's)")
+    ap.add_argument("--train-arg", action="append", metavar="ARG",
+                    help="extra argument for tdcr train, repeatable (e.g. --train-arg=--pretrain-epochs=2)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", default=None, help="work folder to keep (default: a temporary one, removed)")
     args = ap.parse_args(argv)
