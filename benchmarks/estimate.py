@@ -129,7 +129,7 @@ def run(args) -> dict:
     import torch
 
     from training.estimate.live import LiveConfig, run_live
-    from training.estimate.model import load_model
+    from training.estimate.model import load_model, set_threads
     from training.estimate.offline import estimate_recording
 
     work = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="tdcr-bench-estimate-"))
@@ -143,6 +143,7 @@ def run(args) -> dict:
                 args.calibration = str(truth_calibration(work))
             run_dir, recording = make_run(work, args)
         prep_s = time.perf_counter() - t0
+        set_threads(args.threads)       # after training (which uses the machine's cores)
         model = load_model(run_dir)
         out: dict = {"model": model.name, "run": str(run_dir), "torch_threads": torch.get_num_threads(),
                      "prepare_s": round(prep_s, 1), "load": args.load, "program": args.program}
@@ -191,6 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--epochs", type=int, default=None, help="training epochs (default: the cpu profile's)")
     ap.add_argument("--train-arg", action="append", metavar="ARG",
                     help="extra argument for tdcr train, repeatable (e.g. --train-arg=--pretrain-epochs=2)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for estimation (as tdcr estimate)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--keep", default=None, help="work folder to keep (default: a temporary one, removed)")
     args = ap.parse_args(argv)

@@ -28,6 +28,9 @@ def build_parser() -> argparse.ArgumentParser:
     src.add_argument("--rig", help="'fake' (the simulated rig) or a rig.yaml: live mode")
     ap.add_argument("--model", required=True, help="run folder written by `tdcr train` (runs/NAME)")
     ap.add_argument("--device", default="cpu", help="torch device for the model (default: cpu)")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="torch CPU threads for the model (default 1: a batch of one frame gains nothing from "
+                         "more, and on a busy machine they wait for each other)")
     ap.add_argument("--allow-calibration-mismatch", action="store_true",
                     help="estimate with a model trained on another calibration or rig (the crop is recomputed "
                          "from this session's camera)")
@@ -66,6 +69,9 @@ def main(argv: list[str] | None = None, open_rig=None) -> int:
         print("tdcr estimate: live mode (--rig) opens the rig through the capture layer; run it as "
               "`tdcr estimate` (tdcr_cli.estimate)", file=sys.stderr)
         return 2
+    if args.threads < 1:
+        print("tdcr estimate: --threads must be >= 1", file=sys.stderr)
+        return 2
     if args.duration is not None and not args.duration > 0:
         print("tdcr estimate: --duration must be > 0", file=sys.stderr)
         return 2
@@ -73,7 +79,8 @@ def main(argv: list[str] | None = None, open_rig=None) -> int:
         print("tdcr estimate: --out names one sidecar; give one --recording", file=sys.stderr)
         return 2
     try:
-        from .model import load_model
+        from .model import load_model, set_threads
+        set_threads(args.threads)
         model = load_model(args.model, args.device)
         if args.recording:
             from .offline import estimate_recording

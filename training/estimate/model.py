@@ -111,6 +111,12 @@ def _dataset_root(run_dir: Path, info: dict) -> Path:
                         f"there (looked in {', '.join(str(c) for c in candidates)})")
 
 
+def set_threads(n: int) -> None:
+    """torch's CPU threads (intra-op) for the whole process."""
+    import torch
+    torch.set_num_threads(int(n))
+
+
 def load_model(run_dir: str | Path, device: str = "cpu") -> Model:
     """Open a run folder for estimation; EstimateError names what is missing or inconsistent."""
     run_dir = Path(run_dir)
