@@ -51,6 +51,9 @@ def build_parser() -> argparse.ArgumentParser:
     live.add_argument("--fps", type=int, default=30, choices=(6, 15, 30, 60))
     live.add_argument("--fast", action="store_true", help="simulated rig only: faster than real time")
     live.add_argument("--seed", type=int, default=0, help="simulated rig: noise seed")
+    live.add_argument("--render-in-process", action="store_true",
+                      help="simulated rig: render the camera in this process (default: a child process, so "
+                           "the renderer does not compete with the model for this process's time)")
     live.add_argument("--calibration", default=None,
                       help="calibration.json (default: the rig's; for --rig fake the simulator's truth); "
                            "it must be the one the model's dataset was recorded with")
@@ -101,6 +104,7 @@ def main(argv: list[str] | None = None, open_rig=None) -> int:
         cfg = LiveConfig(rig=args.rig, program=args.program, load=args.load, duration_s=args.duration,
                          record=args.record, out_dir=args.out or "recordings", session_name=args.session_name,
                          fps=args.fps, fast=args.fast, seed=args.seed, calibration=args.calibration,
+                         render_process=not args.render_in_process,
                          allow_mismatch=args.allow_calibration_mismatch, viewer=args.viewer,
                          save_rrd=args.save_rrd, status=not args.no_status)
         s = run_live(cfg, model, open_rig)

@@ -49,6 +49,7 @@ class LiveConfig:
     fast: bool = False
     seed: int = 0
     calibration: str | None = None        # calibration.json (default: the rig's; fake rig: the sim's truth)
+    render_process: bool = True           # fake rig: render in a child process, not beside the model
     allow_mismatch: bool = False
     viewer: str = "spawn"                 # spawn | web | none
     save_rrd: str | None = None
@@ -118,7 +119,7 @@ def session_settings(cfg: LiveConfig, folder: Path) -> dict:
     return {"rig": cfg.rig, "program": cfg.program, "load": cfg.load, "out_dir": str(folder),
             "duration_s": cfg.duration_s, "session_name": cfg.session_name, "fps": cfg.fps, "fast": cfg.fast,
             "seed": cfg.seed, "status": False, "calibration": cfg.calibration,
-            "min_free_mb": 1024.0 if cfg.record else 64.0}
+            "min_free_mb": 1024.0 if cfg.record else 64.0, "render_process": cfg.render_process}
 
 
 def run_live(cfg: LiveConfig, model: Model, open_rig: OpenRig, extra_sinks: list[Callable] | None = None) -> dict:
