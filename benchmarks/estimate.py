@@ -164,6 +164,11 @@ def run(args) -> dict:
         ref = out.get("offline_test_rmse_truth_mm")
         if ref and live["live_rmse_truth_mm"] is not None:
             out["live_vs_offline_rmse"] = live["live_rmse_truth_mm"] / ref
+        # the same program's frames estimated offline (all of them, training frames too): the
+        # comparison that sees the same motion as the live session
+        ses = out.get("offline_session_rmse_truth_mm")
+        if ses and live["live_rmse_truth_mm"] is not None:
+            out["live_vs_offline_session_rmse"] = live["live_rmse_truth_mm"] / ses
         out["goals"] = {"skipped_frames_0": live["skipped_frames"] == 0,
                         "latency_p95_le_50ms": (live["latency_p95_ms"] or 1e9) <= 50.0,
                         "live_rmse_within_10pct": (abs(out["live_vs_offline_rmse"] - 1.0) <= 0.10
