@@ -11,7 +11,7 @@ import signal
 import threading
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 from capture.program import load_program
 from capture.session import phases
@@ -21,22 +21,25 @@ from capture.session.cpu import CpuStart, CpuUse, cpu_use
 from capture.session.state import Session
 from capture.status import Counters
 
-__all__ = ["CaptureError", "SessionConfig", "SessionSummary", "record", "record_fake"]
+__all__ = ["CaptureError", "SessionConfig", "SessionSummary", "open_session", "record", "record_fake"]
 
 
 def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = None,
-           handle_signals: bool = False) -> SessionSummary:
+           handle_signals: bool = False, on_frame: Callable[..., None] | None = None) -> SessionSummary:
     """Record one session; returns when it has ended and the file is complete.
 
     `rig`: an unopened rig (capture.rig.Rig); default: capture.rig.make_rig(cfg). The program is
     validated against the rig's robot before any device opens. handle_signals: SIGINT and
     SIGTERM end the session cleanly from the first line on, not only once it records (building
     the simulated rig on a cold numba cache compiles for a minute): a signal before the session
-    exists stops it as soon as it does, with the signal as its stop reason.
+    exists stops it as soon as it does, with the signal as its stop reason. on_frame: called
+    on the encode thread for every recorded frame as `on_frame(frame, frame_sync, sim_truth or None,
+    event)` (`event(level, name, text)` adds to /rig/events); it must return at once (live
+    estimation hands the frame to its own thread).
     """
     stop = stop or threading.Event()
     if not (handle_signals and threading.current_thread() is threading.main_thread()):
-        return _record(cfg, rig, stop, [])
+        return _record(cfg, rig, stop, [], on_frame)
     stopper: list[Any] = []            # the session's request_stop once it exists, else the reasons
 
     def _on_signal(signum: int, _frame: Any) -> None:
@@ -48,20 +51,21 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
         stop.set()                     # the waits before the session's threads start end too
     old_handlers = {sig: signal.signal(sig, _on_signal) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
-        return _record(cfg, rig, stop, stopper)
+        return _record(cfg, rig, stop, stopper, on_frame)
     finally:
         for sig, h in old_handlers.items():
             signal.signal(sig, h)
 
 
-def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any]) -> SessionSummary:
+def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any],
+            on_frame: Callable[..., None] | None = None) -> SessionSummary:
     program = load_program(cfg.program)
     cfg.writer_config()                              # bad writer settings fail before any device opens
     if rig is None:
         from capture.rig import make_rig
         rig = make_rig(cfg)
     traj, duration_s, out = phases.check(cfg, rig, program)
-    sess = Session(cfg, rig, program, traj, stop)
+    sess = Session(cfg, rig, program, traj, stop, on_frame)
     sess.register_thread("main")
     for reason in stopper:             # signalled while the rig was being built
         sess.request_stop(reason)
@@ -122,6 +126,20 @@ def _summary(sess: Session, name: str, final: Path, c: Counters, end_ns: int, cp
         daemon_cpu_s=sum(cpu.threads.values()), process_cpu_s=cpu.process, clock_factor=float(clock.factor),
         clock_held_wall_s=float(getattr(clock, "held_wall_s", 0.0)),
         camera_latency_s=settle_info.get("camera_latency_s"))
+
+
+def open_session(cfg: SessionConfig, handle_signals: bool = True) -> tuple[Any, Callable[..., SessionSummary]]:
+    """The rig of `cfg` (built, not opened) and `record(on_frame=None)`, which records its session.
+
+    For callers that need the rig's description (ids, robot, clock) before the session starts,
+    as live estimation does; `on_frame` is record()'s per-frame hook."""
+    from capture.rig import make_rig
+
+    rig = make_rig(cfg)
+
+    def run(on_frame: Callable[..., None] | None = None) -> SessionSummary:
+        return record(cfg, rig=rig, handle_signals=handle_signals, on_frame=on_frame)
+    return rig, run
 
 
 def record_fake(load: str = "free", out_dir: str = "recordings", program: str = "programs/cycles.yaml",

@@ -115,14 +115,15 @@ def _encode_one(sess: Session, frame: RGBDFrame, wcfg: W.WriterConfig, wait_ns: 
                        before_seq=int(res.before_seq), after_seq=int(res.after_seq),
                        before_ns=int(res.before_ns), after_ns=int(res.after_ns),
                        sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
+    truth_fn: Callable | None = sess.rig.sim.truth if sess.rig.sim is not None else None
+    truth = truth_fn(frame) if truth_fn is not None else None
+    if sess.on_frame is not None:          # before the encoding: a live consumer waits less
+        sess.on_frame(frame, sync, truth, sess.event)
     msgs = [(M.TOPIC_COLOR, W.encoded_color_message(frame.color, t, wcfg)),
             (M.TOPIC_DEPTH, W.encoded_depth_message(frame.depth, t)),
             (M.TOPIC_FRAME_SYNC, sync)]
-    truth_fn: Callable | None = sess.rig.sim.truth if sess.rig.sim is not None else None
-    if truth_fn is not None:
-        truth = truth_fn(frame)
-        if truth is not None:
-            msgs.append((M.TOPIC_SIM_TRUTH, truth))
+    if truth is not None:
+        msgs.append((M.TOPIC_SIM_TRUTH, truth))
     sess.heavy_q.put([(topic, msg, t) for topic, msg in msgs])
     sess.stats.peak("write_q_max", sess.heavy_q.qsize())
     if sess.first_frame < 0:

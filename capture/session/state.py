@@ -25,8 +25,9 @@ class Session:
     """One recording's shared state; the phases and the thread loops work on it."""
 
     def __init__(self, cfg: SessionConfig, rig: Any, program: Program, traj: Trajectory,
-                 stop: threading.Event) -> None:
+                 stop: threading.Event, on_frame: Callable[..., None] | None = None) -> None:
         self.cfg, self.rig, self.program, self.traj = cfg, rig, program, traj
+        self.on_frame = on_frame               # record()'s per-frame hook (live estimation)
         self.clock: Clock = rig.clock
         self.stop_request = stop
         self.stats = Stats()

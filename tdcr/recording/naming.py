@@ -7,6 +7,7 @@ from pathlib import Path
 PART_SUFFIX = ".part"
 RECORDING_SUFFIX = ".mcap"
 LABELS_SUFFIX = ".labels.mcap"
+SIDECAR_KINDS = ("labels", "estimate")     # <session>.<kind>.mcap beside the recording
 
 
 def session_stem(path: str | Path) -> str:
@@ -27,7 +28,8 @@ def sidecar_path(path: str | Path, kind: str = "labels") -> Path:
 
 
 def is_sidecar(path: str | Path) -> bool:
-    return Path(path).name.endswith(LABELS_SUFFIX)
+    """A labels or estimate sidecar, not a recording (globs of `*.mcap` match both)."""
+    return Path(path).name.endswith(tuple(f".{k}{RECORDING_SUFFIX}" for k in SIDECAR_KINDS))
 
 
 def part_path(path: str | Path) -> Path:

@@ -200,14 +200,15 @@ class SidecarWriter:
     def write_message(self, topic: str, msg: Any, t_ns: int) -> None:
         self.mcap.write_message(topic, msg, t_ns, t_ns)
 
-    def close(self) -> Path:
-        """Finish, sync and rename over the target; on any failure nothing is left behind."""
+    def close(self, path: str | Path | None = None) -> Path:
+        """Finish, sync and rename over the target (`path`, for a name known only at the end:
+        in the same folder); on any failure nothing is left behind."""
         try:
             try:
                 self.mcap.finish()
             finally:
                 sync_close(self._fh)
-            return publish(self.tmp, self.path)
+            return publish(self.tmp, self.path if path is None else Path(path))
         except BaseException:
             self.tmp.unlink(missing_ok=True)
             raise
