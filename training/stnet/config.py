@@ -2,8 +2,10 @@
 
 Everything here is resolved into run.json's `config`, so a run folder alone rebuilds its model.
 The `cpu` profile is sized by measurement on a 2-core CPU (docs/training.md, `tdcr bench train`):
-64x64 input and widths 16..256 keep ST-Net's one-thread inference far above camera rate and
-an SFE pretraining epoch of a few hundred images within a minute.
+64x64 input and widths 16..256 keep ST-Net's one-thread inference above camera rate, and the
+SFE is pretrained on 512 training frames (the VGG16 perceptual term, not the encoder, is most of
+a pretraining step's cost). Whether the SFE is fine-tuned and mixed precision are resolved from
+the device (on for CUDA) unless a flag says otherwise.
 """
 
 from __future__ import annotations
@@ -59,6 +61,7 @@ class TrainConfig:
     pretrain_epochs: int = 20
     pretrain_lr: float = 1e-3
     pretrain_batch_size: int = 32
+    pretrain_samples: int = 0           # pretrain on this many training images (0: all)
     perceptual_weight: float = 0.5      # alpha
     ssim_weight: float = 0.5            # beta
     finetune_sfe: bool = False          # False: SFE frozen after pretraining, features cached
@@ -74,9 +77,9 @@ class Profile:
 
 PROFILES: dict[str, Profile] = {
     "cpu": Profile(ModelConfig(image_size=64, widths=(16, 32, 64, 128, 256)),
-                   TrainConfig(epochs=150, patience=30, pretrain_epochs=20)),
+                   TrainConfig(epochs=150, patience=30, pretrain_epochs=10, pretrain_samples=512)),
     "paper": Profile(ModelConfig(image_size=256, widths=(64, 128, 256, 512, 1024)),
-                     TrainConfig(epochs=300, patience=50, pretrain_epochs=100, finetune_sfe=True, amp=True)),
+                     TrainConfig(epochs=300, patience=50, pretrain_epochs=100, pretrain_samples=0)),
 }
 
 

@@ -56,8 +56,8 @@ def add_args(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--norm", choices=("batch", "group", "none"), help="SFE normalisation layers (default batch)")
     g.add_argument("--patience", type=int, help="early stopping: epochs without a better validation loss")
     g.add_argument("--pretrain-epochs", type=int, help="SFE autoencoder epochs (0: no pretraining)")
-    g.add_argument("--pretrain-samples", type=int, default=0,
-                   help="pretrain on this many training images drawn by the seed (0: all)")
+    g.add_argument("--pretrain-samples", type=int,
+                   help="pretrain on this many training images drawn by the seed (0: all; cpu profile 512)")
     g.add_argument("--perceptual-weight", type=float, help="alpha of the pretraining loss (paper 0.5)")
     g.add_argument("--ssim-weight", type=float, help="beta of the pretraining loss (paper 0.5)")
     g.add_argument("--pretrain-sfe", action="store_true",
@@ -82,7 +82,7 @@ def resolve(args: argparse.Namespace, manifest: dict, device: torch.device):
             if getattr(args, a, None) is not None}
     mcfg = model_config(args.model, args.profile, n_points=len(markers), history_T=int(manifest["dims"]["T"]), **over)
     tover = {k: getattr(args, k) for k in ("lr", "batch_size", "epochs", "patience", "pretrain_epochs",
-                                           "perceptual_weight", "ssim_weight", "val_fraction")
+                                           "perceptual_weight", "ssim_weight", "val_fraction", "pretrain_samples")
              if getattr(args, k, None) is not None}
     tover["finetune_sfe"] = bool(args.finetune_sfe) if args.finetune_sfe is not None else device.type == "cuda"
     tover["amp"] = (bool(args.amp) if args.amp is not None else True) and device.type == "cuda"
@@ -144,8 +144,7 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     seed = int(args.seed)
     info = {
         "model": args.model, "profile": args.profile,
-        "config": {"model": as_dict(mcfg), "train": as_dict(tcfg), "pretrain_samples": args.pretrain_samples,
-                   "sfe_from": args.sfe_from, "pretrain_only": bool(args.pretrain_sfe)},
+        "config": {"model": as_dict(mcfg), "train": as_dict(tcfg), "sfe_from": args.sfe_from, "pretrain_only": bool(args.pretrain_sfe)},
         "dataset": {"path": str(root), "manifest_sha256": sha256_file(root / "manifest.json")},
         "markers": markers, "history_T": int(manifest["dims"]["T"]),
         "image_hw": [int(manifest["dims"]["H"]), int(manifest["dims"]["W"])],
@@ -249,8 +248,8 @@ def _sfe_stage(args, run, ctx, model, mcfg, tcfg, train: SplitData, val: SplitDa
         log.info("SFE: not pretrained (--pretrain-epochs 0), random initialisation")
         return {"pretrained": "no"}
     images = train.images
-    if args.pretrain_samples and args.pretrain_samples < len(images):
-        rows = np.sort(np.random.default_rng(seed).choice(len(images), args.pretrain_samples, replace=False))
+    if tcfg.pretrain_samples and tcfg.pretrain_samples < len(images):
+        rows = np.sort(np.random.default_rng(seed).choice(len(images), tcfg.pretrain_samples, replace=False))
         images = images[torch.from_numpy(rows)]
     t0 = time.perf_counter()
     state, summary = pretrain_sfe(run, ctx, mcfg, tcfg, images, val.images,
