@@ -3,7 +3,8 @@
 Steps, each through the same code a lab runs on its rig: preview frames per load condition;
 calibrate the simulated rig from rendered ChArUco views; record one fast fake-rig session per load
 with `programs/cycles.yaml` and that calibration; label the sessions and compare with the
-simulator's truth; save a Rerun view of one session; export an ST-Net dataset.
+simulator's truth; save a Rerun view of one session; export an ST-Net dataset; train ST-Net
+briefly on it and print its test RMSE.
 """
 
 from __future__ import annotations
@@ -91,6 +92,13 @@ def step_export(ctx: dict, args) -> list[str]:
     return [str(out)] + format_summary(summary).splitlines()
 
 
+def step_train(ctx: dict, args) -> list[str]:
+    """A short ST-Net training (cpu profile) on the exported dataset, its test RMSE."""
+    from training.stnet.demo import demo_step
+
+    return demo_step(args.dataset, ctx["out"] / "stnet", quiet=args.quiet)
+
+
 STEPS = [
     ("previews of the simulated rig", step_previews),
     ("calibrate the simulated rig", step_calibrate),
@@ -98,6 +106,7 @@ STEPS = [
     ("label the sessions", step_label),
     ("save a Rerun view", step_view),
     ("export an ST-Net dataset", step_export),
+    ("train ST-Net (cpu profile, short)", step_train),
 ]
 
 

@@ -209,6 +209,10 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     best = run.load_checkpoint("best", map_location=str(ctx.device))
     model.load_state_dict(best["model"])
     results["best_epoch"] = int(best["epoch"])
+    ctx.barrier()
+    best_row = [r for r in run.metrics() if r.get("stage") == "train" and r.get("epoch") == results["best_epoch"]]
+    if best_row:
+        results["val_rmse_mm"] = round(best_row[-1]["val_rmse_mm"], 4)
     tests = list(args.test_splits) if args.test_splits else [s for s in manifest["splits"] if s.startswith("test")]
     results["test"] = {}
     for split in tests:
