@@ -133,6 +133,7 @@ def infer_hz(run_dir, dataset: Path, n: int = 60) -> float:
 
 
 def paper_profile(T: int = 10, n_points: int = 3, n: int = 5) -> dict:
+    n = max(1, n)
     """ST-Net at the paper's size (256 px, widths 64..1024): parameters and one-thread inference."""
     import torch
     from training.stnet.config import model_config
@@ -168,6 +169,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrain-epochs", type=int, default=5, help="SFE pretraining epochs")
     ap.add_argument("--pretrain-samples", type=int, default=256, help="SFE pretraining images")
     ap.add_argument("--threads", type=int, default=2, help="torch threads for training")
+    ap.add_argument("--train-args", default="", help="more `tdcr train` flags for every model, e.g. "
+                    "'--image-size 32 --widths 8,16,32' (the JSON then describes that model, not the cpu profile)")
+    ap.add_argument("--paper-iters", type=int, default=5, help="timed paper-profile inferences")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     import torch
@@ -180,12 +184,14 @@ def main(argv: list[str] | None = None) -> int:
     manifest = read_manifest(dataset)
     data_s = time.perf_counter() - t0
     runs, cache = work / "runs", work / "cache"
-    common = ["--dataset", str(dataset), "--overwrite", "--feature-cache", str(cache)]
+    import shlex
+    common = ["--dataset", str(dataset), "--overwrite", "--feature-cache", str(cache), *shlex.split(args.train_args)]
     epochs = ["--epochs", str(args.epochs)] if args.epochs else []
     models = [m for m in args.models.split(",") if m]
     out: dict = {"dataset": {"path": str(dataset), "counts": {k: v["total"] for k, v in manifest["counts"].items()},
                              "dims": manifest["dims"], "markers": manifest["markers"], "made_s": round(data_s, 1)},
                  "threads_train": args.threads, "threads_infer": 1, "profile": "cpu", "models": {},
+                 "train_args": args.train_args,
                  "load_avg_start": [round(v, 2) for v in os.getloadavg()]}
     pre = runs / "sfe-pretrain"
     if any(m in ("stnet", "ff", "sfe") for m in models):
@@ -221,7 +227,7 @@ def main(argv: list[str] | None = None) -> int:
         r = train(["--model", "stnet", "--out", str(runs / "stnet-e2e"), "--sfe-from", str(pre), "--finetune-sfe",
                    *common, "--epochs", "2"])
         out["train_s_per_epoch_e2e"] = r["run"].info()["results"]["train_s_per_epoch"]
-    out["paper_profile"] = paper_profile(int(manifest["dims"]["T"]), len(manifest["markers"]))
+    out["paper_profile"] = paper_profile(int(manifest["dims"]["T"]), len(manifest["markers"]), args.paper_iters)
     out["load_avg_end"] = [round(v, 2) for v in os.getloadavg()]
     out["bench_s"] = round(time.perf_counter() - t_start, 1)
     print(json.dumps(out, sort_keys=True))

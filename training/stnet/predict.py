@@ -52,7 +52,7 @@ class STNetPredictor:
         self.history_T = int(info["history_T"])
 
     def predict(self, history: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
-        h = torch.as_tensor(np.asarray(history, np.float32))
+        h = torch.from_numpy(np.array(history, np.float32))      # a copy: inputs may be read-only maps
         if h.ndim != 3 or h.shape[1:] != (self.history_T, 4):
             raise ValueError(f"history must be [B, {self.history_T}, 4], got {list(h.shape)}")
         h = (h - self._hm) / self._hs
