@@ -60,6 +60,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--device", default="cpu", help="cpu, cuda or cuda:N (under torchrun: each process its local GPU)")
     ap.add_argument("--overwrite", action="store_true", help="replace an existing run folder")
     ap.add_argument("--resume", action="store_true", help="continue the run folder's interrupted run")
+    ap.add_argument("--no-check", action="store_true", help="skip re-hashing the dataset's arrays before training")
     ap.add_argument("--test-splits", type=lambda s: [v for v in s.split(",") if v],
                     help="splits to predict after training (default: every split named test*)")
     for mod in _families():
@@ -98,6 +99,15 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tdcr train: {args.dataset}: not a dataset (no {MANIFEST}); make one with `tdcr export`",
               file=sys.stderr)
         return 2
+    from training.dataset_format import check_dataset
+    if not args.no_check:            # before the run folder exists: a bad dataset leaves nothing behind
+        problems = check_dataset(args.dataset)
+        if problems:
+            more = f" (+{len(problems) - 1} more)" if len(problems) > 1 else ""
+            print(f"tdcr train: {args.dataset}: --check fails: {problems[0]}{more}", file=sys.stderr)
+            return 1
+    fresh = not args.resume and not os.path.exists(args.out)
+    rank = 0
     try:
         rank = _setup_processes(args.device)
         if rank == 0:
@@ -112,6 +122,11 @@ def main(argv: list[str] | None = None) -> int:
     except (RunError, DatasetError, TrainError, NonFiniteLoss, ValueError) as exc:
         log.debug("train failed", exc_info=True)
         print(f"tdcr train: {exc}", file=sys.stderr)
+        if isinstance(exc, NonFiniteLoss):
+            if rank == 0:                   # the run's record says why it stopped
+                RunFolder(__import__("pathlib").Path(args.out)).update_info(failed=str(exc))
+        else:
+            _remove_if_unstarted(args.out, fresh and rank == 0)
         return 1
     finally:
         _teardown()
@@ -120,6 +135,15 @@ def main(argv: list[str] | None = None) -> int:
         figures = ", ".join(f"{s} RMSE {v['rmse_mm']:.3f} mm" for s, v in tests.items() if "rmse_mm" in v)
         print(f"{args.out}: {args.model} trained in {info.get('train_s', 0):.0f} s" + (f"; {figures}" if figures else ""))
     return 0
+
+
+def _remove_if_unstarted(out: str, ours: bool) -> None:
+    """A folder this call created and that holds no metrics yet (bad input) is removed again."""
+    import shutil
+    from pathlib import Path
+    p = Path(out)
+    if ours and p.is_dir() and not (p / "metrics.jsonl").exists():
+        shutil.rmtree(p, ignore_errors=True)
 
 
 def _barrier() -> None:

@@ -43,6 +43,7 @@ def test_corrupt_dataset_fails_the_check(tmp_path, capsys, tiny_dataset):
     np.save(ds / "train" / "targets.npy", arr + 0.001)
     rc, err = call(capsys, "--model", "tfe", "--dataset", str(ds), "--out", str(tmp_path / "r"))
     assert rc == 1 and len(err) == 1 and "targets.npy" in err[0] and "sha256" in err[0]
+    assert not (tmp_path / "r").exists()                   # nothing left behind
 
 
 def test_existing_run_folder_needs_overwrite(tmp_path, capsys, tiny_dataset):
@@ -84,6 +85,7 @@ def test_unknown_markers_and_bad_sizes(tmp_path, capsys, tiny_dataset):
     rc, err = call(capsys, "--model", "stnet", "--dataset", str(tiny_dataset), "--out", str(tmp_path / "b"),
                    "--image-size", "18", "--widths", "4,8,16")
     assert rc == 1 and "multiple of 4" in err[0]
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
 
 
 def test_nan_loss_stops_naming_the_step(tmp_path, capsys, tiny_dataset):
@@ -94,3 +96,4 @@ def test_nan_loss_stops_naming_the_step(tmp_path, capsys, tiny_dataset):
     assert "epoch" in err[0] and "step" in err[0]
     info = json.loads((tmp_path / "r" / "run.json").read_text())
     assert info["ended"] is None                           # the run did not claim to have finished
+    assert info["failed"] == err[0].removeprefix("tdcr train: ")

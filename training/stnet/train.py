@@ -18,7 +18,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from training.dataset_format import DatasetError, check_dataset, read_manifest
+from training.dataset_format import read_manifest
 from training.runs import RunError, RunFolder, now_iso, sha256_file
 
 from . import ddp
@@ -69,7 +69,6 @@ def add_args(parser: argparse.ArgumentParser) -> None:
                    "(default: RUN/cache; share one between runs of the same dataset)")
     g.add_argument("--amp", action=argparse.BooleanOptionalAction, default=None,
                    help="mixed precision (default: on for CUDA)")
-    g.add_argument("--no-check", action="store_true", help="skip re-hashing the dataset's arrays before training")
 
 
 def resolve(args: argparse.Namespace, manifest: dict, device: torch.device):
@@ -134,12 +133,7 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     t_start = time.perf_counter()
     ctx = ddp.init(args.device)
     root = Path(args.dataset)
-    manifest = read_manifest(root)
-    if not args.no_check and ctx.main:
-        problems = check_dataset(root)
-        if problems:
-            raise DatasetError(f"{root}: --check fails: {problems[0]}" + (f" (+{len(problems) - 1} more)"
-                                                                         if len(problems) > 1 else ""))
+    manifest = read_manifest(root)       # `tdcr train` checked the dataset against it (unless --no-check)
     mcfg, tcfg, markers = resolve(args, manifest, ctx.device)
     seed = int(args.seed)
     info = {
