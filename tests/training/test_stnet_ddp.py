@@ -21,7 +21,7 @@ from training import train as train_cli
 from training.runs import RunFolder
 
 ARGS = ["--model", "stnet", "--image-size", "16", "--widths", "4,8", "--norm", "group", "--perceptual-weight", "0",
-        "--pretrain-epochs", "2", "--epochs", "3", "--batch-size", "32"]
+        "--pretrain-epochs", "2", "--epochs", "3", "--batch-size", "25"]  # odd: unequal shares
 
 
 @pytest.mark.timeout(120)
