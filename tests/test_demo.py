@@ -29,3 +29,6 @@ def test_short_demo_end_to_end(tmp_path, capsys):
     assert np.isfinite(rms) and rms < 1.0
     assert counts["train"]["total"] > 0 and counts["test"]["total"] > 0
     assert set(counts["train"]["by_load"]) == {"free", "fe1"}
+    # the short ST-Net training printed its test RMSE and left a run folder
+    rmse = float(next(ln for ln in printed.splitlines() if "ST-Net RMSE" in ln).split("RMSE ")[1].split(" mm")[0])
+    assert np.isfinite(rmse) and (out / "stnet" / "predictions_test.npz").is_file()

@@ -6,12 +6,12 @@ from pathlib import Path
 
 
 def demo_step(dataset: str | Path, out: str | Path, quiet: bool = False) -> list[str]:
-    """Train ST-Net briefly (SFE pretrained 2 epochs on 96 frames, 30 epochs) into `out`."""
+    """Train ST-Net briefly (SFE pretrained 2 epochs on 64 frames, 30 epochs) into `out`."""
     from training import train as train_cli
     from training.runs import RunFolder
 
     argv = ["--model", "stnet", "--dataset", str(dataset), "--out", str(out), "--overwrite",
-            "--pretrain-epochs", "2", "--pretrain-samples", "96", "--epochs", "30", "--patience", "10"]
+            "--pretrain-epochs", "2", "--pretrain-samples", "64", "--epochs", "30", "--patience", "10"]
     if train_cli.main(argv) != 0:
         raise RuntimeError(f"tdcr train {' '.join(argv)} failed")
     info = RunFolder.open(out).info()
