@@ -35,6 +35,7 @@ def test_tiny_dataset_is_overfit_and_the_run_folder_is_complete(tmp_path, tiny_d
     assert info["markers"] == [3, 4, 5] and info["history_T"] == 6 and info["config"]["model"]["widths"] == [4, 8]
     assert info["config"]["train"]["finetune_sfe"] is False and info["results"]["sfe_frozen"] is True
     assert info["results"]["sfe"]["perceptual"].startswith("perceptual term off")
+    assert info["config"]["perceptual_term"] == info["results"]["sfe"]["perceptual"]
     for f in ("loss_curve.png", "reconstructions.png", "checkpoints/best.pt", "checkpoints/last.pt",
               "checkpoints/sfe_pretrain.pt", "predictions_test.npz"):
         assert (out / f).is_file(), f

@@ -178,6 +178,8 @@ def train_run(args: argparse.Namespace, run: RunFolder) -> dict:
     with StopFlag() as stop:
         if mcfg.sfe:
             results["sfe"] = _sfe_stage(args, run, ctx, model, mcfg, tcfg, train, val, info, seed, stop)
+            if "perceptual" in results["sfe"]:           # one line: on (which weights) or off (why)
+                info["config"]["perceptual_term"] = results["sfe"]["perceptual"]
         if args.pretrain_sfe:
             info.update(ended=now_iso(), train_s=round(time.perf_counter() - t_start, 2), results=results)
             if ctx.main:
