@@ -2,7 +2,7 @@
 
 With no `--run`, a CPU-profile ST-Net is made first, through the toolkit's own steps: one
 fake-rig session of the motion program (`capture.daemon.record_fake`, fast mode, with the
-simulated camera's true calibration and a fitted marker colour model, `labeling.simcal`),
+fake rig's own calibration: the simulated camera's truth and its marker colour model),
 labelled by the labeller, exported (blocked split: whole motion cycles held out), trained with
 `training.train.main(["--model", "stnet", "--profile", "cpu", ...])`. Then:
 
@@ -46,19 +46,6 @@ def _missing() -> str | None:
     return None
 
 
-def truth_calibration(work: Path) -> Path:
-    """The simulated camera's true calibration with a marker colour model fitted on the pixels
-    the renderer labels as markers (labeling.simcal): what the labeller needs, no calibration error."""
-    from calibration.model import save_calibration
-    from labeling.simcal import sim_calibration
-    from sim.world import SimWorld, WorldConfig
-
-    path = work / "calibration.json"
-    if not path.exists():
-        save_calibration(sim_calibration(SimWorld(WorldConfig())), path)
-    return path
-
-
 def make_run(work: Path, args) -> tuple[Path, Path]:
     """Record, label, export, train: (run folder, the recording)."""
     from capture.daemon import record_fake
@@ -69,7 +56,7 @@ def make_run(work: Path, args) -> tuple[Path, Path]:
     rec_dir = work / "recordings"
     t0 = time.perf_counter()
     s = record_fake(args.load, out_dir=str(rec_dir), program=args.program, fast=True, status=False,
-                    duration_s=args.train_duration, seed=args.seed, calibration=str(args.calibration))
+                    duration_s=args.train_duration, seed=args.seed, calibration=args.calibration)
     log.info("recorded %s (%d frames) in %.0f s", s.path, s.frames, time.perf_counter() - t0)
     label_session(s.path)
     ds = work / "dataset"
@@ -139,8 +126,6 @@ def run(args) -> dict:
         if args.run:
             run_dir, recording = Path(args.run), (Path(args.recording) if args.recording else None)
         else:
-            if args.calibration is None:
-                args.calibration = str(truth_calibration(work))
             run_dir, recording = make_run(work, args)
         prep_s = time.perf_counter() - t0
         set_threads(args.threads)       # after training (which uses the machine's cores)
@@ -185,8 +170,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--run", default=None, help="use this run folder instead of training one")
     ap.add_argument("--recording", default=None, help="with --run: recording for the offline frames_per_s")
     ap.add_argument("--calibration", default=None,
-                    help="calibration.json of the fake rig's sessions (default: the simulated camera's truth "
-                         "with a fitted marker colour model; with --run: the rig's own, the sim's truth)")
+                    help="calibration.json of the fake rig's sessions (default: the rig's own, the simulated "
+                         "camera's truth with its marker colour model)")
     ap.add_argument("--program", default="programs/cycles.yaml")
     ap.add_argument("--load", default="free")
     ap.add_argument("--train-duration", type=float, default=None, help="seconds recorded for training (default: "

@@ -152,10 +152,11 @@ def _sim_calibration(world: Any, fake_cam: FakeD435, markers: Any = None) -> Cal
 
 def _marker_colours(world: Any) -> Any:
     """The simulator's marker colour model (sim.marker_colours), for a SimWorld; None for a stand-in."""
-    if not hasattr(world, "snapshot") or not hasattr(getattr(world, "config", None), "scene"):
+    config = getattr(world, "config", None)
+    if not hasattr(config, "scene") or not hasattr(config, "robot"):
         return None
     from sim.marker_colours import marker_colour_model
-    return marker_colour_model(world)
+    return marker_colour_model(config)
 
 
 def truth_message(fake_cam: FakeD435, frame: RGBDFrame, load: str) -> Any:

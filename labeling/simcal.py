@@ -20,7 +20,7 @@ def sim_calibration(world):
     from sim.marker_colours import marker_colour_model
 
     tc = world.truth_calibration()
-    markers = marker_colour_model(world)
+    markers = marker_colour_model(world.config)
     return Calibration(
         rig_id="sim", created_ns=0,
         intrinsics=IntrinsicsCal(**tc["intrinsics"], source="sim_truth"),

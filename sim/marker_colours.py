@@ -40,17 +40,23 @@ def hsv_box(rgb_pixels: np.ndarray, n_frames: int = 1) -> MarkerColourModel:
         n_frames=n_frames)
 
 
-def marker_colour_model(world) -> MarkerColourModel | None:
-    """The colour model of a SimWorld's markers; None when they are not all one colour.
+def marker_colour_model(config) -> MarkerColourModel | None:
+    """The colour model of a simulated rig's markers; None when they are not all one colour.
 
-    Renders with `world.snapshot`, which leaves the world's motors and hysteresis alone and
-    draws each frame's noise from its own instant, so a session's frames do not change.
+    It describes the rig (camera, robot, scene), not a session: rendered in a world of the same
+    rig with no load and a fixed noise seed, so every session of the rig, whatever its load or
+    seed, carries the same calibration and their datasets mix.
     """
-    K = len(world.config.robot.marker_s)
-    albedos = np.asarray(world.config.scene.marker_albedos(K), float)
+    import dataclasses
+
+    from sim.world import SimWorld
+
+    K = len(config.robot.marker_s)
+    albedos = np.asarray(config.scene.marker_albedos(K), float)
     if not np.allclose(albedos, albedos[0]):
         return None                      # one HSV box cannot describe distinct colours
-    r = float(world.config.robot.tendon_offset)
+    world = SimWorld(dataclasses.replace(config, load="free", boards=(), seed=0))
+    r = float(config.robot.tendon_offset)
     pix = []
     for k in range(N_POSES):
         q = r * np.radians(POSE_BEND_DEG) * np.cos(k * 1.1 - np.radians([0.0, 90.0, 180.0, 270.0]))

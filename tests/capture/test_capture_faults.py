@@ -68,7 +68,7 @@ def test_fast_session_whose_controller_is_gone_for_good_ends_at_once(tmp_path, m
     def unplug_for_good():
         clock.sleep(1.0)
         unplugged.append(time.monotonic())
-        rig.fake_controller.disconnect()
+        rig.sim.controller.disconnect()
     rig.on_open.append(lambda: threading.Thread(target=unplug_for_good, daemon=True).start())
     s = record(cfg, rig)
     ended = time.monotonic()
@@ -91,7 +91,7 @@ def test_a_session_whose_controller_is_in_estop_ends_with_that_reason(tmp_path):
 
     def estop():
         clock.sleep(1.0)
-        rig.fake_controller.press_estop()
+        rig.sim.controller.press_estop()
     rig.on_open.append(lambda: threading.Thread(target=estop, daemon=True).start())
     s = record(cfg, rig)
     assert s.stop_reason == "controller in e-stop" and s.stop_reason.startswith(EARLY)  # exit 3
