@@ -67,7 +67,8 @@ def test_fast_clock_stands_while_the_world_is_built(monkeypatch):
 
     def slow_init(self, config=None, clock=None):
         real_init(self, config, clock)
-        built["t"] = clock.now_ns()
+        if clock is not None:                     # the session's world (not the marker-colour one)
+            built["t"] = clock.now_ns()
         time.sleep(0.3)                           # stands in for the compiler
 
     monkeypatch.setattr(sim.world.SimWorld, "__init__", slow_init)

@@ -306,7 +306,10 @@ def test_controller_reboot_behind_a_live_port(make_controller):
     samples = drv.recent()
     assert np.all(np.diff([s.seq for s in samples]) >= 1)
     truth = c.true_clock_model()
-    last = samples[-1]
+    # refitted: a few exchanges on the new clock (one alone carries its own delay; on the firmware
+    # behind a real pty that is a loaded host's scheduling)
+    assert _wait(clock, lambda: drv.clock_model().n_samples >= 4, 3.0), drv.clock_model()
+    last = drv.recent()[-1]
     assert abs(drv.clock_model().to_host_ns(last.mcu_time_us) - truth.to_host_ns(last.mcu_time_us)) < 200_000
     assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
 
