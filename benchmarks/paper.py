@@ -121,7 +121,7 @@ def stage_calibrate(work: Path, args, st: Stages) -> str:
     from sim.world import SimWorld, WorldConfig
 
     if args.calibration == "truth":
-        from calibration.model import save_calibration
+        from tdcr.calibration_file import save_calibration
         from labeling.simcal import sim_calibration
 
         save_calibration(sim_calibration(SimWorld(WorldConfig())), path)

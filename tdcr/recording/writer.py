@@ -37,7 +37,7 @@ class WriterConfig:
     compression: str = "zstd"         # "zstd" | "lz4" | "none"
     zstd_level: int = 1               # 1: ~270 MB/s a core, 3 (zstd's default): ~140 MB/s, 12 % smaller
     # upper bound of one chunk before compression. 2 MiB (~3 frames): a chunk is still in the
-    # CPU's caches when it is checksummed and compressed, which at 8 MiB it no longer was
+    # CPU's caches when it is checksummed and compressed, which at 8 MiB it is not
     chunk_bytes: int = 2 * 1024 * 1024
     flush_interval_s: float = 0.5     # close a chunk at least this often (recording time)
 

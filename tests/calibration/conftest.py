@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from fixtures.calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.boards import BoardSpec
 from calibration.synth import PhotoStyle, pixel_rays, random_views, render_board
 

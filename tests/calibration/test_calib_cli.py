@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from fixtures.calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.cli import main
 from calibration.extrinsics import pose_difference
 from calibration.synth import look_at_pose, render_board

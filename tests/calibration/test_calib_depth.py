@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from fixtures.calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.depth import calibrate_depth
 from calibration.extrinsics import board_pose
 from calibration.synth import look_at_pose, render_board

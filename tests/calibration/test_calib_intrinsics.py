@@ -11,7 +11,7 @@ from calibration.intrinsics import (
 )
 from tdcr.calibration_file import CalibrationError
 from calibration.synth import random_views, render_board
-from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from fixtures.calib_truth import SIZE, TRUE_DIST, TRUE_K
 
 
 def _check(cal, tol_rel=0.005):

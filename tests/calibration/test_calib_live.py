@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from calib_truth import SIZE, TRUE_DIST, TRUE_K
+from fixtures.calib_truth import SIZE, TRUE_DIST, TRUE_K
 from calibration.intrinsics import factory_intrinsics
 from calibration.live import collect_frames
 from calibration.synth import look_at_pose, render_board

@@ -15,8 +15,7 @@ from tdcr import messages as M
 from tdcr.clock import ScaledClock
 from tdcr.recording import read_info, scan
 
-sys.path.insert(0, str(Path(__file__).parent))
-from capture_standins import CPM, q_true, stub_rig  # noqa: E402
+from fixtures.capture_standins import CPM, q_true, stub_rig
 
 RERUN = Path(sys.executable).parent / "rerun"
 

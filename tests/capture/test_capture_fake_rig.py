@@ -2,8 +2,6 @@
 RealSenseCamera, FakeController (pty firmware emulator) under SerialController, both on one clock
 with a real sim MotorBank, so the frame sync is checked against the true motor state."""
 
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,8 +13,7 @@ from tdcr import messages as M
 from tdcr.clock import HostClock
 from tdcr.recording import scan
 
-sys.path.insert(0, str(Path(__file__).parent))
-from capture_standins import MotorWorld  # noqa: E402
+from fixtures.capture_standins import MotorWorld
 
 CPM = 200_000.0
 

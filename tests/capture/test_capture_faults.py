@@ -1,8 +1,6 @@
 """Devices disappearing mid-session on the real fakes: the gap is in /rig/events, the session goes on."""
 
-import sys
 import threading
-from pathlib import Path
 
 from capture.daemon import SessionConfig, record
 from capture.sim_rig import make_fake_rig
@@ -10,8 +8,7 @@ from tdcr import messages as M
 from tdcr.clock import ScaledClock
 from tdcr.recording import scan
 
-sys.path.insert(0, str(Path(__file__).parent))
-from capture_standins import MotorWorld  # noqa: E402
+from fixtures.capture_standins import MotorWorld
 
 
 def test_camera_and_controller_unplugged_and_back(tmp_path):

@@ -1,21 +1,28 @@
 """PacedClock: fast-mode time that stands at a hold and goes on from there."""
 
-import sys
 import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from capture.pacing import PacedClock
 
 
+def _read(clock) -> tuple[int, int, int]:
+    """(wall ns before, clock ns, wall ns after): the reading lies between the two wall instants
+    however long the thread is descheduled, so the checks below hold on a loaded machine."""
+    w0 = time.monotonic_ns()
+    t = clock.now_ns()
+    return w0, t, time.monotonic_ns()
+
+
 def test_runs_at_its_factor_without_holds():
     c = PacedClock(10.0, start_ns=0)
-    t0, w0 = c.now_ns(), time.monotonic()
+    a0, t0, a1 = _read(c)
     time.sleep(0.05)
-    rate = (c.now_ns() - t0) / ((time.monotonic() - w0) * 1e9)
-    assert 8.0 < rate <= 10.5
+    b0, t1, b1 = _read(c)
+    assert 10.0 * (b0 - a1) - 2 <= t1 - t0 <= 10.0 * (b1 - a0) + 2
+    assert t1 - t0 >= 10.0 * 0.05e9 - 2
 
 
 def test_stands_at_a_hold_and_goes_on_from_it():
@@ -71,14 +78,20 @@ def test_moving_a_hold_and_bad_factor():
 
 def test_set_factor_goes_on_from_the_current_instant():
     clock = PacedClock(2.0)
-    a = clock.now_ns()
+    a0, a, a1 = _read(clock)
     time.sleep(0.05)
+    s0 = time.monotonic_ns()
     clock.set_factor(20.0)
-    b = clock.now_ns()
+    s1 = time.monotonic_ns()
+    b0, b, b1 = _read(clock)
     assert clock.factor == 20.0
-    assert 0.099e9 < b - a < 0.6e9                # >= 0.05 s at 2x, not re-timed at 20x (1 s)
+    # the time before the change ran at 2x (not re-timed at 20x), the time since at 20x
+    assert 2.0 * (s0 - a1) - 2 <= b - a <= 2.0 * (s1 - a0) + 20.0 * (b1 - s0) + 2
+    assert b - a >= 2.0 * 0.05e9 - 2
     time.sleep(0.05)
-    assert 0.99e9 < clock.now_ns() - b < 6e9      # >= 0.05 s at 20x
+    c0, c, c1 = _read(clock)
+    assert 20.0 * (c0 - b1) - 2 <= c - b <= 20.0 * (c1 - b0) + 2
+    assert c - b >= 20.0 * 0.05e9 - 2
     tok = clock.hold_at(clock.now_ns())
     held = clock.now_ns()
     clock.set_factor(5.0)
@@ -100,8 +113,7 @@ class _DeschedulingClock(PacedClock):
 
 
 def test_fast_mode_loses_no_frame_when_the_camera_thread_is_not_run():
-    sys.path.insert(0, str(Path(__file__).parents[1] / "devices"))
-    from test_camera_driver import StandInWorld
+    from fixtures.camera_standins import StandInWorld
     from capture.cameras.base import CameraConfig
     from capture.cameras.fake_d435 import FakeD435
     from capture.cameras.realsense import RealSenseCamera
@@ -146,8 +158,7 @@ class _SlowStampClock(PacedClock):
 
 
 def _paced_camera(host_stamps: bool = True, stamp_delay_s: float = 0.002):
-    sys.path.insert(0, str(Path(__file__).parents[1] / "devices"))
-    from test_camera_driver import StandInWorld
+    from fixtures.camera_standins import StandInWorld
     from capture.cameras.base import CameraConfig
     from capture.cameras.fake_d435 import FakeD435, FakeD435Config
     from capture.cameras.realsense import RealSenseCamera

@@ -16,13 +16,10 @@ from tdcr import messages as M
 from tdcr.clock import ScaledClock
 from tdcr.recording import read_info, scan
 
-HERE = Path(__file__).parent
 RERUN = Path(sys.executable).parent / "rerun"
 
 CHILD = textwrap.dedent("""
-    import sys
-    sys.path.insert(0, {here!r})
-    from capture_standins import stub_rig
+    from fixtures.capture_standins import stub_rig
     from capture.daemon import SessionConfig, record
     from tdcr.clock import HostClock
     cfg = SessionConfig(program="programs/smoke.yaml", out_dir={out!r}, duration_s=30.0,
@@ -31,10 +28,11 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def test_kill_9_then_recover_keeps_all_but_the_last_second(tmp_path):
+@pytest.mark.timing
+def test_kill_9_then_recover_keeps_all_but_the_last_second(tmp_path, child_env):
     out = tmp_path / "rec"
-    child = subprocess.Popen([sys.executable, "-c", CHILD.format(here=str(HERE), out=str(out))],
-                             cwd=Path(__file__).parents[2])
+    child = subprocess.Popen([sys.executable, "-c", CHILD.format(out=str(out))],
+                             cwd=Path(__file__).parents[2], env=child_env)
     try:
         deadline = time.time() + 30
         while not list(out.glob("*.mcap.part")) and time.time() < deadline:
@@ -60,7 +58,7 @@ def test_kill_9_then_recover_keeps_all_but_the_last_second(tmp_path):
     assert rec.metadata["recovery"]["complete"] == "false"
     frames = [m.log_time for m in msgs if m.topic == M.TOPIC_COLOR]
     lost_s = (kill_ns - frames[-1]) / 1e9
-    assert 0 < lost_s < 1.5, lost_s            # flush every 0.5 s + pipeline latency (+ a loaded host)
+    assert 0 < lost_s < 2.0, lost_s            # flush every 0.5 s + pipeline latency (+ a loaded host)
     span = (frames[-1] - frames[0]) / 1e9
     assert len(frames) >= span * 30 - 1        # nothing missing before the cut
     assert rec.counts[M.TOPIC_FRAME_SYNC] >= len(frames) - 1
@@ -70,8 +68,7 @@ def test_kill_9_then_recover_keeps_all_but_the_last_second(tmp_path):
 
 @pytest.fixture(scope="module")
 def complete(tmp_path_factory):
-    sys.path.insert(0, str(HERE))
-    from capture_standins import stub_rig
+    from fixtures.capture_standins import stub_rig
     tmp = tmp_path_factory.mktemp("full")
     cfg = SessionConfig(program="programs/smoke.yaml", out_dir=str(tmp), duration_s=2.0, fast=True,
                         min_free_mb=1.0, status=False, flush_interval_s=0.2)

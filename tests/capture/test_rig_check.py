@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from calibration.model import save_calibration
+from tdcr.calibration_file import save_calibration
 from capture import rig_check
 from capture.rig_check import CheckConfig, run_checks
 

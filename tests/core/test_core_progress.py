@@ -45,7 +45,7 @@ def test_bar_draws_on_a_terminal_and_obeys_enabled_and_the_override(monkeypatch)
 def test_export_in_a_log_prints_no_bar_lines(tmp_path, capsys, monkeypatch, jobs):
     """The export with progress on (the default) writes its summary but no bar when stderr is a pipe."""
     monkeypatch.delenv("TDCR_PROGRESS", raising=False)
-    from benchmarks.export import write_synthetic_session
+    from tdcr.recording.synthetic import write_synthetic_session
     from training import export as E
 
     rec = write_synthetic_session(tmp_path / "a.mcap", size=(48, 36), cycles=2, cycle_s=1.0, load="free", seed=1)

@@ -14,7 +14,7 @@ from typing import Callable
 import numpy as np
 import pytest
 
-import firmware_sil
+from fixtures import firmware_sil
 from capture.motors.base import ClockModel, ControllerConfig
 from capture.motors.fake_controller import FakeController, FakeControllerConfig
 from capture.motors.serial_controller import SerialController

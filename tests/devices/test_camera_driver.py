@@ -4,7 +4,6 @@ aligned depth, mid-exposure timestamps, drops, stalls, unplug/replug, fast mode.
 from __future__ import annotations
 
 import time
-import types
 
 import numpy as np
 import pytest
@@ -12,38 +11,9 @@ import pytest
 from capture.cameras.base import CameraConfig, CameraError
 from capture.cameras.fake_d435 import FakeD435, FakeD435Config
 from capture.cameras.realsense import RealSenseCamera
-from tdcr.camera import Intrinsics
 from tdcr.clock import ScaledClock
 
-INTR = Intrinsics(640, 480, 612.5, 611.0, 314.25, 238.75, "brown_conrady", (0.01, -0.02, 0.0, 0.0, 0.003))
-
-
-class _Cam:
-    depth_unit_m = 1e-3          # the world renders in mm; the driver asks for 0.1 mm
-
-    def intrinsics(self) -> Intrinsics:
-        return INTR
-
-
-class StandInWorld:
-    """Tiny stand-in for sim.world.SimWorld: images that encode the instant they show."""
-
-    def __init__(self) -> None:
-        self.camera = _Cam()
-        yy, xx = np.mgrid[0:INTR.height, 0:INTR.width]
-        self._base = (300 + xx // 4 + yy // 8).astype(np.int64)      # 0.30 .. 0.52 m in mm
-        self._hole = (xx - 400) ** 2 + (yy - 100) ** 2 < 30 ** 2
-
-    def observe(self, t_ns: int):
-        ms = (t_ns // 1_000_000) % 100_000
-        color = np.zeros((INTR.height, INTR.width, 3), np.uint8)
-        color[..., 0] = ms % 251
-        color[..., 1] = (ms // 251) % 251
-        color[..., 2] = np.arange(INTR.width, dtype=np.uint8)[None, :]
-        depth = (self._base + ms % 7).astype(np.uint16)
-        depth[self._hole] = 0
-        return types.SimpleNamespace(color=color, depth=depth, truth={"t_ns": t_ns})
-
+from fixtures.camera_standins import INTR, StandInWorld
 
 def rig(cfg: CameraConfig | None = None, fake_cfg: FakeD435Config | None = None, factor: float = 1.0,
         keep_images: bool = False):
@@ -166,6 +136,7 @@ def test_camera_short_stall_is_drops_not_reconnect(opened):
     assert cam.stats["reconnects"] == 0 and cam.stats["device_drops"] == lost
 
 
+@pytest.mark.timing
 def test_camera_long_stall_reopens_and_keeps_the_clock(opened):
     _, fake, cam = opened(CameraConfig(stall_timeout_s=0.3, latency_s=FakeD435Config().readout_latency_s))
     frames(cam, 40)
@@ -182,6 +153,7 @@ def test_camera_long_stall_reopens_and_keeps_the_clock(opened):
     assert st["device_drops"] - st0["device_drops"] >= got[0].dropped_before
 
 
+@pytest.mark.timing
 def test_camera_disappear_reappear(opened):
     _, fake, cam = opened()
     before = frames(cam, 5)
@@ -244,6 +216,7 @@ def test_camera_errors_name_the_problem():
     fake.stop()
 
 
+@pytest.mark.timing
 def test_camera_60fps_and_serial_selection(opened):
     _, fake, cam = opened(CameraConfig(fps=60, serial="000000435001"))
     frames(cam, 60, timeout_s=5.0)                # the clock fit converges over the first second

@@ -10,7 +10,7 @@ import subprocess
 import numpy as np
 import pytest
 
-from firmware_sil import MICROS_START
+from fixtures.firmware_sil import MICROS_START
 
 
 def test_codec_matches_the_protocol_document(firmware_build):

@@ -14,7 +14,7 @@ from labeling.qc import MISSING
 from tdcr import messages as M
 from tdcr.recording.writer import SidecarWriter
 
-from label_fixture import write_recording
+from fixtures.label_recording import write_recording
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +112,7 @@ def test_cli_parallel_two_sessions(tmp_path, capsys):
 
 
 def test_calibration_override_and_wrong_schema(tmp_path):
-    from label_fixture import calibration_for
+    from fixtures.label_recording import calibration_for
     from labeling.synthetic import Scene
 
     p = write_recording(tmp_path / "nocal2.mcap", n=2, calibration=False)

@@ -11,40 +11,17 @@ import numpy as np
 import pytest
 
 from tdcr import messages as M
-from tdcr.recording import codecs, iter_messages, iter_records, read_info
+from tdcr.recording import iter_messages, iter_records, read_info
 from tdcr.recording.reader import Recording
 from tdcr.recording.recover import recover
 from tdcr.recording.scan import RawMessage, read_summary
-from tdcr.recording.writer import RecordingWriter, WriterConfig
 
-T0 = 1_765_000_000_000_000_000
-FRAME_NS = 33_333_333
-
-
-def _session(path: Path, frames: int = 60, compression: str = "zstd") -> Path:
-    """A session of small RGB-D frames, frame sync and tendon states, in ~20 chunks."""
-    rng = np.random.default_rng(7)
-    w = RecordingWriter(path, WriterConfig(color_format="raw", flush_interval_s=0.1,
-                                           chunk_bytes=256 * 1024, compression=compression))
-    w.open()
-    w.add_metadata("session", {"rig_id": "test", "load": "free", "depth_scale_m": "0.001"})
-    w.add_attachment("calibration.json", b'{"id": "c"}', "application/json", T0)
-    for k in range(frames):
-        t = T0 + k * FRAME_NS
-        for j in range(8):
-            tj = t - 4_000_000 * j
-            w.write(M.TOPIC_TENDON_STATE, M.TendonState(timestamp=tj, seq=8 * k + j, q=[1e-3 * j, 0, 0, 0]), tj)
-        w.write(M.TOPIC_COLOR, codecs.color_message(rng.integers(0, 255, (24, 32, 3), dtype=np.uint8), t, w.cfg), t)
-        w.write(M.TOPIC_DEPTH, codecs.depth_message(rng.integers(0, 4000, (24, 32), dtype=np.uint16), t), t)
-        w.write(M.TOPIC_FRAME_SYNC, M.FrameSync(timestamp=t, frame_number=k), t)
-    w.add_metadata("session_end", {"frames": str(frames)})
-    w.close()
-    return path
+from fixtures.chunked_session import write_chunked_session
 
 
 @pytest.fixture(scope="module")
 def session(tmp_path_factory) -> Path:
-    return _session(tmp_path_factory.mktemp("dmg") / "s.mcap")
+    return write_chunked_session(tmp_path_factory.mktemp("dmg") / "s.mcap")
 
 
 def _by_chunk(path: Path) -> dict[int, set[tuple[str, int, int]]]:
@@ -186,9 +163,7 @@ def test_recover_keeps_everything_but_the_damaged_chunks(session, tmp_path, caps
 
 
 def test_labelling_a_damaged_recording_labels_the_rest(tmp_path, capsys):
-    import sys
-    sys.path.insert(0, str(Path(__file__).parents[1] / "labeling"))
-    from label_fixture import write_recording
+    from fixtures.label_recording import write_recording
     from labeling import cli
     from labeling.pipeline import label_session
 
@@ -232,7 +207,7 @@ def test_damaged_summary_keeps_every_message(session, tmp_path):
 def test_export_of_a_damaged_recording_names_the_lost_range(tmp_path):
     """The exporter gets the reader's damage handling: the frames of the damaged chunk are
     missing from the dataset, every other labelled frame is there, the manifest says what was lost."""
-    from benchmarks.export import write_synthetic_session
+    from tdcr.recording.synthetic import write_synthetic_session
     from training import dataset_format as F
     from training.export import ExportOptions, export_dataset
     from training.splits import SplitPolicy

@@ -14,13 +14,13 @@ from capture.recover import main as recover_main
 from tdcr.recording import writer as RW
 from tdcr.recording.recover import RecoverError, recover
 
-from test_recording_damage import _session
+from fixtures.chunked_session import write_chunked_session
 
 
 @pytest.fixture(scope="module")
 def cut(tmp_path_factory) -> Path:
     d = tmp_path_factory.mktemp("wr")
-    full = _session(d / "s.mcap")
+    full = write_chunked_session(d / "s.mcap")
     data = full.read_bytes()
     part = d / "s.mcap.part"
     part.write_bytes(data[: len(data) * 2 // 3])

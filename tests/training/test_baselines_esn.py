@@ -4,20 +4,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from baseline_fixtures import write_dataset  # noqa: E402
+from fixtures.baseline_datasets import write_dataset
 
-from training import dataset_format as F  # noqa: E402
-from training.baselines import esn  # noqa: E402
-from training.baselines.common import rmse_mm  # noqa: E402
-from training.export_stream import load_stream  # noqa: E402
-from training.runs import RunFolder, load_predictor  # noqa: E402
+from training import dataset_format as F
+from training.baselines import esn
+from training.baselines.common import rmse_mm
+from training.export_stream import load_stream
+from training.runs import RunFolder, load_predictor
 
 
 def _args(root: Path, **kw) -> argparse.Namespace:

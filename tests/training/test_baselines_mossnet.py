@@ -3,22 +3,20 @@
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-sys.path.insert(0, str(Path(__file__).parent))
-from baseline_fixtures import LENGTH_M, MARKER_S, write_dataset  # noqa: E402
+from fixtures.baseline_datasets import LENGTH_M, MARKER_S, write_dataset
 
-from training import dataset_format as F  # noqa: E402
-from training.baselines import esn, mossnet  # noqa: E402
-from training.baselines.mossnet_model import (MoSSNet, coordinate_channels, eval_polynomial,  # noqa: E402
+from training import dataset_format as F
+from training.baselines import esn, mossnet
+from training.baselines.mossnet_model import (MoSSNet, coordinate_channels, eval_polynomial,
                                               fit_polynomial)
-from training.data import ShapeDataset  # noqa: E402
-from training.runs import RunFolder, load_predictor  # noqa: E402
+from training.data import ShapeDataset
+from training.runs import RunFolder, load_predictor
 
 TINY = "4,4,8,8,8"
 

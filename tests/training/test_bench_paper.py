@@ -15,8 +15,8 @@ import numpy as np
 import pytest
 
 from benchmarks import paper
-from benchmarks.export import T0_NS, write_synthetic_session
-from eval_fixtures import alternating, write_run
+from tdcr.recording.synthetic import T0_NS, write_synthetic_session
+from fixtures.eval_runs import alternating, write_run
 
 SCALE = {"stnet": 1.0, "ff": 2.0, "sfe": 4.0, "tfe": 3.0, "esn": 5.0, "mossnet": 6.0}
 A = np.full((3, 3), 0.0002)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from benchmarks.export import T0_NS, write_synthetic_session
+from tdcr.recording.synthetic import T0_NS, write_synthetic_session
 from training import dataset_format as F
 from training.data import ShapeDataset, frame_preprocessor, make_loader
 from training.export import ExportOptions, export_dataset

@@ -11,9 +11,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-import estimate_standins as S
+from fixtures import estimate_standins as S
 from tdcr import messages as M
-from test_export_fakerig import recorded  # noqa: F401  (the fake-rig session fixture, shared)
 from tdcr.recording import scan
 from training import dataset_format as F
 from training import export as E

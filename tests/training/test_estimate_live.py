@@ -15,8 +15,8 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-import estimate_standins as S
-from benchmarks.export import write_synthetic_session
+from fixtures import estimate_standins as S
+from tdcr.recording.synthetic import write_synthetic_session
 from tdcr import messages as M
 from tdcr.recording import scan
 from training import export as E

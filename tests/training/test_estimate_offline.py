@@ -8,7 +8,6 @@ the model's predictions on the dataset's own histories and images.
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -18,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import estimate_standins as S
-from benchmarks.export import write_synthetic_session
+from fixtures import estimate_standins as S
+from tdcr.recording.synthetic import write_synthetic_session
 from tdcr import messages as M
 from tdcr.recording import scan
 from training import dataset_format as F
@@ -140,12 +139,12 @@ def test_a_re_exported_dataset_is_refused(dataset, tmp_path):
         load_model(run)
 
 
-def test_ctrl_c_leaves_no_partial_sidecar(session, dataset, tmp_path):
+def test_ctrl_c_leaves_no_partial_sidecar(session, dataset, tmp_path, child_env):
     run = S.make_run(tmp_path / "run", dataset, delay_s=0.05)
     out = tmp_path / "slow.estimate.mcap"
-    code = ("import sys; sys.path.insert(0, %r); import estimate_standins as S; S.register(); S.install_bezier(); "
-            "from training.estimate import main; sys.exit(main(sys.argv[1:]))" % str(Path(__file__).parent))
-    env = dict(os.environ, OMP_NUM_THREADS="1")
+    code = ("import sys; from fixtures import estimate_standins as S; S.register(); S.install_bezier(); "
+            "from training.estimate import main; sys.exit(main(sys.argv[1:]))")
+    env = child_env
     p = subprocess.Popen([sys.executable, "-c", code, "--recording", str(session), "--model", str(run),
                           "--out", str(out), "--no-progress"], env=env, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 60

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from eval_fixtures import LABEL_OFFSET, alternating, write_run, write_tiny_dataset
+from fixtures.eval_runs import LABEL_OFFSET, alternating, write_run, write_tiny_dataset
 from training import dataset_format as F
 from training import evaluate as EV
 from training import runs as R
@@ -149,7 +149,7 @@ def test_split_option_and_per_load_splits(tmp_path):
 
 def test_attention_maps_from_a_predictor_that_has_them(ds, tmp_path, monkeypatch):
     run = write_run(tmp_path / "runs" / "st", ds, "stnet", alternating(A))
-    monkeypatch.setitem(R.PREDICTORS, "stnet", "eval_fixtures:load_fake_predictor")
+    monkeypatch.setitem(R.PREDICTORS, "stnet", "fixtures.eval_runs:load_fake_predictor")
     rep = EV.evaluate([run], tmp_path / "rep", _cfg(attention=True))
     assert "attention_st.png" in rep["plots"]
     assert (tmp_path / "rep" / "attention_st.png").read_bytes()[:4] == b"\x89PNG"

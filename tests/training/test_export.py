@@ -11,7 +11,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
-from benchmarks.export import T0_NS, write_synthetic_session
+from tdcr.recording.synthetic import T0_NS, write_synthetic_session
 from tdcr import messages as M
 from training import dataset_format as F
 from training import export as E

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from benchmarks.export import arc_points, base_T_camera
+from tdcr.recording.synthetic import arc_points, base_T_camera
 from training.export_crop import CameraModel, CropError, Workspace, crop_resize, workspace_crop
 
 

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 
-from benchmarks.export import T0_NS, write_synthetic_session
+from tdcr.recording.synthetic import T0_NS, write_synthetic_session
 from training import dataset_format as F
 from training import export as E
 

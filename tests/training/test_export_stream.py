@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.export import write_synthetic_session, T0_NS
+from tdcr.recording.synthetic import write_synthetic_session, T0_NS
 from training import dataset_format as F
 from training import export as E
 from training import export_stream as S

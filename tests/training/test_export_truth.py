@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from benchmarks.export import LENGTH_M, MARKER_S, T0_NS, write_synthetic_session
+from tdcr.recording.synthetic import LENGTH_M, MARKER_S, T0_NS, write_synthetic_session
 from tdcr import messages as M
 from tdcr.recording import scan
 from training import dataset_format as F

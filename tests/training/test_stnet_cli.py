@@ -72,7 +72,7 @@ def test_resume_with_other_markers_or_settings(tmp_path, capsys, tiny_dataset):
 def test_resume_with_another_history_length(tmp_path, capsys, tiny_dataset):
     out = str(tmp_path / "r")
     assert call(capsys, "--model", "tfe", "--dataset", str(tiny_dataset), "--out", out, "--epochs", "1")[0] == 0
-    from tiny_dataset import write_tiny_dataset
+    from fixtures.tiny_dataset import write_tiny_dataset
     other = write_tiny_dataset(tmp_path / "t4", T=4)
     rc, err = call(capsys, "--model", "tfe", "--dataset", str(other), "--out", out, "--epochs", "1", "--resume")
     assert rc == 1 and "history T" in err[0]

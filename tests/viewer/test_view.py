@@ -7,10 +7,9 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-from rig_fixture import write_session  # noqa: E402
+from fixtures.viewer_session import write_session
 
-from viewer.cli import main, save_rrd  # noqa: E402
+from viewer.cli import main, save_rrd
 
 RERUN = str(Path(sys.executable).with_name("rerun"))
 

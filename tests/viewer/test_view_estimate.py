@@ -5,11 +5,10 @@ from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).parent))
-from rig_fixture import write_session  # noqa: E402
+from fixtures.viewer_session import write_session
 
-from tdcr import messages as M  # noqa: E402
-from tdcr.recording import scan  # noqa: E402
+from tdcr import messages as M
+from tdcr.recording import scan
 
 
 def _write_estimates(session: Path, offset_m: float) -> Path:
