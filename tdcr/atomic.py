@@ -43,6 +43,23 @@ def publish(tmp: str | Path, final: str | Path) -> Path:
     return final
 
 
+def publish_dir(tmp: str | Path, final: str | Path) -> Path:
+    """Rename a finished temporary folder to `final`, durably; a folder already there is replaced
+    (moved aside first, removed once the new one is in place, so `final` is never half of each)."""
+    import shutil
+
+    final = Path(final)
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{os.getpid()}"
+        os.replace(final, old)
+        os.replace(tmp, final)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(tmp, final)
+    fsync_dir(final.parent)
+    return final
+
+
 def write_bytes_atomic(final: str | Path, data: bytes) -> Path:
     """Write `data` to `final` through a temporary file beside it (see the module docstring).
 

@@ -142,6 +142,23 @@ def check_sources(manifest: dict, base: str | Path = ".") -> tuple[list[str], li
     return problems, notes
 
 
+def load_listed_array(path: Path, problems: list[str]) -> np.ndarray | None:
+    """A manifest-listed .npy, memory-mapped; None (and why, in `problems`) if it cannot be read."""
+    if not path.is_file():
+        problems.append(f"{path}: missing")
+        return None
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        problems.append(f"{path}: not a readable .npy: {exc}")
+        return None
+
+
+def check_listed_hash(path: Path, spec: dict, problems: list[str]) -> None:
+    if sha256_file(path) != spec.get("sha256"):
+        problems.append(f"{path}: sha256 differs from the manifest (file changed)")
+
+
 def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
     """Everything wrong with a dataset directory, compared with its manifest ([] = valid)."""
     root = Path(root)
@@ -163,13 +180,8 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
         arrays: dict[str, np.ndarray] = {}
         for name, spec in specs.items():
             path = array_path(root, split, name)
-            if not path.is_file():
-                problems.append(f"{path}: missing")
-                continue
-            try:
-                arr = np.load(path, mmap_mode="r", allow_pickle=False)
-            except (OSError, ValueError) as exc:
-                problems.append(f"{path}: not a readable .npy: {exc}")
+            arr = load_listed_array(path, problems)
+            if arr is None:
                 continue
             if str(arr.dtype) != spec["dtype"] or list(arr.shape) != list(spec["shape"]):
                 problems.append(f"{path}: is {arr.dtype}{list(arr.shape)}, manifest says "
@@ -179,8 +191,8 @@ def check_dataset(root: str | Path, verify_hashes: bool = True) -> list[str]:
                     tuple(arr.shape) != array_shape(name, n if n is not None else -1, dims):
                 problems.append(f"{path}: shape {list(arr.shape)} does not match dims {dims} and count {n}")
                 continue
-            if verify_hashes and sha256_file(path) != spec.get("sha256"):
-                problems.append(f"{path}: sha256 differs from the manifest (file changed)")
+            if verify_hashes:
+                check_listed_hash(path, spec, problems)
             arrays[name] = arr
         if set(ARRAYS) - set(arrays):
             continue

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tdcr.atomic import fsync_dir, write_bytes_atomic
+from tdcr.atomic import fsync_dir, publish_dir, write_bytes_atomic
 
 from . import bezier
 from . import dataset_format as F
@@ -533,14 +533,7 @@ def write_report(out: str | Path, report: dict, plots: dict[str, bytes], overwri
         write_bytes_atomic(tmp / "report.json", (json.dumps(report, indent=1, allow_nan=False) + "\n").encode())
         write_bytes_atomic(tmp / "report.md", render_markdown(report).encode())
         fsync_dir(tmp)
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
-        fsync_dir(out.parent)
+        publish_dir(tmp, out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

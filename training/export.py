@@ -30,7 +30,7 @@ from tdcr.progress import bar as progress_bar
 
 from tdcr import messages as M
 from tdcr.recording import Recording, RecordingError, codecs, iter_messages
-from tdcr.atomic import fsync_dir, sync_close
+from tdcr.atomic import fsync_dir, publish_dir, sync_close
 
 from . import dataset_format as F
 from . import export_truth
@@ -693,16 +693,9 @@ def _write(tmp: Path, data, picked, table, split, loads, loads_of, markers, mk, 
 
 def _finalise(tmp: Path, out: Path, overwrite: bool) -> None:
     """Rename the finished temp dir into place (replacing `out` only when asked)."""
-    if out.exists():
-        if not overwrite:
-            raise ExportError(f"{out}: appeared during the export; not replaced")
-        old = out.parent / f".{out.name}.old-{os.getpid()}"
-        os.replace(out, old)
-        os.replace(tmp, out)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(tmp, out)
-    fsync_dir(out.parent)
+    if out.exists() and not overwrite:
+        raise ExportError(f"{out}: appeared during the export; not replaced")
+    publish_dir(tmp, out)
 
 
 # ---------------------------------------------------------------------------------------------

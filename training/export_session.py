@@ -178,6 +178,18 @@ class SessionData:
         return float(self.frame_t[-1] - self.frame_t[0]) * 1e-9 if len(self.frame_t) > 1 else 0.0
 
 
+def session_camera(attachments: dict[str, bytes], cal, tf, path: Path) -> CameraModel | None:
+    """The camera model of a recording: its /camera/calibration and /tf messages (None where it
+    has none), each falling back to its calibration.json attachment."""
+    cal_doc = None
+    if "calibration.json" in attachments:
+        try:
+            cal_doc = json.loads(attachments["calibration.json"])
+        except ValueError as exc:
+            raise SessionError(f"{path}: attachment calibration.json is not valid JSON: {exc}") from exc
+    return _camera_from_messages(cal, tf, path, cal_doc if isinstance(cal_doc, dict) else None)
+
+
 def _camera_from_messages(cal, tf, path: Path, cal_doc: dict | None) -> CameraModel | None:
     """The camera model of the recording's /camera/calibration and /tf, each falling back to
     the calibration.json attachment."""
@@ -311,17 +323,12 @@ def read_session(raw: Path, labels: Path, spill: Path | None = None) -> SessionD
     enc.sort(key=lambda r: r[0])
     labs.sort(key=lambda r: r[0])
     k = ks.pop()
-    cal_doc = None
-    if "calibration.json" in rec.attachments:
-        try:
-            cal_doc = json.loads(rec.attachments["calibration.json"])
-        except ValueError as exc:
-            raise SessionError(f"{raw}: attachment calibration.json is not valid JSON: {exc}") from exc
+    camera = session_camera(rec.attachments, cal, tf, raw)
     data = SessionData(
         raw=raw, labels=labels, raw_sha256=sha256_file(raw), labels_sha256=sha256_file(labels),
         meta=dict(rec.session), labels_meta={k_: dict(v) for k_, v in lrec.metadata.items()},
         attachments=dict(rec.attachments), truncated=bool(rec.truncated or lrec.truncated),
-        camera=_camera_from_messages(cal, tf, raw, cal_doc if isinstance(cal_doc, dict) else None),
+        camera=camera,
         frame_t=np.array([f[0] for f in frames], np.int64),
         frame_number=np.array([f[1] for f in frames], np.int64),
         frame_q=np.array([f[2] for f in frames], np.float64).reshape(-1, 4),

@@ -124,7 +124,7 @@ def sample_rows(stream_t: np.ndarray, frame_t: np.ndarray, where: str) -> np.nda
 
 def check_streams(root: str | Path, manifest: dict, verify_hashes: bool = True) -> list[str]:
     """Everything wrong with the streams of a dataset ([] = valid, or no streams listed)."""
-    from .dataset_format import array_path, sha256_file
+    from .dataset_format import array_path, check_listed_hash, load_listed_array
 
     entry = manifest.get("streams")
     if not entry:
@@ -145,21 +145,16 @@ def check_streams(root: str | Path, manifest: dict, verify_hashes: bool = True) 
             if spec is None:
                 problems.append(f"{root / 'manifest.json'}: streams of session {i} list no {name!r}")
                 continue
-            if not path.is_file():
-                problems.append(f"{path}: missing")
-                continue
-            try:
-                arr = np.load(path, mmap_mode="r", allow_pickle=False)
-            except (OSError, ValueError) as exc:
-                problems.append(f"{path}: not a readable .npy: {exc}")
+            arr = load_listed_array(path, problems)
+            if arr is None:
                 continue
             if str(arr.dtype) != dtype or tuple(arr.shape[1:]) != tail or list(arr.shape) != list(spec["shape"]) \
                     or spec["dtype"] != dtype:
                 problems.append(f"{path}: is {arr.dtype}{list(arr.shape)}, expected {dtype} [n{''.join(f', {d}' for d in tail)}] "
                                 f"as the manifest lists ({spec['dtype']}{spec['shape']})")
                 continue
-            if verify_hashes and sha256_file(path) != spec.get("sha256"):
-                problems.append(f"{path}: sha256 differs from the manifest (file changed)")
+            if verify_hashes:
+                check_listed_hash(path, spec, problems)
             arrays[name] = arr
         for prefix, tname in (("frame", "frame_time_ns"), ("encoder", "encoder_time_ns")):
             group = [n for n in specs if n.startswith(prefix)]

@@ -41,3 +41,17 @@ def test_finished_file_gets_the_umask_mode_not_mkstemps(tmp_path, umask):
     assert out.read_bytes() == b"{}"
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask
     assert [p.name for p in tmp_path.iterdir()] == ["f.json"]      # no temporary left beside it
+
+
+def test_a_finished_folder_replaces_the_one_there_whole(tmp_path):
+    out = tmp_path / "ds"
+    for version in ("a", "b"):
+        tmp = tmp_path / f".ds.tmp-{version}"
+        tmp.mkdir()
+        (tmp / "version").write_text(version)
+        if version == "a":
+            (tmp / "only_in_a").write_text("")
+        assert atomic.publish_dir(tmp, out) == out
+        assert (out / "version").read_text() == version
+    assert sorted(p.name for p in out.iterdir()) == ["version"]     # nothing of the old folder left
+    assert [p.name for p in tmp_path.iterdir()] == ["ds"]             # no temporary or moved-aside copy

@@ -8,7 +8,6 @@ order, which the capture writer keeps in time order.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
@@ -54,7 +53,7 @@ class RecordedSession:
 
 def read_session(path: str | Path) -> RecordedSession:
     """Pass 1: everything but the images; EstimateError if it is not a usable rig recording."""
-    from training.export_session import SessionError, _camera_from_messages, stamp_ns
+    from training.export_session import SessionError, session_camera, stamp_ns
 
     path = Path(path)
     if not path.is_file():
@@ -89,14 +88,8 @@ def read_session(path: str | Path) -> RecordedSession:
     frames.sort(key=lambda f: f.t_ns)
     if any(b.t_ns <= a.t_ns for a, b in zip(frames, frames[1:])):
         raise EstimateError(f"{path}: /rig/frame_sync timestamps are not strictly increasing")
-    cal_doc = None
-    if "calibration.json" in rec.attachments:
-        try:
-            cal_doc = json.loads(rec.attachments["calibration.json"])
-        except ValueError as exc:
-            raise EstimateError(f"{path}: attachment calibration.json is not valid JSON: {exc}") from exc
     try:
-        camera = _camera_from_messages(cal, tf, path, cal_doc if isinstance(cal_doc, dict) else None)
+        camera = session_camera(rec.attachments, cal, tf, path)
     except SessionError as exc:
         raise EstimateError(str(exc)) from exc
     return RecordedSession(path, dict(rec.session), dict(rec.attachments), frames, camera, truth,
