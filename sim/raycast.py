@@ -110,26 +110,25 @@ def _hit_capsule(P, k, dx, dy, dz):
     return best, bnx, bny, bnz
 
 
-@nb.njit(cache=True, nogil=True)
-def _hit_cylinder(P, k, dx, dy, dz):
-    """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
-    a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
-    r = P[k, C_R]
-    if a > 1e-18 * baba:
+@nb.njit(cache=True, nogil=True, inline="always")
+def _cylinder_entry(a, b, c, a_min, bard, baoa, baba):
+    """Where a ray enters a flat-capped cylinder, from its quadric terms (a t^2 + 2 b t + c of the
+    infinite cylinder; a <= a_min: parallel to the axis) and its cap slab
+    0 <= baoa + t bard <= baba: (hit, t_in, t0 of the cylinder, s0 of the slab; s0 >= t0: through a cap)."""
+    if a > a_min:
         h = b * b - a * c
         if h < 0.0:
-            return np.inf, 0.0, 0.0, 0.0
+            return False, np.inf, 0.0, 0.0
         sh = np.sqrt(h)
         t0 = (-b - sh) / a
         t1 = (-b + sh) / a
     else:  # ray parallel to the axis
         if c > 0.0:
-            return np.inf, 0.0, 0.0, 0.0
+            return False, np.inf, 0.0, 0.0
         t0, t1 = -np.inf, np.inf
-    # slab 0 <= baoa + t*bard <= baba
     if abs(bard) < 1e-300:
         if not (0.0 <= baoa <= baba):
-            return np.inf, 0.0, 0.0, 0.0
+            return False, np.inf, 0.0, 0.0
         s0, s1 = -np.inf, np.inf
     else:
         s0 = (0.0 - baoa) / bard
@@ -139,6 +138,17 @@ def _hit_cylinder(P, k, dx, dy, dz):
     tin = max(t0, s0)
     tout = min(t1, s1)
     if tin > tout or tin <= 0.0:
+        return False, np.inf, 0.0, 0.0
+    return True, tin, t0, s0
+
+
+@nb.njit(cache=True, nogil=True)
+def _hit_cylinder(P, k, dx, dy, dz):
+    """Flat-capped cylinder: the infinite-cylinder interval intersected with the cap slab."""
+    a, b, c, baba, bard, baoa = _hit_segment_body(P, k, dx, dy, dz)
+    r = P[k, C_R]
+    hit, tin, t0, s0 = _cylinder_entry(a, b, c, 1e-18 * baba, bard, baoa, baba)
+    if not hit:
         return np.inf, 0.0, 0.0, 0.0
     ln = np.sqrt(baba)
     if s0 >= t0:  # entered through a cap
@@ -150,6 +160,23 @@ def _hit_cylinder(P, k, dx, dy, dz):
     ny = (tin * dy - P[k, C_A + 1] - (P[k, C_B + 1] - P[k, C_A + 1]) * kk) / r
     nz = (tin * dz - P[k, C_A + 2] - (P[k, C_B + 2] - P[k, C_A + 2]) * kk) / r
     return tin, nx, ny, nz
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _enter_slab(ta, tb, i, tin, tout, axis, sgn):
+    """A box's slab i (the ray between ta and tb) narrows its interval [tin, tout]; `axis`, `sgn`:
+    the slab the ray entered last through, and the side (for the normal)."""
+    s = -1.0
+    if ta > tb:
+        ta, tb = tb, ta
+        s = 1.0
+    if ta > tin:
+        tin = ta
+        axis = i
+        sgn = s
+    if tb < tout:
+        tout = tb
+    return tin, tout, axis, sgn
 
 
 @nb.njit(cache=True, nogil=True)
@@ -170,16 +197,7 @@ def _hit_box(P, k, dx, dy, dz):
             continue
         ta = (-hlf - o) / d
         tb = (hlf - o) / d
-        s = -1.0
-        if ta > tb:
-            ta, tb = tb, ta
-            s = 1.0
-        if ta > tin:
-            tin = ta
-            axis = i
-            sgn = s
-        if tb < tout:
-            tout = tb
+        tin, tout, axis, sgn = _enter_slab(ta, tb, i, tin, tout, axis, sgn)
     if tin > tout or tin <= 0.0 or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
     return tin, sgn * P[k, C_ROT + axis], sgn * P[k, C_ROT + 3 + axis], sgn * P[k, C_ROT + 6 + axis]
@@ -285,7 +303,9 @@ def _hitq_sphere(Q, k, dx, dy):
 
 
 @nb.njit(cache=True, nogil=True, inline="always")
-def _hitq_capsule(Q, k, dx, dy):
+def _q_segment_body(Q, k, dx, dy):
+    """`_hit_segment_body` of a prepared capsule or cylinder row Q[k] for the ray (dx, dy, 1):
+    its axis b - a, baba, baoa, radius, bard, dd and the quadric terms a, b."""
     bax, bay, baz = Q[k, QG_BA], Q[k, QG_BA + 1], Q[k, QG_BA + 2]
     baba = Q[k, QG_BABA]
     baoa = Q[k, QG_BAOA]
@@ -295,6 +315,12 @@ def _hitq_capsule(Q, k, dx, dy):
     dd = dx * dx + dy * dy + 1.0
     a = baba * dd - bard * bard
     b = baba * rdoa - baoa * bard
+    return bax, bay, baz, baba, baoa, r, bard, dd, a, b
+
+
+@nb.njit(cache=True, nogil=True, inline="always")
+def _hitq_capsule(Q, k, dx, dy):
+    bax, bay, baz, baba, baoa, r, bard, dd, a, b = _q_segment_body(Q, k, dx, dy)
     if a > Q[k, QG_EPS]:
         h = b * b - a * Q[k, QG_C]
         if h < 0.0:                 # misses the infinite cylinder, so both end spheres too
@@ -322,39 +348,10 @@ def _hitq_capsule(Q, k, dx, dy):
 
 @nb.njit(cache=True, nogil=True, inline="always")
 def _hitq_cylinder(Q, k, dx, dy):
-    bax, bay, baz = Q[k, QG_BA], Q[k, QG_BA + 1], Q[k, QG_BA + 2]
-    baba = Q[k, QG_BABA]
-    baoa = Q[k, QG_BAOA]
-    r = Q[k, QG_R]
-    bard = bax * dx + bay * dy + baz
-    rdoa = dx * Q[k, QG_OA] + dy * Q[k, QG_OA + 1] + Q[k, QG_OA + 2]
-    dd = dx * dx + dy * dy + 1.0
-    a = baba * dd - bard * bard
-    b = baba * rdoa - baoa * bard
+    bax, bay, baz, baba, baoa, r, bard, dd, a, b = _q_segment_body(Q, k, dx, dy)
     c = Q[k, QG_C]
-    if a > Q[k, QG_EPS]:
-        h = b * b - a * c
-        if h < 0.0:
-            return np.inf, 0.0, 0.0, 0.0
-        sh = np.sqrt(h)
-        t0 = (-b - sh) / a
-        t1 = (-b + sh) / a
-    else:  # ray parallel to the axis
-        if c > 0.0:
-            return np.inf, 0.0, 0.0, 0.0
-        t0, t1 = -np.inf, np.inf
-    if abs(bard) < 1e-300:
-        if not (0.0 <= baoa <= baba):
-            return np.inf, 0.0, 0.0, 0.0
-        s0, s1 = -np.inf, np.inf
-    else:
-        s0 = (0.0 - baoa) / bard
-        s1 = (baba - baoa) / bard
-        if s0 > s1:
-            s0, s1 = s1, s0
-    tin = max(t0, s0)
-    tout = min(t1, s1)
-    if tin > tout or tin <= 0.0:
+    hit, tin, t0, s0 = _cylinder_entry(a, b, c, Q[k, QG_EPS], bard, baoa, baba)
+    if not hit:
         return np.inf, 0.0, 0.0, 0.0
     if s0 >= t0:  # entered through a cap
         ln = Q[k, QG_LEN]
@@ -380,16 +377,7 @@ def _hitq_box(Q, k, dx, dy):
             continue
         ta = Q[k, QB_LO + i] / d
         tb = Q[k, QB_HI + i] / d
-        s = -1.0
-        if ta > tb:
-            ta, tb = tb, ta
-            s = 1.0
-        if ta > tin:
-            tin = ta
-            axis = i
-            sgn = s
-        if tb < tout:
-            tout = tb
+        tin, tout, axis, sgn = _enter_slab(ta, tb, i, tin, tout, axis, sgn)
     if tin > tout or tin <= 0.0 or axis < 0:
         return np.inf, 0.0, 0.0, 0.0
     return tin, sgn * Q[k, QB_ROT + 3 * axis], sgn * Q[k, QB_ROT + 3 * axis + 1], sgn * Q[k, QB_ROT + 3 * axis + 2]

@@ -50,6 +50,29 @@ class SolveError(RuntimeError):
 # compiled kernels
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _tendon_tangent(ux, uy, uz, vx, vy, vz, rx, ry, rz):
+    """Body-frame direction (not unit) of a tendon routed at offset r: v + u x r."""
+    return vx + uy * rz - uz * ry, vy + uz * rx - ux * rz, vz + ux * ry - uy * rx
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _less_cross(mx, my, mz, dx, dy, dz, nx, ny, nz):
+    """m - d x n (the cut moment carried over a step d under the force n)."""
+    return mx - (dy * nz - dz * ny), my - (dz * nx - dx * nz), mz - (dx * ny - dy * nx)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _put_frame(out, o, px, py, pz, R):
+    """out[o:o+6] = the point p and the frame's z axis (R's third column)."""
+    out[o] = px
+    out[o + 1] = py
+    out[o + 2] = pz
+    out[o + 3] = R[0, 2]
+    out[o + 4] = R[1, 2]
+    out[o + 5] = R[2, 2]
+
+
 @njit(cache=True, nogil=True)
 def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
     """Body curvature u and (for a shearable/extensible rod) strain v from the cut loads M, N.
@@ -100,9 +123,7 @@ def _strains(R, Mx, My, Mz, Nx, Ny, Nz, tau, r, cinv, n_fix):
             rx = r[i, 0]
             ry = r[i, 1]
             rz = r[i, 2]
-            dx = vx + uy * rz - uz * ry
-            dy = vy + uz * rx - ux * rz
-            dz = vz + ux * ry - uy * rx
+            dx, dy, dz = _tendon_tangent(ux, uy, uz, vx, vy, vz, rx, ry, rz)
             nd = np.sqrt(dx * dx + dy * dy + dz * dz)
             tx = dx / nd
             ty = dy / nd
@@ -236,12 +257,7 @@ def _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store):
             for i in range(3):
                 N[j, i] = loads[k, j, i] + fcoef[k, j] * Fw[i]
         if k == att_k:
-            att[0] = px
-            att[1] = py
-            att[2] = pz
-            att[3] = R[0, 2]
-            att[4] = R[1, 2]
-            att[5] = R[2, 2]
+            _put_frame(att, 0, px, py, pz, R)
         ux, uy, uz, vx, vy, vz = _strains(R, Mx, My, Mz, N[2, 0], N[2, 1], N[2, 2],
                                           tau, r, cinv, n_fix)
         dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, 0.5 * h, Rh)
@@ -249,39 +265,25 @@ def _shoot(M0, tau, Fw, r, cinv, loads, fcoef, ipar, par, out, P, RR, store):
         nx = N[1, 0] * inv_half
         ny = N[1, 1] * inv_half
         nz = N[1, 2] * inv_half
-        Mhx = Mx - (dy * nz - dz * ny)
-        Mhy = My - (dz * nx - dx * nz)
-        Mhz = Mz - (dx * ny - dy * nx)
+        Mhx, Mhy, Mhz = _less_cross(Mx, My, Mz, dx, dy, dz, nx, ny, nz)
         ux, uy, uz, vx, vy, vz = _strains(Rh, Mhx, Mhy, Mhz, N[3, 0], N[3, 1], N[3, 2],
                                           tau, r, cinv, n_fix)
         dx, dy, dz = _step(R, ux, uy, uz, vx, vy, vz, h, Rn)
         nx = N[0, 0] * inv_h
         ny = N[0, 1] * inv_h
         nz = N[0, 2] * inv_h
-        Mx -= dy * nz - dz * ny
-        My -= dz * nx - dx * nz
-        Mz -= dx * ny - dy * nx
+        Mx, My, Mz = _less_cross(Mx, My, Mz, dx, dy, dz, nx, ny, nz)
         px += dx
         py += dy
         pz += dz
         for i in range(4):
-            rx = r[i, 0]
-            ry = r[i, 1]
-            rz = r[i, 2]
-            ax = vx + uy * rz - uz * ry
-            ay = vy + uz * rx - ux * rz
-            az = vz + ux * ry - uy * rx
+            ax, ay, az = _tendon_tangent(ux, uy, uz, vx, vy, vz, r[i, 0], r[i, 1], r[i, 2])
             ell[i] += h * np.sqrt(ax * ax + ay * ay + az * az)
         for i in range(3):
             for j in range(3):
                 R[i, j] = Rn[i, j]
         if k == att_k:
-            att[6] = px
-            att[7] = py
-            att[8] = pz
-            att[9] = R[0, 2]
-            att[10] = R[1, 2]
-            att[11] = R[2, 2]
+            _put_frame(att, 6, px, py, pz, R)
         if store:
             P[k + 1, 0] = px
             P[k + 1, 1] = py

@@ -118,14 +118,15 @@ def open_split(root: str | Path, split: str, manifest: dict | None = None,
 
 def map_arrays(root: str | Path, split: str, names: Iterable[str] | None = None) -> dict[str, np.ndarray]:
     """Memory-map the named arrays of a split directory (all of ARRAYS by default), no manifest needed."""
-    out = {}
-    for name in names or ARRAYS:
-        path = array_path(root, split, name)
-        try:
-            out[name] = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{path}: cannot map: {exc}") from exc
-    return out
+    return {name: map_array(array_path(root, split, name)) for name in names or ARRAYS}
+
+
+def map_array(path: Path) -> np.ndarray:
+    """Memory-map one .npy of a dataset; DatasetError naming the file when it cannot be read."""
+    try:
+        return np.load(path, mmap_mode="r", allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise DatasetError(f"{path}: cannot map: {exc}") from exc
 
 
 def check_sources(manifest: dict, base: str | Path = ".") -> tuple[list[str], list[str]]:

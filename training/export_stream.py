@@ -89,7 +89,7 @@ def robot_entry(s) -> dict | None:
 
 def load_stream(root: str | Path, manifest: dict, session: int, encoder: bool = False) -> dict[str, np.ndarray]:
     """The stream arrays of one session (memory-mapped); DatasetError when the dataset has none."""
-    from .dataset_format import MANIFEST, DatasetError
+    from .dataset_format import MANIFEST, DatasetError, map_array
 
     entry = manifest.get("streams")
     if not entry:
@@ -102,14 +102,7 @@ def load_stream(root: str | Path, manifest: dict, session: int, encoder: bool = 
     if encoder and not entry.get("encoder"):
         raise DatasetError(f"{Path(root) / MANIFEST}: the dataset has no encoder-rate stream "
                            f"(export with --encoder-stream)")
-    out = {}
-    for name in names:
-        path = stream_path(root, session, name)
-        try:
-            out[name] = np.load(path, mmap_mode="r", allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise DatasetError(f"{path}: cannot map: {exc}") from exc
-    return out
+    return {name: map_array(stream_path(root, session, name)) for name in names}
 
 
 def sample_rows(stream_t: np.ndarray, frame_t: np.ndarray, where: str) -> np.ndarray:
