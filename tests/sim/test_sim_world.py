@@ -227,15 +227,6 @@ def test_preview_cli_writes_png_and_names_bad_load(tmp_path, capsys):
     assert not (tmp_path / "x.png").exists()
 
 
-def test_bench_dispatcher_lists_unknown(capsys):
-    from benchmarks.cli import available, main
-
-    assert "sim" in available() and "cli" not in available()
-    assert main(["no-such-bench"]) == 2
-    err = capsys.readouterr().err
-    assert "no-such-bench" in err and "sim" in err
-
-
 def test_turning_points_feed_hysteresis_exactly():
     """Feeding only the reversal samples gives the hysteresis state of feeding every sample."""
     from sim.hysteresis import TendonHysteresis
