@@ -1,7 +1,7 @@
 """`tdcr train`: train one model kind on an exported dataset into a run folder.
 
     tdcr train --model stnet --dataset datasets/free --out runs/stnet-free
-    torchrun --nproc_per_node 4 -m tdcr.cli train --model stnet --device cuda --profile paper ...
+    torchrun --nproc_per_node 4 -m tdcr_cli train --model stnet --device cuda --profile paper ...
 
 The common flags are here; each model family adds its own (`add_args` of its train module) and
 trains through `training.runs.trainer(model)(args, run)`. The run folder's format is the contract

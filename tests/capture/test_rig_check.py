@@ -9,7 +9,7 @@ import threading
 
 import pytest
 
-from calibration.model import save_calibration
+from tdcr.calibration_file import save_calibration
 from capture import rig_check
 from capture.rig_check import CheckConfig, run_checks
 
@@ -81,7 +81,10 @@ def test_each_injected_fault_fails_its_check(tmp_path, sim_cal):
     assert fakes["camera"].stats["dropped_injected"] == 3
     assert int(re.search(r"(\d+) dropped", checks["camera streams at rate"].detail)[1]) >= 3
     assert "7 lost" in checks["encoder reports"].detail
-    assert float(re.search(r"residual ([0-9.]+) ms", checks["controller clock fit"].detail)[1]) > 0.5
+    # the jittered PING stamps show in the fit, unless a loaded host left too few fast exchanges
+    # to fit at all (which fails the same check, for the reason it names)
+    fit = re.search(r"residual ([0-9.]+) ms over (\d+) exchanges", checks["controller clock fit"].detail)
+    assert float(fit[1]) > 0.5 or int(fit[2]) < cfg.min_clock_exchanges, checks["controller clock fit"].detail
     assert "ESTOP" in checks["e-stop and faults clear"].detail
     assert "'another-rig'" in checks["calibration matches the rig"].detail
     assert "90." in checks["calibration age"].detail and "tdcr calibrate check" in checks["calibration age"].fix

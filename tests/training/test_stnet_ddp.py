@@ -31,7 +31,7 @@ def test_two_gloo_processes_equal_one(tmp_path, tiny_dataset):
     env = {**os.environ, "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join([str(Path(__file__).resolve().parents[2]), os.environ.get("PYTHONPATH", "")])}
     proc = subprocess.run([sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2",
-                           "-m", "tdcr.cli", "-q", "train", *ARGS, "--dataset", str(tiny_dataset), "--out", str(two)],
+                           "-m", "tdcr_cli", "-q", "train", *ARGS, "--dataset", str(tiny_dataset), "--out", str(two)],
                           env=env, capture_output=True, text=True, timeout=110)
     assert proc.returncode == 0, proc.stderr[-2000:]
     a, b = RunFolder.open(one), RunFolder.open(two)
