@@ -12,14 +12,17 @@ moves). The clock model is the one the driver fitted from its ping/pongs during 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
 from calibration.clock import from_controller
 from calibration.encoders import fit_encoders
 from tdcr.calibration_file import CalibrationError, ClockCal, EncoderCal
+from tdcr.robot import RobotConfig
 
 log = logging.getLogger(__name__)
 
@@ -47,10 +50,22 @@ class _Collector:
             return [s for s in self.samples if s.host_ns >= t_ns]
 
 
+def check_stroke(config: ControllerCalibrationConfig, robot: Any = None) -> None:
+    """The tendon moves of the procedure stay inside the robot's hard limit, refused before any."""
+    limit = float(getattr(robot, "max_tendon_q", RobotConfig().max_tendon_q))
+    s = config.stroke_m
+    if not (isinstance(s, (int, float)) and math.isfinite(s) and 0 < s <= limit):
+        raise CalibrationError(f"controller calibration: stroke_m must be in (0, {limit:g}] m (the robot's "
+                               f"hard limit, robot.max_tendon_q), got {s!r}")
+
+
 def calibrate_controller(motors, controller, clock,
-                         config: ControllerCalibrationConfig = ControllerCalibrationConfig()
-                         ) -> tuple[EncoderCal, ClockCal, dict]:
-    """motors: the sim MotorBank (truth); controller: an opened SerialController on its fake."""
+                         config: ControllerCalibrationConfig = ControllerCalibrationConfig(),
+                         robot: RobotConfig | None = None) -> tuple[EncoderCal, ClockCal, dict]:
+    """motors: the sim MotorBank (truth); controller: an opened SerialController on its fake;
+    robot: the robot description whose hard limits the strokes must respect (default: the
+    default robot's)."""
+    check_stroke(config, robot)
     col = _Collector()
     controller.subscribe(col)
     targets = [0.0, config.stroke_m, config.stroke_m / 2, -config.stroke_m / 2, -config.stroke_m]
@@ -102,13 +117,15 @@ def calibrate_simulated_controller(world, host_clock=None, fake_config=None,
     from capture.motors.serial_controller import SerialController
     from tdcr.clock import HostClock
 
+    robot = getattr(getattr(world, "config", None), "robot", None)
+    check_stroke(config, robot)                    # before the fake controller (its pty) exists
     clock = host_clock or HostClock()
     fake = FakeController(world.motors, clock, fake_config)
     port = fake.start()
     ctrl = SerialController(ControllerConfig(port=port), clock)
     try:
         ctrl.open()
-        enc, clk, figs = calibrate_controller(world.motors, ctrl, clock, config)
+        enc, clk, figs = calibrate_controller(world.motors, ctrl, clock, config, robot)
         truth = fake.true_clock_model()
     finally:
         ctrl.close()

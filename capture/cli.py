@@ -10,13 +10,29 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
+import signal
 import sys
+import threading
 
 from capture.daemon import CaptureError, SessionConfig, record
+from capture.session.config import MAX_FAST_FACTOR, MIN_FAST_FACTOR
 
 log = logging.getLogger(__name__)
 
 EARLY = ("camera lost", "controller lost", "controller in e-stop", "disk nearly full", "error")
+
+
+def _fast_factor(text: str) -> float:
+    """--fast FACTOR: an explicit factor is checked here (no factor is the default, 0.0)."""
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(v) and MIN_FAST_FACTOR <= v <= MAX_FAST_FACTOR):
+        raise argparse.ArgumentTypeError(f"FACTOR must be between {MIN_FAST_FACTOR:g} and "
+                                         f"{MAX_FAST_FACTOR:g} (x real time), got {text}")
+    return v
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,7 +48,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="seconds to record (default: the program's duration + 0.5 s)")
     ap.add_argument("--operator", default="", help="who ran the session (metadata)")
     ap.add_argument("--note", default="", help="free text for the metadata")
-    ap.add_argument("--fast", nargs="?", type=float, const=0.0, default=None, metavar="FACTOR",
+    ap.add_argument("--fast", nargs="?", type=_fast_factor, const=0.0, default=None, metavar="FACTOR",
                     help="simulated rig only: run the world and every clock up to FACTOR x faster "
                          "than real time; the clock waits for the renderer and the encoder, so no "
                          "frame is lost (no FACTOR: 8)")
@@ -70,20 +86,34 @@ def config_from_args(args: argparse.Namespace) -> SessionConfig:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if args.duration is not None and not args.duration > 0:
-        print("tdcr capture: --duration must be > 0", file=sys.stderr)
-        return 2
     try:
-        cfg = config_from_args(args)
-        summary = record(cfg, handle_signals=True)
-    except (CaptureError, ValueError, RuntimeError, OSError, ImportError) as exc:
-        # ProgramError, RigError, CalibrationError, ConfigError are ValueErrors; device errors
-        # RuntimeErrors: all carry a message naming the file/field/device
+        cfg = config_from_args(args).check()
+    except CaptureError as exc:
         print(f"tdcr capture: {exc}", file=sys.stderr)
-        return 1
-    print(summary.path)
-    print(summary.line(), file=sys.stderr)
-    return 3 if summary.stop_reason.startswith(EARLY) else 0
+        return 2
+    # record() handles SIGINT/SIGTERM while it runs and restores the handlers it found: these,
+    # so a signal just after the session has finished (file complete) does not kill the process
+    # with 143 before it has said so; the session's own exit status stands
+    late: list[str] = []
+    main_thread = threading.current_thread() is threading.main_thread()
+    old = {sig: signal.signal(sig, lambda signum, _f: late.append(signal.Signals(signum).name))
+           for sig in (signal.SIGINT, signal.SIGTERM)} if main_thread else {}
+    try:
+        try:
+            summary = record(cfg, handle_signals=True)
+        except (CaptureError, ValueError, RuntimeError, OSError, ImportError) as exc:
+            # ProgramError, RigError, CalibrationError, ConfigError are ValueErrors; device errors
+            # RuntimeErrors: all carry a message naming the file/field/device
+            print(f"tdcr capture: {exc}", file=sys.stderr)
+            return 1
+        print(summary.path)
+        print(summary.line(), file=sys.stderr)
+        if late:
+            log.info("%s after the session had ended: exiting as it ended", late[0])
+        return 3 if summary.stop_reason.startswith(EARLY) else 0
+    finally:
+        for sig, handler in old.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

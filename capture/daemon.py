@@ -59,13 +59,19 @@ def record(cfg: SessionConfig, rig: Any = None, stop: threading.Event | None = N
 
 def _record(cfg: SessionConfig, rig: Any, stop: threading.Event, stopper: list[Any],
             on_frame: Callable[..., None] | None = None) -> SessionSummary:
-    program = load_program(cfg.program)
-    cfg.writer_config()                              # bad writer settings fail before any device opens
-    if rig is None:
-        from capture.rig import make_rig
-        rig = make_rig(cfg)
-    traj, duration_s, out = phases.check(cfg, rig, program)
-    sess = Session(cfg, rig, program, traj, stop, on_frame)
+    try:
+        cfg.check()                                  # bad values fail before anything opens
+        program = load_program(cfg.program)
+        cfg.writer_config()                          # bad writer settings fail before any device opens
+        if rig is None:
+            from capture.rig import make_rig
+            rig = make_rig(cfg)
+        program, traj, duration_s, out = phases.check(cfg, rig, program)
+        sess = Session(cfg, rig, program, traj, stop, on_frame)
+    except BaseException:
+        if rig is not None:
+            rig.close()                # refused before anything opened: release what was built
+        raise
     sess.register_thread("main")
     for reason in stopper:             # signalled while the rig was being built
         sess.request_stop(reason)
@@ -135,6 +141,7 @@ def open_session(cfg: SessionConfig, handle_signals: bool = True) -> tuple[Any, 
     as live estimation does; `on_frame` is record()'s per-frame hook."""
     from capture.rig import make_rig
 
+    cfg.check()
     rig = make_rig(cfg)
 
     def run(on_frame: Callable[..., None] | None = None) -> SessionSummary:

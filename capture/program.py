@@ -5,6 +5,11 @@ constant-curvature bend) or explicit tendon targets, reached at a given speed an
 dwell time. It is validated completely (limits, tendon antagonism, speeds) before anything moves,
 then compiled into a piecewise-linear tendon trajectory that the daemon streams to the controller.
 
+The robot description (tdcr.robot.RobotConfig: robot.json) carries hard limits on tendon
+displacement, tendon speed and bend. A program's own `limits:` may only tighten them: a limit it
+leaves out is the smaller of its default and the robot's, one it sets above the robot's is refused
+(`Program.for_robot`), and every step is checked against the limits in force.
+
 Bending maps to tendons by the constant-curvature relation q_i = r * theta * cos(phi - a_i),
 a_i = (i-1) * 90 deg: linear in the bend vector (theta cos phi, theta sin phi), so interpolating
 that vector linearly interpolates the tendon displacements linearly too.
@@ -13,14 +18,17 @@ that vector linearly interpolates the tendon displacements linearly too.
 from __future__ import annotations
 
 import bisect
+import dataclasses
 import hashlib
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Mapping
 
 import numpy as np
 import yaml
+
+from tdcr.robot import ConfigError, RobotConfig
 
 N_TENDONS = 4
 TENDON_ANGLES = np.deg2rad([0.0, 90.0, 180.0, 270.0])
@@ -38,6 +46,24 @@ class Limits:
     max_speed_m_s: float = 0.030      # per-tendon speed limit
     max_cocontraction_m: float = 0.0005  # q_i + q_opposite may not exceed this (both pulled)
     max_slack_m: float = 0.0005       # -(q_i + q_opposite) may not exceed this (both released)
+
+
+# program limit -> (robot field, robot value -> program unit, unit)
+_HARD = {"max_bend_deg": ("max_bend", math.degrees, "deg"),
+         "max_q_m": ("max_tendon_q", float, "m"),
+         "max_speed_m_s": ("max_tendon_speed", float, "m/s")}
+
+
+def robot_limits(robot: RobotConfig | Mapping[str, Any] | None) -> dict[str, float]:
+    """The robot's hard limits in the program's units (`Limits` field -> value)."""
+    if robot is None:
+        robot = RobotConfig()
+    elif not isinstance(robot, RobotConfig):
+        try:
+            robot = RobotConfig.from_dict(robot)
+        except ConfigError as exc:
+            raise ProgramError(f"robot description: {exc}") from exc
+    return {name: conv(getattr(robot, field_)) for name, (field_, conv, _) in _HARD.items()}
 
 
 @dataclass(frozen=True)
@@ -60,6 +86,7 @@ class Trajectory:
     t: np.ndarray                      # [N] knot times, s, non-decreasing
     q: np.ndarray                      # [N, 4] knot displacements, m
     cycle_starts: list[float] = field(default_factory=list)
+    segment_where: list[str] = field(default_factory=list)   # [N-1] the step each segment belongs to
 
     @property
     def duration_s(self) -> float:
@@ -132,13 +159,35 @@ class Program:
     tendon_radius_m: float | None      # None: take the robot description's
     source: bytes                      # the YAML as read (hashed, attached to recordings)
     path: str = "<string>"
+    limits_given: frozenset[str] = frozenset()   # the `limits:` fields the YAML sets
+    hard_limits: dict[str, float] | None = None  # the robot's (for_robot), program units
+
+    def for_robot(self, robot: RobotConfig | Mapping[str, Any] | None) -> "Program":
+        """This program with the limits in force on `robot`: a limit the YAML leaves out is the
+        smaller of the default and the robot's; one it sets above the robot's is refused."""
+        hard = robot_limits(robot)
+        kw = {}
+        for name, value in hard.items():
+            mine = getattr(self.limits, name)
+            unit = _HARD[name][2]
+            if name in self.limits_given and mine > value * (1 + 1e-9):
+                raise ProgramError(f"{self.path}: limits: {name} {mine:g} {unit} is above the robot's "
+                                   f"hard limit of {value:g} {unit} (robot.{_HARD[name][0]}); a program's "
+                                   f"limits may only tighten the robot's")
+            kw[name] = min(mine, value)
+        return dataclasses.replace(self, limits=dataclasses.replace(self.limits, **kw), hard_limits=hard)
 
     @property
     def sha256(self) -> str:
         return hashlib.sha256(self.source).hexdigest()
 
     def compile(self, tendon_radius_m: float | None = None) -> Trajectory:
-        """Validated trajectory; `tendon_radius_m` overrides the program's (from the robot)."""
+        """Validated trajectory; `tendon_radius_m` overrides the program's (from the robot).
+
+        Checked against `self.limits`; a program not yet bound to a robot (`for_robot`) is
+        checked against the default robot's hard limits too."""
+        if self.hard_limits is None:
+            return self.for_robot(None).compile(tendon_radius_m)
         r = tendon_radius_m if tendon_radius_m is not None else self.tendon_radius_m
         if r is None:
             r = DEFAULT_TENDON_RADIUS_M
@@ -191,7 +240,8 @@ def parse_program(source: bytes | str, path: str = "<string>") -> Program:
     name = doc.get("name")
     if not isinstance(name, str) or not name:
         raise ProgramError(f"{path}: 'name' must be a non-empty string")
-    limits = _parse_limits(doc.get("limits") or {}, path)
+    limits_doc = doc.get("limits") or {}
+    limits = _parse_limits(limits_doc, path)
     repeat = _num(doc, "repeat", path, default=1, integer=True, minimum=1)
     rotate = _num(doc, "rotate_deg_per_repeat", path, default=0.0)
     rate_hz = _num(doc, "rate_hz", path, default=50.0, minimum=1.0)
@@ -209,7 +259,7 @@ def parse_program(source: bytes | str, path: str = "<string>") -> Program:
             steps.append(_parse_step(sd, f"{path}: {where}", where, k * rotate, limits))
     return Program(name=name, description=str(doc.get("description") or ""), steps=steps,
                    limits=limits, start_dwell_s=start_dwell, repeat=int(repeat), rate_hz=rate_hz,
-                   tendon_radius_m=radius, source=raw, path=path)
+                   tendon_radius_m=radius, source=raw, path=path, limits_given=frozenset(limits_doc))
 
 
 def _num(d: dict, key: str, where: str, default: Any = None, integer: bool = False,
@@ -218,12 +268,24 @@ def _num(d: dict, key: str, where: str, default: Any = None, integer: bool = Fal
     if v is None:
         raise ProgramError(f"{where}: '{key}' is required")
     if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-        raise ProgramError(f"{where}: '{key}' must be a finite number, got {v!r}")
+        raise ProgramError(f"{where}: '{key}' must be a finite number, got {v!r}{_yaml_text_hint(v)}")
     if integer and int(v) != v:
         raise ProgramError(f"{where}: '{key}' must be an integer, got {v!r}")
     if minimum is not None and v < minimum:
         raise ProgramError(f"{where}: '{key}' must be >= {minimum}, got {v!r}")
     return int(v) if integer else float(v)
+
+
+def _yaml_text_hint(v: Any) -> str:
+    """Why a number came out as text: YAML 1.1 (PyYAML) reads 1e9 (no '.') as a string."""
+    if isinstance(v, str):
+        try:
+            x = float(v)
+        except ValueError:
+            return ""
+        return (f" (YAML reads {v} as text, not a number: write it with a '.' and a signed "
+                f"exponent, e.g. {x:.1e})")
+    return ""
 
 
 def _parse_limits(d: Any, path: str) -> Limits:
@@ -264,7 +326,8 @@ def _parse_step(sd: Any, where: str, short: str, rotate_deg: float, limits: Limi
     q = sd["tendons"]
     if (not isinstance(q, list) or len(q) != N_TENDONS
             or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in q)):
-        raise ProgramError(f"{where}: 'tendons' must be a list of {N_TENDONS} numbers (m), got {q!r}")
+        hint = next((h for h in map(_yaml_text_hint, q) if h), "") if isinstance(q, list) else ""
+        raise ProgramError(f"{where}: 'tendons' must be a list of {N_TENDONS} numbers (m), got {q!r}{hint}")
     speed = _num(sd, "speed_m_s", where)
     if speed <= 0:
         raise ProgramError(f"{where}: speed_m_s must be > 0, got {speed:g}")
@@ -285,9 +348,11 @@ def _bend_vector(q: np.ndarray, r: float) -> np.ndarray:
 
 def _build_trajectory(prog: Program, r: float) -> Trajectory:
     t, q = [0.0], [np.zeros(N_TENDONS)]
+    where: list[str] = []                  # the step of each segment (t[j] -> t[j + 1])
     if prog.start_dwell_s > 0:
         t.append(prog.start_dwell_s)
         q.append(q[-1])
+        where.append("start_dwell_s")
     cycle_starts = [0.0]
     per_cycle = len(prog.steps) // prog.repeat
     for i, step in enumerate(prog.steps):
@@ -308,13 +373,24 @@ def _build_trajectory(prog: Program, r: float) -> Trajectory:
         if dt > 0:
             t.append(t[-1] + dt)
             q.append(target)
+            where.append(step.where)
         if step.dwell_s > 0:
             t.append(t[-1] + step.dwell_s)
             q.append(target)
+            where.append(step.where)
     if len(t) == 1:
         t.append(0.0)
         q.append(q[0])
-    return Trajectory(np.array(t), np.array(q), cycle_starts)
+        where.append("")
+    return Trajectory(np.array(t), np.array(q), cycle_starts, where)
+
+
+def _whose(prog: Program, name: str) -> str:
+    """' (the robot's hard limit)' when the limit in force on `name` is the robot's."""
+    hard = (prog.hard_limits or {}).get(name)
+    if hard is not None and getattr(prog.limits, name) >= hard:
+        return f" (the robot's hard limit, robot.{_HARD[name][0]})"
+    return ""
 
 
 def _check_trajectory(prog: Program, traj: Trajectory, r: float) -> None:
@@ -322,11 +398,20 @@ def _check_trajectory(prog: Program, traj: Trajectory, r: float) -> None:
     for step in prog.steps:  # targets first, so an error names the step
         target = _target(step, r)
         where = f"{prog.path}: {step.where}"
+        if step.kind == "bend" and abs(step.bend_deg) > lim.max_bend_deg + 1e-9:
+            raise ProgramError(f"{where}: bend_deg {step.bend_deg:g} exceeds the limit of "
+                               f"+-{lim.max_bend_deg:g} deg{_whose(prog, 'max_bend_deg')}")
         worst = float(np.max(np.abs(target)))
         if worst > lim.max_q_m + 1e-12:
             i = int(np.argmax(np.abs(target)))
             raise ProgramError(f"{where}: tendon {i + 1} target {target[i] * 1e3:.3f} mm exceeds the "
-                               f"limit of +-{lim.max_q_m * 1e3:.3f} mm (tendon_radius_m={r:g})")
+                               f"limit of +-{lim.max_q_m * 1e3:.3f} mm{_whose(prog, 'max_q_m')} "
+                               f"(tendon_radius_m={r:g})")
+        bend_deg = math.degrees(q_to_bend(target, r)[0])
+        if step.kind == "tendons" and bend_deg > lim.max_bend_deg + 1e-9:
+            raise ProgramError(f"{where}: the tendon targets bend the robot by {bend_deg:.1f} deg, beyond "
+                               f"the limit of +-{lim.max_bend_deg:g} deg{_whose(prog, 'max_bend_deg')} "
+                               f"(tendon_radius_m={r:g})")
         for a, b in ((0, 2), (1, 3)):
             s = target[a] + target[b]
             if s > lim.max_cocontraction_m + 1e-12:
@@ -338,7 +423,8 @@ def _check_trajectory(prog: Program, traj: Trajectory, r: float) -> None:
                                    f"(q{a + 1}+q{b + 1} = {s * 1e3:.3f} mm < "
                                    f"-{lim.max_slack_m * 1e3:.3f} mm): the robot would be unconstrained")
         if step.kind == "tendons" and step.speed > lim.max_speed_m_s + 1e-12:
-            raise ProgramError(f"{where}: speed_m_s {step.speed:g} exceeds the limit of {lim.max_speed_m_s:g} m/s")
+            raise ProgramError(f"{where}: speed_m_s {step.speed:g} exceeds the limit of "
+                               f"{lim.max_speed_m_s:g} m/s{_whose(prog, 'max_speed_m_s')}")
     dt = np.diff(traj.t)
     moving = dt > 0
     if np.any(moving):
@@ -346,5 +432,9 @@ def _check_trajectory(prog: Program, traj: Trajectory, r: float) -> None:
         k = int(np.argmax(speeds))
         if speeds[k] > lim.max_speed_m_s * (1 + 1e-9):
             t0 = traj.t[:-1][moving][k]
-            raise ProgramError(f"{prog.path}: tendon speed {speeds[k] * 1e3:.2f} mm/s at t={t0:.2f} s exceeds "
-                               f"the limit of {lim.max_speed_m_s * 1e3:.2f} mm/s: lower speed_deg_s")
+            seg = int(np.flatnonzero(moving)[k])
+            step_where = traj.segment_where[seg] if seg < len(traj.segment_where) else ""
+            raise ProgramError(f"{prog.path}: {step_where + ': ' if step_where else ''}tendon speed "
+                               f"{speeds[k] * 1e3:.2f} mm/s at t={t0:.2f} s exceeds the limit of "
+                               f"{lim.max_speed_m_s * 1e3:.2f} mm/s{_whose(prog, 'max_speed_m_s')}: "
+                               f"lower speed_deg_s")

@@ -77,6 +77,20 @@ def make_fake_rig(cfg: Any, clock: Clock | None = None, world: Any = None) -> Ri
     # (5-9 % for 4 against 1). Real time: one report a transfer.
     fake_ctrl = FakeController(world.motors, clock,
                                FakeControllerConfig(report_batch=FAST_REPORT_BATCH) if cfg.fast else None)
+    try:
+        return _wire(cfg, clock, world, robot, cam_cfg, markers, fake_cam, fake_ctrl)
+    except BaseException:
+        # nothing opened yet: the fake controller's pty folder and the camera's thread go
+        fake_ctrl.stop()
+        fake_cam.stop()
+        if made and hasattr(world, "close"):
+            world.close()              # a world of our own (a render process)
+        raise
+
+
+def _wire(cfg: Any, clock: Clock, world: Any, robot: dict, cam_cfg: Any, markers: Any,
+          fake_cam: FakeD435, fake_ctrl: FakeController) -> Rig:
+    """The devices' drivers over the fakes, the rig around them, its calibration."""
     ctrl_cfg = ControllerConfig(port=fake_ctrl.port)
     # the RealSense driver over the fake's software device: the real camera's code path
     camera = RealSenseCamera(cam_cfg, clock, device=fake_cam)

@@ -53,6 +53,13 @@ class RobotConfig:
     # midway between spacer disks (10 mm pitch) so the disks and base plate do not hide the beads
     marker_s: tuple[float, ...] = (0.005, 0.025, 0.045, 0.065, 0.085)  # marker arc lengths, m
     marker_radius: float = 0.003          # spherical bead markers centred on the backbone, m
+    # hard limits of the robot: no motion program (its own `limits:` only tighten them) and no
+    # calibration procedure may command beyond them. 15 mm of tendon is a 143 deg bend on the
+    # 6 mm tendon radius, well inside the firmware's soft limits (+-25 mm); 90 deg keeps the
+    # NiTi rod far from its strain limit (r_rod * kappa = 0.5 mm * (pi/2) / 100 mm = 0.8 %)
+    max_tendon_q: float = 0.015           # |tendon displacement| from straight, m
+    max_tendon_speed: float = 0.030       # per-tendon speed, m/s
+    max_bend: float = _QUARTER            # bending angle of the backbone, rad
 
     # ------------------------------------------------------------------ derived quantities
     @property
@@ -121,7 +128,8 @@ class RobotConfig:
                 raise bad(name, f"must be {'>= 0' if allow_zero else '> 0'}, got {value!r}")
 
         for name in ("length", "backbone_radius", "youngs_modulus", "disk_radius",
-                     "disk_thickness", "tendon_offset", "tendon_stiffness", "marker_radius"):
+                     "disk_thickness", "tendon_offset", "tendon_stiffness", "marker_radius",
+                     "max_tendon_q", "max_tendon_speed", "max_bend"):
             positive(name, getattr(self, name))
         positive("backbone_density", self.backbone_density, allow_zero=True)
         positive("disk_mass", self.disk_mass, allow_zero=True)

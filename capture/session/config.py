@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 
 from capture import writer as W
 from capture.cameras.base import CameraConfig
+
+
+MIN_FAST_FACTOR, MAX_FAST_FACTOR = 1.0, 1000.0   # --fast: x real time
 
 
 class CaptureError(RuntimeError):
@@ -48,6 +53,32 @@ class SessionConfig:
     status_interval_s: float = 1.0
     seed: int = 0
 
+    def check(self) -> "SessionConfig":
+        """Refuse a bad value before anything opens, naming its option (`tdcr capture`'s flag)."""
+        def bad(option: str, field_: str, msg: str, value: object) -> CaptureError:
+            return CaptureError(f"{option} ({field_}): {msg}, got {value!r}")
+
+        def number(v: object) -> bool:
+            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+        if not number(self.device_timeout_s) or not self.device_timeout_s > 0:
+            raise bad("--device-timeout", "device_timeout_s", "must be a finite number of seconds > 0",
+                      self.device_timeout_s)
+        if self.duration_s is not None and (not number(self.duration_s) or not self.duration_s > 0):
+            raise bad("--duration", "duration_s", "must be a finite number of seconds > 0", self.duration_s)
+        if not number(self.fast_factor) or not (self.fast_factor == 0 or
+                                                MIN_FAST_FACTOR <= self.fast_factor <= MAX_FAST_FACTOR):
+            raise bad("--fast", "fast_factor", f"must be between {MIN_FAST_FACTOR:g} and {MAX_FAST_FACTOR:g} "
+                      f"(x real time; none: the default)", self.fast_factor)
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise bad("--seed", "seed", "must be an integer >= 0", self.seed)
+        if not number(self.min_free_mb) or self.min_free_mb < 0:
+            raise bad("--min-free-mb", "min_free_mb", "must be a finite number >= 0", self.min_free_mb)
+        if self.session_name:
+            check_session_name(self.session_name)
+        check_out_dir(self.out_dir)
+        return self
+
     def writer_config(self) -> W.WriterConfig:
         return W.WriterConfig(color_format=self.color_format, jpeg_quality=self.jpeg_quality,
                               flush_interval_s=self.flush_interval_s, compression=self.compression,
@@ -57,6 +88,25 @@ class SessionConfig:
         return CameraConfig(serial=serial, width=self.width, height=self.height, fps=self.fps,
                             reconnect_timeout_s=self.device_timeout_s,
                             clock_offset_quantile=self.camera_offset_quantile)
+
+
+def check_session_name(name: str) -> str:
+    """A session name is one file name inside --out: no separator, no '..', nothing hidden."""
+    if (not name or "/" in name or "\\" in name or "\0" in name or name in (".", "..")
+            or name.startswith(".")):
+        raise CaptureError(f"--session-name {name!r}: must be one file name (no '/', not starting "
+                           f"with '.'), it names the file inside --out")
+    return name
+
+
+def check_out_dir(out_dir: str) -> Path:
+    """--out is a folder or can become one (it is made only when the session opens)."""
+    out = Path(out_dir)
+    existing = next(p for p in (out, *out.absolute().parents) if p.exists())
+    if not existing.is_dir():
+        what = "" if existing == out or existing == out.absolute() else f" ({existing})"
+        raise CaptureError(f"--out {out}{what}: is a file, not a folder")
+    return existing
 
 
 @dataclass

@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import re
 import socket
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
 from capture.program import Program, Trajectory
-from capture.session.config import SessionConfig
+from capture.session.config import SessionConfig, check_session_name
 
 
 def software_version() -> str:
@@ -19,11 +20,17 @@ def software_version() -> str:
         return "unknown"
 
 
+def _component(text: str) -> str:
+    """Free text (a load, a program's name) as part of a file name: unsafe characters -> '_'."""
+    safe = re.sub(r"\.\.+", "_", re.sub(r"[^A-Za-z0-9._+-]", "_", text))
+    return re.sub(r"_+", "_", safe).strip("._") or "_"
+
+
 def session_name(cfg: SessionConfig, program: Program, t_ns: int) -> str:
     if cfg.session_name:
-        return cfg.session_name
+        return check_session_name(cfg.session_name)
     stamp = datetime.fromtimestamp(t_ns / 1e9, timezone.utc).strftime("%Y%m%dT%H%M%SZ")
-    return f"{stamp}_{cfg.load}_{program.name}"
+    return f"{stamp}_{_component(cfg.load)}_{_component(program.name)}"
 
 
 def session_metadata(cfg: SessionConfig, rig: Any, program: Program, traj: Trajectory, name: str,

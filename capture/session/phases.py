@@ -17,7 +17,7 @@ from capture import writer as W
 from capture.cameras.base import Intrinsics
 from capture.program import Program, Trajectory
 from capture.session.camera_loop import camera_loop
-from capture.session.config import CaptureError, SessionConfig
+from capture.session.config import CaptureError, SessionConfig, check_out_dir
 from capture.session.encode_loop import encode_loop
 from capture.session.metadata import session_metadata, session_name
 from capture.session.program_loop import program_loop
@@ -38,20 +38,24 @@ WRITER_THREAD, CAMERA_THREAD = "cap-writer", "cap-camera"
 
 
 # ---------------------------------------------------------------- check
-def check(cfg: SessionConfig, rig: Any, program: Program) -> tuple[Trajectory, float, Path]:
-    """Everything that can be refused before a device opens: the program against the robot,
-    the duration, the output folder and its free space. Returns (trajectory, duration, folder)."""
+def check(cfg: SessionConfig, rig: Any, program: Program) -> tuple[Program, Trajectory, float, Path]:
+    """Everything that can be refused before a device opens: the program against the robot's
+    hard limits, the duration, the session name, the output folder and its free space (the
+    folder is made only when the session opens, so a refused run leaves none). Returns (the
+    program with the limits in force on this robot, trajectory, duration, folder)."""
+    program = program.for_robot(rig.robot)           # a program's limits only tighten the robot's
     traj = program.compile(rig.tendon_radius_m)      # validation: raises before anything moves
     duration_s = cfg.duration_s if cfg.duration_s is not None else traj.duration_s + cfg.tail_s
     if not (math.isfinite(duration_s) and duration_s > 0):
         raise CaptureError(f"duration must be > 0 s, got {duration_s}")
+    cfg.check()                                      # names, the folder: as they are now
     out = Path(cfg.out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    free = S.disk_free_bytes(str(out))
+    existing = check_out_dir(cfg.out_dir)
+    free = S.disk_free_bytes(str(existing))
     if free < cfg.min_free_mb * 1e6:
         raise CaptureError(f"{out}: only {free / 1e6:.0f} MB free, need at least {cfg.min_free_mb:.0f} MB "
                            f"(--min-free-mb)")
-    return traj, duration_s, out
+    return program, traj, duration_s, out
 
 
 # ---------------------------------------------------------------- open
@@ -74,6 +78,7 @@ def open_session(sess: Session, out: Path) -> Opened:
         rig.controller.subscribe_events(sink.on_controller_event)
     intr = rig.intrinsics()
     name = session_name(cfg, sess.program, clock.now_ns())
+    out.mkdir(parents=True, exist_ok=True)
     sess.writer = W.RecordingWriter(out / f"{name}.mcap", cfg.writer_config())
     sess.writer.open()
     stop = sess.stop_request

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import logging
 import queue
 import threading
@@ -19,6 +20,10 @@ from tdcr import messages as M
 from tdcr.clock import Clock
 
 log = logging.getLogger(__name__)
+
+# errors of the machine the session records on (full disk, quota, read-only or failing file
+# system), reported in one line: a traceback would only hide the message
+ENVIRONMENT_ERRNOS = frozenset({errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EIO, errno.EFBIG})
 
 
 class Session:
@@ -91,7 +96,12 @@ class Session:
         getattr(log, "warning" if level in ("warning", "error", "fatal") else "info")("event %s: %s", name, text)
 
     def fail(self, where: str, exc: BaseException) -> None:
-        log.exception("%s failed", where)
+        if isinstance(exc, OSError) and exc.errno in ENVIRONMENT_ERRNOS:
+            # the disk or the file system, not a bug: one line (the traceback for --debug logs)
+            log.error("%s failed: %s", where, exc)
+            log.debug("%s failed", where, exc_info=exc)
+        else:
+            log.exception("%s failed", where)
         if self.error is None:
             self.error = exc
         self.request_stop(f"error in {where}: {exc}")
