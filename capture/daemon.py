@@ -138,11 +138,19 @@ def open_session(cfg: SessionConfig, handle_signals: bool = True) -> tuple[Any, 
     """The rig of `cfg` (built, not opened) and `record(on_frame=None)`, which records its session.
 
     For callers that need the rig's description (ids, robot, clock) before the session starts,
-    as live estimation does; `on_frame` is record()'s per-frame hook."""
+    as live estimation does; `on_frame` is record()'s per-frame hook. The settings and the program
+    (against the rig's robot) are checked here, so a refused session fails before the caller
+    starts its own work; the rig it built is closed then."""
     from capture.rig import make_rig
 
     cfg.check()
+    program = load_program(cfg.program)
     rig = make_rig(cfg)
+    try:
+        phases.check(cfg, rig, program)          # refused here, before the caller's own setup
+    except BaseException:
+        rig.close()
+        raise
 
     def run(on_frame: Callable[..., None] | None = None) -> SessionSummary:
         return record(cfg, rig=rig, handle_signals=handle_signals, on_frame=on_frame)

@@ -113,6 +113,24 @@ def test_the_session_refuses_a_program_beyond_the_rigs_robot_before_anything_mov
     assert not (tmp_path / "rec").exists()
 
 
+def test_live_estimation_opens_no_session_for_a_program_beyond_the_robot(tmp_path, monkeypatch):
+    """`tdcr estimate --rig` builds its session through capture.daemon.open_session."""
+    from capture.daemon import SessionConfig, open_session
+    from tdcr.clock import ScaledClock
+    rig = stub_rig(ScaledClock(4.0))
+    closed = []
+    rig.on_close.append(lambda: closed.append(1))
+    monkeypatch.setattr("capture.rig.make_rig", lambda cfg, clock=None: rig)
+    wild = tmp_path / "wild.yaml"
+    wild.write_text("name: wild\nlimits: {max_speed_m_s: 5}\nsteps:\n  - {bend_deg: 30, speed_deg_s: 50}\n")
+    with pytest.raises(ProgramError, match="max_speed_m_s 5 m/s is above the robot's hard limit"):
+        open_session(SessionConfig(program=str(wild), out_dir=str(tmp_path / "rec"), status=False))
+    assert closed and rig.controller.commands == []
+    got, _run = open_session(SessionConfig(program=str(ROOT / "programs/smoke.yaml"), out_dir=str(tmp_path),
+                                           status=False))
+    assert got is rig
+
+
 def test_the_controller_calibration_stays_inside_the_robot():
     from calibration.sim_controller import ControllerCalibrationConfig, calibrate_simulated_controller
     from tdcr.calibration_file import CalibrationError
