@@ -203,6 +203,15 @@ def _dataclass_from(cls: type, doc: Any, where: str, base: Any = None) -> Any:
     if bad:
         raise RigError(f"{where}: unknown field(s) {sorted(bad)}; known: {sorted(names)}")
     conv = {k: (tuple(v) if isinstance(v, list) else v) for k, v in doc.items()}
+    numeric = {f.name for f in fields(cls) if isinstance(f.default, (int, float)) and not isinstance(f.default, bool)}
+    for k, v in conv.items():
+        if k in numeric and isinstance(v, str):
+            try:
+                x = float(v)
+            except ValueError:
+                raise RigError(f"{where}: {k} must be a number, got {v!r}") from None
+            raise RigError(f"{where}: {k} must be a number, got the text {v!r} (YAML reads {v} as text: "
+                           f"write it with a '.' and a signed exponent, e.g. {x:.1e})")
     try:
         return replace(base, **conv) if base is not None else cls(**conv)
     except (TypeError, ValueError) as exc:

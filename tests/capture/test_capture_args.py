@@ -85,6 +85,15 @@ def test_a_number_yaml_reads_as_text_says_so():
         parse_program("name: p\nsteps:\n  - {tendons: [2e-3, 0, -0.002, 0], speed_m_s: 0.001}\n", "p.yaml")
 
 
+def test_a_number_yaml_reads_as_text_in_a_rig_file_says_so(tmp_path):
+    from capture.rig import RigError, load_rig_yaml
+    rig = tmp_path / "rig.yaml"
+    rig.write_text("rig_id: r\ncamera: {serial: '1', depth_unit_m: 1e-4}\n")
+    with pytest.raises(RigError, match=r"rig.yaml: camera: depth_unit_m must be a number, got the text '1e-4' "
+                                       r"\(YAML reads 1e-4 as text.*1.0e-04"):
+        load_rig_yaml(rig, SessionConfig())
+
+
 def test_a_refused_session_leaves_no_folder_and_no_pty_folder(tmp_path, monkeypatch):
     """Refused after the simulated rig (its fake controller's pty folder) was built."""
     from capture.sim_rig import make_fake_rig
