@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -59,7 +60,7 @@ class SessionConfig:
             return CaptureError(f"{option} ({field_}): {msg}, got {value!r}")
 
         def number(v: object) -> bool:
-            return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+            return isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
 
         if not number(self.device_timeout_s) or not self.device_timeout_s > 0:
             raise bad("--device-timeout", "device_timeout_s", "must be a finite number of seconds > 0",
@@ -70,7 +71,7 @@ class SessionConfig:
                                                 MIN_FAST_FACTOR <= self.fast_factor <= MAX_FAST_FACTOR):
             raise bad("--fast", "fast_factor", f"must be between {MIN_FAST_FACTOR:g} and {MAX_FAST_FACTOR:g} "
                       f"(x real time; none: the default)", self.fast_factor)
-        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+        if isinstance(self.seed, bool) or not isinstance(self.seed, numbers.Integral) or self.seed < 0:
             raise bad("--seed", "seed", "must be an integer >= 0", self.seed)
         if not number(self.min_free_mb) or self.min_free_mb < 0:
             raise bad("--min-free-mb", "min_free_mb", "must be a finite number >= 0", self.min_free_mb)

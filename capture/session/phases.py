@@ -234,6 +234,9 @@ def abort(sess: Session, threads: list[threading.Thread]) -> None:
         try:
             final_err = sess.writer.close()
             log.error("session ended on an error; what was recorded is in %s", final_err)
+        except OSError as exc:      # the disk: one line, as the error that ended the session
+            log.error("could not finish %s (%s); run `tdcr recover %s`", sess.writer.part_path, exc,
+                      sess.writer.part_path)
         except Exception:
             log.exception("could not finish %s", sess.writer.part_path)
 
