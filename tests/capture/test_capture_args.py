@@ -20,8 +20,7 @@ from capture.session.config import CaptureError, SessionConfig
 from capture.session.metadata import session_name
 from tdcr.clock import ScaledClock
 
-sys.path.insert(0, str(Path(__file__).parent))
-from capture_standins import MotorWorld, stub_rig  # noqa: E402
+from fixtures.capture_standins import MotorWorld, stub_rig
 
 ROOT = Path(__file__).parents[2]
 SMOKE = str(ROOT / "programs/smoke.yaml")

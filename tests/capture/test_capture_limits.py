@@ -1,7 +1,6 @@
 """The robot's hard limits: a motion program's `limits:` only tighten them, and nothing that
 moves the rig (a session, live estimation's session, the controller calibration) goes beyond."""
 
-import sys
 from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
@@ -11,8 +10,7 @@ import pytest
 from capture.program import ProgramError, load_program, parse_program, robot_limits
 from tdcr.robot import ConfigError, RobotConfig
 
-sys.path.insert(0, str(Path(__file__).parent))
-from capture_standins import stub_rig  # noqa: E402
+from fixtures.capture_standins import stub_rig
 
 ROOT = Path(__file__).parents[2]
 
