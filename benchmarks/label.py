@@ -134,21 +134,27 @@ def run_rig(loads, out_dir: Path, program: str, reuse: bool, measured: bool = Fa
 
     paths = record_sessions(loads, out_dir, program, reuse)
     total, per_load = Accuracy(), {}
-    frames, wall, label_s, cpu = 0, 0.0, 0.0, 0.0
+    frames, wall, label_s, cpu, setup = 0, 0.0, 0.0, 0.0, 0.0
     for load, p in paths.items():
         res = label_session(p)
         frames += res.frames
         wall += res.seconds
         cpu += res.cpu_seconds
         label_s += res.label_seconds
+        setup += res.setup_seconds
         if res.accuracy is not None:
             per_load[load] = res.accuracy.summary()
             total.merge(res.accuracy)
     return {"accuracy": total.summary(), "per_load": per_load,
             "frames_per_s": frames / wall if wall else None,
             "label_only_frames_per_s": frames / label_s if label_s else None,
-            "frames_per_cpu_s": frames / cpu if cpu else None, "frames": frames,
-            "timing": "whole label_session per frame: MCAP read, JPEG decode, labelling, sidecar write; one process",
+            "frames_per_cpu_s": frames / cpu if cpu else None,
+            "cpu_ms_per_frame": 1e3 * cpu / frames if frames else None,
+            "setup_s": setup, "frames": frames,
+            "timing": "frames_per_s: whole label_session calls (set-up, MCAP read, JPEG decode, "
+                      "labelling, sidecar write), one process, one thread; frames_per_cpu_s: the "
+                      "same over the process's CPU time, what the wall figure reaches on a quiet "
+                      "machine; label_only_frames_per_s: JPEG decode and labelling",
             "sessions": {k: str(v) for k, v in paths.items()}, "program": program,
             **({"with_measured_calibration": measured_accuracy(paths, out_dir)} if measured else {})}
 

@@ -106,14 +106,18 @@ class SessionResult:
     stop_reason: str = ""
     damaged: list[str] = field(default_factory=list)   # damaged ranges skipped, one line each
     error: str | None = None
-    seconds: float = 0.0
+    seconds: float = 0.0              # the whole label_session call, set-up included
+    setup_seconds: float = 0.0        # opening, calibration and colour tables, kernel loading
     label_seconds: float = 0.0        # decode + label only (no file reading or writing)
     cpu_seconds: float = 0.0          # process CPU time of the whole session (fair on a busy host)
     accuracy: Accuracy | None = None
 
     @property
     def frames_per_s(self) -> float:
-        return self.frames / self.seconds if self.seconds > 0 else 0.0
+        """Frames a second of the session's work: reading, decoding, labelling, writing the
+        sidecar; not the set-up (which in a fresh worker is mostly kernel loading)."""
+        work = self.seconds - self.setup_seconds
+        return self.frames / work if work > 0 else 0.0
 
 
 @dataclass
@@ -209,7 +213,10 @@ def label_session(path: str | Path, out: str | Path | None = None, params: Label
     cal = _load_calibration(rec, calibration)
     geo = _load_robot(rec, robot)
     from tdcr.messages import TOPIC_SIM_TRUTH
+    from labeling._fit import warm_up
     labeller = FrameLabeller(cal, geo, params, naive=TOPIC_SIM_TRUTH in rec.topics or not rec.complete)
+    warm_up()
+    res.setup_seconds = time.perf_counter() - t_start
     K = len(geo.marker_s)
     labels: list[FrameLabel] = []
     truths: list[np.ndarray | None] = []
@@ -371,7 +378,8 @@ def _run_inline(path: str, params, calibration, robot, bar) -> SessionResult:
 
 
 def format_summary(summary: LabelSummary) -> str:
-    """Plain-text table: one row per session, then the accuracy against truth if any."""
+    """Plain-text table: one row per session (its `fps` is SessionResult.frames_per_s, said
+    under the table), then the accuracy against truth if any."""
     cols = ["session", "frames", "full", "flagged"] + [n.lower() for n in LABEL_FLAGS] + ["fps", "note"]
     rows = []
     for s in summary.sessions:
@@ -387,6 +395,8 @@ def format_summary(summary: LabelSummary) -> str:
               for i, c in enumerate(cols)]
     lines = ["  ".join(c.ljust(w) for c, w in zip(cols, widths)).rstrip()]
     lines += ["  ".join(v.ljust(w) for v, w in zip(r, widths)).rstrip() for r in rows]
+    lines.append("fps: frames a second of reading, decoding, labelling and writing the sidecar "
+                 "(set-up and kernel loading not included)")
     acc = summary.accuracy()
     if acc is not None:
         a = acc.summary()

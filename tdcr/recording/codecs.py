@@ -243,10 +243,11 @@ def _raw_rows(msg: Any, encodings: tuple[str, ...], px_bytes: int, what: str, ex
     if msg.encoding not in encodings:
         raise RecordingError(f"{where}: {what} encoding {msg.encoding!r}, expected {expected}")
     h, w, step = msg.height, msg.width, msg.step or px_bytes * msg.width
-    if len(msg.data) < h * step or step < px_bytes * w:
+    data = msg.data                   # each read of a bytes field is a fresh copy of it
+    if len(data) < h * step or step < px_bytes * w:
         raise RecordingError(f"{where}: {what} image {w}x{h} step {step} needs {h * step} bytes, "
-                             f"has {len(msg.data)}")
-    return np.frombuffer(msg.data, np.uint8, count=h * step).reshape(h, step)[:, : px_bytes * w]
+                             f"has {len(data)}")
+    return np.frombuffer(data, np.uint8, count=h * step).reshape(h, step)[:, : px_bytes * w]
 
 
 def decode_color_payload(fmt: str, data: Any, where: str, order: str | None = None) -> tuple[np.ndarray, str]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import mmap
 import struct
+import threading
 import zlib
 from dataclasses import dataclass, field
 from io import BytesIO
@@ -178,13 +179,27 @@ def _parse_chunk(buf: bytes, offset: int, length: int) -> ChunkRef:
     return ChunkRef(offset, 9 + length, comp, t0, t1, usize, crc, memoryview(buf)[40 + clen:40 + clen + dlen])
 
 
+_local = threading.local()
+
+
+def _zstd() -> Any:
+    """This thread's zstd decompressor: a fresh one a chunk costs more than the decompression
+    of a small chunk (its window is new memory each time); one object is not for two threads."""
+    d = getattr(_local, "zstd", None)
+    if d is None:
+        import zstandard
+        d = _local.zstd = zstandard.ZstdDecompressor()
+    return d
+
+
 def decompress(chunk: ChunkRef) -> bytes:
     """The chunk's records, decompressed and checked against its CRC; ValueError if damaged."""
     if chunk.compression == "zstd":
         import zstandard
         try:
-            data = zstandard.ZstdDecompressor().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
+            data = _zstd().decompress(chunk.data, max_output_size=chunk.uncompressed_size)
         except zstandard.ZstdError as exc:
+            _local.zstd = None            # start the next chunk with a clean one
             raise ValueError(f"zstd: {exc}") from None
     elif chunk.compression == "lz4":
         import lz4.frame

@@ -128,3 +128,61 @@ def test_calibration_override_and_wrong_schema(tmp_path):
     w.close()
     with pytest.raises(LabelError, match="/camera/color has schema 'tdcr.LabelQC'"):
         label_session(bad, calibration=cal)
+
+
+def test_summary_fps_measures_the_sessions_work_not_the_set_up(tmp_path):
+    """A fresh process's first session (colour tables, kernel loading) reads about as fast in the
+    table as its second, and the table says what its fps column measures."""
+    import subprocess
+    import sys
+
+    p = write_recording(tmp_path / "s.mcap", n=12)
+    code = ("import sys, json\n"
+            "from labeling.pipeline import label_session\n"
+            "r = [label_session(sys.argv[1], out=sys.argv[2]) for _ in range(2)]\n"
+            "print(json.dumps([x.frames_per_s for x in r]))\n")
+    env = dict(os.environ, OMP_NUM_THREADS="1",
+               PYTHONPATH=os.pathsep.join([str(__import__("pathlib").Path(__file__).parents[2]),
+                                           os.environ.get("PYTHONPATH", "")]))
+    res = subprocess.run([sys.executable, "-c", code, str(p), str(tmp_path / "o.labels.mcap")],
+                         capture_output=True, text=True, timeout=120, env=env)
+    assert res.returncode == 0, res.stderr[-2000:]
+    first, second = json.loads(res.stdout.splitlines()[-1])
+    assert first > 0.4 * second, (first, second)
+    from labeling.pipeline import format_summary
+    table = format_summary(label_sessions([p], jobs=1, progress=False))
+    assert "fps: frames a second of reading, decoding, labelling and writing" in table
+
+
+def test_undecodable_colour_is_a_clear_error_and_the_reader_stops(tmp_path):
+    """A frame whose JPEG does not decode is the labeller's error naming the file; nothing
+    is written."""
+    from tdcr.recording import writer as RW
+    from tdcr.recording.reader import iter_records, Recording
+    from tdcr.recording.scan import RawMessage
+
+    good = write_recording(tmp_path / "good.mcap", n=6)
+    bad = tmp_path / "bad.mcap"
+    w = RW.RecordingWriter(bad)
+    w.open()
+    rec = Recording(good)
+    topics = {}
+    from mcap import records as R
+    for _, r in iter_records(rec):
+        if isinstance(r, R.Attachment):
+            w.add_attachment(r.name, r.data, r.media_type, r.log_time)
+        elif isinstance(r, R.Channel):
+            topics[r.id] = r.topic
+        elif type(r) is RawMessage:
+            topic = topics[r.channel_id]
+            from tdcr.recording.reader import CLASSES
+            cls = {M.TOPIC_COLOR: "foxglove.CompressedImage", M.TOPIC_DEPTH: "foxglove.RawImage",
+                   M.TOPIC_FRAME_SYNC: "tdcr.FrameSync", M.TOPIC_SIM_TRUTH: "tdcr.SimTruth"}[topic]
+            msg = CLASSES[cls].FromString(bytes(r.data))
+            if topic == M.TOPIC_COLOR and r.sequence == 3:
+                msg.data = b"\xff\xd8 not a jpeg"
+            w.write(topic, msg, r.log_time)
+    w.close()
+    with pytest.raises(LabelError, match="bad.mcap.*does not decode"):
+        label_session(bad)
+    assert not (tmp_path / "bad.labels.mcap").exists()
