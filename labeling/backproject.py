@@ -63,9 +63,20 @@ def sphere_centre(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_
 def naive_point(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,
                 mean_uv: np.ndarray) -> np.ndarray:
     """The baseline to beat: one depth pixel at the blob mean, deprojected, no correction."""
-    u, v = int(round(mean_uv[0])), int(round(mean_uv[1]))
-    if not (0 <= u < cam.width and 0 <= v < cam.height) or depth_raw[v, u] == 0:
-        return np.full(3, np.nan)
-    z = float(depth_raw[v, u]) * scale_m - bias_m
-    xy = cam.pixel_to_xy(np.array([mean_uv]))[0]
-    return np.array([xy[0] * z, xy[1] * z, z])
+    return naive_points(cam, depth_raw, scale_m, bias_m, np.asarray(mean_uv)[None])[0]
+
+
+def naive_points(cam: CameraModel, depth_raw: np.ndarray, scale_m: float, bias_m: float,
+                 mean_uv: np.ndarray) -> np.ndarray:
+    """naive_point of N blob means at once (Nx2 in, Nx3 out, NaN where no depth)."""
+    out = np.full((len(mean_uv), 3), np.nan)
+    z = np.full(len(mean_uv), np.nan)
+    for i, (mu, mv) in enumerate(mean_uv):
+        u, v = int(round(mu)), int(round(mv))
+        if 0 <= u < cam.width and 0 <= v < cam.height and depth_raw[v, u] != 0:
+            z[i] = float(depth_raw[v, u]) * scale_m - bias_m
+    ok = ~np.isnan(z)
+    if ok.any():
+        xy = cam.pixel_to_xy(np.asarray(mean_uv, dtype=float)[ok])
+        out[ok, 0], out[ok, 1], out[ok, 2] = xy[:, 0] * z[ok], xy[:, 1] * z[ok], z[ok]
+    return out

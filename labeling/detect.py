@@ -211,8 +211,10 @@ def detect(rgb: np.ndarray, lut: np.ndarray, cam: CameraModel, p: DetectParams,
                         or area > p.max_area_ratio * np.pi * r_px * r_px
                         or max(bw, bh) > p.max_extent_ratio * r_px):
                     continue
-            uv = cam.project(d[None, :])[0]
-            blobs.append(Blob(d, tan_a, uv, mean_uv, area, cov, rms, fixed, ix, iy,
+            blobs.append(Blob(d, tan_a, None, mean_uv, area, cov, rms, fixed, ix, iy,
                               (int(bx + x0), int(by + y0), int(bx + x0 + bw), int(by + y0 + bh)),
                               exp_raw if exp_tan is not None else None))
+    if blobs:                           # one projection for the frame, not one a blob
+        for b, uv in zip(blobs, cam.project(np.array([b.direction for b in blobs]))):
+            b.uv = uv
     return blobs

@@ -7,7 +7,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from labeling import qc
-from labeling.backproject import DepthParams, naive_point, sphere_centre
+from labeling.backproject import DepthParams, naive_points, sphere_centre
 from labeling.calib import LabelCalibration, RobotGeometry
 from labeling.detect import DetectParams, detect
 from labeling.identity import IdentityParams, IdentityTracker
@@ -117,8 +117,6 @@ class FrameLabeller:
             pix[k] = b.uv
             rad[k] = b.tan_alpha * cam.f
             cov[k], rms[k] = b.coverage, b.fit_rms_px
-            if self.naive:
-                naive[k] = naive_point(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m, b.mean_uv)
             if b.coverage < self.p.qc.occluded_coverage:
                 flags[k] |= qc.OCCLUDED
             if uncertain[k]:
@@ -131,6 +129,11 @@ class FrameLabeller:
             valid[k] = True
             P_c[k], P_b[k] = cam_pts[j], base_pts[j]
             dsig[k] = fit.sigma_m
+        if self.naive:
+            ks = [k for k in range(K) if assign[k] >= 0]
+            if ks:
+                naive[ks] = naive_points(cam, depth_raw, cal.depth_scale_m, cal.depth_bias_m,
+                                         np.array([blobs[assign[k]].mean_uv for k in ks]))
         flags |= qc.workspace_flags(P_b, valid, self.s, self.p.qc)
         flags |= self.jumps(t_ns, P_b, valid)
         conf = qc.confidence(flags, cov, dsig, rms)

@@ -7,6 +7,7 @@ that are not valid are NaN (a consumer that ignores `valid` gets NaN, not a plau
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import Any
 
@@ -49,8 +50,9 @@ def annotations(lab: FrameLabel) -> ImageAnnotations:
             continue
         u, v = float(lab.pixels[k, 0]), float(lab.pixels[k, 1])
         col = _INVALID if not lab.valid[k] else (_FLAGGED if lab.flags[k] else _OK)
+        r = float(lab.radius_px[k])
         msg.circles.append(CircleAnnotation(
-            timestamp=ts, position=Point2(x=u, y=v), diameter=float(2 * np.nan_to_num(lab.radius_px[k], nan=4.0)),
+            timestamp=ts, position=Point2(x=u, y=v), diameter=2 * (4.0 if math.isnan(r) else r),
             thickness=1.5, outline_color=col))
         text = str(k) + "".join(" " + _SHORT.get(n, n) for n in reasons(int(lab.flags[k])))
         msg.texts.append(TextAnnotation(timestamp=ts, position=Point2(x=u + 8, y=v - 8), text=text,
