@@ -154,7 +154,7 @@ def test_summary_fps_measures_the_sessions_work_not_the_set_up(tmp_path):
     assert "fps: frames a second of reading, decoding, labelling and writing" in table
 
 
-def test_undecodable_colour_is_a_clear_error_and_the_reader_stops(tmp_path):
+def test_undecodable_colour_is_a_clear_error(tmp_path):
     """A frame whose JPEG does not decode is the labeller's error naming the file; nothing
     is written."""
     from tdcr.recording import writer as RW
