@@ -8,6 +8,7 @@ import torch
 from training.runs import RunError, RunFolder
 
 from .config import ModelConfig
+from .fusion import tile
 from .model import STNet, prepare_images
 
 
@@ -51,11 +52,14 @@ class STNetPredictor:
         self._ts = np.asarray(norm["targets"]["std"], np.float32).reshape(-1, 3)
         self.history_T = int(info["history_T"])
 
-    def predict(self, history: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+    def _history(self, history: np.ndarray) -> torch.Tensor:
         h = torch.from_numpy(np.array(history, np.float32))      # a copy: inputs may be read-only maps
         if h.ndim != 3 or h.shape[1:] != (self.history_T, 4):
             raise ValueError(f"history must be [B, {self.history_T}, 4], got {list(h.shape)}")
-        h = (h - self._hm) / self._hs
+        return (h - self._hm) / self._hs
+
+    def predict(self, history: np.ndarray, image: np.ndarray | None = None) -> np.ndarray:
+        h = self._history(history)
         img = None
         if self.model.sfe is not None:
             if image is None:
@@ -64,6 +68,23 @@ class STNetPredictor:
         with torch.inference_mode():
             out = predict_normalised(self.model, h, images=img, device=self.device).numpy()
         return out * self._ts + self._tm
+
+    def attention(self, history: np.ndarray, image: np.ndarray) -> np.ndarray:
+        """The FF module's spatial attention M [B, H, W] in [0, 1] over the SFE's feature map,
+        for the same inputs as `predict` (what `tdcr evaluate` blends over the input image)."""
+        fusion = self.model.fusion
+        if fusion is None or fusion.attention is None:
+            raise ValueError(f"model {self.model.cfg.kind!r} has no spatial attention")
+        h = self._history(history).to(self.device)
+        img = torch.from_numpy(prepare_images(image, self.model.cfg.image_size)).to(self.device)
+        if len(img) != len(h):
+            raise ValueError(f"{len(h)} histories but {len(img)} images")
+        with torch.inference_mode():
+            spatial = self.model.encode(img)
+            temporal = self.model.tfe(h)
+            m = fusion.attention(torch.cat([spatial, tile(temporal.to(spatial.dtype), spatial.shape[2],
+                                                           spatial.shape[3])], dim=1))
+        return m[:, 0].float().cpu().numpy()
 
     def reset(self) -> None:
         """Stateless between frames: the history window carries the past."""
