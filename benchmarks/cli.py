@@ -1,4 +1,5 @@
-"""`tdcr bench NAME [args]`: run benchmarks/NAME.py; `tdcr bench all --json`: every one of them.
+"""`tdcr bench NAME [args]`: run benchmarks/NAME.py; `tdcr bench all --json`: every one of them
+except the long ones (`paper`: the whole experiment, about an hour; run it by name).
 
 Each benchmark module has `main(argv) -> int` and prints one JSON object. `all` runs each in
 its own interpreter (they start threads, ptys and fake devices; one must not disturb the next)
@@ -20,6 +21,7 @@ import time
 import benchmarks
 
 _NOT_BENCHMARKS = {"cli"}
+_NOT_IN_ALL = {"paper"}      # about an hour on two cores: only when asked for by name
 
 
 def available() -> list[str]:
@@ -30,6 +32,7 @@ def available() -> list[str]:
 def _usage() -> str:
     return ("usage: tdcr bench NAME [args] | tdcr bench all [--json] [--timeout S]\n"
             f"benchmarks: {', '.join(available()) or '(none)'}\n"
+            f"`all` runs every one except {', '.join(sorted(_NOT_IN_ALL))} (long: run it by name).\n"
             "Run `tdcr bench NAME --help` for the options of one.")
 
 
@@ -78,7 +81,7 @@ def main(argv: list[str] | None = None) -> int:
                 print("tdcr bench all: --timeout needs seconds", file=sys.stderr)
                 return 2
         results = {}
-        for n in available():
+        for n in (n for n in available() if n not in _NOT_IN_ALL):
             print(f"tdcr bench: running {n} ...", file=sys.stderr, flush=True)
             results[n] = _run_one_isolated(n, timeout)
         print(json.dumps(results, sort_keys=True))
