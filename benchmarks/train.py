@@ -7,9 +7,10 @@ split; made once under --dir and reused (a dataset given with --dataset is used 
 Steps: the SFE pretrained once (`tdcr train --pretrain-sfe`), each model trained with the cpu
 profile (models with an SFE reuse that encoder, frozen, features cached once in a shared cache),
 one end-to-end epoch measured with --finetune-sfe, each model's inference timed at batch 1 on
-one thread through its predictor. RMSE: the Euclidean error of the predicted marker points
-against the dataset's labels (`test_rmse_mm`) and against the simulator's truth where the
-dataset carries it (`test_rmse_truth_mm`). Training uses --threads threads (default 2).
+one thread through its predictor; the baselines (ESN, MoSSNet) through their own `bench_rows`
+(cpu profile; the ESN's `params` are its trained readout weights). RMSE: the Euclidean error of
+the predicted marker points against the dataset's labels (`test_rmse_mm`) and against the
+simulator's truth `truth_backbone_at_markers` where the dataset carries it (`test_rmse_truth_mm`). Training uses --threads threads (default 2).
 """
 
 from __future__ import annotations
@@ -86,16 +87,18 @@ def train(argv: list[str]) -> dict:
     return {"run": run, "wall_s": time.perf_counter() - t0}
 
 
+TRUTH = "truth_backbone_at_markers"     # docs/datasets.md: the true backbone at the markers' arc lengths
+
+
 def truth_array(dataset: Path, split: str, manifest: dict) -> np.ndarray | None:
     """The simulator's truth of the targets, when the export carries it ([N, K, 3] metres)."""
-    shape = manifest["arrays"][split]["targets"]["shape"]
-    for name, spec in manifest["arrays"][split].items():
-        if "truth" in name and list(spec["shape"]) == list(shape):
-            return np.load(dataset / split / f"{name}.npy")
-    return None
+    if TRUTH not in manifest["arrays"][split]:
+        return None
+    return np.load(dataset / split / f"{TRUTH}.npy", mmap_mode="r")
 
 
 def score(run, dataset: Path, manifest: dict) -> dict:
+    """Test RMSE against the labels and, where the dataset has it, the truth (rows without truth left out)."""
     from training.data import ShapeDataset
     pred = run.load_predictions("test")
     markers = [int(m) for m in pred["markers"]]
@@ -106,8 +109,26 @@ def score(run, dataset: Path, manifest: dict) -> dict:
     truth = truth_array(dataset, "test", manifest)
     if truth is not None:
         all_m = list(manifest["markers"])
-        out["test_rmse_truth_mm"] = round(err(pred["points"], truth[pred["index"]][:, [all_m.index(m) for m in markers]]), 4)
+        t = np.asarray(truth[pred["index"]], np.float64)[:, [all_m.index(m) for m in markers]]
+        ok = np.isfinite(t).all(axis=(1, 2))
+        if ok.any():
+            out["test_rmse_truth_mm"] = round(err(pred["points"][ok], t[ok]), 4)
+            out["test_n_truth"] = int(ok.sum())
     return out
+
+
+def baseline_row(model: str, dataset: Path, manifest: dict, runs: Path, epochs: int | None) -> dict:
+    """A baseline's own `bench_rows` (cpu profile, its measure of params and speed), scored like the others."""
+    import torch
+    from training.runs import RunFolder
+    module = importlib.import_module(f"training.baselines.{model}")
+    threads = torch.get_num_threads()
+    try:
+        row = module.bench_rows(dataset, runs, **({"epochs": epochs} if epochs and model == "mossnet" else {}))
+    finally:
+        torch.set_num_threads(threads)
+    row.update(score(RunFolder.open(runs / model), dataset, manifest))
+    return row
 
 
 def infer_hz(run_dir, dataset: Path, n: int = 60) -> float:
@@ -206,20 +227,22 @@ def main(argv: list[str] | None = None) -> int:
         if model in BASELINES and not _available(f"training.baselines.{model}"):
             out["models"][model] = {"skipped": f"training.baselines.{model} is not in this build"}
             continue
-        extra = ["--sfe-from", str(pre)] if model in ("stnet", "ff", "sfe") else []
         try:
-            r = train(["--model", model, "--out", str(runs / model), *extra, *common, *epochs])
+            if model in BASELINES:
+                row = baseline_row(model, dataset, manifest, runs, args.epochs)
+            else:
+                extra = ["--sfe-from", str(pre)] if model in ("stnet", "ff", "sfe") else []
+                r = train(["--model", model, "--out", str(runs / model), *extra, *common, *epochs])
+                info = r["run"].info()
+                res = info.get("results") or {}
+                row = {"params": res.get("params"), "train_s": info.get("train_s"),
+                       **score(r["run"], dataset, manifest), "infer_hz_1core": infer_hz(r["run"].path, dataset),
+                       "train_s_per_epoch": res.get("train_s_per_epoch"), "epochs": res.get("epochs_run"),
+                       "best_epoch": res.get("best_epoch"), "features_s": res.get("features_s")}
         except Exception as exc:  # one model's failure is reported, the others still run
             log.warning("bench train: %s failed: %s", model, exc)
             out["models"][model] = {"error": f"{type(exc).__name__}: {exc}"}
             continue
-        info = r["run"].info()
-        res = info.get("results") or {}
-        row = {"params": res.get("params"), "train_s": info.get("train_s"), **score(r["run"], dataset, manifest),
-               "infer_hz_1core": infer_hz(r["run"].path, dataset)}
-        if model in MODELS:
-            row.update(train_s_per_epoch=res.get("train_s_per_epoch"), epochs=res.get("epochs_run"),
-                       best_epoch=res.get("best_epoch"), features_s=res.get("features_s"))
         out["models"][model] = row
         log.info("bench train: %s %s", model, row)
     if "stnet" in out["models"] and "train_s_per_epoch" in out["models"]["stnet"]:
