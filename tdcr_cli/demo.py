@@ -4,7 +4,9 @@ Steps, each through the same code a lab runs on its rig: preview frames per load
 calibrate the simulated rig from rendered ChArUco views; record one fast fake-rig session per load
 with `programs/cycles.yaml` and that calibration; label the sessions and compare with the
 simulator's truth; save a Rerun view of one session; export an ST-Net dataset; train ST-Net
-briefly on it and print its test RMSE.
+briefly on it and print its test RMSE; train TFE-Net, SFE-Net and the ESN briefly; evaluate
+every demo run (`tdcr evaluate`: Table I and II in the terminal, a report with plots); estimate
+one recorded session offline with the demo's ST-Net (`tdcr estimate --recording`).
 """
 
 from __future__ import annotations
@@ -99,6 +101,76 @@ def step_train(ctx: dict, args) -> list[str]:
     return demo_step(args.dataset, ctx["out"] / "stnet", quiet=args.quiet)
 
 
+# the other models of the paper worth a demo: `tdcr train` flags beyond the dataset and out; the
+# ablations with an SFE reuse ST-Net's pretrained encoder and its cached features. FF-Net is left
+# out by default: it costs about three TFE-Nets for a figure close to ST-Net's (`--models` adds it).
+MODELS = {
+    "tfe": ["--epochs", "30", "--patience", "10"],
+    "sfe": ["--epochs", "30", "--patience", "10"],
+    "esn": ["--esn-trials", "4", "--esn-seeds", "1"],
+    "ff": ["--epochs", "30", "--patience", "10"],
+}
+DEFAULT_MODELS = ("tfe", "sfe", "esn")
+
+
+def step_train_models(ctx: dict, args) -> list[str]:
+    """Short trainings of the other models on the same dataset, each one's test RMSE."""
+    from training import train as train_cli
+    from training.runs import RunFolder
+
+    stnet = ctx["out"] / "stnet"
+    lines = []
+    for model in args.models:
+        out = ctx["out"] / model
+        argv = ["--model", model, "--dataset", str(args.dataset), "--out", str(out), "--overwrite", *MODELS[model]]
+        if model in ("ff", "sfe"):
+            argv += ["--sfe-from", str(stnet), "--feature-cache", str(stnet / "cache")]
+        t0 = time.perf_counter()
+        if train_cli.main(argv) != 0:
+            raise RuntimeError(f"tdcr train {' '.join(argv)} failed")
+        info = RunFolder.open(out).info()
+        test = ", ".join(f"test RMSE {v['rmse_mm']:.2f} mm" if split == "test" else f"{split} {v['rmse_mm']:.2f} mm"
+                         for split, v in ((info.get("results") or {}).get("test") or {}).items()
+                         if isinstance(v, dict) and "rmse_mm" in v)
+        if not test and "chosen_val_rmse_mm" in info:       # the ESN: its search's validation figure
+            test = f"validation RMSE {info['chosen_val_rmse_mm']:.2f} mm of the chosen hyperparameters"
+        lines.append(f"{out}: {model}, {test or 'see Table I/II below'} ({time.perf_counter() - t0:.0f} s)")
+    return lines
+
+
+def step_evaluate(ctx: dict, args) -> list[str]:
+    """`tdcr evaluate` of the demo's runs: Table I and II, the report with its plots."""
+    import io
+
+    from training.evaluate import EvalConfig, evaluate, print_tables
+
+    runs = [ctx["out"] / m for m in ("stnet", *args.models)]
+    report_dir = ctx["out"] / "report"
+    report = evaluate(runs, report_dir, EvalConfig(overwrite=True))
+    buf = io.StringIO()
+    print_tables(report, file=buf)
+    ctx["report"] = report_dir
+    return buf.getvalue().strip("\n").splitlines() + [
+        "", f"report: {report_dir / 'report.md'} ({len(report['plots'])} plots)",
+        f"(tdcr evaluate {' '.join(map(str, runs))} --out {report_dir})"]
+
+
+def step_estimate(ctx: dict, args) -> list[str]:
+    """An offline estimate of one demo session with the demo's ST-Net: the sidecar, its error."""
+    from training.estimate.model import load_model
+    from training.estimate.offline import estimate_recording
+
+    session = ctx["sessions"][0]
+    model = load_model(ctx["out"] / "stnet")
+    s = estimate_recording(session, model, overwrite=True, progress=not args.quiet)
+    rmse = s.get("rmse_truth_mm")
+    return [s["sidecar"],
+            f"{s['estimates']} estimates of {s['frames']} frames at {s['frames_per_s']:.0f} frames/s, "
+            f"RMSE against /sim/truth " + (f"{rmse:.2f} mm" if rmse is not None else "n/a")
+            + " (the whole session: training and test frames)",
+            f"(tdcr estimate --recording {session} --model {ctx['out'] / 'stnet'}; tdcr view {session})"]
+
+
 STEPS = [
     ("previews of the simulated rig", step_previews),
     ("calibrate the simulated rig", step_calibrate),
@@ -107,7 +179,18 @@ STEPS = [
     ("save a Rerun view", step_view),
     ("export an ST-Net dataset", step_export),
     ("train ST-Net (cpu profile, short)", step_train),
+    ("train the other models (short)", step_train_models),
+    ("evaluate the demo's runs", step_evaluate),
+    ("estimate one session offline with ST-Net", step_estimate),
 ]
+
+
+def _models(text: str) -> tuple[str, ...]:
+    names = tuple(m for m in text.split(",") if m)
+    unknown = [m for m in names if m not in MODELS]
+    if unknown:
+        raise argparse.ArgumentTypeError(f"unknown model(s) {', '.join(unknown)} (known: {', '.join(MODELS)})")
+    return names
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -121,6 +204,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loads", type=lambda s: tuple(s.split(",")), default=LOADS,
                     help="load conditions, comma-separated")
     ap.add_argument("--split", default="blocked", help="dataset split policy (blocked, random, per-load, ...)")
+    ap.add_argument("--models", type=_models, default=",".join(DEFAULT_MODELS),
+                    help=f"models trained besides ST-Net, comma-separated (of {','.join(MODELS)}; '' for none)")
     ap.add_argument("--jobs", type=int, default=2, help="labelling processes")
     ap.add_argument("--direction", type=float, default=30.0, help="bending direction of the previews, deg")
     ap.add_argument("--quiet", action="store_true", help="no progress bars or status lines")
