@@ -4,9 +4,9 @@ Steps, each through the same code a lab runs on its rig: preview frames per load
 calibrate the simulated rig from rendered ChArUco views; record one fast fake-rig session per load
 with `programs/cycles.yaml` and that calibration; label the sessions and compare with the
 simulator's truth; save a Rerun view of one session; export an ST-Net dataset; train ST-Net
-briefly on it and print its test RMSE; train TFE-Net, SFE-Net and the ESN briefly; evaluate
-every demo run (`tdcr evaluate`: Table I and II in the terminal, a report with plots); estimate
-one recorded session offline with the demo's ST-Net (`tdcr estimate --recording`).
+briefly on it and print its test RMSE; train TFE-Net, FF-Net, SFE-Net and the ESN briefly;
+evaluate every demo run (`tdcr evaluate`: Table I and II in the terminal, a report with plots);
+estimate one recorded session offline with the demo's ST-Net (`tdcr estimate --recording`).
 """
 
 from __future__ import annotations
@@ -101,16 +101,14 @@ def step_train(ctx: dict, args) -> list[str]:
     return demo_step(args.dataset, ctx["out"] / "stnet", quiet=args.quiet)
 
 
-# the other models of the paper worth a demo: `tdcr train` flags beyond the dataset and out; the
-# ablations with an SFE reuse ST-Net's pretrained encoder and its cached features. FF-Net is left
-# out by default: it costs about three TFE-Nets for a figure close to ST-Net's (`--models` adds it).
+# the other models of the paper: `tdcr train` flags beyond the dataset and out; the ablations with
+# an SFE reuse ST-Net's pretrained encoder and its cached features, so each trains in seconds
 MODELS = {
     "tfe": ["--epochs", "30", "--patience", "10"],
+    "ff": ["--epochs", "30", "--patience", "10"],
     "sfe": ["--epochs", "30", "--patience", "10"],
     "esn": ["--esn-trials", "4", "--esn-seeds", "1"],
-    "ff": ["--epochs", "30", "--patience", "10"],
 }
-DEFAULT_MODELS = ("tfe", "sfe", "esn")
 
 
 def step_train_models(ctx: dict, args) -> list[str]:
@@ -204,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--loads", type=lambda s: tuple(s.split(",")), default=LOADS,
                     help="load conditions, comma-separated")
     ap.add_argument("--split", default="blocked", help="dataset split policy (blocked, random, per-load, ...)")
-    ap.add_argument("--models", type=_models, default=",".join(DEFAULT_MODELS),
+    ap.add_argument("--models", type=_models, default=",".join(MODELS),
                     help=f"models trained besides ST-Net, comma-separated (of {','.join(MODELS)}; '' for none)")
     ap.add_argument("--jobs", type=int, default=2, help="labelling processes")
     ap.add_argument("--direction", type=float, default=30.0, help="bending direction of the previews, deg")
