@@ -46,7 +46,7 @@ def make_dataset(work: Path, sessions: int, program: str, image: int) -> Path:
     if (out / "manifest.json").is_file():
         read_manifest(out)
         return out
-    from calibration.model import save_calibration
+    from tdcr.calibration_file import save_calibration
     from capture.daemon import record_fake
     from labeling.pipeline import format_summary, label_sessions
     from labeling.simcal import sim_calibration

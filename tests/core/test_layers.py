@@ -187,3 +187,24 @@ if __name__ == "__main__":
     print("\n".join(["", f"{len(bad)} import(s) not pointing down:"] + bad))
     print("cycle: " + (" -> ".join(cycle) if cycle else "none"))
     sys.exit(1 if bad or cycle else 0)
+
+
+def _exists(module: str) -> bool:
+    base = ROOT.joinpath(*module.split("."))
+    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file()
+
+
+def test_every_import_of_our_modules_names_one_that_exists():
+    """A moved module leaves no import behind, in a function body or a test either (an editable
+    install of another checkout can hide it there until a clean clone runs)."""
+    ours = set(packages())
+    missing = []
+    for path in sorted(p for pkg in [*ours, "tests"] for p in (ROOT / pkg).rglob("*.py")):
+        tree = ast.parse(path.read_text(), filename=str(path))
+        for node in ast.walk(tree):
+            names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                     [node.module] if isinstance(node, ast.ImportFrom) and node.module and not node.level else [])
+            for name in names:
+                if name.split(".")[0] in ours and not _exists(name):
+                    missing.append(f"{path.relative_to(ROOT)}:{node.lineno} imports {name}")
+    assert not missing, "\n".join(missing)
