@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from benchmarks import train as bench
-from eval_fixtures import LABEL_OFFSET, write_run, write_tiny_dataset
+from fixtures.eval_runs import LABEL_OFFSET, write_run, write_tiny_dataset
 from training import dataset_format as F
 from training.runs import RunFolder
 
@@ -41,7 +41,7 @@ def test_no_truth_arrays_no_truth_rmse(tmp_path):
 def test_the_baseline_row_is_its_bench_rows_scored_like_the_others(tmp_path, capsys):
     import json
 
-    from baseline_fixtures import write_dataset
+    from fixtures.baseline_datasets import write_dataset
     ds = write_dataset(tmp_path / "ds", sessions=1, frames=300, images=False)
     assert bench.main(["--dataset", str(ds), "--dir", str(tmp_path / "w"), "--models", "esn",
                        "--threads", "1", "--paper-iters", "1"]) == 0

@@ -328,8 +328,9 @@ def load_predictor(run: RunFolder, device: str = "cpu") -> MossPredictor:
 
 
 def bench_rows(dataset_root: str | Path, workdir: str | Path, **overrides) -> dict:
-    """Train the cpu profile on a dataset and measure it: params, infer_hz_1core, train_s, test_rmse_mm."""
-    torch.set_num_threads(1)
+    """Train the cpu profile on a dataset and measure it: params, infer_hz_1core, train_s, test_rmse_mm.
+
+    Training uses the caller's torch threads; the inference rate is timed on one thread."""
     root, workdir = Path(dataset_root), Path(workdir)
     kw = dict(dataset=str(root), profile="cpu", seed=0, progress=False, device="cpu")
     kw.update(overrides)
@@ -342,11 +343,16 @@ def bench_rows(dataset_root: str | Path, workdir: str | Path, **overrides) -> di
     rmse = rmse_mm(got["points"], np.asarray(test["targets"])[got["index"]])
     pred = load_predictor(run)
     img = np.asarray(test["images"][:1])
-    pred.predict(None, img)
-    n, t0 = 0, time.perf_counter()
-    while time.perf_counter() - t0 < 2.0 or n < 3:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
         pred.predict(None, img)
-        n += 1
-    hz = n / (time.perf_counter() - t0)
+        n, t0 = 0, time.perf_counter()
+        while time.perf_counter() - t0 < 2.0 or n < 3:
+            pred.predict(None, img)
+            n += 1
+        hz = n / (time.perf_counter() - t0)
+    finally:
+        torch.set_num_threads(threads)
     return {"model": "mossnet", "profile": "cpu", "params": int(info["params"]), "infer_hz_1core": round(hz, 2),
             "train_s": info["train_s"], "test_rmse_mm": round(rmse, 3), "epochs": info["config"]["epochs"]}
