@@ -41,9 +41,16 @@ def main(argv: list[str] | None = None) -> int:
         print("tdcr label: --smooth must be >= 0", file=sys.stderr)
         return 2
     from labeling.pipeline import format_summary, label_sessions
+    from tdcr.recording import is_sidecar
 
+    # a glob of recordings/*.mcap matches the sidecars beside them too: they are not sessions
+    recordings = [r for r in args.recordings if not is_sidecar(r)]
+    if not recordings:
+        print("tdcr label: only sidecars given (.labels.mcap / .estimate.mcap); name the recordings",
+              file=sys.stderr)
+        return 2
     params = LabelParams(smooth_half_window=args.smooth)
-    summary = label_sessions(args.recordings, jobs=args.jobs, params=params,
+    summary = label_sessions(recordings, jobs=args.jobs, params=params,
                              calibration=args.calibration, robot=args.robot,
                              progress=not args.no_progress and sys.stderr.isatty())
     if args.json:

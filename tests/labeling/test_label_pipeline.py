@@ -111,6 +111,19 @@ def test_cli_parallel_two_sessions(tmp_path, capsys):
     assert summ.ok and summ.sessions[0].frames == 3
 
 
+def test_cli_skips_the_sidecars_a_glob_matches(tmp_path, capsys):
+    """`tdcr label recordings/*.mcap` after a first labelling: the sidecars are not sessions."""
+    a = write_recording(tmp_path / "a.mcap", n=2, seed=1)
+    assert cli.main([str(a), "--no-progress"]) == 0
+    first = (tmp_path / "a.labels.mcap").read_bytes()
+    capsys.readouterr()
+    assert cli.main(sorted(str(p) for p in tmp_path.glob("*.mcap")) + ["--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "a.labels.mcap" not in out and not (tmp_path / "a.labels.labels.mcap").exists()
+    assert (tmp_path / "a.labels.mcap").exists() and len(first) > 0
+    assert cli.main([str(tmp_path / "a.labels.mcap"), "--no-progress"]) == 2
+
+
 def test_calibration_override_and_wrong_schema(tmp_path):
     from fixtures.label_recording import calibration_for
     from labeling.synthetic import Scene

@@ -124,7 +124,8 @@ def _fake_rig(raw: Path, calibration_id: str | None = None):
                            cy=cam.K[1, 2], coeffs=tuple(cam.D))
     return SimpleNamespace(rig_id=sess.rig_id, calibration_id=calibration_id or sess.calibration_id,
                            robot=json.loads(sess.robot_json), clock=SimpleNamespace(now_ns=time.monotonic_ns),
-                           intrinsics=lambda: intr, base_T_camera=np.linalg.inv(cam.camera_T_base)), sess
+                           intrinsics=lambda: intr, base_T_camera=np.linalg.inv(cam.camera_T_base),
+                           closed=[], close=None), sess
 
 
 def _player(raw: Path, rig, sess, out_name: str, stop_after: int | None = None, interrupt: bool = False):
@@ -202,11 +203,13 @@ def test_live_refuses_a_model_of_another_calibration(recorded, tmp_path):
     raw, ds = recorded
     model = load_model(S.make_run(tmp_path / "run", ds))
     rig, _ = _fake_rig(raw, calibration_id="sim-truth")
+    rig.close = lambda: rig.closed.append(True)
 
     def never(on_frame):
         raise AssertionError("the rig must not start")
     with pytest.raises(EstimateError, match="calibration 'sim-truth'.*--allow-calibration-mismatch"):
         run_live(LiveConfig(record=False, viewer="none", status=False), model, lambda settings: (rig, never))
+    assert rig.closed == [True]            # the refused rig is closed (a fake's pty folder goes)
 
 
 def test_live_view_logs_frame_curve_truth_and_events(tmp_path):

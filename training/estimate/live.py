@@ -131,9 +131,13 @@ def run_live(cfg: LiveConfig, model: Model, open_rig: OpenRig, extra_sinks: list
     try:
         rig, record = open_rig(session_settings(cfg, folder))
         where = f"rig {cfg.rig} ({rig.rig_id})"
-        matches = model.check_session(rig.calibration_id, rig.rig_id, cfg.allow_mismatch, where)
-        robot = robot_from_json(rig.robot, where)
-        shape = ShapeFit.for_robot(robot, model.markers, where)
+        try:
+            matches = model.check_session(rig.calibration_id, rig.rig_id, cfg.allow_mismatch, where)
+            robot = robot_from_json(rig.robot, where)
+            shape = ShapeFit.for_robot(robot, model.markers, where)
+        except BaseException:
+            rig.close()                   # built, never opened: its fakes' folders go too
+            raise
         writer = EstimateWriter(folder, "live.estimate.mcap") if cfg.record else None
         view_holder: list[Any] = []
 
