@@ -60,11 +60,11 @@ def publish_dir(tmp: str | Path, final: str | Path) -> Path:
     return final
 
 
-def write_bytes_atomic(final: str | Path, data: bytes) -> Path:
-    """Write `data` to `final` through a temporary file beside it (see the module docstring).
+def temp_beside(final: str | Path) -> tuple[int, Path]:
+    """A new temporary file beside `final` (an open fd and its path), for `publish` once done.
 
-    The finished file gets the mode the user's umask gives a new file, not mkstemp's 0600, so
-    that colleagues sharing a folder can read it.
+    It has the mode the user's umask gives a new file, not mkstemp's 0600, so that colleagues
+    sharing a folder can read the finished file.
     """
     import tempfile
 
@@ -74,6 +74,18 @@ def write_bytes_atomic(final: str | Path, data: bytes) -> Path:
         umask = os.umask(0)
         os.umask(umask)
         os.fchmod(fd, 0o666 & ~umask)
+    except BaseException:
+        os.close(fd)
+        os.unlink(tmp)
+        raise
+    return fd, Path(tmp)
+
+
+def write_bytes_atomic(final: str | Path, data: bytes) -> Path:
+    """Write `data` to `final` through a temporary file beside it (see the module docstring)."""
+    final = Path(final)
+    fd, tmp = temp_beside(final)
+    try:
         fh = os.fdopen(fd, "wb")
         try:
             fh.write(data)

@@ -18,12 +18,11 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tdcr.atomic import publish, sync_close
+from tdcr.atomic import publish, sync_close, temp_beside
 from tdcr.recording.codecs import Encoded, Pieces
 from tdcr.recording.errors import WriterError
 from tdcr.recording.mcap_writer import COMPRESSIONS, LIBRARY, McapWriter, check_zstd_level
@@ -178,15 +177,11 @@ class SidecarWriter:
                  zstd_level: int = 3, profile: str = "", library: str = LIBRARY) -> None:
         self.path = Path(path)
         try:
-            fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
+            fd, self.tmp = temp_beside(self.path)
         except OSError as exc:
             raise WriterError(f"{self.path}: cannot create: {exc.strerror or exc}") from None
-        self.tmp = Path(tmp)
         self._fh = os.fdopen(fd, "wb")
         try:
-            umask = os.umask(0)
-            os.umask(umask)
-            os.fchmod(fd, 0o666 & ~umask)
             self.mcap = McapWriter(self._fh, chunk_size=chunk_size, compression=compression,
                                    zstd_level=zstd_level)
             self.mcap.start(profile, library)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import errno
 import os
+import tempfile
 from pathlib import Path
 
 import pytest
@@ -79,7 +80,7 @@ def test_disk_full_at_sync(cut, tmp_path, monkeypatch, capsys):
 def test_read_only_or_forbidden_folder(cut, tmp_path, monkeypatch, capsys, code):
     def mkstemp(*a, **kw):
         raise OSError(code, os.strerror(code))
-    monkeypatch.setattr(RW.tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)      # where every output file starts
     out = tmp_path / "ro"
     out.mkdir()
     assert recover_main([str(cut), "-o", str(out / "z.mcap")]) == 1
