@@ -26,7 +26,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from labeling.simcal import jpeg as _jpeg, sim_calibration
+from labeling.simcal import sim_calibration
+from tdcr.recording.codecs import encode_jpeg
+from tdcr.recording.writer import WriterConfig
+
+JPEG_QUALITY = WriterConfig().jpeg_quality      # the colour frames as a recording holds them
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +66,7 @@ def run_world(loads, frames: int) -> dict:
         for i, q in enumerate(_q_path(world, frames)):
             t = (i + 1) * 33_333_333
             ob = world.snapshot(q, t_ns=t)
-            buf = _jpeg(ob.color)
+            buf = encode_jpeg(ob.color, JPEG_QUALITY)
             t0 = time.perf_counter()
             img = cv2.imdecode(buf, cv2.IMREAD_COLOR)
             fl = lab.label(t, img, "bgr", ob.depth, i)
@@ -175,7 +179,7 @@ def run_synthetic(frames: int) -> dict:
     acc, label_s = Accuracy(), 0.0
     for i in range(frames):
         f = sc.render(0.9 * np.sin(0.2 * i), 0.5 + 0.05 * i, rng)
-        buf = _jpeg(f.color)
+        buf = encode_jpeg(f.color, JPEG_QUALITY)
         t0 = time.perf_counter()
         fl = lab.label(i * 33_333_333, cv2.imdecode(buf, cv2.IMREAD_COLOR), "bgr", f.depth, i)
         label_s += time.perf_counter() - t0

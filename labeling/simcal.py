@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import numpy as np
 
-from sim.marker_colours import jpeg  # noqa: F401  (the benchmark's JPEG round trip)
-
 
 def sim_calibration(world):
     """Truth calibration of a SimWorld plus a colour model fitted on truth-labelled marker pixels."""

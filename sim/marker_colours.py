@@ -12,18 +12,12 @@ import cv2
 import numpy as np
 
 from sim.render import LABEL_MARKER0
+from tdcr.recording.codecs import encode_jpeg
+from tdcr.recording.writer import WriterConfig
 from tdcr.calibration_file import MarkerColourModel
 
 POSE_BEND_DEG = 30.0       # a few bent poses: shading on the beads as the robot moves
 N_POSES = 4
-
-
-def jpeg(rgb: np.ndarray, quality: int = 90) -> np.ndarray:
-    """The JPEG bytes a recording holds for this RGB frame."""
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality])
-    if not ok:
-        raise ValueError("JPEG encoding failed")
-    return buf
 
 
 def hsv_box(rgb_pixels: np.ndarray, n_frames: int = 1) -> MarkerColourModel:
@@ -61,7 +55,8 @@ def marker_colour_model(config) -> MarkerColourModel | None:
     for k in range(N_POSES):
         q = r * np.radians(POSE_BEND_DEG) * np.cos(k * 1.1 - np.radians([0.0, 90.0, 180.0, 270.0]))
         ob = world.snapshot(q, t_ns=k + 1)
-        rgb = cv2.cvtColor(cv2.imdecode(jpeg(ob.color), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+        buf = encode_jpeg(ob.color, WriterConfig().jpeg_quality)      # as a recording holds it
+        rgb = cv2.cvtColor(cv2.imdecode(buf, cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
         lab = ob.frame.labels()
         m = ((lab >= LABEL_MARKER0) & (lab < LABEL_MARKER0 + K)).astype(np.uint8)
         m = cv2.erode(m, np.ones((3, 3), np.uint8)).astype(bool)

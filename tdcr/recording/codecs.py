@@ -49,7 +49,7 @@ def color_message(rgb: np.ndarray, t_ns: int, cfg: Any) -> Any:
     _check_color(rgb)
     if cfg.color_format == "jpeg":
         return CompressedImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA,
-                               data=_jpeg(rgb, cfg.jpeg_quality).tobytes(), format="jpeg")
+                               data=encode_jpeg(rgb, cfg.jpeg_quality).tobytes(), format="jpeg")
     h, w, _ = rgb.shape
     return RawImage(timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, width=w, height=h,
                     encoding="rgb8", step=3 * w, data=np.ascontiguousarray(rgb).tobytes())
@@ -59,7 +59,7 @@ def encoded_color_message(rgb: np.ndarray, t_ns: int, cfg: Any) -> Pieces:
     """color_message, serialised with the image bytes copied once (the daemon's path)."""
     _check_color(rgb)
     if cfg.color_format == "jpeg":
-        return _with_bytes_field(CompressedImage, "data", _jpeg(rgb, cfg.jpeg_quality),
+        return _with_bytes_field(CompressedImage, "data", encode_jpeg(rgb, cfg.jpeg_quality),
                                  timestamp=_stamp(t_ns), frame_id=M.FRAME_CAMERA, format="jpeg")
     h, w, _ = rgb.shape
     return _with_bytes_field(RawImage, "data", np.ascontiguousarray(rgb), timestamp=_stamp(t_ns),
@@ -74,8 +74,8 @@ def _check_color(rgb: np.ndarray) -> None:
 _scratch = threading.local()
 
 
-def _jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
-    """JPEG bytes (a uint8 array) of an RGB image. OpenCV encodes BGR: the swapped copy goes
+def encode_jpeg(rgb: np.ndarray, quality: int) -> np.ndarray:
+    """JPEG bytes (a uint8 array) of an RGB image, as a recording holds them. OpenCV encodes BGR: the swapped copy goes
     into this thread's scratch image, reused while the size stays (a fresh 0.9 MB array a
     frame is most of what the swap costs)."""
     bgr = getattr(_scratch, "bgr", None)
