@@ -16,13 +16,14 @@ from pathlib import Path
 import numpy as np
 
 from training.runs import now_iso, sha256_file
+from tdcr.recording import is_sidecar
 
 from .history import FrameHistory
 from .loop import LiveStats
 from .errors import EstimateError
 from .model import Model, robot_from_json
 from .shape import ShapeFit
-from .sidecar import Estimate, EstimateWriter, estimate_path, is_sidecar
+from .sidecar import Estimate, EstimateWriter, estimate_path
 from .source import iter_colour, read_session
 
 log = logging.getLogger(__name__)

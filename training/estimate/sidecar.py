@@ -15,13 +15,10 @@ from typing import Any
 import numpy as np
 
 from tdcr import messages as M
-from tdcr.recording import WriterError, is_sidecar, sidecar_path  # noqa: F401 (is_sidecar re-exported)
+from tdcr.recording import WriterError, sidecar_path
 from tdcr.recording.writer import SidecarWriter
 
 from .errors import EstimateError
-
-SUFFIX = ".estimate.mcap"
-
 
 def estimate_path(recording: str | Path) -> Path:
     """`x.mcap` -> `x.estimate.mcap`."""
