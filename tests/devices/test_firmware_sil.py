@@ -11,21 +11,13 @@ import numpy as np
 import pytest
 
 from fixtures.firmware_sil import MICROS_START
+from fixtures.waiting import wait_until
 
 
 def test_codec_matches_the_protocol_document(firmware_build):
     """firmware/host_test.cpp: CRC check value, the document's byte dumps, garbage and fuzzing."""
     res = subprocess.run([str(firmware_build / "host_test")], capture_output=True, text=True, timeout=60)
     assert res.returncode == 0 and res.stdout.strip() == "ok", res.stdout + res.stderr
-
-
-def _wait(clock, cond, timeout_s):
-    deadline = clock.now_ns() + int(timeout_s * 1e9)
-    while clock.now_ns() < deadline:
-        if cond():
-            return True
-        clock.sleep(0.01)
-    return cond()
 
 
 @pytest.mark.parametrize("controller_kind", ["firmware"], indirect=True)
@@ -38,7 +30,7 @@ def test_a_late_main_loop_sends_late_and_loses_nothing(make_controller):
     clock.sleep(0.3)
     drv.drain()
     c.sil.stall_loop(0.3)
-    assert _wait(clock, lambda: drv.latest().mcu_time_us > 2**32 + 200_000, 4.0)    # past the wrap
+    assert wait_until(clock, lambda: drv.latest().mcu_time_us > 2**32 + 200_000, 4.0)    # past the wrap
     samples = drv.drain()
     assert drv.stats["lost_reports"] == 0 and drv.stats["disconnects"] == 0
     mcu = np.array([s.mcu_time_us for s in samples])
@@ -48,7 +40,7 @@ def test_a_late_main_loop_sends_late_and_loses_nothing(make_controller):
     late = np.array([s.arrival_ns - s.host_ns for s in samples])
     assert late.max() > 0.25e9 and np.median(late) < 5e6
     c.sil.stall_loop(0.8)
-    assert _wait(clock, lambda: drv.stats["lost_reports"] > 0, 2.0)
+    assert wait_until(clock, lambda: drv.stats["lost_reports"] > 0, 2.0)
     clock.sleep(0.1)
     lost = drv.stats["lost_reports"]
     assert 100 <= lost <= 200, lost                     # 0.8 s x 500 Hz less the 255 the ring holds

@@ -17,6 +17,7 @@ from capture.motors.fake_controller import FakeController, FakeControllerConfig
 from capture.motors.serial_controller import ControllerError, SerialController
 from sim.motors import MotorBank, MotorConfig
 from tdcr.clock import HostClock, ScaledClock
+from fixtures.waiting import wait_until
 
 CPM = 200_000.0
 
@@ -41,15 +42,6 @@ def make_rig():
         fake.stop()
 
 
-def _wait(clock, cond, timeout_s):
-    deadline = clock.now_ns() + int(timeout_s * 1e9)
-    while clock.now_ns() < deadline:
-        if cond():
-            return True
-        clock.sleep(0.01)
-    return cond()
-
-
 def _check_against_sent(fake, samples):
     """Every sample the driver handed out is exactly what the firmware sampled under that number."""
     sent = {s: (mcu, counts) for s, mcu, counts, _ in fake.sent_reports()}
@@ -69,7 +61,7 @@ def test_commands_move_the_motors(make_controller):
     ack = drv.wait_ack(seq, 1.0)
     assert ack is not None and ack.ok and ack.code_name == "OK"
     clock.sleep(0.1)
-    assert _wait(clock, lambda: not drv.latest().status & MOVING, 3.0)
+    assert wait_until(clock, lambda: not drv.latest().status & MOVING, 3.0)
     clock.sleep(0.1)
     np.testing.assert_allclose(c.positions_m(), target, atol=c.pos_tol_m)
     np.testing.assert_allclose(drv.latest().q, target, atol=3.0 / CPM)  # noise + quantisation
@@ -89,7 +81,7 @@ def test_reports_arrive_without_loss_at_500_hz(make_controller):
     drv.move_to([0.004, 0.002, -0.003, 0.001])
     clock.sleep(2.0)
     # delivery lags sampling on a loaded machine: wait for the samples of the whole window
-    assert _wait(clock, lambda: drv.latest().host_ns >= t0 + 2_000_000_000, 3.0)
+    assert wait_until(clock, lambda: drv.latest().host_ns >= t0 + 2_000_000_000, 3.0)
     samples = drv.drain()
     seqs = np.array([s.seq for s in samples])
     d = np.diff(seqs)
@@ -162,7 +154,7 @@ def test_unplug_replug_is_survived_and_the_gap_reported(make_controller):
     clock.sleep(0.2)
     before = drv.latest().seq
     c.unplug(0.4)
-    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 5.0)
+    assert wait_until(clock, lambda: drv.stats["reconnects"] == 1, 5.0)
     clock.sleep(0.2)
     events = drv.events()
     kinds = [e[0] for e in events]
@@ -185,7 +177,7 @@ def test_stall_gap_and_recovery(make_rig):
     stats = drv.stats
     assert stats["disconnects"] == 0 and 99 <= stats["lost_reports"] <= 101   # 0.2 s at 500 Hz
     # current again (within a moment: a loaded host may be just catching up)
-    assert _wait(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
+    assert wait_until(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
 
 
 def test_limits_estop_and_refusals(make_controller):
@@ -206,16 +198,16 @@ def test_limits_estop_and_refusals(make_controller):
     assert ack.code_name == "ERR_ESTOP"
     assert drv.wait_ack(drv.clear(), 1.0).ok
     assert drv.wait_ack(drv.move_to([0.0, 0.0, 0.0, 0.0]), 1.0).ok
-    assert _wait(clock, lambda: not drv.latest().status & MOVING, 3.0)
+    assert wait_until(clock, lambda: not drv.latest().status & MOVING, 3.0)
     drv.events()
     code = c.inject_fault(2, drv)
-    assert _wait(clock, lambda: drv.latest().status & 2, 1.0)       # FAULT bit
+    assert wait_until(clock, lambda: drv.latest().status & 2, 1.0)       # FAULT bit
     events = drv.events()
     assert any(e[0] == "controller_event" and e[2] == code and e[3] == 2 for e in events), events
     ack = drv.wait_ack(drv.move_to([0.001, 0.0, 0.0, 0.0]), 1.0)
     assert ack.code_name == "ERR_FAULT"
     seen = []                                           # the reader emits it just after the ack
-    assert _wait(clock, lambda: seen.extend(e[:1] + e[2:] for e in drv.events())
+    assert wait_until(clock, lambda: seen.extend(e[:1] + e[2:] for e in drv.events())
                  or ("nack", ack.acked_seq, "position", "ERR_FAULT") in seen, 1.0), seen
     c.end_fault(2)
     assert drv.wait_ack(drv.set_report_rate(5000), 1.0).code_name == "ERR_RATE"
@@ -298,7 +290,7 @@ def test_controller_reboot_behind_a_live_port(make_controller):
     clock, c, drv = make_controller(silence_timeout_s=0.3)
     clock.sleep(0.3)
     c.reboot()
-    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
+    assert wait_until(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
     clock.sleep(0.3)
     kinds = [e[0] for e in drv.events()]
     for kind in ("disconnected", "clock_reset", "reconnected", "report_counter_reset"):
@@ -308,7 +300,7 @@ def test_controller_reboot_behind_a_live_port(make_controller):
     truth = c.true_clock_model()
     # refitted: a few exchanges on the new clock (one alone carries its own delay; on the firmware
     # behind a real pty that is a loaded host's scheduling)
-    assert _wait(clock, lambda: drv.clock_model().n_samples >= 4, 3.0), drv.clock_model()
+    assert wait_until(clock, lambda: drv.clock_model().n_samples >= 4, 3.0), drv.clock_model()
     last = drv.recent()[-1]
     assert abs(drv.clock_model().to_host_ns(last.mcu_time_us) - truth.to_host_ns(last.mcu_time_us)) < 200_000
     assert drv.wait_ack(drv.move_to([0.002, 0.0, 0.0, 0.0]), 1.0).ok
@@ -321,8 +313,8 @@ def test_controller_reboot_is_handshaken_again_on_its_boot_message(make_rig):
     clock.sleep(0.3)
     t_boot = clock.now_ns()
     fake.reboot()
-    assert _wait(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
-    assert _wait(clock, lambda: drv.latest() is not None and drv.latest().host_ns > t_boot, 1.0)
+    assert wait_until(clock, lambda: drv.stats["reconnects"] == 1, 3.0)
+    assert wait_until(clock, lambda: drv.latest() is not None and drv.latest().host_ns > t_boot, 1.0)
     first = min(s.host_ns for s in drv.recent() if s.host_ns > t_boot)
     assert first - t_boot < 0.5e9, (first - t_boot) / 1e9       # the silence timeout is 1 s
     assert any(e[0] == "disconnected" and "BOOT" in str(e[2:]) for e in drv.events())
@@ -386,7 +378,7 @@ def test_host_silence_still_trips_the_watchdog(make_controller):
     drv.move_to([0.024, 0.0, 0.0, 0.0])                 # 1.2 s at the 20 mm/s speed limit
     # a slow open may have let it trip already (an event still on its way): the move resets it
     trips = []
-    assert _wait(clock, lambda: trips.extend(e[1] - t0 for e in drv.events() if e[0] == "controller_event"
+    assert wait_until(clock, lambda: trips.extend(e[1] - t0 for e in drv.events() if e[0] == "controller_event"
                                              and e[2] == "WATCHDOG" and e[1] > t0 + 50_000_000)
                  or trips, c.watchdog_s + 1.7)
     # not before the silence (the emulator counts it from the start of the loop turn in which
@@ -429,7 +421,7 @@ def test_a_process_that_was_not_scheduled_is_not_a_silent_controller(make_rig):
     for _ in range(2):
         _hold_the_gil(0.8)
         clock.sleep(0.4)
-    assert _wait(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
+    assert wait_until(clock, lambda: drv.latest().host_ns > clock.now_ns() - 50_000_000, 1.0)
     events = drv.events()
     assert drv.stats["disconnects"] == 0, events
     assert not any(e[0] == "controller_event" and e[2] == "WATCHDOG" for e in events), events
@@ -445,7 +437,7 @@ def test_batched_reports_are_the_same_stream(make_rig):
     clock.sleep(0.2)
     drv.drain()
     t0 = clock.now_ns()
-    assert _wait(clock, lambda: drv.latest().host_ns >= t0 + 1_000_000_000, 3.0)
+    assert wait_until(clock, lambda: drv.latest().host_ns >= t0 + 1_000_000_000, 3.0)
     samples = drv.drain()
     assert np.all(np.diff([s.seq for s in samples]) == 1) and drv.stats["lost_reports"] == 0
     _check_against_sent(fake, samples)
