@@ -115,7 +115,7 @@ def _encode_one(sess: Session, frame: RGBDFrame, wcfg: W.WriterConfig, wait_ns: 
                        before_seq=int(res.before_seq), after_seq=int(res.after_seq),
                        before_ns=int(res.before_ns), after_ns=int(res.after_ns),
                        sync_residual_ns=int(residual), flags=int(flags), cycle=int(cycle))
-    truth_fn: Callable | None = sess.rig.sim.truth if sess.rig.sim is not None else None
+    truth_fn: Callable | None = sess.rig.truth
     truth = truth_fn(frame) if truth_fn is not None else None
     if sess.on_frame is not None:          # before the encoding: a live consumer waits less
         sess.on_frame(frame, sync, truth, sess.event)

@@ -117,8 +117,7 @@ def settle(sess: Session, t_open: int) -> dict:
     measured, for the session metadata."""
     rig, clock = sess.rig, sess.clock
     done = settled(rig, t_open, sess.cfg, sess.stop_request)
-    rig_settle = rig.sim.settle if rig.sim is not None else None
-    info = (rig_settle(done) if rig_settle is not None else {}) or {}
+    info = (rig.settle(done) if rig.settle is not None else {}) or {}
     while not done():
         clock.sleep(0.01)
     info["settle_s"] = f"{(clock.now_ns() - t_open) / 1e9:.3f}"
