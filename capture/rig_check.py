@@ -28,6 +28,8 @@ class CheckConfig:
     calibration: str | None = None        # calibration.json to check (default: the rig's)
     stream_s: float = 3.0                 # how long the devices stream (the clock fit's drift
                                           # needs 2 s of streaming exchanges)
+    max_stream_s: float = 6.0             # ... and on, up to this long, while the clock fit has fewer
+                                          # than min_clock_exchanges (a loaded host keeps fewer)
     fps: int = 30
     report_hz: float = 500.0
     rate_tolerance: float = 0.05          # camera fps within 5 %, encoder rate within 1 %
@@ -196,8 +198,9 @@ def disk_check(cfg: CheckConfig) -> Check:
 
 def run_checks(cfg: CheckConfig, before_open: Callable[[Any], None] | None = None,
                after_open: Callable[[Any], None] | None = None) -> list[Check]:
-    """Open the rig, stream cfg.stream_s seconds, judge. `before_open(rig)` / `after_open(rig)`
-    run around opening the devices (tests put faults into the simulated rig there)."""
+    """Open the rig, stream cfg.stream_s seconds (on, up to cfg.max_stream_s, while the clock fit
+    lacks exchanges), judge. `before_open(rig)` / `after_open(rig)` run around opening the
+    devices (tests put faults into the simulated rig there)."""
     from capture.daemon import SessionConfig
     from capture.rig import make_rig
 
@@ -222,7 +225,11 @@ def run_checks(cfg: CheckConfig, before_open: Callable[[Any], None] | None = Non
         s0 = drv.stats
         frames = []
         t0 = time.monotonic()
-        while time.monotonic() - t0 < cfg.stream_s:
+        def streaming() -> bool:
+            el = time.monotonic() - t0
+            return el < cfg.stream_s or (el < max(cfg.stream_s, cfg.max_stream_s)
+                                         and drv.clock_model().n_samples < cfg.min_clock_exchanges)
+        while streaming():
             f = rig.camera.read(timeout_s=1.0)
             if f is not None:
                 frames.append(f)
